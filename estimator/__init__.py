@@ -1,0 +1,1 @@
+"""mavatt estimator: pure attitude math (alignment, gyro error model, Kalman filters, integration)."""

@@ -1,0 +1,283 @@
+"""The paper's estimator end to end (SPEC §2 steps 1–5), online and in batch.
+
+One continuous run of IMU samples (the caller splits at flight-controller
+resets and drops duplicates and reordered samples) goes through two phases:
+
+1. **Alignment window** — from the first sample until ``align_window_s`` has
+   passed or motion is detected. The gyro bias is the window's mean rate (the
+   turn-on bias differs between power-ups, so this re-estimate replaces the
+   calibration file's bias, which is only the prior used when the window is too
+   short to trust); the attitude is the alignment of the window's mean
+   specific force and field. While the window fills, each output is the
+   alignment of the samples so far (causal).
+2. **Filter and integrate** — each later sample's bias-corrected rate goes
+   through the per-axis Kalman filter of the mode (``paper``: rate-augmented;
+   ``paper-literal``: the paper's eqs. 31–32 as printed) and is integrated into
+   the attitude from the alignment.
+
+:class:`AttitudeEstimator` is the online API (``update`` per sample, for a live
+link); :func:`estimate_batch` the batch API over arrays (for logs). They give
+the same numbers (a test holds them to 1e-9).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from estimator import alignment, integration, kalman
+from estimator import quaternion as quat
+from estimator.ar_model import GyroAxisModel
+
+MODES = ("paper", "paper-literal")
+STANDARD_GRAVITY_M_S2 = 9.80665
+
+
+@dataclass(frozen=True)
+class GyroModel:
+    """Error models of the x, y, z gyro axes (from a calibration file, or defaults)."""
+
+    x: GyroAxisModel = field(default_factory=GyroAxisModel)
+    y: GyroAxisModel = field(default_factory=GyroAxisModel)
+    z: GyroAxisModel = field(default_factory=GyroAxisModel)
+
+    @property
+    def axes(self) -> tuple[GyroAxisModel, GyroAxisModel, GyroAxisModel]:
+        return (self.x, self.y, self.z)
+
+    @property
+    def bias_rad_s(self) -> NDArray[np.float64]:
+        return np.array([a.bias_rad_s for a in self.axes])
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    """Tuning of the paper-mode estimator. SI units.
+
+    mode: "paper" (rate-augmented filter) or "paper-literal" (the paper's filter as printed).
+    align_window_s: length of the start-up rest window (s).
+    rest_gyro_rad_s: a gyro sample further than this from the window's mean so far
+        (any axis) means the vehicle moves: the window ends there.
+    rest_accel_m_s2: likewise for the specific force's norm against gravity.
+    min_rest_samples: fewer rest samples than this and the bias stays the prior.
+    use_mag: use the magnetometer for the initial heading.
+    declination_rad: magnetic declination (east positive) added to the heading.
+    literal_tuning: the paper's "static" or "dynamic" tuning for paper-literal.
+    rate_walk_rad_s_sqrt_s: paper mode's random walk of the true rate.
+    max_dt_s: longest interval one sample's rate is integrated over; a longer gap
+        integrates only this much (the motion inside a gap is unknown).
+    gravity_m_s2: local gravity.
+    """
+
+    mode: str = "paper"
+    align_window_s: float = 2.0
+    rest_gyro_rad_s: float = 0.05
+    rest_accel_m_s2: float = 1.0
+    min_rest_samples: int = 20
+    use_mag: bool = True
+    declination_rad: float = 0.0
+    literal_tuning: str = "dynamic"
+    rate_walk_rad_s_sqrt_s: float = kalman.DEFAULT_RATE_WALK_RAD_S_SQRT_S
+    max_dt_s: float = 0.1
+    gravity_m_s2: float = STANDARD_GRAVITY_M_S2
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, not {self.mode!r}")
+        if self.literal_tuning not in kalman.PAPER_TUNINGS:
+            raise ValueError(f"literal_tuning must be one of {sorted(kalman.PAPER_TUNINGS)}")
+        if self.align_window_s < 0 or self.max_dt_s <= 0:
+            raise ValueError("align_window_s must be ≥ 0 and max_dt_s > 0")
+
+    def designs(self, model: GyroModel) -> list[kalman.FilterDesign]:
+        if self.mode == "paper-literal":
+            tuning = kalman.PAPER_TUNINGS[self.literal_tuning]
+            return [kalman.paper_literal(a.ar, tuning) for a in model.axes]
+        return [kalman.rate_augmented(a, self.rate_walk_rad_s_sqrt_s) for a in model.axes]
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One output, for the sample stamped ``t_usec``. q_nb (4,); rates and bias (3,) rad/s."""
+
+    t_usec: int
+    q_nb: NDArray[np.float64]
+    rate_rad_s: NDArray[np.float64]
+    bias_rad_s: NDArray[np.float64]
+    innovation_rad_s: NDArray[np.float64]
+    aligned: bool
+
+
+@dataclass(frozen=True)
+class AlignmentSummary:
+    """How the start-up window ended. ``at_rest``: no motion detected inside it."""
+
+    alignment: alignment.Alignment
+    samples: int
+    at_rest: bool
+    bias_rad_s: NDArray[np.float64]
+    bias_from_rest: bool
+
+
+def _valid_mag(mag: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """A magnetometer sample is present when finite and nonzero (zeros mean "no compass")."""
+    return np.all(np.isfinite(mag), axis=-1) & np.any(mag != 0.0, axis=-1)
+
+
+class AttitudeEstimator:
+    """Online estimator: feed samples in time order with :meth:`update`."""
+
+    def __init__(self, params: EstimatorParams | None = None, model: GyroModel | None = None) -> None:
+        self.params = params or EstimatorParams()
+        self.model = model or GyroModel()
+        self._filters = [kalman.AxisFilter(d) for d in self.params.designs(self.model)]
+        self._t0: int | None = None
+        self._t_prev: int | None = None
+        self._n = 0
+        self._sum_gyro = np.zeros(3)
+        self._sum_accel = np.zeros(3)
+        self._sum_mag = np.zeros(3)
+        self._n_mag = 0
+        self._at_rest = True
+        self.summary: AlignmentSummary | None = None
+        self._q = quat.IDENTITY.copy()
+        self._bias = self.model.bias_rad_s
+
+    @property
+    def aligned(self) -> bool:
+        return self.summary is not None
+
+    def _window_alignment(self) -> alignment.Alignment:
+        mag = self._sum_mag / self._n_mag if (self.params.use_mag and self._n_mag) else None
+        return alignment.align(self._sum_accel / self._n, mag, self.params.declination_rad)
+
+    def _finish_alignment(self) -> None:
+        from_rest = self._at_rest and self._n >= self.params.min_rest_samples
+        if from_rest:
+            self._bias = self._sum_gyro / self._n
+        al = self._window_alignment()
+        self._q = al.q_nb.copy()
+        self.summary = AlignmentSummary(al, self._n, self._at_rest, self._bias.copy(), from_rest)
+
+    def _moving(self, gyro: NDArray[np.float64], accel: NDArray[np.float64]) -> bool:
+        p = self.params
+        if abs(np.linalg.norm(accel) - p.gravity_m_s2) > p.rest_accel_m_s2:
+            return True
+        return self._n > 0 and bool(np.max(np.abs(gyro - self._sum_gyro / self._n)) > p.rest_gyro_rad_s)
+
+    def update(
+        self, t_usec: int, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike, mag_gauss: ArrayLike | None = None
+    ) -> Estimate:
+        """One IMU sample (body FRD, SI) stamped ``t_usec`` (µs, increasing)."""
+        gyro = np.asarray(gyro_rad_s, dtype=float)
+        accel = np.asarray(accel_m_s2, dtype=float)
+        mag = np.zeros(3) if mag_gauss is None else np.asarray(mag_gauss, dtype=float)
+        if self._t0 is None:
+            self._t0 = t_usec
+        innovation = np.zeros(3)
+        if not self.aligned:
+            in_window = (t_usec - self._t0) < self.params.align_window_s * 1e6
+            if in_window and self._n > 0 and self._moving(gyro, accel):
+                self._at_rest = False
+                in_window = False
+            if in_window or self._n == 0:
+                self._n += 1
+                self._sum_gyro += gyro
+                self._sum_accel += accel
+                if _valid_mag(mag):
+                    self._sum_mag += mag
+                    self._n_mag += 1
+                self._t_prev = t_usec
+                al = self._window_alignment()
+                return Estimate(t_usec, al.q_nb, gyro - self._sum_gyro / self._n,
+                                self._sum_gyro / self._n, innovation, False)
+            self._finish_alignment()
+        dt = min((t_usec - self._t_prev) * 1e-6, self.params.max_dt_s)
+        self._t_prev = t_usec
+        rate = np.array([f.step(z, dt) for f, z in zip(self._filters, gyro - self._bias, strict=True)])
+        innovation = np.array([f.innovation for f in self._filters])
+        self._q = integration.step(self._q, rate, dt)
+        return Estimate(t_usec, self._q.copy(), rate, self._bias.copy(), innovation, True)
+
+
+@dataclass
+class BatchResult:
+    """Outputs for N samples: q_nb (N, 4), rates, innovations (N, 3) rad/s; ``aligned`` (N,) bool."""
+
+    q_nb: NDArray[np.float64]
+    rate_rad_s: NDArray[np.float64]
+    innovation_rad_s: NDArray[np.float64]
+    aligned: NDArray[np.bool_]
+    bias_rad_s: NDArray[np.float64]
+    summary: AlignmentSummary | None
+
+
+def _window_end(t_usec: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
+                p: EstimatorParams) -> tuple[int, bool]:
+    """Index of the first sample after the alignment window, and whether the window was at rest."""
+    n = t_usec.size
+    in_time = (t_usec - t_usec[0]) < p.align_window_s * 1e6
+    counts = np.arange(1, n + 1)[:, None]
+    prev_mean = np.cumsum(gyro, axis=0) / counts
+    moving = np.zeros(n, dtype=bool)
+    moving[1:] = np.max(np.abs(gyro[1:] - prev_mean[:-1]), axis=1) > p.rest_gyro_rad_s
+    moving |= np.abs(np.linalg.norm(accel, axis=1) - p.gravity_m_s2) > p.rest_accel_m_s2
+    moving[0] = False
+    stop = ~in_time | moving
+    stop[0] = False
+    end = int(np.argmax(stop)) if np.any(stop) else n
+    at_rest = not (end < n and moving[end] and in_time[end])
+    return end, at_rest
+
+
+def estimate_batch(
+    t_usec: ArrayLike,
+    gyro_rad_s: ArrayLike,
+    accel_m_s2: ArrayLike,
+    mag_gauss: ArrayLike | None = None,
+    params: EstimatorParams | None = None,
+    model: GyroModel | None = None,
+) -> BatchResult:
+    """The estimator over one continuous run: t (N,) µs increasing, gyro/accel/mag (N, 3) SI."""
+    p = params or EstimatorParams()
+    model = model or GyroModel()
+    t = np.asarray(t_usec, dtype=np.int64)
+    gyro = np.asarray(gyro_rad_s, dtype=float)
+    accel = np.asarray(accel_m_s2, dtype=float)
+    n = t.size
+    mag = np.zeros((n, 3)) if mag_gauss is None else np.asarray(mag_gauss, dtype=float)
+    q_out = np.empty((n, 4))
+    rate_out = np.empty((n, 3))
+    innov = np.zeros((n, 3))
+    if n == 0:
+        return BatchResult(q_out, rate_out, innov, np.zeros(0, bool), model.bias_rad_s, None)
+
+    end, at_rest = _window_end(t, gyro, accel, p)
+    # Phase 1: the alignment of the samples so far, sample by sample (cumulative means).
+    counts = np.arange(1, end + 1)[:, None]
+    gyro_mean = np.cumsum(gyro[:end], axis=0) / counts
+    accel_mean = np.cumsum(accel[:end], axis=0) / counts
+    has_mag = _valid_mag(mag[:end]) & p.use_mag
+    n_mag = np.cumsum(has_mag)
+    mag_mean = np.cumsum(np.where(has_mag[:, None], mag[:end], 0.0), axis=0) / np.maximum(n_mag, 1)[:, None]
+    for k in range(end):
+        al = alignment.align(accel_mean[k], mag_mean[k] if n_mag[k] else None, p.declination_rad)
+        q_out[k] = al.q_nb
+    rate_out[:end] = gyro[:end] - gyro_mean
+    aligned = np.arange(n) >= end
+    if end == n:
+        return BatchResult(q_out, rate_out, innov, aligned, gyro_mean[-1], None)
+
+    from_rest = at_rest and end >= p.min_rest_samples
+    bias = gyro_mean[-1] if from_rest else model.bias_rad_s
+    al = alignment.align(accel_mean[-1], mag_mean[-1] if n_mag[-1] else None, p.declination_rad)
+    summary = AlignmentSummary(al, end, at_rest, bias.copy(), from_rest)
+
+    # Phase 2: filter the bias-corrected rates and integrate from the alignment.
+    dt = np.minimum(np.diff(t)[end - 1:] * 1e-6, p.max_dt_s)
+    rates, innov[end:] = kalman.run_batch(p.designs(model), gyro[end:] - bias, dt)
+    rate_out[end:] = rates
+    q_out[end:] = integration.integrate(al.q_nb, rates, dt)
+    return BatchResult(q_out, rate_out, innov, aligned, bias, summary)

@@ -1,0 +1,228 @@
+"""Per-axis Kalman filters on the AR gyro-error model (paper eqs. 20–32), built on filterpy.
+
+Two designs share one shape: state x (n,), transition F (n, n), measurement row
+H (1, n), process noise Q_k = Q_const + Q_rate·Δt_k, measurement variance R,
+start X₀, P₀, and the row ``out`` that turns the state into the filtered rate.
+The equations are the paper's (eqs. 27–32), which are filterpy's::
+
+    x⁻ = F x,   P⁻ = F P Fᵀ + Q_k                                (eqs. 27–28)
+    K  = P⁻Hᵀ (H P⁻ Hᵀ + R)⁻¹                                      (eq. 29)
+    x  = x⁻ + K (z − H x⁻),   P = (I − KH) P⁻ (Joseph form)       (eqs. 30–32)
+
+* :func:`paper_literal` — exactly the paper: x = [e_k, e_{k−1}, …], z = the
+  bias-corrected gyro, output H x̂. Its tunings are unitless numbers that the
+  paper applied to rates in °/s, so this filter runs in °/s. For a turning
+  gyro its gain for a constant rate is far below one (the AR dynamics pull the
+  estimate toward zero): :func:`dc_gain` quantifies it.
+* :func:`rate_augmented` — mavatt's ``paper`` mode: x = [ω, e_k, …, e_{k−p+1}],
+  ω a random walk (the true rate), z = ω + e_k + v_k. In steady state a constant
+  rate passes with gain exactly one (the innovation must vanish, so ê → 0 and
+  ω̂ → z), while the AR error and the white noise are filtered out.
+
+:class:`AxisFilter` is the online (sample-by-sample) filter on filterpy;
+:func:`run_batch` is the same recursion over arrays for all axes at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+from numpy.typing import ArrayLike, NDArray
+
+from estimator.ar_model import GyroAxisModel, companion, stationary_covariance, stationary_variance
+
+RAD_S_TO_DEG_S = float(np.rad2deg(1.0))
+
+
+@dataclass(frozen=True)
+class PaperTuning:
+    """The paper's filter tuning (section 3): Q = diag(q_first, q_rest, …), R = r, unitless, in °/s."""
+
+    name: str
+    q_first: float
+    q_rest: float
+    r: float
+
+
+STATIC_TUNING = PaperTuning("static", q_first=1.0, q_rest=0.0, r=1.0)
+DYNAMIC_TUNING = PaperTuning("dynamic", q_first=1.0, q_rest=1.0, r=20.0)
+PAPER_TUNINGS = {t.name: t for t in (STATIC_TUNING, DYNAMIC_TUNING)}
+
+
+@dataclass(frozen=True)
+class FilterDesign:
+    """A linear Kalman filter for one axis; units: z is rad/s × ``scale``."""
+
+    f: NDArray[np.float64]
+    h: NDArray[np.float64]
+    q_const: NDArray[np.float64]
+    q_rate: NDArray[np.float64]
+    r: float
+    x0: NDArray[np.float64]
+    p0: NDArray[np.float64]
+    out: NDArray[np.float64]
+    scale: float = 1.0
+
+    @property
+    def dim(self) -> int:
+        return self.f.shape[0]
+
+    def q(self, dt_s: float) -> NDArray[np.float64]:
+        return self.q_const + self.q_rate * dt_s
+
+
+def paper_literal(coeffs: ArrayLike, tuning: PaperTuning = DYNAMIC_TUNING) -> FilterDesign:
+    """The paper's filter (eqs. 20–32) with X₀ = 0, P₀ = I, in °/s."""
+    f = companion(coeffs)
+    n = f.shape[0]
+    h = np.zeros((1, n))
+    h[0, 0] = 1.0
+    q = np.diag([tuning.q_first] + [tuning.q_rest] * (n - 1))
+    return FilterDesign(
+        f=f, h=h, q_const=q, q_rate=np.zeros((n, n)), r=tuning.r,
+        x0=np.zeros(n), p0=np.eye(n), out=h[0].copy(), scale=RAD_S_TO_DEG_S,
+    )
+
+
+# Rate random walk of the true rate in paper mode: the turn-rate change the filter
+# expects, as a density (rad/s per √s). With the default gyro model at 200 Hz it
+# gives a steady-state rate gain ≈ 0.3 (a ≈ 15 ms time constant).
+DEFAULT_RATE_WALK_RAD_S_SQRT_S = 0.003
+# Initial rate uncertainty: the paper's P₀ = I in (°/s)².
+DEFAULT_RATE_P0 = float(np.deg2rad(1.0) ** 2)
+
+
+def rate_augmented(
+    model: GyroAxisModel,
+    rate_walk_rad_s_sqrt_s: float = DEFAULT_RATE_WALK_RAD_S_SQRT_S,
+    rate_p0: float = DEFAULT_RATE_P0,
+) -> FilterDesign:
+    """Paper mode's filter: state [ω, e_k … e_{k−p+1}], in rad/s.
+
+    The AR part starts at its stationary covariance; ω at ``rate_p0``.
+    """
+    ar = companion(model.ar)
+    p = ar.shape[0]
+    n = p + 1
+    f = np.zeros((n, n))
+    f[0, 0] = 1.0
+    f[1:, 1:] = ar
+    h = np.zeros((1, n))
+    h[0, 0] = h[0, 1] = 1.0
+    q_const = np.zeros((n, n))
+    q_const[1, 1] = model.noise_var
+    q_rate = np.zeros((n, n))
+    q_rate[0, 0] = rate_walk_rad_s_sqrt_s**2
+    p0 = np.zeros((n, n))
+    p0[0, 0] = rate_p0
+    p0[1:, 1:] = stationary_covariance(model.ar, model.noise_var)
+    out = np.zeros(n)
+    out[0] = 1.0
+    return FilterDesign(
+        f=f, h=h, q_const=q_const, q_rate=q_rate, r=model.meas_var,
+        x0=np.zeros(n), p0=p0, out=out,
+    )
+
+
+class AxisFilter:
+    """Online filter of one gyro axis on filterpy's :class:`KalmanFilter`."""
+
+    def __init__(self, design: FilterDesign) -> None:
+        self.design = design
+        kf = KalmanFilter(dim_x=design.dim, dim_z=1)
+        kf.F = design.f.copy()
+        kf.H = design.h.copy()
+        kf.R = np.array([[design.r]])
+        kf.x = design.x0.reshape(-1, 1).copy()
+        kf.P = design.p0.copy()
+        self._kf = kf
+        self.innovation = 0.0
+
+    def step(self, z_rad_s: float, dt_s: float) -> float:
+        """Filter one measurement (rad/s) taken Δt after the previous; returns the filtered rate."""
+        d = self.design
+        self._kf.predict(Q=d.q(dt_s))
+        self._kf.update(np.array([[z_rad_s * d.scale]]))
+        self.innovation = float(self._kf.y[0, 0]) / d.scale
+        return float(d.out @ self._kf.x[:, 0]) / d.scale
+
+    @property
+    def state(self) -> NDArray[np.float64]:
+        return self._kf.x[:, 0].copy()
+
+
+def run_batch(
+    designs: list[FilterDesign], z_rad_s: ArrayLike, dt_s: ArrayLike
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The recursion of :class:`AxisFilter` for all axes over arrays.
+
+    ``designs``: one per axis (same dimension); ``z_rad_s`` (N, A); ``dt_s`` (N,).
+    Returns (filtered rates (N, A), innovations (N, A)) in rad/s.
+    """
+    z = np.asarray(z_rad_s, dtype=float)
+    dt = np.asarray(dt_s, dtype=float)
+    n_axes = len(designs)
+    if z.ndim != 2 or z.shape[1] != n_axes or dt.shape != (z.shape[0],):
+        raise ValueError("z must be (N, axes) and dt (N,)")
+    scale = np.array([d.scale for d in designs])
+    f = np.stack([d.f for d in designs])
+    h = np.stack([d.h[0] for d in designs])
+    out_row = np.stack([d.out for d in designs])
+    r = np.array([d.r for d in designs])
+    q_const = np.stack([d.q_const for d in designs])
+    q_rate = np.stack([d.q_rate for d in designs])
+    x = np.stack([d.x0 for d in designs]).astype(float)
+    p = np.stack([d.p0 for d in designs]).astype(float)
+    eye = np.eye(f.shape[1])
+    ft = np.swapaxes(f, 1, 2)
+    zs = z * scale
+    rates = np.empty_like(z)
+    innov = np.empty_like(z)
+    for k in range(z.shape[0]):
+        x = np.einsum("aij,aj->ai", f, x)
+        p = f @ p @ ft + q_const + q_rate * dt[k]
+        ph = np.einsum("aij,aj->ai", p, h)
+        s = np.einsum("ai,ai->a", h, ph) + r
+        gain = ph / s[:, None]
+        y = zs[k] - np.einsum("ai,ai->a", h, x)
+        x = x + gain * y[:, None]
+        ikh = eye - gain[:, :, None] * h[:, None, :]
+        p = ikh @ p @ np.swapaxes(ikh, 1, 2) + (gain[:, :, None] * gain[:, None, :]) * r[:, None, None]
+        rates[k] = np.einsum("ai,ai->a", out_row, x)
+        innov[k] = y
+    return rates / scale, innov / scale
+
+
+def steady_state_gain(design: FilterDesign, dt_s: float, iterations: int = 20000) -> NDArray[np.float64]:
+    """The Kalman gain (n,) the filter converges to at a constant Δt (iterated Riccati recursion)."""
+    p = design.p0.copy()
+    h = design.h
+    gain = np.zeros(design.dim)
+    for _ in range(iterations):
+        p_pred = design.f @ p @ design.f.T + design.q(dt_s)
+        s = float((h @ p_pred @ h.T)[0, 0]) + design.r
+        new_gain = (p_pred @ h.T)[:, 0] / s
+        p = (np.eye(design.dim) - np.outer(new_gain, h[0])) @ p_pred
+        if np.allclose(new_gain, gain, rtol=0, atol=1e-15):
+            return new_gain
+        gain = new_gain
+    return gain
+
+
+def dc_gain(design: FilterDesign, dt_s: float) -> float:
+    """Steady-state gain of the filter from a constant measurement to its output.
+
+    The steady-state filter is x_k = A x_{k−1} + K z_k with A = (I − K H) F; for a
+    constant z its fixed point is x = (I − A)⁻¹ K z, and the output is ``out``·x.
+    """
+    gain = steady_state_gain(design, dt_s)
+    a = (np.eye(design.dim) - np.outer(gain, design.h[0])) @ design.f
+    x = np.linalg.solve(np.eye(design.dim) - a, gain)
+    return float(design.out @ x)
+
+
+def stationary_error_variance(model: GyroAxisModel) -> float:
+    """Variance of the raw gyro error at rest: the AR process plus the white measurement noise."""
+    return stationary_variance(model.ar, model.noise_var) + model.meas_var

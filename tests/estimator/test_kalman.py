@@ -1,0 +1,111 @@
+"""The per-axis Kalman filters: filterpy online vs the batch recursion, gains, noise removal."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.signal import lfilter
+
+from estimator import kalman
+from estimator.ar_model import GyroAxisModel
+
+MODEL = GyroAxisModel()
+DT = 0.005
+
+
+def ar_noise(model, n, seed):
+    rng = np.random.default_rng(seed)
+    e = lfilter([1.0], np.r_[1.0, -np.asarray(model.ar)], rng.normal(0, np.sqrt(model.noise_var), n))
+    return e + rng.normal(0, np.sqrt(model.meas_var), n)
+
+
+def literal_by_hand(coeffs, tuning, z_deg_s):
+    """Eqs. 27–32 written out independently of filterpy and of run_batch."""
+    phi1, phi2 = coeffs
+    f = np.array([[phi1, phi2], [1.0, 0.0]])
+    h = np.array([1.0, 0.0])
+    q = np.diag([tuning.q_first, tuning.q_rest])
+    x, p, out = np.zeros(2), np.eye(2), []
+    for z in z_deg_s:
+        x = f @ x
+        p = f @ p @ f.T + q
+        k = p @ h / (h @ p @ h + tuning.r)
+        x = x + k * (z - h @ x)
+        p = (np.eye(2) - np.outer(k, h)) @ p
+        out.append(x[0])
+    return np.array(out)
+
+
+@pytest.mark.parametrize("tuning", [kalman.STATIC_TUNING, kalman.DYNAMIC_TUNING])
+def test_paper_literal_is_the_papers_equations(tuning):
+    z = np.deg2rad(5.0) + ar_noise(MODEL, 500, 1)
+    design = kalman.paper_literal(MODEL.ar, tuning)
+    f = kalman.AxisFilter(design)
+    online = np.array([f.step(v, DT) for v in z])
+    expected = np.deg2rad(literal_by_hand(MODEL.ar, tuning, np.rad2deg(z)))
+    np.testing.assert_allclose(online, expected, rtol=1e-9, atol=1e-15)
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.sampled_from(["augmented", "static", "dynamic"]), st.integers(0, 1000))
+def test_batch_equals_filterpy_online(kind, seed):
+    rng = np.random.default_rng(seed)
+    n = 300
+    if kind == "augmented":
+        designs = [kalman.rate_augmented(GyroAxisModel(ar=(0.3 * a, 0.1)), 0.01) for a in (1, 2, -1)]
+    else:
+        designs = [kalman.paper_literal(MODEL.ar, kalman.PAPER_TUNINGS[kind])] * 3
+    z = np.cumsum(rng.normal(0, 0.01, (n, 3)), axis=0) + rng.normal(0, 1e-3, (n, 3))
+    dt = rng.uniform(0.002, 0.01, n)
+    batch, innov = kalman.run_batch(designs, z, dt)
+    for a, d in enumerate(designs):
+        f = kalman.AxisFilter(d)
+        for k in range(n):
+            assert abs(f.step(z[k, a], dt[k]) - batch[k, a]) < 1e-12
+            assert abs(f.innovation - innov[k, a]) < 1e-12
+
+
+@pytest.mark.parametrize("rate_walk", [0.001, 0.003, 0.03])
+def test_constant_rate_passes_with_unit_gain(rate_walk):
+    design = kalman.rate_augmented(MODEL, rate_walk)
+    assert abs(kalman.dc_gain(design, DT) - 1.0) < 1e-9
+    omega = np.deg2rad(-10.0)
+    out, _ = kalman.run_batch([design], np.full((4000, 1), omega), np.full(4000, DT))
+    assert abs(out[-1, 0] / omega - 1.0) < 1e-9
+
+
+def test_paper_literal_shrinks_a_constant_rate():
+    """The erratum SPEC §2.4 describes: the literal filter's gain for a constant rate is far below 1."""
+    omega = np.deg2rad(-10.0)
+    for tuning, bound in ((kalman.STATIC_TUNING, 0.7), (kalman.DYNAMIC_TUNING, 0.1)):
+        design = kalman.paper_literal(MODEL.ar, tuning)
+        gain = kalman.dc_gain(design, DT)
+        assert gain < bound
+        out, _ = kalman.run_batch([design], np.full((2000, 1), omega), np.full(2000, DT))
+        assert abs(out[-1, 0] / omega - gain) < 1e-9
+
+
+def test_rate_augmented_removes_most_of_the_noise_variance():
+    noise = ar_noise(MODEL, 40_000, 5)
+    omega = np.deg2rad(3.0)
+    design = kalman.rate_augmented(MODEL)
+    out, _ = kalman.run_batch([design], (omega + noise)[:, None], np.full(noise.size, DT))
+    residual = out[2000:, 0] - omega
+    ratio = residual.var() / noise[2000:].var()
+    # The default tuning removes about three quarters of the error variance at 200 Hz.
+    assert ratio < 0.35
+    assert abs(residual.mean()) < 3 * residual.std() / np.sqrt(residual.size / 50)
+
+
+def test_rate_augmented_tracks_a_rate_step_with_short_lag():
+    n = 1000
+    z = np.zeros(n)
+    z[200:] = np.deg2rad(10.0)
+    out, _ = kalman.run_batch([kalman.rate_augmented(MODEL)], z[:, None], np.full(n, DT))
+    # Within 0.1 s (20 samples) of the step the filtered rate is within 1 % of the new rate.
+    assert abs(out[220, 0] / z[220] - 1) < 0.01
+
+
+def test_run_batch_checks_shapes():
+    with pytest.raises(ValueError):
+        kalman.run_batch([kalman.rate_augmented(MODEL)] * 3, np.zeros((10, 2)), np.zeros(10))
