@@ -1,0 +1,1 @@
+"""mavatt bridge: MAVLink I/O, log formats, routing and the command line."""

@@ -1,0 +1,142 @@
+"""The IMU messages mavatt reads, how to pick one, and their conversion to SI samples.
+
+``--imu auto`` picks, per vehicle, the message with the highest rate whose gyro
+and accelerometer carry data (ArduPilot SITL's SCALED_IMU3 is all zeros);
+ties go in the order of :data:`SOURCES`: HIGHRES_IMU (floats), RAW_IMU,
+SCALED_IMU, SCALED_IMU2, SCALED_IMU3.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bridge import units
+from bridge.errors import InputError
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ImuSource:
+    """One IMU message type: its name for ``--imu``, MAVLink id and time field."""
+
+    name: str
+    msgid: int
+    time_field: str  # "time_usec" or "time_boot_ms"
+    floats: bool  # HIGHRES_IMU: SI floats; the others int16 milli-units
+
+
+SOURCES = (
+    ImuSource("highres_imu", 105, "time_usec", True),
+    ImuSource("raw_imu", 27, "time_usec", False),
+    ImuSource("scaled_imu", 26, "time_boot_ms", False),
+    ImuSource("scaled_imu2", 116, "time_boot_ms", False),
+    ImuSource("scaled_imu3", 129, "time_boot_ms", False),
+)
+BY_NAME = {s.name: s for s in SOURCES}
+BY_MSGID = {s.msgid: s for s in SOURCES}
+IMU_CHOICES = ("auto",) + tuple(BY_NAME)
+
+FIELDS = ("xacc", "yacc", "zacc", "xgyro", "ygyro", "zgyro", "xmag", "ymag", "zmag")
+
+
+def sample_row(msg, source: ImuSource) -> tuple[int, tuple[float, ...]]:
+    """(time in µs, the nine acc/gyro/mag fields in message units) of one decoded message."""
+    t = getattr(msg, source.time_field)
+    t_usec = int(t) if source.time_field == "time_usec" else int(t) * 1000
+    return t_usec, tuple(getattr(msg, f) for f in FIELDS)
+
+
+@dataclass
+class RawStream:
+    """One (system id, IMU source) as read: times, fields in message units, and record indices."""
+
+    sysid: int
+    source: ImuSource
+    t_usec: list[int]
+    values: list[tuple[float, ...]]
+    record_index: list[int]
+
+    def arrays(self) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.int64]]:
+        return (
+            np.asarray(self.t_usec, dtype=np.int64),
+            np.asarray(self.values, dtype=float).reshape(-1, 9),
+            np.asarray(self.record_index, dtype=np.int64),
+        )
+
+    def has_motion_data(self) -> bool:
+        """True when some gyro or accelerometer field is nonzero."""
+        return any(any(v[:6]) for v in self.values[:2000]) or any(any(v[:6]) for v in self.values[-2000:])
+
+
+def choose_stream(streams: dict[tuple[int, str], RawStream], imu: str, sysid: int) -> RawStream:
+    """The stream of vehicle ``sysid`` that ``--imu`` selects (see module docstring)."""
+    candidates = [s for (sid, _), s in streams.items() if sid == sysid]
+    if imu != "auto":
+        for s in candidates:
+            if s.source.name == imu:
+                if not s.has_motion_data():
+                    raise InputError(f"{imu.upper()} of system {sysid} carries no gyro/accelerometer data")
+                return s
+        found = ", ".join(sorted(s.source.name.upper() for s in candidates)) or "none"
+        raise InputError(f"no {imu.upper()} from system {sysid} (IMU messages found: {found})")
+    usable = [s for s in candidates if s.has_motion_data()]
+    if not usable:
+        raise InputError(f"system {sysid} sends IMU messages without gyro/accelerometer data")
+    order = {s.name: i for i, s in enumerate(SOURCES)}
+    return max(usable, key=lambda s: (len(s.t_usec), -order[s.source.name]))
+
+
+@dataclass
+class Samples:
+    """IMU samples in SI: t (N,) µs; gyro rad/s, accel m/s², mag gauss (N, 3) body FRD."""
+
+    t_usec: NDArray[np.int64]
+    gyro_rad_s: NDArray[np.float64]
+    accel_m_s2: NDArray[np.float64]
+    mag_gauss: NDArray[np.float64]
+    valid: NDArray[np.bool_]  # finite and not saturated
+    saturated: int
+    non_finite: int
+    mag_rescaled: bool
+    has_mag: bool
+
+
+def to_si(stream: RawStream, scale: units.RawScale = units.ARDUPILOT_SCALE) -> Samples:
+    """Convert a stream's fields to SI, flagging saturated and non-finite samples."""
+    t, v, _ = stream.arrays()
+    acc, gyro, mag = v[:, 0:3], v[:, 3:6], v[:, 6:9]
+    finite = np.all(np.isfinite(v[:, :6]), axis=1)
+    mag = np.where(np.isfinite(mag), mag, 0.0)
+    rescaled = False
+    if stream.source.floats:
+        saturated = np.zeros(t.size, dtype=bool)
+        norms = np.linalg.norm(mag, axis=1)
+        present = norms > 0
+        if present.any():
+            factor = units.highres_mag_scale(float(np.median(norms[present])))
+            if factor != 1.0:
+                rescaled = True
+                mag = mag * factor
+        gyro_si, acc_si, mag_si = gyro.astype(float), acc.astype(float), mag
+    else:
+        limit = (units.INT16_MIN, units.INT16_MAX)
+        saturated = np.any(np.isin(v[:, :6], limit), axis=1)
+        gyro_si, acc_si, mag_si = units.scaled_to_si(np.where(finite[:, None], acc, 0),
+                                                     np.where(finite[:, None], gyro, 0), mag, scale)
+    valid = finite & ~saturated
+    return Samples(
+        t_usec=t,
+        gyro_rad_s=gyro_si,
+        accel_m_s2=acc_si,
+        mag_gauss=mag_si,
+        valid=valid,
+        saturated=int(np.count_nonzero(saturated & finite)),
+        non_finite=int(np.count_nonzero(~finite)),
+        mag_rescaled=rescaled,
+        has_mag=bool(np.any(mag_si[valid] != 0.0)),
+    )
