@@ -230,7 +230,7 @@ def _run_summary(res, t_usec: NDArray[np.int64]) -> dict:
     info.update(
         aligned=True,
         alignment_samples=s.samples,
-        at_rest=s.at_rest,
+        ended_by_motion=s.ended_by_motion,
         bias_from_rest=s.bias_from_rest,
         roll_deg=round(math.degrees(al.roll_rad), 4),
         pitch_deg=round(math.degrees(al.pitch_rad), 4),
@@ -260,7 +260,7 @@ def format_summary(s: dict) -> str:
         if not run["aligned"]:
             lines.append(label + run["note"])
             continue
-        rest = "at rest" if run["at_rest"] else "MOTION during window"
+        rest = "ended by motion" if run["ended_by_motion"] else "full window at rest"
         bias = "bias from rest" if run["bias_from_rest"] else "bias from prior"
         lines.append(label + f"roll {run['roll_deg']:.2f}° pitch {run['pitch_deg']:.2f}° yaw "
                      f"{run['yaw_deg']:.2f}°{'' if run['has_heading'] else ' (no heading)'} over "

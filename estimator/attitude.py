@@ -57,9 +57,14 @@ class EstimatorParams:
     """Tuning of the paper-mode estimator. SI units.
 
     mode: "paper" (rate-augmented filter) or "paper-literal" (the paper's filter as printed).
-    align_window_s: length of the start-up rest window (s).
-    rest_gyro_rad_s: a gyro sample further than this from the window's mean so far
-        (any axis) means the vehicle moves: the window ends there.
+    align_window_s: longest start-up rest window (s); motion ends it earlier. A long
+        window averages the turn-on bias better (its error integrates into the angle).
+    rest_gyro_rad_s: motion threshold on a gyro sample's distance from the window's
+        mean so far (any axis), used as is for the first ``min_rest_samples``; after
+        that the threshold tightens to ``rest_sigmas`` standard deviations of the
+        window's gyro noise, but not below ``rest_gyro_floor_rad_s``. A tight
+        threshold matters: samples taken as rest while the turn has begun bias the
+        bias estimate and drop a little rotation.
     rest_accel_m_s2: likewise for the specific force's norm against gravity.
     min_rest_samples: fewer rest samples than this and the bias stays the prior.
     use_mag: use the magnetometer for the initial heading.
@@ -72,8 +77,10 @@ class EstimatorParams:
     """
 
     mode: str = "paper"
-    align_window_s: float = 2.0
+    align_window_s: float = 10.0
     rest_gyro_rad_s: float = 0.05
+    rest_sigmas: float = 6.0
+    rest_gyro_floor_rad_s: float = 0.002
     rest_accel_m_s2: float = 1.0
     min_rest_samples: int = 20
     use_mag: bool = True
@@ -98,6 +105,20 @@ class EstimatorParams:
         return [kalman.rate_augmented(a, self.rate_walk_rad_s_sqrt_s) for a in model.axes]
 
 
+def rest_threshold(
+    n: ArrayLike, sum_gyro: ArrayLike, sum_sq_gyro: ArrayLike, p: EstimatorParams
+) -> NDArray[np.float64]:
+    """Per-axis motion threshold (rad/s) after ``n`` window samples with these sums (…, 3).
+
+    Shared by the online and batch paths so that both decide alike, bit for bit.
+    """
+    n = np.asarray(n, dtype=float)
+    mean = np.asarray(sum_gyro) / n
+    var = np.maximum(np.asarray(sum_sq_gyro) / n - mean * mean, 0.0)
+    adaptive = np.minimum(p.rest_gyro_rad_s, np.maximum(p.rest_gyro_floor_rad_s, p.rest_sigmas * np.sqrt(var)))
+    return np.where(n >= p.min_rest_samples, adaptive, p.rest_gyro_rad_s)
+
+
 @dataclass(frozen=True)
 class Estimate:
     """One output, for the sample stamped ``t_usec``. q_nb (4,); rates and bias (3,) rad/s."""
@@ -112,11 +133,11 @@ class Estimate:
 
 @dataclass(frozen=True)
 class AlignmentSummary:
-    """How the start-up window ended. ``at_rest``: no motion detected inside it."""
+    """How the start-up window ended: after its full length, or early at motion."""
 
     alignment: alignment.Alignment
     samples: int
-    at_rest: bool
+    ended_by_motion: bool
     bias_rad_s: NDArray[np.float64]
     bias_from_rest: bool
 
@@ -137,10 +158,11 @@ class AttitudeEstimator:
         self._t_prev: int | None = None
         self._n = 0
         self._sum_gyro = np.zeros(3)
+        self._sum_sq_gyro = np.zeros(3)
         self._sum_accel = np.zeros(3)
         self._sum_mag = np.zeros(3)
         self._n_mag = 0
-        self._at_rest = True
+        self._ended_by_motion = False
         self.summary: AlignmentSummary | None = None
         self._q = quat.IDENTITY.copy()
         self._bias = self.model.bias_rad_s
@@ -154,18 +176,21 @@ class AttitudeEstimator:
         return alignment.align(self._sum_accel / self._n, mag, self.params.declination_rad)
 
     def _finish_alignment(self) -> None:
-        from_rest = self._at_rest and self._n >= self.params.min_rest_samples
+        from_rest = self._n >= self.params.min_rest_samples
         if from_rest:
             self._bias = self._sum_gyro / self._n
         al = self._window_alignment()
         self._q = al.q_nb.copy()
-        self.summary = AlignmentSummary(al, self._n, self._at_rest, self._bias.copy(), from_rest)
+        self.summary = AlignmentSummary(al, self._n, self._ended_by_motion, self._bias.copy(), from_rest)
 
     def _moving(self, gyro: NDArray[np.float64], accel: NDArray[np.float64]) -> bool:
         p = self.params
         if abs(np.linalg.norm(accel) - p.gravity_m_s2) > p.rest_accel_m_s2:
             return True
-        return self._n > 0 and bool(np.max(np.abs(gyro - self._sum_gyro / self._n)) > p.rest_gyro_rad_s)
+        if self._n == 0:
+            return False
+        threshold = rest_threshold(self._n, self._sum_gyro, self._sum_sq_gyro, p)
+        return bool(np.any(np.abs(gyro - self._sum_gyro / self._n) > threshold))
 
     def update(
         self, t_usec: int, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike, mag_gauss: ArrayLike | None = None
@@ -180,11 +205,12 @@ class AttitudeEstimator:
         if not self.aligned:
             in_window = (t_usec - self._t0) < self.params.align_window_s * 1e6
             if in_window and self._n > 0 and self._moving(gyro, accel):
-                self._at_rest = False
+                self._ended_by_motion = True
                 in_window = False
             if in_window or self._n == 0:
                 self._n += 1
                 self._sum_gyro += gyro
+                self._sum_sq_gyro += gyro * gyro
                 self._sum_accel += accel
                 if _valid_mag(mag):
                     self._sum_mag += mag
@@ -216,20 +242,21 @@ class BatchResult:
 
 def _window_end(t_usec: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
                 p: EstimatorParams) -> tuple[int, bool]:
-    """Index of the first sample after the alignment window, and whether the window was at rest."""
+    """Index of the first sample after the alignment window, and whether motion ended it."""
     n = t_usec.size
     in_time = (t_usec - t_usec[0]) < p.align_window_s * 1e6
     counts = np.arange(1, n + 1)[:, None]
-    prev_mean = np.cumsum(gyro, axis=0) / counts
+    sums = np.cumsum(gyro, axis=0)
+    prev_mean = sums / counts
+    threshold = rest_threshold(counts, sums, np.cumsum(gyro * gyro, axis=0), p)
     moving = np.zeros(n, dtype=bool)
-    moving[1:] = np.max(np.abs(gyro[1:] - prev_mean[:-1]), axis=1) > p.rest_gyro_rad_s
+    moving[1:] = np.any(np.abs(gyro[1:] - prev_mean[:-1]) > threshold[:-1], axis=1)
     moving |= np.abs(np.linalg.norm(accel, axis=1) - p.gravity_m_s2) > p.rest_accel_m_s2
     moving[0] = False
     stop = ~in_time | moving
     stop[0] = False
     end = int(np.argmax(stop)) if np.any(stop) else n
-    at_rest = not (end < n and moving[end] and in_time[end])
-    return end, at_rest
+    return end, bool(end < n and moving[end] and in_time[end])
 
 
 def estimate_batch(
@@ -254,7 +281,7 @@ def estimate_batch(
     if n == 0:
         return BatchResult(q_out, rate_out, innov, np.zeros(0, bool), model.bias_rad_s, None)
 
-    end, at_rest = _window_end(t, gyro, accel, p)
+    end, ended_by_motion = _window_end(t, gyro, accel, p)
     # Phase 1: the alignment of the samples so far, sample by sample (cumulative means).
     counts = np.arange(1, end + 1)[:, None]
     gyro_mean = np.cumsum(gyro[:end], axis=0) / counts
@@ -270,10 +297,10 @@ def estimate_batch(
     if end == n:
         return BatchResult(q_out, rate_out, innov, aligned, gyro_mean[-1], None)
 
-    from_rest = at_rest and end >= p.min_rest_samples
+    from_rest = end >= p.min_rest_samples
     bias = gyro_mean[-1] if from_rest else model.bias_rad_s
     al = alignment.align(accel_mean[-1], mag_mean[-1] if n_mag[-1] else None, p.declination_rad)
-    summary = AlignmentSummary(al, end, at_rest, bias.copy(), from_rest)
+    summary = AlignmentSummary(al, end, ended_by_motion, bias.copy(), from_rest)
 
     # Phase 2: filter the bias-corrected rates and integrate from the alignment.
     dt = np.minimum(np.diff(t)[end - 1:] * 1e-6, p.max_dt_s)

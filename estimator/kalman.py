@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.kalman import KalmanFilter
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import solve_discrete_are
 
 from estimator.ar_model import GyroAxisModel, companion, stationary_covariance, stationary_variance
 
@@ -64,6 +65,9 @@ class FilterDesign:
     p0: NDArray[np.float64]
     out: NDArray[np.float64]
     scale: float = 1.0
+    # Start from the steady-state covariance for the first sample's Δt instead of p0, so the
+    # filter is time-invariant from its first sample (see :func:`steady_state_covariance`).
+    steady_start: bool = False
 
     @property
     def dim(self) -> int:
@@ -101,7 +105,12 @@ def rate_augmented(
 ) -> FilterDesign:
     """Paper mode's filter: state [ω, e_k … e_{k−p+1}], in rad/s.
 
-    The AR part starts at its stationary covariance; ω at ``rate_p0``.
+    It starts in steady state (``steady_start``): a linear time-invariant filter
+    with unit DC gain passes the *integral* of its input unchanged (∫ω̂ = H(0)·∫z),
+    so the angle turned between two rests is kept exactly even when the turn
+    begins at the first filtered sample; a transient gain sequence from P₀ would
+    lose part of it. ``p0`` (the AR part at its stationary covariance, ω at
+    ``rate_p0``) is the fallback when no steady state exists.
     """
     ar = companion(model.ar)
     p = ar.shape[0]
@@ -122,7 +131,7 @@ def rate_augmented(
     out[0] = 1.0
     return FilterDesign(
         f=f, h=h, q_const=q_const, q_rate=q_rate, r=model.meas_var,
-        x0=np.zeros(n), p0=p0, out=out,
+        x0=np.zeros(n), p0=p0, out=out, steady_start=True,
     )
 
 
@@ -131,6 +140,7 @@ class AxisFilter:
 
     def __init__(self, design: FilterDesign) -> None:
         self.design = design
+        self._started = False
         kf = KalmanFilter(dim_x=design.dim, dim_z=1)
         kf.F = design.f.copy()
         kf.H = design.h.copy()
@@ -143,6 +153,10 @@ class AxisFilter:
     def step(self, z_rad_s: float, dt_s: float) -> float:
         """Filter one measurement (rad/s) taken Δt after the previous; returns the filtered rate."""
         d = self.design
+        if not self._started:
+            self._started = True
+            if d.steady_start:
+                self._kf.P = steady_state_covariance(d, dt_s)
         self._kf.predict(Q=d.q(dt_s))
         self._kf.update(np.array([[z_rad_s * d.scale]]))
         self.innovation = float(self._kf.y[0, 0]) / d.scale
@@ -174,7 +188,9 @@ def run_batch(
     q_const = np.stack([d.q_const for d in designs])
     q_rate = np.stack([d.q_rate for d in designs])
     x = np.stack([d.x0 for d in designs]).astype(float)
-    p = np.stack([d.p0 for d in designs]).astype(float)
+    if z.shape[0] == 0:
+        return np.empty_like(z), np.empty_like(z)
+    p = np.stack([steady_state_covariance(d, dt[0]) if d.steady_start else d.p0 for d in designs]).astype(float)
     eye = np.eye(f.shape[1])
     ft = np.swapaxes(f, 1, 2)
     zs = z * scale
@@ -193,6 +209,23 @@ def run_batch(
         rates[k] = np.einsum("ai,ai->a", out_row, x)
         innov[k] = y
     return rates / scale, innov / scale
+
+
+def steady_state_covariance(design: FilterDesign, dt_s: float) -> NDArray[np.float64]:
+    """Posterior covariance (n, n) the filter converges to at a constant Δt.
+
+    Solves the discrete algebraic Riccati equation for the prior covariance P⁻ and
+    applies one measurement update; falls back to ``p0`` when it has no solution
+    (e.g. no process noise on the rate).
+    """
+    h = design.h
+    try:
+        prior = solve_discrete_are(design.f.T, h.T, design.q(dt_s), np.array([[design.r]]))
+    except (np.linalg.LinAlgError, ValueError):
+        return design.p0.copy()
+    gain = prior @ h.T / float((h @ prior @ h.T)[0, 0] + design.r)
+    post = (np.eye(design.dim) - gain @ h) @ prior
+    return 0.5 * (post + post.T)
 
 
 def steady_state_gain(design: FilterDesign, dt_s: float, iterations: int = 20000) -> NDArray[np.float64]:

@@ -62,7 +62,7 @@ def test_motion_during_the_window_ends_it_and_keeps_the_prior_bias():
     gyro[5:] += 0.2  # the vehicle starts turning almost at once
     prior = GyroModel(*(GyroAxisModel(bias_rad_s=b) for b in (0.004, -0.003, 0.002)))
     out = estimate_batch(t, gyro, accel, mag, model=prior)
-    assert out.summary.samples == 5 and not out.summary.at_rest and not out.summary.bias_from_rest
+    assert out.summary.samples == 5 and out.summary.ended_by_motion and not out.summary.bias_from_rest
     np.testing.assert_allclose(out.bias_rad_s, prior.bias_rad_s)
 
 
@@ -70,7 +70,9 @@ def test_window_outputs_are_causal_alignments():
     t, gyro, accel, mag, q_true = scenario(noise=0.0)
     out = estimate_batch(t, gyro, accel, mag)
     n_window = out.summary.samples
-    assert 350 < n_window < 450 and not out.aligned[:n_window].any() and out.aligned[n_window:].all()
+    # The turn starts at sample 800 (4 s, inside the 10 s window): motion ends the window there.
+    assert n_window == 800 and out.summary.ended_by_motion
+    assert not out.aligned[:n_window].any() and out.aligned[n_window:].all()
     # The attitude during the window is the alignment of the samples so far (here: the truth at rest).
     assert quat.angle_between(out.q_nb[:n_window], q_true[:n_window]).max() < 1e-9
     # Changing a later sample does not change an earlier output.

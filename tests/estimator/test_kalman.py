@@ -1,5 +1,7 @@
 """The per-axis Kalman filters: filterpy online vs the batch recursion, gains, noise removal."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -72,6 +74,27 @@ def test_constant_rate_passes_with_unit_gain(rate_walk):
     omega = np.deg2rad(-10.0)
     out, _ = kalman.run_batch([design], np.full((4000, 1), omega), np.full(4000, DT))
     assert abs(out[-1, 0] / omega - 1.0) < 1e-9
+
+
+def test_turn_from_the_first_sample_keeps_its_angle():
+    """Started in steady state, the filter is LTI with unit DC gain, so ∫ω̂ = ∫z between rests."""
+    z = np.zeros((3000, 1))
+    z[:1000] = np.deg2rad(-10.0)  # the turn begins with the very first filtered sample
+    dt = np.full(3000, DT)
+    design = kalman.rate_augmented(MODEL)
+    out, _ = kalman.run_batch([design], z, dt)
+    assert abs(out.sum() / z.sum() - 1.0) < 1e-9
+    # Started from P0 instead, the transient gains lose part of the angle.
+    transient, _ = kalman.run_batch([dataclasses.replace(design, steady_start=False)], z, dt)
+    assert abs(transient.sum() / z.sum() - 1.0) > 1e-4
+
+
+def test_steady_state_covariance_is_a_fixed_point():
+    design = kalman.rate_augmented(MODEL)
+    p = kalman.steady_state_covariance(design, DT)
+    f = kalman.AxisFilter(dataclasses.replace(design, steady_start=False, p0=p))
+    f.step(0.0, DT)
+    np.testing.assert_allclose(f._kf.P, p, rtol=1e-8, atol=1e-20)
 
 
 def test_paper_literal_shrinks_a_constant_rate():
