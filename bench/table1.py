@@ -96,7 +96,7 @@ def turntable_table(seeds: int, rate_hz: float) -> list[str]:
 def budget_lines(step_deg: float) -> list[str]:
     lines = [
         "Alignment error budget: worst case over the MPU-9250 accelerometer bias box "
-        "(±0.06, ±0.06, ±0.08 g) and attitudes (roll, yaw all; |pitch| ≤ limit; grid "
+        "(±0.06, ±0.06, ±0.08 g) and attitudes (all roll and yaw, pitch within a limit; grid "
         f"{step_deg:g}°), ideal magnetometer",
         "",
         "| attitudes | Δroll | Δpitch | Δyaw (incl. 30°) | Δyaw (incl. 60°) |",
@@ -106,7 +106,7 @@ def budget_lines(step_deg: float) -> list[str]:
     rows30 = budget_table(limits, inclination_deg=30.0, step_deg=step_deg)
     rows60 = budget_table(limits, inclination_deg=60.0, step_deg=step_deg)
     for r30, r60 in zip(rows30, rows60, strict=True):
-        label = "level" if r30.max_abs_pitch_deg == 0 else f"|pitch| ≤ {r30.max_abs_pitch_deg:g}°"
+        label = "level" if r30.max_abs_pitch_deg == 0 else f"pitch within ±{r30.max_abs_pitch_deg:g}°"
         lines.append(f"| {label} | {r30.roll_deg:.2f}° | {r30.pitch_deg:.2f}° | {r30.yaw_deg:.2f}° | "
                      f"{r60.yaw_deg:.2f}° |")
     lines += ["", "The paper: Δroll 3.14°, Δpitch 0.34°, Δyaw 3.14°."]
