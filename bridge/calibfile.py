@@ -58,7 +58,7 @@ def load(path: str | os.PathLike[str]) -> Calibration:
             doc = tomllib.load(f)
     except OSError as exc:
         raise ConfigError(f"cannot read calibration file {name}: {exc.strerror or exc}") from exc
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"calibration file {name} is not valid TOML: {exc}") from exc
     meta = doc.get("meta", {})
     gyro = doc.get("gyro", {})
@@ -104,9 +104,11 @@ def dumps(cal: Calibration) -> str:
             for axis, model in zip(AXES, cal.gyro.axes, strict=True)
         },
         "accel": {"bias_m_s2": list(cal.accel_bias_m_s2)},
-        "mag": {"offset_gauss": list(cal.mag_offset_gauss),
-                "declination_deg": 0.0 if cal.declination_deg is None else cal.declination_deg},
+        "mag": {"offset_gauss": list(cal.mag_offset_gauss)},
     }
+    # An unknown declination stays unknown (absent), so the log's own value still applies.
+    if cal.declination_deg is not None:
+        doc["mag"]["declination_deg"] = cal.declination_deg
     units = {k: v for k, v in vars(cal.units).items() if v is not None}
     if units:
         doc["units"] = units

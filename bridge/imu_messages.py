@@ -40,6 +40,7 @@ SOURCES = (
 BY_NAME = {s.name: s for s in SOURCES}
 BY_MSGID = {s.msgid: s for s in SOURCES}
 IMU_CHOICES = ("auto",) + tuple(BY_NAME)
+TIE_RATIO = 1.02
 
 FIELDS = ("xacc", "yacc", "zacc", "xgyro", "ygyro", "zgyro", "xmag", "ymag", "zmag")
 
@@ -68,6 +69,13 @@ class RawStream:
             np.asarray(self.record_index, dtype=np.int64),
         )
 
+    def rate_hz(self) -> float:
+        """Typical rate: the inverse of the median forward interval (0 with fewer than 2 samples)."""
+        t = np.asarray(self.t_usec, dtype=np.int64)
+        steps = np.diff(t)
+        steps = steps[steps > 0]
+        return 1e6 / float(np.median(steps)) if steps.size else 0.0
+
     def has_motion_data(self) -> bool:
         """True when some gyro or accelerometer field is nonzero."""
         return any(any(v[:6]) for v in self.values[:2000]) or any(any(v[:6]) for v in self.values[-2000:])
@@ -87,8 +95,12 @@ def choose_stream(streams: dict[tuple[int, str], RawStream], imu: str, sysid: in
     usable = [s for s in candidates if s.has_motion_data()]
     if not usable:
         raise InputError(f"system {sysid} sends IMU messages without gyro/accelerometer data")
+    rates = {id(s): s.rate_hz() for s in usable}
+    best = max(rates.values())
+    # Rates within 2 % are a tie (time_boot_ms streams quantize their intervals to 1 ms).
+    tied = [s for s in usable if rates[id(s)] >= best / TIE_RATIO]
     order = {s.name: i for i, s in enumerate(SOURCES)}
-    return max(usable, key=lambda s: (len(s.t_usec), -order[s.source.name]))
+    return min(tied, key=lambda s: order[s.source.name])
 
 
 @dataclass
@@ -140,3 +152,39 @@ def to_si(stream: RawStream, scale: units.RawScale = units.ARDUPILOT_SCALE) -> S
         mag_rescaled=rescaled,
         has_mag=bool(np.any(mag_si[valid] != 0.0)),
     )
+
+
+@dataclass(frozen=True, slots=True)
+class LiveSample:
+    """One live IMU message in SI, exactly as :func:`to_si` converts it: body FRD, (3,) each.
+
+    ``mag_gauss`` is HIGHRES_IMU's field as sent (the caller applies
+    :func:`bridge.units.highres_mag_scale`, decided once per stream); non-finite mag → 0.
+    """
+
+    t_usec: int
+    gyro_rad_s: NDArray[np.float64]
+    accel_m_s2: NDArray[np.float64]
+    mag_gauss: NDArray[np.float64]
+    saturated: bool
+    finite: bool
+
+    @property
+    def valid(self) -> bool:
+        return self.finite and not self.saturated
+
+
+def live_sample(msg, source: ImuSource, scale: units.RawScale = units.ARDUPILOT_SCALE) -> LiveSample:
+    """Convert one decoded IMU message, number for number as :func:`to_si` converts a stream."""
+    t_usec, values = sample_row(msg, source)
+    v = np.asarray(values, dtype=float)
+    acc, gyro, mag = v[0:3], v[3:6], v[6:9]
+    finite = bool(np.all(np.isfinite(v[:6])))
+    mag = np.where(np.isfinite(mag), mag, 0.0)
+    if source.floats:
+        return LiveSample(t_usec, gyro.astype(float), acc.astype(float), mag, False, finite)
+    saturated = bool(np.any(np.isin(v[:6], (units.INT16_MIN, units.INT16_MAX)))) and finite
+    if not finite:
+        acc, gyro = np.zeros(3), np.zeros(3)
+    gyro_si, acc_si, mag_si = units.scaled_to_si(acc, gyro, mag, scale)
+    return LiveSample(t_usec, gyro_si, acc_si, mag_si, saturated, finite)

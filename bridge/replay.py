@@ -43,8 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="write our attitude: OUT.csv (one row per sample) or OUT.tlog (the input "
                         "plus our ATTITUDE_QUATERNION after each IMU sample); may repeat")
     p.add_argument("--calib", metavar="FILE", help="calibration file (TOML) from `mavatt calib`")
-    p.add_argument("--mode", choices=MODES, default="paper",
-                   help="paper: the paper's method with a rate-augmented filter (default); "
+    p.add_argument("--mode", choices=MODES, default="fused",
+                   help="fused (default): drift-free, corrected by accelerometer and magnetometer; "
+                        "paper: the paper's method (steps 1–5) with a rate-augmented filter; "
                         "paper-literal: the paper's Kalman filter exactly as printed")
     p.add_argument("--literal-tuning", choices=("static", "dynamic"), default="dynamic",
                    help="the paper's tuning for --mode paper-literal (default: dynamic)")

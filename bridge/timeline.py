@@ -55,12 +55,18 @@ class SampleClock:
     stats: TimeStats = field(default_factory=TimeStats)
     _last: int | None = None
     _recent: deque = field(default_factory=lambda: deque(maxlen=64))
+    _typical: float | None = None
+    _since_median: int = 0
 
     def typical_interval_usec(self) -> float | None:
-        """Median of the recent forward intervals, or None before there are a few."""
+        """Median of the recent forward intervals (refreshed every 16 of them), or None
+        before there are a few."""
         if len(self._recent) < 8:
             return None
-        return float(np.median(self._recent))
+        if self._typical is None or self._since_median >= 16:
+            self._typical = float(np.median(self._recent))
+            self._since_median = 0
+        return self._typical
 
     def accept(self, t_usec: int) -> Verdict:
         last = self._last
@@ -73,6 +79,7 @@ class SampleClock:
         elif t_usec < last - self.reset_backstep_usec:
             s.resets += 1
             self._recent.clear()
+            self._typical = None
             verdict = Verdict.RESET
         elif t_usec < last:
             s.reordered += 1
@@ -85,6 +92,7 @@ class SampleClock:
                 s.longest_gap_usec = max(s.longest_gap_usec, step)
             else:
                 self._recent.append(step)
+                self._since_median += 1
             verdict = Verdict.ACCEPT
         s.accepted += 1
         self._last = t_usec

@@ -174,7 +174,8 @@ class TlogReader:
         self.stats = stats = TlogStats()
         with self._open() as f:
             yield from _iter_records(self._chunks(f), stats)
-        if stats.bytes_skipped or stats.truncated_tail:
+        # Only for a log: a file with no record at all is reported once, by the caller.
+        if stats.records and (stats.bytes_skipped or stats.truncated_tail):
             logger.info(
                 "%s: %d records, %d of %d bytes skipped, %d bad frames, %d unknown msgids%s",
                 self.path,
