@@ -27,11 +27,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from estimator import alignment, integration, kalman
+from estimator import alignment, fusion, integration, kalman
 from estimator import quaternion as quat
 from estimator.ar_model import GyroAxisModel
 
-MODES = ("paper", "paper-literal")
+MODES = ("fused", "paper", "paper-literal")
 STANDARD_GRAVITY_M_S2 = 9.80665
 
 
@@ -56,7 +56,9 @@ class GyroModel:
 class EstimatorParams:
     """Tuning of the paper-mode estimator. SI units.
 
-    mode: "paper" (rate-augmented filter) or "paper-literal" (the paper's filter as printed).
+    mode: "fused" (drift-free: the paper's start plus accelerometer and magnetometer
+        corrections and online bias, :mod:`estimator.fusion`), "paper" (steps 1–5 with
+        the rate-augmented filter) or "paper-literal" (the paper's filter as printed).
     align_window_s: longest start-up rest window (s); motion ends it earlier. A long
         window averages the turn-on bias better (its error integrates into the angle).
     rest_gyro_rad_s: motion threshold on a gyro sample's distance from the window's
@@ -74,9 +76,10 @@ class EstimatorParams:
     max_dt_s: longest interval one sample's rate is integrated over; a longer gap
         integrates only this much (the motion inside a gap is unknown).
     gravity_m_s2: local gravity.
+    fusion: tuning of fused mode.
     """
 
-    mode: str = "paper"
+    mode: str = "fused"
     align_window_s: float = 10.0
     rest_gyro_rad_s: float = 0.05
     rest_sigmas: float = 6.0
@@ -89,6 +92,7 @@ class EstimatorParams:
     rate_walk_rad_s_sqrt_s: float = kalman.DEFAULT_RATE_WALK_RAD_S_SQRT_S
     max_dt_s: float = 0.1
     gravity_m_s2: float = STANDARD_GRAVITY_M_S2
+    fusion: fusion.FusionParams = field(default_factory=fusion.FusionParams)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -99,6 +103,9 @@ class EstimatorParams:
             raise ValueError("align_window_s must be ≥ 0 and max_dt_s > 0")
 
     def designs(self, model: GyroModel) -> list[kalman.FilterDesign]:
+        """The per-axis rate filters. In fused mode they only smooth the reported rates:
+        their lag would cost attitude accuracy in fast motion, so fusion integrates the
+        bias-corrected gyro itself."""
         if self.mode == "paper-literal":
             tuning = kalman.PAPER_TUNINGS[self.literal_tuning]
             return [kalman.paper_literal(a.ar, tuning) for a in model.axes]
@@ -166,6 +173,7 @@ class AttitudeEstimator:
         self.summary: AlignmentSummary | None = None
         self._q = quat.IDENTITY.copy()
         self._bias = self.model.bias_rad_s
+        self._fusion: fusion.FusionFilter | None = None
 
     @property
     def aligned(self) -> bool:
@@ -182,6 +190,9 @@ class AttitudeEstimator:
         al = self._window_alignment()
         self._q = al.q_nb.copy()
         self.summary = AlignmentSummary(al, self._n, self._ended_by_motion, self._bias.copy(), from_rest)
+        if self.params.mode == "fused":
+            mag = self._sum_mag / self._n_mag if (self.params.use_mag and self._n_mag) else None
+            self._fusion = _start_fusion(self.params, self.summary, mag)
 
     def _moving(self, gyro: NDArray[np.float64], accel: NDArray[np.float64]) -> bool:
         p = self.params
@@ -222,10 +233,39 @@ class AttitudeEstimator:
             self._finish_alignment()
         dt = min((t_usec - self._t_prev) * 1e-6, self.params.max_dt_s)
         self._t_prev = t_usec
+        if self._fusion is not None:
+            self._fusion.update(gyro, accel, mag if self.params.use_mag else None, dt)
+            self._bias = np.array(self._fusion.bias)
+            self._q = self._fusion.q_nb
         rate = np.array([f.step(z, dt) for f, z in zip(self._filters, gyro - self._bias, strict=True)])
         innovation = np.array([f.innovation for f in self._filters])
-        self._q = integration.step(self._q, rate, dt)
+        if self._fusion is None:
+            self._q = integration.step(self._q, rate, dt)
         return Estimate(t_usec, self._q.copy(), rate, self._bias.copy(), innovation, True)
+
+
+def _start_fusion(p: EstimatorParams, summary: AlignmentSummary, mag_mean: NDArray[np.float64] | None
+                  ) -> fusion.FusionFilter:
+    """The fused filter, started from the window's alignment, bias and field."""
+    f = fusion.FusionFilter(p.fusion, declination_rad=p.declination_rad, use_mag=p.use_mag)
+    sigma = p.fusion.bias_sigma_rest_deg_s if summary.bias_from_rest else p.fusion.bias_sigma_init_deg_s
+    f.start(summary.alignment.q_nb, summary.bias_rad_s, summary.alignment.has_heading,
+            bias_sigma_rad_s=np.deg2rad(sigma), mag_ref_gauss=mag_mean)
+    return f
+
+
+def _run_fused(f: fusion.FusionFilter, gyro: NDArray[np.float64], accel: NDArray[np.float64],
+               mag: NDArray[np.float64] | None, dt: NDArray[np.float64]
+               ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The fused filter over arrays: (q_nb (N, 4), bias (N, 3))."""
+    n = dt.size
+    q = np.empty((n, 4))
+    bias = np.empty((n, 3))
+    for k in range(n):
+        f.update(gyro[k], accel[k], None if mag is None else mag[k], float(dt[k]))
+        q[k] = f.q_nb
+        bias[k] = f.bias
+    return q, bias
 
 
 @dataclass
@@ -302,8 +342,14 @@ def estimate_batch(
     al = alignment.align(accel_mean[-1], mag_mean[-1] if n_mag[-1] else None, p.declination_rad)
     summary = AlignmentSummary(al, end, ended_by_motion, bias.copy(), from_rest)
 
-    # Phase 2: filter the bias-corrected rates and integrate from the alignment.
     dt = np.minimum(np.diff(t)[end - 1:] * 1e-6, p.max_dt_s)
+    if p.mode == "fused":
+        # Phase 2 (fused): the drift-corrected attitude; the rate filter smooths the output rates.
+        f = _start_fusion(p, summary, mag_mean[-1] if n_mag[-1] else None)
+        q_out[end:], bias_series = _run_fused(f, gyro[end:], accel[end:], mag[end:] if p.use_mag else None, dt)
+        rate_out[end:], innov[end:] = kalman.run_batch(p.designs(model), gyro[end:] - bias_series, dt)
+        return BatchResult(q_out, rate_out, innov, aligned, bias_series[-1], summary)
+    # Phase 2 (paper): filter the bias-corrected rates and integrate from the alignment.
     rates, innov[end:] = kalman.run_batch(p.designs(model), gyro[end:] - bias, dt)
     rate_out[end:] = rates
     q_out[end:] = integration.integrate(al.q_nb, rates, dt)

@@ -29,7 +29,7 @@ def scenario(n=3000, dt_us=5000, seed=0, bias=(0.004, -0.003, 0.002), noise=7e-4
     return t, gyro, accel, mag, q_true
 
 
-@pytest.mark.parametrize("mode", ["paper", "paper-literal"])
+@pytest.mark.parametrize("mode", ["fused", "paper", "paper-literal"])
 def test_online_equals_batch(mode):
     t, gyro, accel, mag, _ = scenario()
     params = EstimatorParams(mode=mode)
@@ -45,7 +45,7 @@ def test_online_equals_batch(mode):
 
 def test_noise_free_rotation_is_exact_after_rest():
     t, gyro, accel, mag, q_true = scenario(noise=0.0, bias=(0, 0, 0), jitter=False)
-    out = estimate_batch(t, gyro, accel, mag)
+    out = estimate_batch(t, gyro, accel, mag, EstimatorParams(mode="paper"))
     assert quat.angle_between(out.q_nb[-1], q_true[-1]) < 1e-9
 
 
@@ -54,7 +54,7 @@ def test_bias_is_re_estimated_at_rest_even_with_a_calibration():
     prior = GyroModel(*(GyroAxisModel(bias_rad_s=b) for b in (-0.05, 0.05, 0.0)))
     out = estimate_batch(t, gyro, accel, mag, model=prior)
     assert out.summary.bias_from_rest
-    np.testing.assert_allclose(out.bias_rad_s, [0.01, 0.02, -0.03], atol=2e-4)
+    np.testing.assert_allclose(out.summary.bias_rad_s, [0.01, 0.02, -0.03], atol=2e-4)
 
 
 def test_motion_during_the_window_ends_it_and_keeps_the_prior_bias():
@@ -63,7 +63,7 @@ def test_motion_during_the_window_ends_it_and_keeps_the_prior_bias():
     prior = GyroModel(*(GyroAxisModel(bias_rad_s=b) for b in (0.004, -0.003, 0.002)))
     out = estimate_batch(t, gyro, accel, mag, model=prior)
     assert out.summary.samples == 5 and out.summary.ended_by_motion and not out.summary.bias_from_rest
-    np.testing.assert_allclose(out.bias_rad_s, prior.bias_rad_s)
+    np.testing.assert_allclose(out.summary.bias_rad_s, prior.bias_rad_s)
 
 
 def test_window_outputs_are_causal_alignments():
@@ -103,7 +103,7 @@ def test_gap_integrates_at_most_max_dt():
     gyro[3:, 2] = 1.0
     accel = np.tile([0, 0, -G], (5, 1))
     # A very agile rate model makes the filter pass the rate through, so only Δt matters here.
-    params = EstimatorParams(align_window_s=0.0, min_rest_samples=1, rate_walk_rad_s_sqrt_s=1e4)
+    params = EstimatorParams(mode="paper", align_window_s=0.0, min_rest_samples=1, rate_walk_rad_s_sqrt_s=1e4)
     out = estimate_batch(t, gyro, accel, None, params)
     yaw = quat.to_euler(out.q_nb[-1])[2]
     assert abs(yaw - (0.1 + 0.005)) < 1e-6  # 0.1 s for the gap sample, 5 ms for the last
