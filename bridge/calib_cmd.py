@@ -36,7 +36,7 @@ import os
 
 import numpy as np
 
-from bridge import calibfile, imu_messages, logscan, timeline, units
+from bridge import calibfile, imu_messages, logscan, units
 from bridge.errors import ConfigError, InputError, MavattError
 from calib.calibrate import CalibParams, CalibrationResult, calibrate
 from calib.detrend import DetrendParams
@@ -54,7 +54,8 @@ ACCEL_RESOLUTION_M_S2 = units.MILLI_G_TO_M_S2  # whole milli-g
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("input", metavar="INPUT.tlog", help="telemetry log with the vehicle at rest (some of the time)")
+    p.add_argument("input", metavar="INPUT",
+                   help="log (.tlog, DataFlash .bin or ULog .ulg, told apart by content) with rests in it")
     p.add_argument("-o", "--output", default="calib.toml", metavar="FILE.toml",
                    help="calibration file to write (default: calib.toml)")
     p.add_argument("--imu", choices=imu_messages.IMU_CHOICES, default="auto",
@@ -123,23 +124,10 @@ def params_from(args: argparse.Namespace, floats: bool) -> CalibParams:
 # --------------------------------------------------------------------------- reading
 def read_samples(path: str, imu: str) -> tuple[imu_messages.ImuSource, int, imu_messages.Samples, np.ndarray, dict]:
     """The chosen IMU stream in SI, its longest run of accepted samples (indices) and facts about the log."""
-    log = logscan.scan(path)
-    systems = log.systems_with_imu()
-    if not systems:
-        raise InputError(f"{path}: no IMU message (HIGHRES_IMU, RAW_IMU, SCALED_IMU/2/3) in the log; "
-                         f"found {log.found_types()}")
-    sysid = systems[0]
-    stream = imu_messages.choose_stream(log.streams, imu, sysid)
-    samples = imu_messages.to_si(stream)
-    if samples.mag_rescaled:
-        logger.warning("HIGHRES_IMU magnetometer reads ~10⁶ too large (ArduPilot before 2026 sends µG): "
-                       "rescaled by 1e-6")
-    valid = np.flatnonzero(samples.valid)
-    verdicts, tstats = timeline.classify(samples.t_usec[valid])
-    runs = timeline.runs(verdicts)
-    if not runs:
-        raise InputError(f"{path}: no usable {stream.source.name.upper()} sample "
-                         f"({samples.saturated} saturated, {samples.non_finite} non-finite)")
+    log = logscan.scan_any(path)
+    vehicle = logscan.vehicle_imu(log, imu)
+    sysid, systems, stream, samples = vehicle.sysid, vehicle.systems, vehicle.stream, vehicle.samples
+    valid, runs, tstats = vehicle.valid, vehicle.runs, vehicle.time_stats
     longest = max(runs, key=len)
     facts = {
         "records": log.stats.records,
@@ -152,8 +140,6 @@ def read_samples(path: str, imu: str) -> tuple[imu_messages.ImuSource, int, imu_
         "rejected_non_finite": samples.non_finite,
         "compass_dec_rad": log.params.get((sysid, "COMPASS_DEC")),
     }
-    if len(systems) > 1:
-        logger.info("the log holds IMU data from systems %s; using system %d (the most samples)", systems, sysid)
     if len(runs) > 1:
         logger.info("the log holds %d runs (flight-controller reboots); using the longest, %d samples",
                     len(runs), len(longest))

@@ -4,6 +4,11 @@
 and accelerometer carry data (ArduPilot SITL's SCALED_IMU3 is all zeros);
 ties go in the order of :data:`SOURCES`: HIGHRES_IMU (floats), RAW_IMU,
 SCALED_IMU, SCALED_IMU2, SCALED_IMU3.
+
+Onboard logs (:data:`ONBOARD_SOURCES`, no MAVLink id): ArduPilot DataFlash ``IMU`` instances
+``imu0``, ``imu1``, ``imu2`` (the primary first among equal rates) and PX4 ULog
+``sensor_combined``; their readers (:mod:`bridge.dataflash`, :mod:`bridge.ulog`) fill the nine
+fields with SI floats (mag in gauss, the latest magnetometer sample held).
 """
 
 from __future__ import annotations
@@ -25,9 +30,9 @@ class ImuSource:
     """One IMU message type: its name for ``--imu``, MAVLink id and time field."""
 
     name: str
-    msgid: int
+    msgid: int  # -1 for onboard-log sources (not MAVLink messages)
     time_field: str  # "time_usec" or "time_boot_ms"
-    floats: bool  # HIGHRES_IMU: SI floats; the others int16 milli-units
+    floats: bool  # HIGHRES_IMU and onboard logs: SI floats; the others int16 milli-units
 
 
 SOURCES = (
@@ -37,9 +42,16 @@ SOURCES = (
     ImuSource("scaled_imu2", 116, "time_boot_ms", False),
     ImuSource("scaled_imu3", 129, "time_boot_ms", False),
 )
+ONBOARD_SOURCES = (
+    ImuSource("imu0", -1, "time_usec", True),
+    ImuSource("imu1", -1, "time_usec", True),
+    ImuSource("imu2", -1, "time_usec", True),
+    ImuSource("sensor_combined", -1, "time_usec", True),
+)
 BY_NAME = {s.name: s for s in SOURCES}
 BY_MSGID = {s.msgid: s for s in SOURCES}
-IMU_CHOICES = ("auto",) + tuple(BY_NAME)
+ONBOARD_BY_NAME = {s.name: s for s in ONBOARD_SOURCES}
+IMU_CHOICES = ("auto",) + tuple(BY_NAME) + tuple(ONBOARD_BY_NAME)
 TIE_RATIO = 1.02
 
 FIELDS = ("xacc", "yacc", "zacc", "xgyro", "ygyro", "zgyro", "xmag", "ymag", "zmag")
@@ -54,7 +66,10 @@ def sample_row(msg, source: ImuSource) -> tuple[int, tuple[float, ...]]:
 
 @dataclass
 class RawStream:
-    """One (system id, IMU source) as read: times, fields in message units, and record indices."""
+    """One (system id, IMU source) as read: times, fields in message units, and record indices.
+
+    The tlog scan fills lists; the onboard readers fill numpy arrays ((N,), (N, 9), (N,)).
+    """
 
     sysid: int
     source: ImuSource
@@ -99,7 +114,7 @@ def choose_stream(streams: dict[tuple[int, str], RawStream], imu: str, sysid: in
     best = max(rates.values())
     # Rates within 2 % are a tie (time_boot_ms streams quantize their intervals to 1 ms).
     tied = [s for s in usable if rates[id(s)] >= best / TIE_RATIO]
-    order = {s.name: i for i, s in enumerate(SOURCES)}
+    order = {s.name: i for i, s in enumerate(SOURCES + ONBOARD_SOURCES)}
     return min(tied, key=lambda s: order[s.source.name])
 
 

@@ -20,17 +20,21 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
+from bridge import timeline
 from bridge.codec import MavlinkCodec
 from bridge.errors import InputError
-from bridge.imu_messages import BY_MSGID, RawStream, sample_row
+from bridge.imu_messages import BY_MSGID, RawStream, Samples, choose_stream, sample_row, to_si
+from bridge.timeline import TimeStats
 from bridge.tlog import TlogReader, TlogStats
+from bridge.units import ARDUPILOT_SCALE, RawScale
 from estimator import quaternion as quat
 
 logger = logging.getLogger(__name__)
 
 ATTITUDE, SIMSTATE, SIM_STATE, HIL_STATE_QUATERNION, PARAM_VALUE = 30, 164, 108, 115, 22
 DECODED = set(BY_MSGID) | {ATTITUDE, SIMSTATE, SIM_STATE, HIL_STATE_QUATERNION, PARAM_VALUE}
-TRUTH_PRIORITY = ("HIL_STATE_QUATERNION", "SIM_STATE", "SIMSTATE")
+# Truth, best first: MAVLink (tlog), then onboard logs (ArduPilot SITL's SIM, PX4 SITL's ground truth).
+TRUTH_PRIORITY = ("HIL_STATE_QUATERNION", "SIM_STATE", "SIMSTATE", "SIM", "vehicle_attitude_groundtruth")
 
 
 def message_name(msgid: int) -> str:
@@ -142,3 +146,70 @@ def scan(path: str | os.PathLike[str], progress: Callable[[int], None] | None = 
         raise InputError(f"{os.fspath(path)}: not a telemetry log (no MAVLink records found)")
     named = Counter({message_name(k): v for k, v in counts.items()})
     return LogContents(os.fspath(path), reader.stats, codec.stats.decode_errors, named, streams, references, params)
+
+
+def scan_any(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None) -> LogContents:
+    """Read a .tlog, DataFlash .bin or PX4 .ulg, recognized by content (:mod:`bridge.logformat`).
+
+    Onboard logs come back in the same structures as a tlog: streams ``imu0``/``imu1``/… or
+    ``sensor_combined`` in SI floats; references keyed ``(sysid, "ATTITUDE")`` for the
+    autopilot's estimate (ArduPilot ATT, else XKQ; PX4 vehicle_attitude) and truth as
+    :meth:`LogContents.truth` finds it; ``stats`` counts the onboard reader's messages and damage.
+    """
+    from bridge import dataflash, logformat, ulog
+
+    kind = logformat.sniff(path)
+    if kind == "dataflash":
+        return dataflash.scan(path, progress)
+    if kind == "ulog":
+        return ulog.scan(path, progress)
+    if kind == "empty":
+        raise InputError(f"{os.fspath(path)}: not a telemetry log, DataFlash or ULog (empty file)")
+    if kind == "unknown" and os.path.getsize(path) < 64:
+        raise InputError(f"{os.fspath(path)}: not a telemetry log, DataFlash .bin or ULog .ulg")
+    # A tlog, or something unknown: the tlog reader resynchronizes on MAVLink frames anywhere in it.
+    try:
+        return scan(path, progress)
+    except InputError as exc:
+        if kind == "unknown":
+            raise InputError(f"{os.fspath(path)}: not a telemetry log, DataFlash .bin or ULog .ulg "
+                             "(no MAVLink records, no DataFlash or ULog header)") from exc
+        raise
+
+
+@dataclass
+class VehicleImu:
+    """The IMU data a command works on: the vehicle, its chosen stream, the samples in SI,
+    and the indices of the accepted samples split into runs at each reset."""
+
+    sysid: int
+    systems: list[int]
+    stream: RawStream
+    samples: Samples
+    valid: np.ndarray  # indices into samples of the finite, unsaturated ones
+    runs: list[np.ndarray]  # indices into ``valid``, one array per run
+    time_stats: TimeStats
+
+
+def vehicle_imu(log: LogContents, imu: str, scale: RawScale = ARDUPILOT_SCALE) -> VehicleImu:
+    """Choose the vehicle (most IMU samples) and its stream (``--imu``), convert to SI and apply
+    the time rules. Raises InputError with one line when nothing usable is there."""
+    systems = log.systems_with_imu()
+    if not systems:
+        raise InputError(f"{log.path}: no IMU message (HIGHRES_IMU, RAW_IMU, SCALED_IMU/2/3) in the log; "
+                         f"found {log.found_types()}")
+    sysid = systems[0]
+    if len(systems) > 1:
+        logger.info("the log holds IMU data from systems %s; using system %d (the most samples)", systems, sysid)
+    stream = choose_stream(log.streams, imu, sysid)
+    samples = to_si(stream, scale)
+    if samples.mag_rescaled:
+        logger.warning("HIGHRES_IMU magnetometer reads ~10⁶ too large (ArduPilot before 2026 sends µG): "
+                       "rescaled by 1e-6")
+    valid = np.flatnonzero(samples.valid)
+    verdicts, time_stats = timeline.classify(samples.t_usec[valid])
+    runs = timeline.runs(verdicts)
+    if not runs:
+        raise InputError(f"{log.path}: no usable {stream.source.name.upper()} sample "
+                         f"({samples.saturated} saturated, {samples.non_finite} non-finite)")
+    return VehicleImu(sysid, systems, stream, samples, valid, runs, time_stats)

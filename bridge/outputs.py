@@ -1,4 +1,5 @@
-"""Replay outputs: CSV rows and an annotated copy of the input tlog (SPEC §6)."""
+"""Replay outputs: CSV rows, an annotated copy of the input tlog (SPEC §6), and a tlog made from an
+onboard log (DataFlash .bin, ULog .ulg): its IMU as HIGHRES_IMU plus our ATTITUDE_QUATERNION."""
 
 from __future__ import annotations
 
@@ -59,4 +60,65 @@ def write_annotated_tlog(source: str | os.PathLike[str], path: str | os.PathLike
                 out.write(record.t_usec, codec.pack(msg, sysid=sysid, compid=compid))
                 written += 1
                 k += 1
+    return written
+
+
+HEARTBEAT_PERIOD_USEC = 1_000_000
+AUTOPILOT_BY_FORMAT = {"dataflash": dialect.MAV_AUTOPILOT_ARDUPILOTMEGA, "ulog": dialect.MAV_AUTOPILOT_PX4}
+
+
+def write_onboard_tlog(source: str | os.PathLike[str], path: str | os.PathLike[str], result, imu: str) -> int:
+    """A tlog from an onboard log, for tlog tools: per accepted sample of ``result`` (a
+    :class:`bridge.replay.ReplayResult`), the IMU sample as logged as HIGHRES_IMU (SI floats,
+    mag in gauss; from the autopilot's component 1) and our ATTITUDE_QUATERNION (component 200),
+    with a HEARTBEAT from each component once a second of log time.
+
+    Record timestamps: the onboard log has boot time only, so the last sample is put at the
+    input file's modification time and the others before it by their boot-time differences.
+    Returns records written.
+    """
+    from bridge import imu_messages, logformat, logscan
+
+    log = logscan.scan_any(source)
+    stream = log.streams[(result.sysid, imu)]
+    samples = imu_messages.to_si(stream)
+    _, _, rec = stream.arrays()
+    first: dict[int, int] = {}
+    for i, r in enumerate(rec.tolist()):
+        first.setdefault(r, i)
+    pick = np.array([first[r] for r in result.record_index.tolist()], dtype=np.int64)
+    t = result.t_usec
+    if t.size == 0:
+        raise MavattError(f"cannot write {os.fspath(path)}: no accepted sample")
+    base = int(os.path.getmtime(source) * 1e6) - int(t.max())
+    instance = int(imu[3:]) if imu.startswith("imu") and imu[3:].isdigit() else 0
+    autopilot = AUTOPILOT_BY_FORMAT.get(logformat.sniff(source), dialect.MAV_AUTOPILOT_GENERIC)
+    active = dialect.MAV_STATE_ACTIVE
+    hb_vehicle = dialect.MAVLink_heartbeat_message(dialect.MAV_TYPE_GENERIC, autopilot, 0, 0, active, 3)
+    hb_ours = dialect.MAVLink_heartbeat_message(dialect.MAV_TYPE_IMU, dialect.MAV_AUTOPILOT_INVALID, 0, 0, active, 3)
+    codec = MavlinkCodec()
+    sysid = result.sysid
+    written = 0
+    next_heartbeat = None
+    g, a, m = samples.gyro_rad_s[pick], samples.accel_m_s2[pick], samples.mag_gauss[pick]
+    fields = 0x3F | (0x1C0 if samples.has_mag else 0)
+    try:
+        with TlogWriter(path) as out:
+            for k in range(t.size):
+                tk = int(t[k])
+                rec_t = max(base + tk, 0)
+                if next_heartbeat is None or tk >= next_heartbeat or tk < next_heartbeat - 2 * HEARTBEAT_PERIOD_USEC:
+                    out.write(rec_t, codec.pack(hb_vehicle, sysid=sysid, compid=1))
+                    out.write(rec_t, codec.pack(hb_ours, sysid=sysid, compid=MAV_COMP_ID_IMU))
+                    written += 2
+                    next_heartbeat = tk + HEARTBEAT_PERIOD_USEC
+                imu_msg = dialect.MAVLink_highres_imu_message(
+                    tk, *(float(v) for v in a[k]), *(float(v) for v in g[k]), *(float(v) for v in m[k]),
+                    0.0, 0.0, 0.0, 0.0, fields, instance)
+                out.write(rec_t, codec.pack(imu_msg, sysid=sysid, compid=1))
+                msg = attitude_quaternion(tk, result.q_nb[k], result.rate_rad_s[k])
+                out.write(rec_t, codec.pack(msg, sysid=sysid, compid=MAV_COMP_ID_IMU))
+                written += 2
+    except OSError as exc:
+        raise MavattError(f"cannot write {os.fspath(path)}: {exc.strerror or exc}") from exc
     return written

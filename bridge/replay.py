@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge import calibfile, compare, imu_messages, logscan, outputs, timeline, units
+from bridge import calibfile, compare, imu_messages, logformat, logscan, outputs, units
 from bridge.errors import ConfigError, InputError, MavattError
 from calib.model import Calibration
 from estimator.attitude import MODES, EstimatorParams, estimate_batch
@@ -38,7 +38,8 @@ OUTPUT_FORMATS = (".csv", ".tlog")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("input", metavar="INPUT.tlog", help="telemetry log to process")
+    p.add_argument("input", metavar="INPUT", help="log to process: a telemetry log (.tlog), an ArduPilot "
+                   "DataFlash log (.bin) or a PX4 ULog (.ulg), recognized by content")
     p.add_argument("-o", "--output", action="append", default=[], metavar="OUT",
                    help="write our attitude: OUT.csv (one row per sample) or OUT.tlog (the input "
                         "plus our ATTITUDE_QUATERNION after each IMU sample); may repeat")
@@ -81,6 +82,9 @@ def _declination(args_deg: float | None, cal: Calibration | None, log: logscan.L
     compass_dec = log.params.get((sysid, "COMPASS_DEC"))
     if compass_dec is not None and math.isfinite(compass_dec):
         return math.degrees(compass_dec), "log COMPASS_DEC"
+    ekf2_decl = log.params.get((sysid, "EKF2_MAG_DECL"))  # PX4, degrees
+    if ekf2_decl is not None and math.isfinite(ekf2_decl):
+        return ekf2_decl, "log EKF2_MAG_DECL"
     return 0.0, "none (0)"
 
 
@@ -124,20 +128,9 @@ def _compare_runs(track: logscan.ReferenceTrack | None, run_bounds: list[tuple[i
 def replay_file(path: str, args: argparse.Namespace, cal: Calibration | None,
                 progress=None) -> ReplayResult:
     """Read, estimate and summarize one log (no output files)."""
-    log = logscan.scan(path, progress)
-    systems = log.systems_with_imu()
-    if not systems:
-        raise InputError(f"{path}: no IMU message (HIGHRES_IMU, RAW_IMU, SCALED_IMU/2/3) in the log; "
-                         f"found {log.found_types()}")
-    sysid = systems[0]
-    if len(systems) > 1:
-        logger.info("the log holds IMU data from systems %s; using system %d (the most samples)",
-                    systems, sysid)
-    stream = imu_messages.choose_stream(log.streams, args.imu, sysid)
-    samples = imu_messages.to_si(stream, _raw_scale(cal))
-    if samples.mag_rescaled:
-        logger.warning("HIGHRES_IMU magnetometer reads ~10⁶ too large (ArduPilot before 2026 sends µG): "
-                       "rescaled by 1e-6")
+    log = logscan.scan_any(path, progress)
+    imu = logscan.vehicle_imu(log, args.imu, _raw_scale(cal))
+    sysid, stream, samples = imu.sysid, imu.stream, imu.samples
     _, _, record_index = stream.arrays()
     accel = samples.accel_m_s2
     mag = samples.mag_gauss
@@ -152,12 +145,7 @@ def replay_file(path: str, args: argparse.Namespace, cal: Calibration | None,
                              declination_rad=math.radians(declination_deg))
     model = cal.gyro if cal is not None else None
 
-    valid = np.flatnonzero(samples.valid)
-    verdicts, tstats = timeline.classify(samples.t_usec[valid])
-    run_list = timeline.runs(verdicts)
-    if not run_list:
-        raise InputError(f"{path}: no usable {stream.source.name.upper()} sample "
-                         f"({samples.saturated} saturated, {samples.non_finite} non-finite)")
+    valid, run_list, tstats = imu.valid, imu.runs, imu.time_stats
     t_parts, q_parts, rate_parts, aligned_parts, rec_parts, run_info, bounds = [], [], [], [], [], [], []
     offset = 0
     for k, run in enumerate(run_list):
@@ -308,6 +296,9 @@ def run(args: argparse.Namespace) -> int:
         ext = os.path.splitext(out)[1].lower()
         if ext == ".csv":
             outputs.write_csv(out, result.t_usec, result.q_nb, result.rate_rad_s)
+        elif logformat.sniff(args.input) in ("dataflash", "ulog"):
+            outputs.write_onboard_tlog(args.input, out, result, args.imu if args.imu != "auto"
+                                       else result.summary["imu"])
         else:
             outputs.write_annotated_tlog(args.input, out, result.record_index, result.t_usec,
                                          result.q_nb, result.rate_rad_s, result.sysid)

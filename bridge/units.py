@@ -10,6 +10,11 @@
   2026 sent its magnetometer in µG (10⁶ too large); :func:`highres_mag_scale`
   detects that from the field's norm.
 
+* Onboard logs: ArduPilot DataFlash ``IMU`` (GyrX/Y/Z rad/s, AccX/Y/Z m/s²) is SI already; its
+  ``MAG`` is in milligauss (:func:`dataflash_mag_to_gauss`). PX4 ULog ``sensor_combined``
+  (gyro_rad, accelerometer_m_s2, magnetometer_ga) and ``vehicle_magnetometer`` (magnetometer_ga)
+  are SI/gauss; ``sensor_mag`` (x, y, z) is gauss too (:func:`ulog_mag_to_gauss`).
+
 Inside mavatt everything is SI: rad/s, m/s², gauss.
 """
 
@@ -119,3 +124,13 @@ def saturation_limits_si(scale: RawScale = ARDUPILOT_SCALE) -> tuple[float, floa
     A sample with any gyro or accel component at the int16 limit is saturated.
     """
     return (INT16_MAX * scale.gyro_rad_s_per_count, INT16_MAX * scale.accel_m_s2_per_count)
+
+
+def dataflash_mag_to_gauss(mag_mgauss: ArrayLike) -> NDArray[np.float64]:
+    """ArduPilot DataFlash ``MAG`` MagX/Y/Z (milligauss, body FRD) → gauss."""
+    return np.asarray(mag_mgauss, dtype=float) * MGAUSS_TO_GAUSS
+
+
+def ulog_mag_to_gauss(mag_ga: ArrayLike) -> NDArray[np.float64]:
+    """PX4 ULog magnetometer fields (``magnetometer_ga[i]``, ``sensor_mag`` x/y/z: gauss, FRD) → gauss."""
+    return np.asarray(mag_ga, dtype=float)

@@ -36,7 +36,8 @@ def test_sources_cover_every_message_type_with_its_id_and_time_field() -> None:
     assert {s.name: (s.msgid, s.time_field) for s in SOURCES} == {
         "highres_imu": (105, "time_usec"), "raw_imu": (27, "time_usec"), "scaled_imu": (26, "time_boot_ms"),
         "scaled_imu2": (116, "time_boot_ms"), "scaled_imu3": (129, "time_boot_ms")}
-    assert imu_messages.IMU_CHOICES == ("auto", *TIE_ORDER)
+    # then the onboard-log sources (DataFlash IMU instances, PX4 sensor_combined)
+    assert imu_messages.IMU_CHOICES == ("auto", *TIE_ORDER, *(s.name for s in imu_messages.ONBOARD_SOURCES))
 
 
 def test_auto_picks_the_highest_rate() -> None:

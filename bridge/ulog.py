@@ -1,0 +1,195 @@
+"""PX4 ULog onboard logs (``.ulg``) → the same :class:`~bridge.logscan.LogContents` as a tlog.
+
+Read with pyulog (PX4's own parser); topics used (all timestamps µs since boot):
+
+* ``sensor_combined`` (gyro_rad rad/s, accelerometer_m_s2 m/s², FRD; logs of 2016 also
+  magnetometer_ga gauss) → stream ``sensor_combined``.
+* magnetometer for newer logs: ``vehicle_magnetometer`` (magnetometer_ga), else ``sensor_mag``
+  (x, y, z gauss), instance 0, held: each IMU sample gets the latest sample published at or before
+  its time (zeros before the first), never a later one.
+* ``vehicle_attitude`` (q, w first, body FRD → NED) → the vehicle reference (kind
+  ``vehicle_attitude``); ``vehicle_attitude_groundtruth`` (PX4 SITL) → truth.
+* parameters (initial values, then changes): ``EKF2_MAG_DECL`` (degrees in PX4 v1.15), ``MAV_SYS_ID``.
+
+A sample's record index is its timestamp (ULog data are written in time order); it orders
+references against runs.
+
+Damage: pyulog stops at a message cut off by the end of the file and resynchronizes on ULog's
+sync marker after corruption. pyulog does not say how many bytes it dropped, so :func:`walk`
+goes over the message headers once (no decoding) to count them: records, bytes skipped,
+corrupted blocks (``bad_frames``), truncated tail.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import os
+import struct
+from collections import Counter
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bridge import units
+from bridge.dataflash import hold_latest
+from bridge.errors import InputError
+from bridge.imu_messages import ONBOARD_BY_NAME, RawStream
+from bridge.tlog import TlogStats
+
+logger = logging.getLogger(__name__)
+
+MAGIC = b"ULog\x01\x12\x35"
+HEADER_LEN = 16
+SYNC = b"\x2f\x73\x13\x20\x25\x0c\xbb\x12"
+MESSAGE_TYPES = frozenset(b"BFIMPQARDLCSO")
+MAX_MESSAGE_SIZE = 10000  # pyulog's bound
+TOPICS = ["sensor_combined", "vehicle_magnetometer", "sensor_mag", "vehicle_attitude",
+          "vehicle_attitude_groundtruth"]
+
+
+def is_ulog(head: bytes) -> bool:
+    """True when ``head`` (the first bytes of a file) starts with ULog's magic."""
+    return head[:7] == MAGIC
+
+
+def walk(path: str | os.PathLike[str]) -> TlogStats:
+    """Count a ULog's messages and damage by walking the message headers (nothing decoded)."""
+    with open(path, "rb") as f:
+        buf = f.read()
+    n = len(buf)
+    stats = TlogStats(bytes_total=n)
+    if n < HEADER_LEN:
+        stats.truncated_tail = n > 0
+        stats.bytes_skipped = n
+        return stats
+    unpack = struct.Struct("<HB").unpack_from
+    has_sync = SYNC in buf
+    pos = HEADER_LEN
+    skip_from = -1
+    while pos + 3 <= n:
+        size, mtype = unpack(buf, pos)
+        # As pyulog: an unknown type with an impossible size is corruption (advance a byte, or to
+        # the next sync marker); an unknown type otherwise is a newer message kind, skipped whole.
+        if mtype not in MESSAGE_TYPES and (mtype == 0 or size == 0 or size > MAX_MESSAGE_SIZE):
+            if skip_from < 0:
+                skip_from = pos
+            nxt = buf.find(SYNC, pos + 1) if has_sync else pos
+            pos = nxt + len(SYNC) if nxt > pos else pos + 1
+            continue
+        end = pos + 3 + size
+        if end > n:
+            stats.truncated_tail = True
+            break
+        if skip_from >= 0:
+            stats.bytes_skipped += pos - skip_from
+            stats.bad_frames += 1
+            skip_from = -1
+        stats.records += 1
+        pos = end
+    if skip_from >= 0:
+        stats.bytes_skipped += min(pos, n) - skip_from
+        stats.bad_frames += 1
+        pos = n
+    if pos < n:
+        stats.bytes_skipped += n - pos
+        stats.truncated_tail = True
+    return stats
+
+
+def _vector(data: dict, names: tuple[str, ...]) -> NDArray[np.float64] | None:
+    """(N, 3) from the first of ``names`` present as ``name[0..2]`` (or ``x, y, z`` for name '')."""
+    for name in names:
+        keys = ["x", "y", "z"] if name == "" else [f"{name}[{i}]" for i in range(3)]
+        if all(k in data for k in keys):
+            return np.column_stack([np.asarray(data[k], dtype=float) for k in keys])
+    return None
+
+
+def _quaternion(data: dict) -> NDArray[np.float64] | None:
+    keys = [f"q[{i}]" for i in range(4)]
+    if not all(k in data for k in keys):
+        return None
+    return np.column_stack([np.asarray(data[k], dtype=float) for k in keys])
+
+
+def scan(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None):
+    """Read a PX4 ``.ulg`` into a :class:`~bridge.logscan.LogContents` (see module docstring)."""
+    from pyulog import ULog
+
+    from bridge.logscan import LogContents, ReferenceTrack
+
+    path = os.fspath(path)
+    try:
+        stats = walk(path)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+    chatter = io.StringIO()  # pyulog prints its corruption notes; keep stdout for the summary
+    try:
+        with contextlib.redirect_stdout(chatter):
+            ulog = ULog(path, TOPICS, disable_str_exceptions=True)
+    except (ValueError, IndexError, KeyError, TypeError, struct.error, UnicodeDecodeError, EOFError) as exc:
+        raise InputError(f"{path}: unreadable ULog ({type(exc).__name__}: {exc})") from exc
+    for line in chatter.getvalue().splitlines():
+        logger.debug("pyulog: %s", line)
+    if progress is not None:
+        progress(stats.bytes_total)
+    params = dict(ulog.initial_parameters)
+    for _, name, value in ulog.changed_parameters:
+        params[name] = value
+    sysid = int(params.get("MAV_SYS_ID", 1) or 1)
+    topics = {(d.name, d.multi_id): d.data for d in ulog.data_list}
+    counts = Counter({name: int(len(d["timestamp"])) for (name, _), d in topics.items()})
+
+    streams: dict[tuple[int, str], RawStream] = {}
+    sc = topics.get(("sensor_combined", 0))
+    if sc is not None and len(sc["timestamp"]):
+        t = np.asarray(sc["timestamp"], dtype=np.int64)
+        gyro = _vector(sc, ("gyro_rad", "gyro_rad_s"))
+        acc = _vector(sc, ("accelerometer_m_s2",))
+        if gyro is not None and acc is not None:
+            mag = _vector(sc, ("magnetometer_ga",))
+            if mag is None or not np.any(np.nan_to_num(mag)):
+                mag = _held_mag(topics, t)
+            else:
+                mag = units.ulog_mag_to_gauss(mag)
+            source = ONBOARD_BY_NAME["sensor_combined"]
+            streams[(sysid, source.name)] = RawStream(sysid, source, t, np.column_stack([acc, gyro, mag]), t.copy())
+
+    references: dict[tuple[int, str], ReferenceTrack] = {}
+    for topic, key in (("vehicle_attitude", "ATTITUDE"), ("vehicle_attitude_groundtruth",
+                                                          "vehicle_attitude_groundtruth")):
+        d = topics.get((topic, 0))
+        q = _quaternion(d) if d is not None else None
+        if q is None or not len(q):
+            continue
+        t = np.asarray(d["timestamp"], dtype=np.int64)
+        ok = np.all(np.isfinite(q), axis=1) & (np.linalg.norm(q, axis=1) > 0.5)
+        references[(sysid, key)] = ReferenceTrack(topic, t[ok].tolist(), t[ok].tolist(), list(q[ok]))
+
+    if ulog.file_corruption and not stats.bad_frames:
+        stats.bad_frames = 1
+    if stats.bad_frames or stats.truncated_tail:
+        logger.warning("%s: %d bytes skipped (%d corrupted block(s)%s)", path, stats.bytes_skipped,
+                       stats.bad_frames, "; the last message cut off" if stats.truncated_tail else "")
+    if ulog.dropouts:
+        logger.info("%s: the logger dropped data %d times (%d ms in all)", path, len(ulog.dropouts),
+                    sum(d.duration for d in ulog.dropouts))
+    numeric = {(sysid, k): float(v) for k, v in params.items() if isinstance(v, int | float)}
+    return LogContents(path, stats, 0, counts, streams, references, numeric)
+
+
+def _held_mag(topics: dict, t_query: NDArray[np.int64]) -> NDArray[np.float64]:
+    for topic, names in (("vehicle_magnetometer", ("magnetometer_ga",)), ("sensor_mag", ("",))):
+        d = topics.get((topic, 0))
+        if d is None or not len(d["timestamp"]):
+            continue
+        v = _vector(d, names)
+        if v is None:
+            continue
+        t = np.asarray(d["timestamp"], dtype=np.int64)
+        order = np.argsort(t, kind="stable")
+        return hold_latest(t[order], units.ulog_mag_to_gauss(v[order]), t_query)
+    return np.zeros((t_query.size, 3))
