@@ -11,12 +11,12 @@ import logging
 import sys
 from collections.abc import Sequence
 
-from bridge import calib_cmd, replay, sim
+from bridge import calib_cmd, replay, serve, sim
 from bridge.errors import MavattError
 
 logger = logging.getLogger(__name__)
 
-COMMANDS = {"replay": replay, "sim": sim, "calib": calib_cmd}
+COMMANDS = {"replay": replay, "sim": sim, "serve": serve, "calib": calib_cmd}
 
 
 def build_parser() -> argparse.ArgumentParser:

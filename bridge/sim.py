@@ -15,6 +15,12 @@ declination, rad) after the first HEARTBEAT, then per sample the IMU message
 mag in gauss; SCALED_IMU) followed by HIL_STATE_QUATERNION with the true attitude,
 rates, velocity and specific force. Record times are a fixed epoch (2026-01-01
 UTC) plus vehicle time, so a given command always writes the same bytes.
+
+With --out CONN instead of -o the vehicle runs live, in real time, on a link (for example
+`mavatt sim --out tcpin:127.0.0.1:5760`, then `mavatt serve --fc tcp:127.0.0.1:5760`):
+it sends the same messages plus its own ATTITUDE at 10 Hz (the truth, standing in for the
+autopilot's estimate), its IMU at --stream-hz until asked for another rate, and answers
+SET_MESSAGE_INTERVAL, REQUEST_DATA_STREAM and requests for COMPASS_DEC (bridge.sim_live).
 """
 
 from __future__ import annotations
@@ -50,8 +56,15 @@ _BASE_MODE = (mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_STABILIZ
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``mavatt sim`` options."""
-    parser.add_argument("-o", "--output", required=True, metavar="FILE.tlog",
-                        help="write the simulated telemetry to this .tlog")
+    where = parser.add_mutually_exclusive_group(required=True)
+    where.add_argument("-o", "--output", metavar="FILE.tlog",
+                       help="write the simulated telemetry to this .tlog")
+    where.add_argument("--out", metavar="CONN",
+                       help="run the vehicle live, in real time, on this link (pymavlink syntax: "
+                       "udpout:HOST:PORT, tcpin:HOST:PORT, ...), answering SET_MESSAGE_INTERVAL")
+    parser.add_argument("--stream-hz", type=float, default=4.0, metavar="HZ",
+                        help="--out: IMU message rate until asked for another (default: 4, ArduPilot's "
+                        "default telemetry rate); at most --rate-hz")
     parser.add_argument("--scenario", choices=SCENARIOS, default="flight",
                         help="what the vehicle does (default: flight)")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
@@ -230,17 +243,24 @@ def write_tlog(
 
 
 def run(args: argparse.Namespace) -> int:
-    """``mavatt sim``: simulate, write the tlog, print one summary line."""
-    if not str(args.output).lower().endswith(".tlog"):
+    """``mavatt sim``: simulate, write the tlog, print one summary line (``--out``: run it live)."""
+    live = getattr(args, "out", None) is not None
+    if not live and not str(args.output).lower().endswith(".tlog"):
         raise ConfigError(f"-o must name a .tlog file, got {args.output!r}")
     for name, value, low in (("--sysid", args.sysid, 1), ("--compid", args.compid, 0)):
         if not low <= value <= 255:
             raise ConfigError(f"{name} must be in {low}..255, got {value}")
+    if live:
+        stream_hz = getattr(args, "stream_hz", 4.0)
+        if not (np.isfinite(stream_hz) and stream_hz >= 0):
+            raise ConfigError(f"--stream-hz must be >= 0, got {stream_hz:g}")
     motion = motion_for(args)
     model = ImuErrorModel.ideal() if args.ideal else ImuErrorModel.mpu9250()
     meas = simulation.measure(motion, model, args.seed)
     if args.no_mag:
         meas = dataclasses.replace(meas, mag_gauss=np.zeros_like(meas.mag_gauss))
+    if live:
+        return _run_live(args, motion, meas)
     records = write_tlog(args.output, motion, meas, imu=args.imu, sysid=args.sysid,
                          compid=args.compid, armed=args.scenario == "flight")
     n = len(motion.t_usec)
@@ -252,3 +272,63 @@ def run(args: argparse.Namespace) -> int:
           f"{', ideal sensors' if args.ideal else ''}{', no mag' if args.no_mag else ''})")
     return 0
 
+
+
+def live_vehicle(args: argparse.Namespace, motion: Motion, meas: ImuMeasurements):
+    """The :class:`bridge.sim_live.LiveVehicle` sending these messages (``--out``)."""
+    from bridge import sim_live
+
+    armed = args.scenario == "flight"
+    heartbeat = mav.MAVLink_heartbeat_message(
+        mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
+        _BASE_MODE | (mav.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0), 0,
+        mav.MAV_STATE_ACTIVE if armed else mav.MAV_STATE_STANDBY, 3)
+    return sim_live.LiveVehicle(
+        _live_messages(motion, meas, args.imu), motion.t_usec.tolist(), imu=args.imu,
+        heartbeat=heartbeat, declination_rad=_declination_rad(motion.mag_b_gauss, motion.q_nb),
+        sysid=args.sysid, compid=args.compid, stream_hz=min(args.stream_hz, args.rate_hz))
+
+
+def _live_messages(motion: Motion, meas: ImuMeasurements, imu: str, chunk: int = 1000):
+    """``messages(k)`` → (IMU message, HIL_STATE_QUATERNION, ATTITUDE) of sample k, built a chunk at a time."""
+    n = len(motion.t_usec)
+    cache: dict[int, tuple[list, list, list]] = {}
+
+    def sliced(obj, sl: slice):
+        return dataclasses.replace(obj, **{f.name: getattr(obj, f.name)[sl] for f in dataclasses.fields(obj)
+                                           if isinstance(getattr(obj, f.name), np.ndarray)})
+
+    def messages(k: int) -> tuple:
+        c = k // chunk
+        lists = cache.get(c)
+        if lists is None:
+            sl = slice(c * chunk, min((c + 1) * chunk, n))
+            m = sliced(motion, sl)
+            roll, pitch, yaw = (a.tolist() for a in quat.to_euler(m.q_nb))
+            rates = m.omega_b_rad_s.tolist()
+            attitude = [mav.MAVLink_attitude_message(t // 1000, r, p, y, *w)
+                        for t, r, p, y, w in zip(m.t_usec.tolist(), roll, pitch, yaw, rates, strict=True)]
+            cache.clear()
+            lists = cache[c] = (_imu_messages(sliced(meas, sl), imu), _truth_messages(m), attitude)
+        i = k - c * chunk
+        return lists[0][i], lists[1][i], lists[2][i]
+
+    return messages
+
+
+def _run_live(args: argparse.Namespace, motion: Motion, meas: ImuMeasurements) -> int:
+    """``mavatt sim --out CONN``: the vehicle in real time (bridge.sim_live)."""
+    import asyncio
+
+    from bridge import sim_live
+
+    vehicle = live_vehicle(args, motion, meas)
+    n = len(motion.t_usec)
+    span_s = (motion.t_usec[-1] - motion.t_usec[0]) * 1e-6 + 1.0 / args.rate_hz
+    print(f"mavatt sim: {args.scenario} live on {args.out} for {span_s:.1f} s: {args.imu.upper()} from a "
+          f"{args.rate_hz:g} Hz sensor, {min(args.stream_hz, args.rate_hz):g} Hz until asked (seed {args.seed})",
+          flush=True)
+    stats = asyncio.run(sim_live.run_live(args.out, vehicle))
+    print(f"mavatt sim: sent {stats.imu_sent} of {n} samples, {stats.heartbeats} heartbeats; "
+          f"{stats.requests} stream requests answered")
+    return 0
