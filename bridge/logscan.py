@@ -20,12 +20,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
-from bridge import timeline
-from bridge.codec import MavlinkCodec
+from bridge import fastscan, timeline, timeline_batch
+from bridge.codec import MavlinkCodec, _make_frame
 from bridge.errors import InputError
-from bridge.imu_messages import BY_MSGID, RawStream, Samples, choose_stream, sample_row, to_si
+from bridge.imu_messages import BY_MSGID, BY_NAME, FIELDS, RawStream, Samples, choose_stream, sample_row, to_si
 from bridge.timeline import TimeStats
 from bridge.tlog import TlogReader, TlogStats
+from bridge.tlog import logger as _tlog_logger
 from bridge.units import ARDUPILOT_SCALE, RawScale
 from estimator import quaternion as quat
 
@@ -44,12 +45,16 @@ def message_name(msgid: int) -> str:
 
 @dataclass
 class ReferenceTrack:
-    """Attitudes of one kind from one system: record index, time (µs) and q_nb (N, 4)."""
+    """Attitudes of one kind from one system: record index, time (µs) and q_nb (N, 4).
+
+    ``q_nb`` is a list of (4,) arrays (built with :meth:`add`) or, from the bulk scan, one
+    (N, 4) array; ``np.asarray(track.q_nb)`` is (N, 4) either way.
+    """
 
     kind: str
     record_index: list[int] = field(default_factory=list)
     t_usec: list[int] = field(default_factory=list)
-    q_nb: list[np.ndarray] = field(default_factory=list)  # (4,) each
+    q_nb: list[np.ndarray] | np.ndarray = field(default_factory=list)  # (4,) each, or (N, 4)
 
     def add(self, index: int, t_usec: int, q: np.ndarray) -> None:
         self.record_index.append(index)
@@ -88,7 +93,16 @@ class LogContents:
 
 
 def scan(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None) -> LogContents:
-    """Read a .tlog once. ``progress`` is called now and then with the bytes read so far."""
+    """Read a .tlog once. ``progress`` is called now and then with the bytes read so far.
+
+    The bulk path (:func:`scan_bulk`): the same contents as :func:`scan_per_frame`, which a
+    test holds it to on clean, corrupted and truncated logs.
+    """
+    return scan_bulk(path, progress)
+
+
+def scan_per_frame(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None) -> LogContents:
+    """Read a .tlog once, frame by frame: TlogReader and pymavlink's decode of each frame."""
     reader = TlogReader(path)
     codec = MavlinkCodec()
     counts: Counter = Counter()
@@ -146,6 +160,126 @@ def scan(path: str | os.PathLike[str], progress: Callable[[int], None] | None = 
         raise InputError(f"{os.fspath(path)}: not a telemetry log (no MAVLink records found)")
     named = Counter({message_name(k): v for k, v in counts.items()})
     return LogContents(os.fspath(path), reader.stats, codec.stats.decode_errors, named, streams, references, params)
+
+
+_DECODED_IDS = np.array(sorted(DECODED), dtype=np.int64)
+
+
+def scan_bulk(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None,
+              chunk_bytes: int = fastscan.DEFAULT_CHUNK_BYTES) -> LogContents:
+    """Read a .tlog once in chunks (:mod:`bridge.fastscan`): framing compiled, payloads decoded
+    per message type with numpy. PARAM_VALUE (a few per log) still goes through pymavlink.
+
+    The result equals :func:`scan_per_frame`'s, except that streams hold numpy arrays and
+    reference tracks an (N, 4) ``q_nb`` array. Memory: one chunk plus the decoded samples.
+    """
+    stats = TlogStats()
+    codec = MavlinkCodec()
+    counts: Counter = Counter()
+    stream_parts: dict[tuple[int, str], list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+    ref_parts: dict[tuple[int, str], list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+    params: dict[tuple[int, str], float] = {}
+    last_imu_time: dict[int, int] = defaultdict(int)
+
+    for chunk in fastscan.records(path, stats, chunk_bytes):
+        if progress is not None:
+            progress(stats.bytes_total)
+        ids = chunk.msgid
+        uniq, first, cnt = np.unique(ids, return_index=True, return_counts=True)
+        for j in np.argsort(first, kind="stable"):
+            counts[int(uniq[j])] += int(cnt[j])
+        sel_all = np.flatnonzero(np.isin(ids, _DECODED_IDS))
+        if not sel_all.size:
+            continue
+        keys = ids[sel_all] * 256 + chunk.sysid[sel_all]
+        group_keys, group_first = np.unique(keys, return_index=True)
+        groups = [(int(g) >> 8, int(g) & 0xFF, sel_all[keys == g]) for g in group_keys[np.argsort(group_first)]]
+        # IMU messages first: SIM_STATE/SIMSTATE take the time of the latest IMU message before them.
+        imu_rec: dict[int, list[np.ndarray]] = defaultdict(list)
+        imu_t: dict[int, list[np.ndarray]] = defaultdict(list)
+        for msgid, sysid, sel in groups:
+            source = BY_MSGID.get(msgid)
+            if source is None:
+                continue
+            arr = fastscan.payloads(chunk, sel, msgid)
+            t = arr[source.time_field].astype(np.int64)
+            if source.time_field != "time_usec":
+                t = t * 1000
+            values = np.column_stack([arr[f].astype(float) for f in FIELDS])
+            rec = chunk.first_record + sel
+            stream_parts.setdefault((sysid, source.name), []).append((t, values, rec))
+            imu_rec[sysid].append(rec)
+            imu_t[sysid].append(t)
+        previous_imu_time = dict(last_imu_time)
+        imu_sorted: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for sysid in imu_rec:
+            rec = np.concatenate(imu_rec[sysid])
+            order = np.argsort(rec, kind="stable")
+            imu_sorted[sysid] = (rec[order], np.concatenate(imu_t[sysid])[order])
+            last_imu_time[sysid] = int(imu_sorted[sysid][1][-1])
+
+        for msgid, sysid, sel in groups:
+            if msgid in BY_MSGID or msgid == PARAM_VALUE:
+                continue
+            arr = fastscan.payloads(chunk, sel, msgid)
+            rec = chunk.first_record + sel
+            if msgid == ATTITUDE:
+                kind, t = "ATTITUDE", arr["time_boot_ms"].astype(np.int64) * 1000
+                q = _from_euler_each(arr["roll"], arr["pitch"], arr["yaw"])
+            elif msgid == HIL_STATE_QUATERNION:
+                kind, t = "HIL_STATE_QUATERNION", arr["time_usec"].astype(np.int64)
+                q = arr["attitude_quaternion"].astype(float)
+            elif msgid == SIM_STATE:
+                kind, t = "SIM_STATE", _latest_before(rec, imu_sorted.get(sysid), previous_imu_time.get(sysid, 0))
+                q = np.column_stack([arr[f].astype(float) for f in ("q1", "q2", "q3", "q4")])
+            else:  # SIMSTATE
+                kind, t = "SIMSTATE", _latest_before(rec, imu_sorted.get(sysid), previous_imu_time.get(sysid, 0))
+                q = _from_euler_each(arr["roll"], arr["pitch"], arr["yaw"])
+            ref_parts.setdefault((sysid, kind), []).append((rec, t, q))
+
+        for k in sel_all[ids[sel_all] == PARAM_VALUE]:
+            msg = codec.decode(_make_frame(chunk.frame_bytes(int(k)), 0, int(chunk.length[k]), True))
+            if msg is None:
+                continue
+            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
+            params[(int(chunk.sysid[k]), name.rstrip("\x00"))] = float(msg.param_value)
+    if progress is not None:
+        progress(stats.bytes_total)
+    if stats.records == 0:
+        raise InputError(f"{os.fspath(path)}: not a telemetry log (no MAVLink records found)")
+    if stats.bytes_skipped or stats.truncated_tail:
+        _tlog_logger.info("%s: %d records, %d of %d bytes skipped, %d bad frames, %d unknown msgids%s",
+                          os.fspath(path), stats.records, stats.bytes_skipped, stats.bytes_total, stats.bad_frames,
+                          stats.unknown_msgid, ", truncated tail" if stats.truncated_tail else "")
+    streams = {}
+    for (sysid, name), parts in stream_parts.items():
+        t, values, rec = (np.concatenate(p) for p in zip(*parts, strict=True))
+        streams[(sysid, name)] = RawStream(sysid, BY_NAME[name], t, values, rec)
+    references = {}
+    for (sysid, kind), parts in ref_parts.items():
+        rec, t, q = (np.concatenate(p) for p in zip(*parts, strict=True))
+        references[(sysid, kind)] = ReferenceTrack(kind, rec.tolist(), t.tolist(), q)
+    named = Counter({message_name(k): v for k, v in counts.items()})
+    return LogContents(os.fspath(path), stats, codec.stats.decode_errors, named, streams, references, params)
+
+
+def _latest_before(rec: np.ndarray, imu: tuple[np.ndarray, np.ndarray] | None, earlier_t_usec: int) -> np.ndarray:
+    """t_usec of the latest IMU record before each of ``rec``: from this chunk's IMU records
+    ``imu`` = (record indices increasing, times), else ``earlier_t_usec`` (0 when none yet)."""
+    before = np.full(rec.size, earlier_t_usec, dtype=np.int64)
+    if imu is not None:
+        k = np.searchsorted(imu[0], rec) - 1
+        before = np.where(k >= 0, imu[1][np.maximum(k, 0)], before)
+    return before
+
+
+def _from_euler_each(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """q_nb (M, 4) from float32 ZYX Euler angles (rad): :func:`quat.from_euler` over the arrays.
+
+    numpy's sin/cos give each element the same bits over an array as alone, so this equals
+    the per-frame scan's one call per message (the equality test on the SITL logs checks it).
+    """
+    return quat.from_euler(roll.astype(float), pitch.astype(float), yaw.astype(float))
 
 
 def scan_any(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None) -> LogContents:
@@ -207,7 +341,7 @@ def vehicle_imu(log: LogContents, imu: str, scale: RawScale = ARDUPILOT_SCALE) -
         logger.warning("HIGHRES_IMU magnetometer reads ~10⁶ too large (ArduPilot before 2026 sends µG): "
                        "rescaled by 1e-6")
     valid = np.flatnonzero(samples.valid)
-    verdicts, time_stats = timeline.classify(samples.t_usec[valid])
+    verdicts, time_stats = timeline_batch.classify(samples.t_usec[valid])  # = timeline.classify, compiled
     runs = timeline.runs(verdicts)
     if not runs:
         raise InputError(f"{log.path}: no usable {stream.source.name.upper()} sample "

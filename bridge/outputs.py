@@ -9,6 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
+from bridge import csvfast
 from bridge.codec import MavlinkCodec
 from bridge.errors import MavattError
 from bridge.tlog import TlogReader, TlogWriter
@@ -28,7 +29,8 @@ def write_csv(path: str | os.PathLike[str], t_usec: NDArray[np.int64], q_nb: NDA
         with open(path, "w", newline="") as f:
             f.write(CSV_HEADER + "\n")
             # time_usec goes through float64: exact below 2⁵³ µs (285 years of boot time).
-            np.savetxt(f, table, fmt=CSV_FORMAT, delimiter=",")
+            # csvfast writes the bytes np.savetxt(f, table, fmt=CSV_FORMAT, delimiter=",") would, ~30× faster.
+            csvfast.write_table(f, table, CSV_FORMAT)
     except OSError as exc:
         raise MavattError(f"cannot write {os.fspath(path)}: {exc.strerror or exc}") from exc
 

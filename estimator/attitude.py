@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from estimator import alignment, fusion, integration, kalman
+from estimator import alignment, fusion, fusion_batch, integration, integration_batch, kalman
 from estimator import quaternion as quat
 from estimator.ar_model import GyroAxisModel
 
@@ -257,15 +257,31 @@ def _start_fusion(p: EstimatorParams, summary: AlignmentSummary, mag_mean: NDArr
 def _run_fused(f: fusion.FusionFilter, gyro: NDArray[np.float64], accel: NDArray[np.float64],
                mag: NDArray[np.float64] | None, dt: NDArray[np.float64]
                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The fused filter over arrays: (q_nb (N, 4), bias (N, 3))."""
-    n = dt.size
-    q = np.empty((n, 4))
-    bias = np.empty((n, 3))
-    for k in range(n):
-        f.update(gyro[k], accel[k], None if mag is None else mag[k], float(dt[k]))
-        q[k] = f.q_nb
-        bias[k] = f.bias
-    return q, bias
+    """The fused filter over arrays, compiled (:mod:`estimator.fusion_batch`): (q_nb (N, 4), bias (N, 3))."""
+    return fusion_batch.run(f, gyro, accel, mag, dt)
+
+
+def _running_alignment(accel_mean: NDArray[np.float64], mag_mean: NDArray[np.float64], has_mag: NDArray[np.bool_],
+                       declination_rad: float) -> NDArray[np.float64]:
+    """q_nb (N, 4) of :func:`alignment.align` for each row of the running means, vectorized.
+
+    Row k is ``align(accel_mean[k], mag_mean[k] if has_mag[k] else None, declination)``: roll and
+    pitch from the specific force (corrected eqs. 2–3), yaw from the tilt-compensated field
+    (corrected eqs. 8–9) when the field is present and its horizontal part exceeds
+    ``MIN_HORIZONTAL_FIELD_FRACTION`` of its norm, else 0. Rows that ``align`` would reject
+    (non-finite or zero specific force) raise its ValueError.
+    """
+    f_norm = np.linalg.norm(accel_mean, axis=1)
+    bad = ~np.all(np.isfinite(accel_mean), axis=1) | (f_norm == 0.0)
+    if np.any(bad):
+        alignment.align(accel_mean[int(np.argmax(bad))])  # raises the one-line error
+    roll, pitch = alignment.roll_pitch_from_accel(accel_mean)
+    m_norm = np.linalg.norm(mag_mean, axis=1)
+    usable = has_mag & np.all(np.isfinite(mag_mean), axis=1) & (m_norm > 0.0)
+    m_hx, m_hy = alignment.horizontal_field(mag_mean, roll, pitch)
+    usable &= np.hypot(m_hx, m_hy) > alignment.MIN_HORIZONTAL_FIELD_FRACTION * m_norm
+    yaw = np.where(usable, alignment.yaw_from_mag(mag_mean, roll, pitch, declination_rad), 0.0)
+    return quat.normalize(quat.from_euler(roll, pitch, yaw))
 
 
 @dataclass
@@ -278,11 +294,18 @@ class BatchResult:
     aligned: NDArray[np.bool_]
     bias_rad_s: NDArray[np.float64]
     summary: AlignmentSummary | None
+    bias_per_sample_rad_s: NDArray[np.float64] | None = None  # (N, 3): the bias removed at each sample
 
 
 def _window_end(t_usec: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
                 p: EstimatorParams) -> tuple[int, bool]:
-    """Index of the first sample after the alignment window, and whether motion ended it."""
+    """Index of the first sample after the alignment window, and whether motion ended it.
+
+    Only the samples up to the first one past ``align_window_s`` are looked at (the window
+    ends there at the latest), so the cost does not grow with the log.
+    """
+    limit = int(np.searchsorted(t_usec - t_usec[0], p.align_window_s * 1e6, side="left")) + 1  # t increasing
+    t_usec, gyro, accel = t_usec[:limit], gyro[:limit], accel[:limit]
     n = t_usec.size
     in_time = (t_usec - t_usec[0]) < p.align_window_s * 1e6
     counts = np.arange(1, n + 1)[:, None]
@@ -319,7 +342,7 @@ def estimate_batch(
     rate_out = np.empty((n, 3))
     innov = np.zeros((n, 3))
     if n == 0:
-        return BatchResult(q_out, rate_out, innov, np.zeros(0, bool), model.bias_rad_s, None)
+        return BatchResult(q_out, rate_out, innov, np.zeros(0, bool), model.bias_rad_s, None, np.zeros((0, 3)))
 
     end, ended_by_motion = _window_end(t, gyro, accel, p)
     # Phase 1: the alignment of the samples so far, sample by sample (cumulative means).
@@ -329,13 +352,11 @@ def estimate_batch(
     has_mag = _valid_mag(mag[:end]) & p.use_mag
     n_mag = np.cumsum(has_mag)
     mag_mean = np.cumsum(np.where(has_mag[:, None], mag[:end], 0.0), axis=0) / np.maximum(n_mag, 1)[:, None]
-    for k in range(end):
-        al = alignment.align(accel_mean[k], mag_mean[k] if n_mag[k] else None, p.declination_rad)
-        q_out[k] = al.q_nb
+    q_out[:end] = _running_alignment(accel_mean, mag_mean, n_mag > 0, p.declination_rad)
     rate_out[:end] = gyro[:end] - gyro_mean
     aligned = np.arange(n) >= end
     if end == n:
-        return BatchResult(q_out, rate_out, innov, aligned, gyro_mean[-1], None)
+        return BatchResult(q_out, rate_out, innov, aligned, gyro_mean[-1], None, gyro_mean)
 
     from_rest = end >= p.min_rest_samples
     bias = gyro_mean[-1] if from_rest else model.bias_rad_s
@@ -348,9 +369,11 @@ def estimate_batch(
         f = _start_fusion(p, summary, mag_mean[-1] if n_mag[-1] else None)
         q_out[end:], bias_series = _run_fused(f, gyro[end:], accel[end:], mag[end:] if p.use_mag else None, dt)
         rate_out[end:], innov[end:] = kalman.run_batch(p.designs(model), gyro[end:] - bias_series, dt)
-        return BatchResult(q_out, rate_out, innov, aligned, bias_series[-1], summary)
+        return BatchResult(q_out, rate_out, innov, aligned, bias_series[-1], summary,
+                           np.concatenate([gyro_mean, bias_series]))
     # Phase 2 (paper): filter the bias-corrected rates and integrate from the alignment.
     rates, innov[end:] = kalman.run_batch(p.designs(model), gyro[end:] - bias, dt)
     rate_out[end:] = rates
-    q_out[end:] = integration.integrate(al.q_nb, rates, dt)
-    return BatchResult(q_out, rate_out, innov, aligned, bias, summary)
+    q_out[end:] = integration_batch.integrate(al.q_nb, rates, dt)
+    return BatchResult(q_out, rate_out, innov, aligned, bias, summary,
+                       np.concatenate([gyro_mean, np.broadcast_to(bias, (n - end, 3))]))

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from filterpy.kalman import KalmanFilter
 from numpy.typing import ArrayLike, NDArray
@@ -170,7 +171,9 @@ class AxisFilter:
 def run_batch(
     designs: list[FilterDesign], z_rad_s: ArrayLike, dt_s: ArrayLike
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The recursion of :class:`AxisFilter` for all axes over arrays.
+    """The recursion of :class:`AxisFilter` for all axes over arrays, in one compiled loop
+    (:func:`_kalman_kernel`, numba; the online filter is filterpy's, and a test holds the two
+    to 1e-9).
 
     ``designs``: one per axis (same dimension); ``z_rad_s`` (N, A); ``dt_s`` (N,).
     Returns (filtered rates (N, A), innovations (N, A)) in rad/s.
@@ -191,24 +194,78 @@ def run_batch(
     if z.shape[0] == 0:
         return np.empty_like(z), np.empty_like(z)
     p = np.stack([steady_state_covariance(d, dt[0]) if d.steady_start else d.p0 for d in designs]).astype(float)
-    eye = np.eye(f.shape[1])
-    ft = np.swapaxes(f, 1, 2)
-    zs = z * scale
     rates = np.empty_like(z)
     innov = np.empty_like(z)
-    for k in range(z.shape[0]):
-        x = np.einsum("aij,aj->ai", f, x)
-        p = f @ p @ ft + q_const + q_rate * dt[k]
-        ph = np.einsum("aij,aj->ai", p, h)
-        s = np.einsum("ai,ai->a", h, ph) + r
-        gain = ph / s[:, None]
-        y = zs[k] - np.einsum("ai,ai->a", h, x)
-        x = x + gain * y[:, None]
-        ikh = eye - gain[:, :, None] * h[:, None, :]
-        p = ikh @ p @ np.swapaxes(ikh, 1, 2) + (gain[:, :, None] * gain[:, None, :]) * r[:, None, None]
-        rates[k] = np.einsum("ai,ai->a", out_row, x)
-        innov[k] = y
+    _kalman_kernel(np.ascontiguousarray(f), np.ascontiguousarray(h), np.ascontiguousarray(out_row), r,
+                   np.ascontiguousarray(q_const), np.ascontiguousarray(q_rate), np.ascontiguousarray(x),
+                   np.ascontiguousarray(p), np.ascontiguousarray(z * scale), np.ascontiguousarray(dt), rates, innov)
     return rates / scale, innov / scale
+
+
+@numba.njit(cache=True, nogil=True)
+def _kalman_kernel(f, h, out_row, r, q_const, q_rate, x, p, zs, dt, rates, innov):  # pragma: no cover - compiled
+    """The recursion of :func:`run_batch` per axis ``a`` and sample ``k`` (eqs. 27–32)::
+
+        x⁻ = F x;  P⁻ = F P Fᵀ + Q_const + Q_rate·Δt_k;  s = h·P⁻h + r;  K = P⁻h / s
+        y = z_k − h·x⁻;  x = x⁻ + K y;  P = (I − K hᵀ) P⁻ (I − K hᵀ)ᵀ + K Kᵀ r   (Joseph form,
+        expanded: P⁻ − K(P⁻h)ᵀ − (P⁻h)Kᵀ + s K Kᵀ with s = hᵀP⁻h + r, P⁻ symmetric)
+
+    ``x`` (A, n) and ``p`` (A, n, n) are updated in place; outputs ``out_row``·x and y.
+    """
+    n_axes, dim = x.shape
+    fp = np.empty((dim, dim))
+    pp = np.empty((dim, dim))
+    xp = np.empty(dim)
+    ph = np.empty(dim)
+    gain = np.empty(dim)
+    for a in range(n_axes):
+        fa = f[a]
+        ha = h[a]
+        pa = p[a]
+        xa = x[a]
+        for k in range(dt.size):
+            for i in range(dim):
+                acc = 0.0
+                for j in range(dim):
+                    acc += fa[i, j] * xa[j]
+                xp[i] = acc
+            for i in range(dim):
+                for j in range(dim):
+                    acc = 0.0
+                    for m in range(dim):
+                        acc += fa[i, m] * pa[m, j]
+                    fp[i, j] = acc
+            for i in range(dim):
+                for j in range(dim):
+                    acc = 0.0
+                    for m in range(dim):
+                        acc += fp[i, m] * fa[j, m]
+                    pp[i, j] = acc + q_const[a, i, j] + q_rate[a, i, j] * dt[k]
+            hx = 0.0
+            for i in range(dim):
+                acc = 0.0
+                for j in range(dim):
+                    acc += pp[i, j] * ha[j]
+                ph[i] = acc
+                hx += ha[i] * xp[i]
+            hph = 0.0
+            for i in range(dim):
+                hph += ha[i] * ph[i]
+            s = hph + r[a]
+            y = zs[k, a] - hx
+            for i in range(dim):
+                gain[i] = ph[i] / s
+                xa[i] = xp[i] + gain[i] * y
+            # Joseph form (I − K hᵀ) P⁻ (I − K hᵀ)ᵀ + K Kᵀ r expanded for the symmetric P⁻:
+            # P⁻ − K (P⁻h)ᵀ − (P⁻h) Kᵀ + (hᵀP⁻h + r) K Kᵀ, O(n²) instead of O(n³).
+            for i in range(dim):
+                for j in range(dim):
+                    pa[i, j] = pp[i, j] - gain[i] * ph[j] - ph[i] * gain[j] + s * gain[i] * gain[j]
+            out = 0.0
+            for i in range(dim):
+                out += out_row[a, i] * xa[i]
+            rates[k, a] = out
+            innov[k, a] = y
 
 
 def steady_state_covariance(design: FilterDesign, dt_s: float) -> NDArray[np.float64]:

@@ -1,0 +1,127 @@
+"""Replay speed (SPEC §7): ``mavatt replay`` end to end against pymavlink's message loop.
+
+Generates two simulated flights with ``bridge.simulation`` + ``bridge.sim.write_tlog``
+(RAW_IMU at 1 kHz, HIL_STATE_QUATERNION per sample, HEARTBEAT at 1 Hz, one PARAM_VALUE):
+a long one (default 1000 s ≈ 1 M IMU samples, 2 M records, 130 MB) and one 4× shorter, in a
+temporary directory. Then, each in its own child process, timed from start to exit (Python
+start-up and imports included), with its peak RSS from ``os.wait4``:
+
+* ``pymavlink``: ``mavutil.mavlink_connection(path)`` and ``recv_match(type='RAW_IMU')``
+  until None — the bare loop that reads the IMU, nothing else;
+* ``scan``: ``bridge.logscan.scan`` only (read, frame, CRC-check, decode);
+* ``paper`` / ``fused``: ``python -m bridge replay LOG -o out.csv --mode MODE --no-progress``.
+
+A first ``fused`` run on the short log with an empty numba cache (``NUMBA_CACHE_DIR``) gives
+the one-time compile cost. Usage::
+
+    python bench/replay_speed.py [--duration-s 1000] [--keep DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+PYMAVLINK_LOOP = """
+import sys
+from pymavlink import mavutil
+m = mavutil.mavlink_connection(sys.argv[1])
+n = 0
+while m.recv_match(type='RAW_IMU') is not None:
+    n += 1
+print(n)
+"""
+SCAN_ONLY = """
+import sys
+from bridge import logscan
+log = logscan.scan(sys.argv[1])
+print(sum(len(s.t_usec) for s in log.streams.values()))
+"""
+
+
+GENERATE = """
+import sys
+from bridge import simulation
+from bridge.sim import write_tlog
+duration_s, seed = float(sys.argv[2]), 7
+motion = simulation.flight(duration_s, 1000.0, seed)
+meas = simulation.measure(motion, simulation.ImuErrorModel.mpu9250(), seed)
+print(write_tlog(sys.argv[1], motion, meas, imu="raw_imu", armed=True))
+"""
+
+
+def generate(path: Path, duration_s: float) -> None:
+    """Write a simulated 1 kHz RAW_IMU flight of ``duration_s`` (seed 7), in a child process:
+    a child's peak RSS starts from its parent's at fork, so this process must stay small."""
+    subprocess.run([sys.executable, "-c", GENERATE, str(path), str(duration_s)], check=True,
+                   stdout=subprocess.DEVNULL)
+
+
+def run_child(argv: list[str], env: dict[str, str] | None = None) -> tuple[float, float]:
+    """Run a child to completion: (wall time s, its own peak RSS MiB from ``os.wait4``).
+    Raises on a non-zero exit."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    _, status, usage = os.wait4(proc.pid, 0)
+    elapsed = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+    if proc.stderr:
+        proc.stderr.close()
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(argv)} exited {proc.returncode}: {err.strip()[-500:]}")
+    return elapsed, usage.ru_maxrss / 1024.0  # Linux: KiB
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration-s", type=float, default=1000.0, help="long log's length (s at 1 kHz)")
+    parser.add_argument("--keep", metavar="DIR", help="write the logs here and keep them (default: a temp dir)")
+    args = parser.parse_args(argv)
+    py = sys.executable
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(args.keep) if args.keep else Path(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
+        logs = {}
+        for label, duration in (("long", args.duration_s), ("short", args.duration_s / 4)):
+            path = folder / f"flight_{duration:g}s.tlog"
+            if not path.is_file():
+                generate(path, duration)
+            logs[label] = (path, duration)
+        out_csv = str(Path(tmp) / "out.csv")
+
+        cold_env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(tmp) / "numba-cold"))
+        replay = [py, "-m", "bridge", "replay"]
+        cold, _ = run_child(replay + [str(logs["short"][0]), "-o", out_csv, "--mode", "fused", "--no-progress"],
+                            cold_env)
+        warm, _ = run_child(replay + [str(logs["short"][0]), "-o", out_csv, "--mode", "fused", "--no-progress"],
+                            cold_env)
+        rows = []
+        for label, (path, duration) in logs.items():
+            size_mb = path.stat().st_size / 1e6
+            base, base_rss = run_child([py, "-c", PYMAVLINK_LOOP, str(path)])
+            rows.append((label, duration, size_mb, "pymavlink recv_match loop", base, base_rss, 1.0))
+            t, rss = run_child([py, "-c", SCAN_ONLY, str(path)])
+            rows.append((label, duration, size_mb, "logscan.scan only", t, rss, base / t))
+            for mode in ("paper", "fused"):
+                t, rss = run_child(replay + [str(path), "-o", out_csv, "--mode", mode, "--no-progress"])
+                rows.append((label, duration, size_mb, f"mavatt replay -o csv --mode {mode}", t, rss, base / t))
+    print(f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs; every row a child process, wall time "
+          "from start to exit")
+    print(f"{'log':<6} {'IMU samples':>11} {'MB':>6}  {'what':<36} {'time s':>7} {'peak RSS MiB':>12} "
+          f"{'× faster':>8}")
+    for label, duration, size_mb, what, t, rss, ratio in rows:
+        print(f"{label:<6} {int(duration * 1000):>11} {size_mb:>6.0f}  {what:<36} {t:>7.2f} {rss:>12.0f} "
+              f"{ratio:>8.1f}")
+    print(f"numba compile (first fused replay of the short log, empty cache): {cold:.2f} s; "
+          f"same run with the cache: {warm:.2f} s; one-time cost {cold - warm:.2f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,318 @@
+"""Compiled tlog scan: the records of :class:`bridge.tlog.TlogReader`, found and decoded in bulk.
+
+:func:`bridge.logscan.scan` spends most of its time in Python per frame: the resynchronizing
+reader builds a :class:`~bridge.codec.Frame` per record and pymavlink decodes it. This module
+does the same work on whole chunks:
+
+1. **Framing** (:func:`_frame_buffer`, compiled with numba): the exact algorithm of
+   :func:`bridge.tlog._iter_records` — a record is accepted when a frame whose CRC
+   (X.25/MCRF4XX over header and payload, then the message's ``crc_extra``) checks starts
+   with 8 unaccounted bytes before it; on any failure the scan advances ONE byte, never the
+   length a candidate claims. Every frame is CRC-checked, and the counters
+   (``bytes_skipped``, ``bad_frames``, ``unknown_msgid``, ``truncated_tail``) come out equal,
+   because the byte-level decisions are the same ones, in the same order. The file is read in
+   chunks (default 8 MiB); at most one partial record (≤ 288 bytes) is carried over, so
+   memory is bounded by the chunk size.
+2. **Decoding** (:func:`payloads`): the payloads of one message type are gathered into an
+   (M, L) byte array, zero-padded to the full length L (MAVLink 2 drops trailing zero bytes;
+   a MAVLink 1 frame carries only the base fields), and viewed through a numpy structured
+   dtype built from pymavlink's own wire format (fields sorted by type size), so the numbers
+   are the ones pymavlink's ``decode`` unpacks.
+
+Only the framing is compiled; it is pure byte arithmetic on a ``uint8`` array.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+from pymavlink.dialects.v20 import ardupilotmega as _v20
+
+from bridge.codec import _V1_INFO, _V2_INFO, HEADER_LEN_V1, HEADER_LEN_V2, MAGIC_V1, MAGIC_V2
+from bridge.errors import InputError
+from bridge.tlog import TlogStats
+
+__all__ = ["Chunk", "payloads", "records", "wire_dtype"]
+
+DEFAULT_CHUNK_BYTES = 8 << 20
+_TS_LEN = 8
+# Statuses of _frame_at, as bridge.codec._scan.
+_OK, _NEED_MORE, _BAD_CRC, _BAD_HEADER, _UNKNOWN = 0, 1, 3, 4, 5
+
+
+def _tables() -> tuple[NDArray[np.int64], ...]:
+    """Per-msgid limits of bridge.codec as arrays: v2 full length and crc_extra (−1: unknown
+    msgid), v1 base/full length and crc_extra (msgid < 256)."""
+    size = max(_V2_INFO) + 1
+    v2_full = np.full(size, -1, np.int64)
+    v2_extra = np.zeros(size, np.int64)
+    for msgid, (full, extra) in _V2_INFO.items():
+        v2_full[msgid] = full
+        v2_extra[msgid] = extra[0]
+    v1_base = np.full(256, -1, np.int64)
+    v1_full = np.full(256, -1, np.int64)
+    v1_extra = np.zeros(256, np.int64)
+    for msgid, (base, full, extra) in _V1_INFO.items():
+        v1_base[msgid], v1_full[msgid], v1_extra[msgid] = base, full, extra[0]
+    return v2_full, v2_extra, v1_base, v1_full, v1_extra
+
+
+_TABLES = _tables()
+
+
+@numba.njit(cache=True, nogil=True)
+def _crc_x25(buf, start, end, extra):  # pragma: no cover - compiled
+    """MCRF4XX (X.25) CRC of buf[start:end] then the byte ``extra``, from 0xFFFF."""
+    crc = np.int64(0xFFFF)
+    for k in range(start, end):
+        tmp = (np.int64(buf[k]) ^ crc) & 0xFF
+        tmp = (tmp ^ (tmp << 4)) & 0xFF
+        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+    tmp = (extra ^ crc) & 0xFF
+    tmp = (tmp ^ (tmp << 4)) & 0xFF
+    return ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+
+
+@numba.njit(cache=True, nogil=True)
+def _frame_at(buf, n, pos, v2_full, v2_extra, v1_base, v1_full, v1_extra):  # pragma: no cover - compiled
+    """bridge.codec._scan(buf, pos, keep_unknown=False) on a uint8 array: (status, total length)."""
+    avail = n - pos
+    magic = buf[pos]
+    if magic == 0xFD:
+        if avail < 10:
+            if avail >= 3 and (buf[pos + 2] & 0xFE) != 0:
+                return _BAD_HEADER, 0
+            return _NEED_MORE, 0
+        plen = np.int64(buf[pos + 1])
+        incompat = buf[pos + 2]
+        if (incompat & 0xFE) != 0:
+            return _BAD_HEADER, 0
+        total = 12 + plen + (13 if incompat != 0 else 0)
+        msgid = np.int64(buf[pos + 7]) | (np.int64(buf[pos + 8]) << 8) | (np.int64(buf[pos + 9]) << 16)
+        if msgid >= v2_full.size or v2_full[msgid] < 0:
+            return _UNKNOWN, total
+        if plen > v2_full[msgid]:
+            return _BAD_HEADER, 0
+        if avail < total:
+            return _NEED_MORE, total
+        end = pos + 10 + plen
+        crc = _crc_x25(buf, pos + 1, end, v2_extra[msgid])
+        if crc != (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8)):
+            return _BAD_CRC, 0
+        return _OK, total
+    if magic == 0xFE:
+        if avail < 6:
+            return _NEED_MORE, 0
+        plen = np.int64(buf[pos + 1])
+        total = 8 + plen
+        msgid = np.int64(buf[pos + 5])
+        if v1_full[msgid] < 0:
+            return _UNKNOWN, total
+        if plen < v1_base[msgid] or plen > v1_full[msgid]:
+            return _BAD_HEADER, 0
+        if avail < total:
+            return _NEED_MORE, total
+        end = pos + 6 + plen
+        crc = _crc_x25(buf, pos + 1, end, v1_extra[msgid])
+        if crc != (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8)):
+            return _BAD_CRC, 0
+        return _OK, total
+    return _BAD_HEADER, 0
+
+
+@numba.njit(cache=True, nogil=True)
+def _frame_buffer(buf, i, expect, acc, eof, v2_full, v2_extra, v1_base, v1_full, v1_extra
+                  ):  # pragma: no cover - compiled
+    """One pass of bridge.tlog._iter_records' inner loop over ``buf`` (held bytes + a chunk).
+
+    Returns (frame starts (R,), frame lengths (R,), i, expect, acc, skipped, bad, unknown,
+    truncated) with positions relative to ``buf``.
+    """
+    n = buf.size
+    cap = n // 16 + 2  # a record is at least 8 + 8 bytes
+    pos_out = np.empty(cap, np.int64)
+    len_out = np.empty(cap, np.int64)
+    r = 0
+    skipped = 0
+    bad = 0
+    unknown = 0
+    truncated = False
+    while i < n:
+        b = buf[i]
+        if b != 0xFD and b != 0xFE:
+            i += 1
+            continue
+        status, length = _frame_at(buf, n, i, v2_full, v2_extra, v1_base, v1_full, v1_extra)
+        if status == _OK:
+            skipped += i - 8 - acc
+            pos_out[r] = i
+            len_out[r] = length
+            r += 1
+            acc = i + length
+            i = acc + 8
+            expect = i
+            continue
+        if status == _NEED_MORE:
+            if not eof:
+                break
+            if i == expect or length != 0:
+                truncated = True
+        elif status == _UNKNOWN:
+            if i == expect:
+                unknown += 1
+        else:
+            bad += 1
+        i += 1
+    return pos_out[:r], len_out[:r], i, expect, acc, skipped, bad, unknown, truncated
+
+
+@dataclass
+class Chunk:
+    """The records found in one buffer: ``data`` (uint8, held bytes + the chunk read), and per
+    record its frame's start in ``data``, total length, header length, msgid and system id,
+    and ``first_record``, the index in the file of its first record."""
+
+    data: NDArray[np.uint8]
+    pos: NDArray[np.int64]
+    length: NDArray[np.int64]
+    header_len: NDArray[np.int64]
+    msgid: NDArray[np.int64]
+    sysid: NDArray[np.int64]
+    first_record: int
+
+    def frame_bytes(self, k: int) -> bytes:
+        """The exact bytes of record ``k``'s frame."""
+        p = int(self.pos[k])
+        return self.data[p:p + int(self.length[k])].tobytes()
+
+
+def _read_chunks(path: str, chunk_bytes: int) -> Iterator[bytes]:
+    try:
+        f = open(path, "rb")
+    except OSError as exc:
+        raise InputError(f"cannot open tlog {path}: {exc.strerror or exc}") from exc
+    with f:
+        while True:
+            try:
+                chunk = f.read(chunk_bytes)
+            except OSError as exc:
+                raise InputError(f"cannot read tlog {path}: {exc.strerror or exc}") from exc
+            if not chunk:
+                return
+            yield chunk
+
+
+def records(path: str | os.PathLike[str], stats: TlogStats, chunk_bytes: int = DEFAULT_CHUNK_BYTES
+            ) -> Iterator[Chunk]:
+    """Stream the tlog's records chunk by chunk, filling ``stats`` as TlogReader does."""
+    if chunk_bytes < 1:
+        raise ValueError(f"chunk_bytes must be >= 1, got {chunk_bytes}")
+    held = np.zeros(0, np.uint8)
+    i = expect = _TS_LEN
+    acc = 0
+    first = 0
+    chunks = _read_chunks(os.fspath(path), chunk_bytes)
+    while True:
+        chunk = next(chunks, b"")
+        eof = not chunk
+        stats.bytes_total += len(chunk)
+        new = np.frombuffer(chunk, np.uint8)
+        buf = np.concatenate((held, new)) if held.size else new
+        pos, length, i, expect, acc, skipped, bad, unknown, truncated = _frame_buffer(
+            buf, i, expect, acc, eof, *_TABLES)
+        stats.bytes_skipped += skipped
+        stats.bad_frames += bad
+        stats.unknown_msgid += unknown
+        stats.truncated_tail |= truncated
+        stats.records += pos.size
+        if pos.size:
+            v2 = buf[pos] == MAGIC_V2
+            hi = np.where(v2, buf[pos + 7].astype(np.int64) | (buf[pos + 8].astype(np.int64) << 8)
+                          | (buf[pos + 9].astype(np.int64) << 16), 0)
+            msgid = np.where(v2, hi, buf[np.where(v2, pos, pos + 5)].astype(np.int64))
+            sysid = buf[pos + np.where(v2, 5, 3)].astype(np.int64)
+            header = np.where(v2, HEADER_LEN_V2, HEADER_LEN_V1).astype(np.int64)
+            yield Chunk(buf, pos, length, header, msgid, sysid, first)
+            first += pos.size
+        n = buf.size
+        if eof:
+            rest = n - acc
+            if 0 < rest <= _TS_LEN and acc + _TS_LEN == expect:
+                stats.truncated_tail = True
+            stats.bytes_skipped += rest
+            return
+        k = max(acc, i - _TS_LEN)
+        stats.bytes_skipped += k - acc
+        held = buf[k:].copy()
+        i -= k
+        expect -= k
+        acc = 0
+
+
+_FORMAT_DTYPES = {"b": "i1", "B": "u1", "h": "<i2", "H": "<u2", "i": "<i4", "I": "<u4", "q": "<i8", "Q": "<u8",
+                  "f": "<f4", "d": "<f8", "c": "S1", "s": "S"}
+_DTYPE_CACHE: dict[int, np.dtype] = {}
+
+
+def wire_dtype(msgid: int) -> np.dtype:
+    """The packed numpy dtype of a message's full payload, fields in wire order (pymavlink's
+    ``unpacker.format``, e.g. ``<QhhhhhhhhhBh`` for RAW_IMU), named as pymavlink names them."""
+    dt = _DTYPE_CACHE.get(msgid)
+    if dt is not None:
+        return dt
+    cls = _v20.mavlink_map[msgid]
+    fmt = cls.unpacker.format.lstrip("<")
+    names = list(cls.ordered_fieldnames)
+    fields = []
+    k = 0
+    j = 0
+    while j < len(fmt):
+        count = ""
+        while fmt[j].isdigit():
+            count += fmt[j]
+            j += 1
+        code = fmt[j]
+        j += 1
+        n = int(count) if count else 1
+        if code == "s":
+            fields.append((names[k], f"S{n}"))
+        elif n > 1:
+            fields.append((names[k], _FORMAT_DTYPES[code], (n,)))
+        else:
+            fields.append((names[k], _FORMAT_DTYPES[code]))
+        k += 1
+    dt = np.dtype(fields)
+    if dt.itemsize != cls.unpacker.size:
+        raise AssertionError(f"wire dtype of {cls.msgname} is {dt.itemsize} bytes, pymavlink's {cls.unpacker.size}")
+    _DTYPE_CACHE[msgid] = dt
+    return dt
+
+
+def payloads(chunk: Chunk, sel: NDArray[np.int64], msgid: int) -> np.ndarray:
+    """Decode records ``sel`` (indices into ``chunk``, all of ``msgid``) as a structured array (M,).
+
+    Each payload is zero-padded to the full length, as pymavlink's ``decode`` pads it.
+    """
+    dt = wire_dtype(msgid)
+    raw = _gather(chunk.data, chunk.pos[sel], chunk.header_len[sel], dt.itemsize)
+    return raw.view(dt).reshape(-1)
+
+
+@numba.njit(cache=True, nogil=True)
+def _gather(data, pos, header_len, full):  # pragma: no cover - compiled
+    """(M, full) uint8: each frame's payload (length byte at pos + 1) zero-padded to ``full``."""
+    out = np.zeros((pos.size, full), np.uint8)
+    for k in range(pos.size):
+        start = pos[k] + header_len[k]
+        plen = min(np.int64(data[pos[k] + 1]), full)
+        for j in range(plen):
+            out[k, j] = data[start + j]
+    return out
+
+
+assert MAGIC_V1 == 0xFE and MAGIC_V2 == 0xFD  # the compiled scan spells them out

@@ -1,0 +1,89 @@
+"""The time rules of :mod:`bridge.timeline` over a whole stream, compiled with numba.
+
+:func:`bridge.timeline.classify` runs :class:`~bridge.timeline.SampleClock` once per sample
+in Python (~6 µs a sample: a median of the recent intervals every 16 of them). :func:`classify`
+here is the same state machine in one compiled loop, with the same verdicts and counts (a test
+compares them on streams with duplicates, reordering, gaps and resets):
+
+* Δ = t_k − t_last = 0: duplicate (dropped); t_k < t_last − 1 s: reset (accepted, new run);
+  −1 s ≤ Δ < 0: reordered (dropped);
+* Δ > 0: a gap when Δ > ``gap_factor`` × τ, τ the median of the last 64 non-gap forward
+  intervals, recomputed every 16 of them and only once there are 8; non-gaps join the window.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from bridge.timeline import RESET_BACKSTEP_USEC, TimeStats, Verdict
+
+_WINDOW = 64
+
+
+@numba.njit(cache=True, nogil=True)
+def _classify(t, reset_backstep, gap_factor, out, counts):  # pragma: no cover - compiled
+    """Verdicts into ``out`` (N,); counts = accepted, duplicates, reordered, resets, gaps, longest gap (µs)."""
+    ring = np.empty(_WINDOW, np.int64)
+    n_recent = 0
+    head = 0  # next slot of the ring
+    typical = -1.0  # < 0: none
+    since_median = 0
+    have_last = False
+    last = np.int64(0)
+    for k in range(t.size):
+        v = t[k]
+        if not have_last:
+            verdict = 0
+        elif v == last:
+            counts[1] += 1
+            out[k] = 2
+            continue
+        elif v < last - reset_backstep:
+            counts[3] += 1
+            n_recent = 0
+            head = 0
+            typical = -1.0
+            verdict = 1
+        elif v < last:
+            counts[2] += 1
+            out[k] = 3
+            continue
+        else:
+            step = v - last
+            have_typical = False
+            if n_recent >= 8:
+                if typical < 0.0 or since_median >= 16:
+                    typical = np.median(ring[:n_recent])
+                    since_median = 0
+                have_typical = True
+            if have_typical and step > gap_factor * typical:
+                counts[4] += 1
+                counts[5] = max(counts[5], step)
+            else:
+                # deque(maxlen=64).append: the oldest value drops out; the median ignores order.
+                ring[head] = step
+                head = (head + 1) % _WINDOW
+                n_recent = min(n_recent + 1, _WINDOW)
+                since_median += 1
+            verdict = 0
+        counts[0] += 1
+        last = v
+        have_last = True
+        out[k] = verdict
+
+
+def classify(t_usec: ArrayLike, reset_backstep_usec: int = RESET_BACKSTEP_USEC, gap_factor: float = 3.0
+             ) -> tuple[NDArray[np.int8], TimeStats]:
+    """Verdicts (N,) (:class:`bridge.timeline.Verdict` values) for a stream's times (µs) in
+    arrival order, and the counts — as :func:`bridge.timeline.classify` gives them."""
+    t = np.ascontiguousarray(t_usec, dtype=np.int64)
+    out = np.empty(t.size, dtype=np.int8)
+    counts = np.zeros(6, dtype=np.int64)
+    _classify(t, np.int64(reset_backstep_usec), float(gap_factor), out, counts)
+    stats = TimeStats(*(int(c) for c in counts))
+    return out, stats
+
+
+assert (Verdict.ACCEPT, Verdict.RESET, Verdict.DUPLICATE, Verdict.REORDERED) == (0, 1, 2, 3)
