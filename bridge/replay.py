@@ -2,15 +2,24 @@
 
 Reads every IMU sample of the chosen message (--imu), drops duplicates and
 reordered samples, restarts the estimator at each flight-controller reboot, and
-writes our attitude for every accepted sample (-o FILE.csv, -o FILE.tlog; the
-format follows the extension, -o may repeat). Prints a summary: samples, rate,
-gaps, rejected samples, and the RMS/max difference to the vehicle's own
-ATTITUDE and to the simulator's true attitude when the log has them.
+writes our attitude for every accepted sample (-o FILE.csv, -o FILE.tlog,
+-o FILE.mcap; the format follows the extension, -o may repeat; --plot FILE.png).
+Prints a summary: samples, rate, gaps, rejected samples, and the RMS/max
+difference to the vehicle's own ATTITUDE and to the simulator's true attitude
+when the log has them.
+
+Several logs (several INPUTs, or directories searched recursively for .tlog,
+.bin and .ulg logs by content) are replayed as a batch: one summary line per
+log, a failing log reported and skipped; --jobs N runs them in N processes,
+--dask ADDRESS on a Dask cluster. In a batch, -o and --plot name formats
+(csv, tlog, mcap; png) written per log into --out-dir DIR as LOGNAME.EXT.
 
 Examples:
   mavatt replay flight.tlog
-  mavatt replay flight.tlog -o flight.csv -o annotated.tlog --summary-json summary.json
+  mavatt replay flight.tlog -o flight.csv -o annotated.tlog -o flight.mcap --plot flight.png
   mavatt replay flight.tlog --mode paper-literal --no-mag
+  mavatt replay logs/ --jobs 4 --out-dir out/ -o csv -o mcap --summary-table fleet.csv
+  mavatt replay /shared/logs --dask tcp://scheduler:8786 --summary-table fleet.parquet
 """
 
 from __future__ import annotations
@@ -34,15 +43,22 @@ from estimator.attitude import MODES, EstimatorParams, estimate_batch
 logger = logging.getLogger(__name__)
 
 HELP = "estimate the attitude from a .tlog post-flight and compare it with the vehicle's"
-OUTPUT_FORMATS = (".csv", ".tlog")
+OUTPUT_FORMATS = (".csv", ".tlog", ".mcap")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("input", metavar="INPUT", help="log to process: a telemetry log (.tlog), an ArduPilot "
-                   "DataFlash log (.bin) or a PX4 ULog (.ulg), recognized by content")
+    p.add_argument("input", metavar="INPUT", nargs="+",
+                   help="log to process: a telemetry log (.tlog), an ArduPilot DataFlash log (.bin) or a PX4 "
+                        "ULog (.ulg), recognized by content; several logs or a directory (searched "
+                        "recursively) make a batch")
     p.add_argument("-o", "--output", action="append", default=[], metavar="OUT",
-                   help="write our attitude: OUT.csv (one row per sample) or OUT.tlog (the input "
-                        "plus our ATTITUDE_QUATERNION after each IMU sample); may repeat")
+                   help="write our attitude: OUT.csv (one row per sample), OUT.tlog (the input "
+                        "plus our ATTITUDE_QUATERNION after each IMU sample) or OUT.mcap (IMU, attitude, "
+                        "vehicle attitude and diagnostics channels, for Foxglove); may repeat. In a batch: "
+                        "a format (csv, tlog, mcap) written per log into --out-dir")
+    p.add_argument("--plot", metavar="FILE.png",
+                   help="plot our attitude against the vehicle's, raw and filtered rates and the bias "
+                        "estimate (needs mavatt[plot]); in a batch: png, written per log into --out-dir")
     p.add_argument("--calib", metavar="FILE", help="calibration file (TOML) from `mavatt calib`")
     p.add_argument("--mode", choices=MODES, default="fused",
                    help="fused (default): drift-free, corrected by accelerometer and magnetometer; "
@@ -58,6 +74,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "the log's COMPASS_DEC parameter, else 0)")
     p.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g = p.add_argument_group("batches of logs")
+    g.add_argument("--out-dir", metavar="DIR", help="per-log outputs (-o FORMAT, --plot png) go here as "
+                   "LOGNAME.EXT, keeping each log's sub-directory below the directory given as INPUT")
+    runner = g.add_mutually_exclusive_group()
+    runner.add_argument("--jobs", "-j", type=int, default=1, metavar="N",
+                        help="replay N logs at a time in separate processes (default 1: in this process)")
+    runner.add_argument("--dask", metavar="ADDRESS", help="run the logs as tasks on a Dask distributed "
+                        "cluster (tcp://HOST:8786; needs mavatt[dask]); paths must be readable by the workers")
+    g.add_argument("--summary-table", metavar="FILE", help="write one row per log as FILE.csv or FILE.parquet "
+                   "(Parquet needs pyarrow: mavatt[dask])")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
@@ -71,6 +97,15 @@ class ReplayResult:
     record_index: NDArray[np.int64]
     sysid: int
     summary: dict = field(default_factory=dict)
+    # Per accepted sample, for the .mcap and plot outputs (None when not kept):
+    gyro_rad_s: NDArray[np.float64] | None = None  # (N, 3) as logged, SI, body FRD
+    accel_m_s2: NDArray[np.float64] | None = None  # (N, 3) after the calibration's bias
+    mag_gauss: NDArray[np.float64] | None = None  # (N, 3) after the calibration's offset (zeros: none)
+    bias_rad_s: NDArray[np.float64] | None = None  # (N, 3) the gyro bias the estimator removed
+    innovation_rad_s: NDArray[np.float64] | None = None  # (N, 3) the rate filters' innovations
+    aligned: NDArray[np.bool_] | None = None  # (N,) false while a run's alignment window fills
+    vehicle: logscan.ReferenceTrack | None = None  # the vehicle's own ATTITUDE track
+    truth: logscan.ReferenceTrack | None = None  # the simulator's true attitude, when logged
 
 
 def _declination(args_deg: float | None, cal: Calibration | None, log: logscan.LogContents,
@@ -147,6 +182,7 @@ def replay_file(path: str, args: argparse.Namespace, cal: Calibration | None,
 
     valid, run_list, tstats = imu.valid, imu.runs, imu.time_stats
     t_parts, q_parts, rate_parts, aligned_parts, rec_parts, run_info, bounds = [], [], [], [], [], [], []
+    idx_parts, bias_parts, innov_parts = [], [], []
     offset = 0
     for k, run in enumerate(run_list):
         idx = valid[run]
@@ -157,6 +193,10 @@ def replay_file(path: str, args: argparse.Namespace, cal: Calibration | None,
         rate_parts.append(res.rate_rad_s)
         aligned_parts.append(res.aligned)
         rec_parts.append(record_index[idx])
+        idx_parts.append(idx)
+        bias_parts.append(res.bias_per_sample_rad_s if res.bias_per_sample_rad_s is not None
+                          else np.broadcast_to(res.bias_rad_s, (idx.size, 3)))
+        innov_parts.append(res.innovation_rad_s)
         next_rec = record_index[valid[run_list[k + 1][0]]] if k + 1 < len(run_list) else np.iinfo(np.int64).max
         bounds.append((offset, offset + idx.size, int(record_index[idx[0]]), int(next_rec)))
         offset += idx.size
@@ -172,7 +212,8 @@ def replay_file(path: str, args: argparse.Namespace, cal: Calibration | None,
     tolerance = max(1.5 * interval, 2000.0) if math.isfinite(interval) else 2000.0
     has_heading = use_mag and all(r["has_heading"] for r in run_info)
     comparisons = {}
-    for name, track in (("vehicle", log.references.get((sysid, "ATTITUDE"))), ("truth", log.truth(sysid))):
+    vehicle_track, truth_track = log.references.get((sysid, "ATTITUDE")), log.truth(sysid)
+    for name, track in (("vehicle", vehicle_track), ("truth", truth_track)):
         diff = _compare_runs(track, bounds, t, q, aligned, tolerance, has_heading)
         if diff is not None:
             comparisons[name] = diff
@@ -206,7 +247,11 @@ def replay_file(path: str, args: argparse.Namespace, cal: Calibration | None,
         "runs": run_info,
         "compare": comparisons,
     }
-    return ReplayResult(t, q, rates, rec, sysid, summary)
+    used = np.concatenate(idx_parts)
+    return ReplayResult(t, q, rates, rec, sysid, summary, gyro_rad_s=samples.gyro_rad_s[used],
+                        accel_m_s2=accel[used], mag_gauss=mag[used], bias_rad_s=np.concatenate(bias_parts),
+                        innovation_rad_s=np.concatenate(innov_parts), aligned=aligned,
+                        vehicle=vehicle_track, truth=truth_track)
 
 
 def _run_summary(res, t_usec: NDArray[np.int64]) -> dict:
@@ -278,30 +323,56 @@ def _progress_bar(path: str, enabled: bool):
     return bar, update
 
 
-def run(args: argparse.Namespace) -> int:
-    for out in args.output:
-        if os.path.splitext(out)[1].lower() not in OUTPUT_FORMATS:
-            raise ConfigError(f"-o {out}: unknown output format (use {', '.join(OUTPUT_FORMATS)})")
-    if not os.path.isfile(args.input):
-        raise InputError(f"{args.input}: no such file" if not os.path.exists(args.input)
-                         else f"{args.input}: not a file")
-    cal = calibfile.load(args.calib) if args.calib else None
-    bar, update = _progress_bar(args.input, not args.no_progress)
-    try:
-        result = replay_file(args.input, args, cal, update)
-    finally:
-        if bar is not None:
-            bar.close()
-    for out in args.output:
+def write_outputs(path: str, result: ReplayResult, out_paths: list[str], plot: str | None, imu: str) -> None:
+    """Write ``result`` of the log at ``path`` to each of ``out_paths`` (format by extension) and
+    the figure to ``plot``."""
+    for out in out_paths:
         ext = os.path.splitext(out)[1].lower()
         if ext == ".csv":
             outputs.write_csv(out, result.t_usec, result.q_nb, result.rate_rad_s)
-        elif logformat.sniff(args.input) in ("dataflash", "ulog"):
-            outputs.write_onboard_tlog(args.input, out, result, args.imu if args.imu != "auto"
-                                       else result.summary["imu"])
+        elif ext == ".mcap":
+            from bridge.mcap_out import write_replay_mcap
+
+            write_replay_mcap(out, result)
+        elif logformat.sniff(path) in ("dataflash", "ulog"):
+            outputs.write_onboard_tlog(path, out, result, imu if imu != "auto" else result.summary["imu"])
         else:
-            outputs.write_annotated_tlog(args.input, out, result.record_index, result.t_usec,
+            outputs.write_annotated_tlog(path, out, result.record_index, result.t_usec,
                                          result.q_nb, result.rate_rad_s, result.sysid)
+    if plot:
+        from bridge.plotting import plot_replay
+
+        plot_replay(plot, result)
+
+
+def _is_batch(args: argparse.Namespace) -> bool:
+    return (len(args.input) > 1 or os.path.isdir(args.input[0]) or args.dask is not None
+            or args.out_dir is not None or args.summary_table is not None)
+
+
+def run(args: argparse.Namespace) -> int:
+    if _is_batch(args):
+        from bridge import batch
+
+        return batch.run(args)
+    path = args.input[0]
+    for out in args.output:
+        if os.path.splitext(out)[1].lower() not in OUTPUT_FORMATS:
+            raise ConfigError(f"-o {out}: unknown output format (use {', '.join(OUTPUT_FORMATS)})")
+    if args.plot:
+        from bridge.plotting import _matplotlib
+
+        _matplotlib()  # fail before the work when matplotlib is missing
+    if not os.path.isfile(path):
+        raise InputError(f"{path}: no such file" if not os.path.exists(path) else f"{path}: not a file")
+    cal = calibfile.load(args.calib) if args.calib else None
+    bar, update = _progress_bar(path, not args.no_progress)
+    try:
+        result = replay_file(path, args, cal, update)
+    finally:
+        if bar is not None:
+            bar.close()
+    write_outputs(path, result, args.output, args.plot, args.imu)
     print(format_summary(result.summary))
     if args.summary_json:
         try:

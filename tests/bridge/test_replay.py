@@ -287,7 +287,7 @@ def make_bad_input(kind: str, tmp_path: Path, sim_log, log_builder) -> tuple[lis
     if kind == "missing":
         return [str(tmp_path / "nope.tlog")], "nope.tlog: no such file"
     if kind == "directory":
-        return [str(tmp_path)], ": not a file"
+        return [str(tmp_path)], ": no log (.tlog, .bin, .ulg by content)"  # a directory is a batch
     path = tmp_path / "input.tlog"
     if kind == "empty":
         path.write_bytes(b"")

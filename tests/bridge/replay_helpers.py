@@ -1,0 +1,78 @@
+"""Helpers shared by the replay extras' tests (MCAP, plot, batch, Dask)."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+from pymavlink.dialects.v20 import ardupilotmega as mav
+
+from bridge import cli
+from bridge.codec import MavlinkCodec
+from bridge.tlog import TlogReader, TlogWriter
+
+SHORT_FLIGHT = ("--scenario", "flight", "--duration", "12", "--circle-s", "0", "--rate-hz", "50")
+SHORT_STATIONARY = ("--scenario", "stationary", "--duration", "4", "--rate-hz", "50")
+
+
+def main_quiet(*argv: str | Path) -> tuple[int, str]:
+    """``bridge.cli.main`` with stdout collected."""
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        rc = cli.main([str(a) for a in argv])
+    return rc, out.getvalue()
+
+
+def with_vehicle_attitude(src: Path, dst: Path, every: int = 2) -> list[tuple[int, float, float, float]]:
+    """Copy a sim log, adding after every ``every``-th HIL_STATE_QUATERNION the vehicle's own
+    ATTITUDE (the truth as Euler angles, 0.01 rad of roll offset so it differs from the truth).
+    Returns (time_boot_ms, roll, pitch, yaw) of each ATTITUDE added."""
+    parser = mav.MAVLink(None)
+    parser.robust_parsing = True
+    codec = MavlinkCodec()
+    added = []
+    seen = 0
+    with TlogWriter(dst) as out:
+        for record in TlogReader(src):
+            buf = bytes(record.frame.buf)
+            out.write(record.t_usec, buf)
+            msgs = parser.parse_buffer(buf) or []
+            for m in msgs:
+                if m.get_type() != "HIL_STATE_QUATERNION":
+                    continue
+                seen += 1
+                if seen % every:
+                    continue
+                w, x, y, z = m.attitude_quaternion
+                roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)) + 0.01
+                pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+                yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+                t_ms = m.time_usec // 1000
+                att = mav.MAVLink_attitude_message(t_ms, roll, pitch, yaw, 0.0, 0.0, 0.0)
+                out.write(record.t_usec, codec.pack(att, sysid=1, compid=1))
+                added.append((t_ms, roll, pitch, yaw))
+    return added
+
+
+def read_mcap(path: Path) -> dict[str, list[tuple[int, dict, str]]]:
+    """topic → [(log time ns, decoded JSON, schema name)] in file order, via the mcap package."""
+    topics: dict[str, list[tuple[int, dict, str]]] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+            assert message.publish_time == message.log_time
+            json.loads(schema.data)
+            topics.setdefault(channel.topic, []).append((message.log_time, json.loads(message.data), schema.name))
+    return topics
+
+
+def read_csv(path: Path) -> np.ndarray:
+    """The CSV's rows as floats (N, 11)."""
+    lines = path.read_text().splitlines()
+    return np.array([[float(v) for v in line.split(",")] for line in lines[1:]]).reshape(-1, 11)
