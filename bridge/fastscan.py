@@ -34,8 +34,7 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v20 import ardupilotmega as _v20
 
 from bridge.codec import _V1_INFO, _V2_INFO, HEADER_LEN_V1, HEADER_LEN_V2, MAGIC_V1, MAGIC_V2
-from bridge.errors import InputError
-from bridge.tlog import TlogStats
+from bridge.tlog import TlogStats, read_chunks
 
 __all__ = ["Chunk", "payloads", "records", "wire_dtype"]
 
@@ -191,22 +190,6 @@ class Chunk:
         return self.data[p:p + int(self.length[k])].tobytes()
 
 
-def _read_chunks(path: str, chunk_bytes: int) -> Iterator[bytes]:
-    try:
-        f = open(path, "rb")
-    except OSError as exc:
-        raise InputError(f"cannot open tlog {path}: {exc.strerror or exc}") from exc
-    with f:
-        while True:
-            try:
-                chunk = f.read(chunk_bytes)
-            except OSError as exc:
-                raise InputError(f"cannot read tlog {path}: {exc.strerror or exc}") from exc
-            if not chunk:
-                return
-            yield chunk
-
-
 def records(path: str | os.PathLike[str], stats: TlogStats, chunk_bytes: int = DEFAULT_CHUNK_BYTES
             ) -> Iterator[Chunk]:
     """Stream the tlog's records chunk by chunk, filling ``stats`` as TlogReader does."""
@@ -216,7 +199,7 @@ def records(path: str | os.PathLike[str], stats: TlogStats, chunk_bytes: int = D
     i = expect = _TS_LEN
     acc = 0
     first = 0
-    chunks = _read_chunks(os.fspath(path), chunk_bytes)
+    chunks = read_chunks(os.fspath(path), chunk_bytes)
     while True:
         chunk = next(chunks, b"")
         eof = not chunk

@@ -135,6 +135,24 @@ def _with_eof(chunks: Iterator[bytes]) -> Iterator[bytes]:
     yield b""
 
 
+def read_chunks(path: str | os.PathLike[str], chunk_size: int) -> Iterator[bytes]:
+    """The file's bytes in chunks, mapping OS errors to :class:`InputError`."""
+    name = os.fspath(path)
+    try:
+        f = open(name, "rb")
+    except OSError as exc:
+        raise InputError(f"cannot open tlog {name}: {exc.strerror or exc}") from exc
+    with f:
+        while True:
+            try:
+                chunk = f.read(chunk_size)
+            except OSError as exc:
+                raise InputError(f"cannot read tlog {name}: {exc.strerror or exc}") from exc
+            if not chunk:
+                return
+            yield chunk
+
+
 class TlogReader:
     """Iterate over the records of a .tlog file, resynchronising over corrupt data.
 
@@ -157,23 +175,10 @@ class TlogReader:
         except OSError as exc:
             raise InputError(f"cannot open tlog {self.path}: {exc.strerror or exc}") from exc
 
-    def _chunks(self, f: BinaryIO) -> Iterator[bytes]:
-        """Read the file in chunks, mapping OS errors to :class:`InputError`."""
-        size = self.chunk_size
-        while True:
-            try:
-                chunk = f.read(size)
-            except OSError as exc:
-                raise InputError(f"cannot read tlog {self.path}: {exc.strerror or exc}") from exc
-            if not chunk:
-                return
-            yield chunk
-
     def __iter__(self) -> Iterator[TlogRecord]:
         """Stream the file's records in order."""
         self.stats = stats = TlogStats()
-        with self._open() as f:
-            yield from _iter_records(self._chunks(f), stats)
+        yield from _iter_records(read_chunks(self.path, self.chunk_size), stats)
         # Only for a log: a file with no record at all is reported once, by the caller.
         if stats.records and (stats.bytes_skipped or stats.truncated_tail):
             logger.info(
