@@ -47,7 +47,6 @@ from calib.segments import RestParams
 
 logger = logging.getLogger(__name__)
 
-HELP = "fit the gyro error model (bias, AR(p), Q, R) from a log's stationary segments"
 DEG = 180.0 / math.pi
 GYRO_RESOLUTION_RAD_S = units.MRAD_S_TO_RAD_S  # RAW_IMU / SCALED_IMU*: whole mrad/s
 ACCEL_RESOLUTION_M_S2 = units.MILLI_G_TO_M_S2  # whole milli-g

@@ -7,33 +7,56 @@ stderr, no traceback); 1 unexpected internal error.
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import sys
 from collections.abc import Sequence
 
-from bridge import calib_cmd, replay, serve, sim
 from bridge.errors import MavattError
 
 logger = logging.getLogger(__name__)
 
-COMMANDS = {"replay": replay, "sim": sim, "serve": serve, "calib": calib_cmd}
+# Subcommand → (module, one-line help). Modules are imported only when needed: each pulls in
+# heavy libraries (numba, scipy, statsmodels, pandas), and a command needs only its own.
+COMMANDS = {
+    "replay": ("bridge.replay", "estimate the attitude from logs post-flight and compare it with the vehicle's"),
+    "serve": ("bridge.serve", "the live bridge: route vehicle ↔ ground stations and add our attitude"),
+    "calib": ("bridge.calib_cmd", "fit the gyro error model from the stationary parts of a log"),
+    "sim": ("bridge.sim", "a simulated vehicle with an MPU-9250-like IMU, to a tlog or live"),
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _module(name: str):
+    return importlib.import_module(COMMANDS[name][0])
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser; with ``only``, just that subcommand's options are built (and imported)."""
     parser = argparse.ArgumentParser(
         prog="mavatt",
         description="MAVLink attitude service: estimates a vehicle's attitude from its IMU "
         "(Wei et al. 2018) and re-emits it as ATTITUDE_QUATERNION.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, module in COMMANDS.items():
-        module.add_arguments(sub.add_parser(name, help=module.HELP, description=module.__doc__,
+    for name, (_, help_text) in COMMANDS.items():
+        if only is not None and name != only:
+            sub.add_parser(name, help=help_text)
+            continue
+        module = _module(name)
+        module.add_arguments(sub.add_parser(name, help=help_text, description=module.__doc__,
                                             formatter_class=argparse.RawDescriptionHelpFormatter))
     return parser
 
 
+def _command_in(argv: Sequence[str]) -> str | None:
+    """The subcommand named in argv (the first argument that is one), if any."""
+    return next((a for a in argv if a in COMMANDS), None)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = _command_in(argv)
+    parser = build_parser(only=command or "")
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if getattr(args, "verbose", False) else logging.INFO,
@@ -41,7 +64,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         stream=sys.stderr,
     )
     try:
-        return int(COMMANDS[args.command].run(args) or 0)
+        return int(_module(args.command).run(args) or 0)
     except MavattError as exc:
         print(f"mavatt {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code

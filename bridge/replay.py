@@ -42,7 +42,6 @@ from estimator.attitude import MODES, EstimatorParams, estimate_batch
 
 logger = logging.getLogger(__name__)
 
-HELP = "estimate the attitude from a .tlog post-flight and compare it with the vehicle's"
 OUTPUT_FORMATS = (".csv", ".tlog", ".mcap")
 
 

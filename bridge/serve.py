@@ -66,7 +66,6 @@ from estimator.attitude import MODES, AttitudeEstimator, Estimate, EstimatorPara
 
 logger = logging.getLogger(__name__)
 
-HELP = "the live bridge: route vehicle <-> ground stations and add our attitude"
 
 DEFAULT_GCS = "udpout:127.0.0.1:14550"
 DEFAULT_MODE = EstimatorParams().mode  # the estimator's default, as replay's

@@ -40,8 +40,6 @@ from bridge.tlog import TlogWriter
 from bridge.units import GRAVITY_M_S2, si_to_scaled
 from estimator import quaternion as quat
 
-HELP = "simulated vehicle (MPU-9250-like IMU, true attitude): write a .tlog"
-
 SCENARIOS = ("stationary", "turntable", "flight")
 IMU_MESSAGES = ("raw_imu", "highres_imu", "scaled_imu")
 DEFAULT_DURATION_S = {"stationary": 60.0, "flight": 120.0}

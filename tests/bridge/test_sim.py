@@ -6,16 +6,14 @@ import argparse
 import importlib.util
 import subprocess
 import sys
-import types
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
 from pymavlink import mavutil
 
-import bridge
 from bridge import sim, simulation
 from bridge.codec import MavlinkCodec
 from bridge.errors import ConfigError
@@ -196,28 +194,10 @@ def test_unknown_scenario_is_a_usage_error() -> None:
     assert exc.value.code == 2
 
 
-HAVE_REPLAY = importlib.util.find_spec("bridge.replay") is not None
-
-
 @pytest.fixture
-def cli_main(monkeypatch: pytest.MonkeyPatch) -> Iterator[Callable[[list[str]], int]]:
-    """``bridge.cli.main``; while bridge.replay is not written, with a stub in its place."""
-    if HAVE_REPLAY:
-        yield importlib.import_module("bridge.cli").main
-        return
-    stub = types.ModuleType("bridge.replay")
-    stub.HELP = "stub"  # type: ignore[attr-defined]
-    stub.add_arguments = lambda parser: None  # type: ignore[attr-defined]
-    stub.run = lambda args: 0  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, "bridge.replay", stub)
-    monkeypatch.setattr(bridge, "replay", stub, raising=False)
-    sys.modules.pop("bridge.cli", None)
-    try:
-        yield importlib.import_module("bridge.cli").main
-    finally:  # forget the CLI built on the stub
-        sys.modules.pop("bridge.cli", None)
-        if hasattr(bridge, "cli"):
-            delattr(bridge, "cli")
+def cli_main() -> Callable[[list[str]], int]:
+    """``bridge.cli.main``: the real command line, returning the exit code."""
+    return importlib.import_module("bridge.cli").main
 
 
 def test_cli_exit_codes(tmp_path: Path, capsys: pytest.CaptureFixture[str],
@@ -233,7 +213,6 @@ def test_cli_exit_codes(tmp_path: Path, capsys: pytest.CaptureFixture[str],
     assert main(["sim", "-o", out, "--scenario", "stationary", "--duration", "1"]) == 0
 
 
-@pytest.mark.skipif(not HAVE_REPLAY, reason="bridge.cli needs bridge.replay, not written yet")
 def test_python_dash_m_bridge_sim(tmp_path: Path) -> None:
     out = tmp_path / "x.tlog"
     done = subprocess.run([sys.executable, "-m", "bridge", "sim", "--scenario", "hover", "-o",
