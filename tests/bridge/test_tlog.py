@@ -16,7 +16,6 @@ from pymavlink.dialects.v20 import ardupilotmega as v20
 from bridge.errors import InputError
 from bridge.tlog import TlogReader, TlogRecord, TlogStats, TlogWriter, is_probably_tlog
 
-SITL_STATIONARY = Path("/work/shared/data/sitl/sitl_copter_stationary.tlog")
 T0 = 1_750_000_000_000_000  # Unix µs, mid 2025
 
 
@@ -362,12 +361,13 @@ def test_iteration_is_repeatable(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- real log
 
 
-def test_sitl_record_count_matches_pymavlink(monkeypatch: pytest.MonkeyPatch) -> None:
-    if not SITL_STATIONARY.exists():
-        pytest.skip(f"{SITL_STATIONARY} not present")
-    records, stats = read_all(SITL_STATIONARY)
-    theirs, bad = pymavlink_tlog(SITL_STATIONARY, monkeypatch)
+def test_sitl_record_count_matches_pymavlink(shared_data: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = shared_data / "sitl" / "sitl_copter_stationary.tlog"
+    if not path.exists():
+        pytest.skip(f"{path} not present")
+    records, stats = read_all(path)
+    theirs, bad = pymavlink_tlog(path, monkeypatch)
     assert bad == 0
     assert len(records) == len(theirs)
     assert stats.records == len(records)
-    assert stats.bytes_skipped == 0 and stats.bytes_total == os.path.getsize(SITL_STATIONARY)
+    assert stats.bytes_skipped == 0 and stats.bytes_total == os.path.getsize(path)
