@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v20 import ardupilotmega as _v20
 
 from bridge.codec import _V1_INFO, _V2_INFO, HEADER_LEN_V1, HEADER_LEN_V2, MAGIC_V1, MAGIC_V2
-from bridge.tlog import TlogStats, read_chunks
+from bridge.tlog import TlogStats, chunk_end, read_chunks
 
 __all__ = ["Chunk", "payloads", "records", "wire_dtype"]
 
@@ -222,15 +222,9 @@ def records(path: str | os.PathLike[str], stats: TlogStats, chunk_bytes: int = D
             header = np.where(v2, HEADER_LEN_V2, HEADER_LEN_V1).astype(np.int64)
             yield Chunk(buf, pos, length, header, msgid, sysid, first)
             first += pos.size
-        n = buf.size
-        if eof:
-            rest = n - acc
-            if 0 < rest <= _TS_LEN and acc + _TS_LEN == expect:
-                stats.truncated_tail = True
-            stats.bytes_skipped += rest
+        k = chunk_end(stats, buf.size, acc, i, expect, eof)
+        if k is None:
             return
-        k = max(acc, i - _TS_LEN)
-        stats.bytes_skipped += k - acc
         held = buf[k:].copy()
         i -= k
         expect -= k

@@ -111,20 +111,33 @@ def _iter_records(chunks: Iterable[bytes], stats: TlogStats) -> Iterator[TlogRec
             elif status == _BAD_CRC or status == _BAD_HEADER:
                 stats.bad_frames += 1
             i += 1
-        if eof:
-            rest = n - acc
-            if 0 < rest <= _TS_LEN and acc + _TS_LEN == expect:
-                stats.truncated_tail = True
-            stats.bytes_skipped += rest
+        k = chunk_end(stats, n, acc, i, expect, eof)
+        if k is None:
             return
-        # Keep the bytes that may still belong to a record: the pending candidate (or the
-        # next search position) and the 8 bytes before it.
-        k = max(acc, i - _TS_LEN)
-        stats.bytes_skipped += k - acc
         held = buf[k:]
         i -= k
         expect -= k
         acc = 0
+
+
+def chunk_end(stats: TlogStats, n: int, acc: int, i: int, expect: int, eof: bool) -> int | None:
+    """Bookkeeping at the end of a buffer of ``n`` bytes, shared by both tlog scanners.
+
+    ``acc``: end of the last accepted record; ``i``: the next search position; ``expect``:
+    where the next record's frame would start. At end of file the rest is skipped (and a
+    partial record marks a truncated tail) and None is returned; otherwise the offset of the
+    bytes to keep, which may still belong to a record: the pending candidate (or the next
+    search position) and the 8 bytes before it.
+    """
+    if eof:
+        rest = n - acc
+        if 0 < rest <= _TS_LEN and acc + _TS_LEN == expect:
+            stats.truncated_tail = True
+        stats.bytes_skipped += rest
+        return None
+    k = max(acc, i - _TS_LEN)
+    stats.bytes_skipped += k - acc
+    return k
 
 
 def _with_eof(chunks: Iterator[bytes]) -> Iterator[bytes]:
