@@ -15,15 +15,27 @@ resets and drops duplicates and reordered samples) goes through two phases:
    ``paper-literal``: the paper's eqs. 31–32 as printed) and is integrated into
    the attitude from the alignment.
 
-:class:`AttitudeEstimator` is the online API (``update`` per sample, for a live
-link); :func:`estimate_batch` the batch API over arrays (for logs). They give
-the same numbers (a test holds them to 1e-9).
+:class:`AttitudeEstimator` keeps the state of one run and is fed in time order,
+a sample at a time (``update``, for a live link) or a chunk at a time
+(``update_batch``, for logs), in any mix: any split of a run gives the same
+numbers. :func:`estimate_batch` is one ``update_batch`` over a whole run.
+
+Two engines do phase 2; phase 1 is common to both. ``compiled`` (the default)
+runs the numba kernels (:class:`kalman.BatchFilter`,
+:class:`fusion_batch.FusionState`, :mod:`integration_batch`) on state arrays
+that each call advances in place (under 10 µs a sample through ``update``,
+well under 1 µs a sample in chunks). ``reference`` steps filterpy's
+:class:`kalman.AxisFilter`, :meth:`fusion.FusionFilter.update` and
+:func:`integration.step` sample by sample: the independent check (tests hold
+the two to 1e-9).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -112,18 +124,66 @@ class EstimatorParams:
         return [kalman.rate_augmented(a, self.rate_walk_rad_s_sqrt_s) for a in model.axes]
 
 
-def rest_threshold(
-    n: ArrayLike, sum_gyro: ArrayLike, sum_sq_gyro: ArrayLike, p: EstimatorParams
-) -> NDArray[np.float64]:
-    """Per-axis motion threshold (rad/s) after ``n`` window samples with these sums (…, 3).
+@numba.njit(cache=True, nogil=True)
+def _maximum(a, b):  # pragma: no cover - compiled
+    """np.maximum of two floats (a NaN propagates)."""
+    return a if (a >= b or a != a) else b
 
-    Shared by the online and batch paths so that both decide alike, bit for bit.
+
+@numba.njit(cache=True, nogil=True)
+def _minimum(a, b):  # pragma: no cover - compiled
+    """np.minimum of two floats (a NaN propagates)."""
+    return a if (a <= b or a != a) else b
+
+
+@numba.njit(cache=True, nogil=True)
+def _window_kernel(rel_us, gyro, accel, accel_norm, mag, use_mag, prm, n, sums, after):  # pragma: no cover
+    """Phase 1's decisions and running sums over a chunk's rows, in order (see
+    :meth:`AttitudeEstimator._window`). ``n`` samples are in the window so far, with ``sums``
+    (13,) (layout ``_SUM_*``), which each row taken adds to in place; ``after[k]`` = the sums
+    after row k; ``accel_norm`` (rows,) = ‖f‖ (numpy's, as the batch path always had). Returns
+    (rows taken, whether motion ended the window); fewer rows taken than given means the next
+    row ended it.
+
+    Row k (after the run's first) ends the window when stamped ``rel_us[k] ≥ align_window_s``
+    after the first, or moving: ``|‖f‖ − g| > rest_accel``, or on some axis
+    ``|ω − m| > threshold`` with the window's mean m = Σω/n and
+
+        threshold = min(rest_gyro, max(floor, rest_sigmas·√max(Σω²/n − m², 0)))   if n ≥ min_rest_samples
+                  = rest_gyro                                                     otherwise.
+
+    A field sample counts (in Σm and the field count) when the field is used and the sample is
+    present: finite and nonzero (zeros mean "no compass").
     """
-    n = np.asarray(n, dtype=float)
-    mean = np.asarray(sum_gyro) / n
-    var = np.maximum(np.asarray(sum_sq_gyro) / n - mean * mean, 0.0)
-    adaptive = np.minimum(p.rest_gyro_rad_s, np.maximum(p.rest_gyro_floor_rad_s, p.rest_sigmas * np.sqrt(var)))
-    return np.where(n >= p.min_rest_samples, adaptive, p.rest_gyro_rad_s)
+    window_us, rest_gyro, sigmas, floor, min_rest, gravity, rest_accel = (prm[0], prm[1], prm[2], prm[3], prm[4],
+                                                                           prm[5], prm[6])
+    for k in range(rel_us.size):
+        if n > 0:
+            moving = abs(accel_norm[k] - gravity) > rest_accel
+            for i in range(3):
+                mean = sums[i] / n
+                threshold = rest_gyro
+                if n >= min_rest:
+                    sd = math.sqrt(_maximum(sums[3 + i] / n - mean * mean, 0.0))
+                    threshold = _minimum(rest_gyro, _maximum(floor, sigmas * sd))
+                if abs(gyro[k, i] - mean) > threshold:
+                    moving = True
+            in_time = rel_us[k] < window_us
+            if moving or not in_time:
+                return k, moving and in_time
+        m0, m1, m2 = mag[k, 0], mag[k, 1], mag[k, 2]
+        has_mag = (use_mag and math.isfinite(m0) and math.isfinite(m1) and math.isfinite(m2)
+                   and (m0 != 0.0 or m1 != 0.0 or m2 != 0.0))
+        for i in range(3):
+            g = gyro[k, i]
+            sums[i] += g
+            sums[3 + i] += g * g
+            sums[6 + i] += accel[k, i]
+            sums[9 + i] += mag[k, i] if has_mag else 0.0  # (+ 0.0, as the batch path always did)
+        sums[12] += 1.0 if has_mag else 0.0
+        after[k, :] = sums
+        n += 1
+    return rel_us.size, False
 
 
 @dataclass(frozen=True)
@@ -149,99 +209,231 @@ class AlignmentSummary:
     bias_from_rest: bool
 
 
-def _valid_mag(mag: NDArray[np.float64]) -> NDArray[np.bool_]:
-    """A magnetometer sample is present when finite and nonzero (zeros mean "no compass")."""
-    return np.all(np.isfinite(mag), axis=-1) & np.any(mag != 0.0, axis=-1)
+ENGINES = ("compiled", "reference")
 
 
 class AttitudeEstimator:
-    """Online estimator: feed samples in time order with :meth:`update`."""
+    """The estimator over one continuous run: feed it in time order with :meth:`update` (one
+    sample) or :meth:`update_batch` (the next chunk), in any mix.
 
-    def __init__(self, params: EstimatorParams | None = None, model: GyroModel | None = None) -> None:
-        self.params = params or EstimatorParams()
+    engine: "compiled" (numba kernels) or "reference" (filterpy, pure-Python fusion).
+    """
+
+    def __init__(self, params: EstimatorParams | None = None, model: GyroModel | None = None,
+                 engine: str = "compiled") -> None:
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, not {engine!r}")
+        self.params = p = params or EstimatorParams()
         self.model = model or GyroModel()
-        self._filters = [kalman.AxisFilter(d) for d in self.params.designs(self.model)]
+        self.engine = engine
+        # Phase 1: the run's first stamp, the last one seen, and the window's sample count and sums
+        # (layout: ``_SUM_*``; see :func:`_window_kernel`).
         self._t0: int | None = None
         self._t_prev: int | None = None
         self._n = 0
-        self._sum_gyro = np.zeros(3)
-        self._sum_sq_gyro = np.zeros(3)
-        self._sum_accel = np.zeros(3)
-        self._sum_mag = np.zeros(3)
-        self._n_mag = 0
-        self._ended_by_motion = False
+        self._sums = np.full(_SUM_SIZE, -0.0)  # −0.0 + x is x, bit for bit: sums as a cumulative sum from row 0
+        self._window_prm = np.array([p.align_window_s * 1e6, p.rest_gyro_rad_s, p.rest_sigmas, p.rest_gyro_floor_rad_s,
+                                     p.min_rest_samples, p.gravity_m_s2, p.rest_accel_m_s2], dtype=np.float64)
         self.summary: AlignmentSummary | None = None
-        self._q = quat.IDENTITY.copy()
-        self._bias = self.model.bias_rad_s
-        self._fusion: fusion.FusionFilter | None = None
+        # Phase 2, from the end of the window.
+        self._phase2: _CompiledPhase2 | _ReferencePhase2 | None = None
+        self._one = _OneSample()
 
     @property
     def aligned(self) -> bool:
         return self.summary is not None
 
-    def _window_alignment(self) -> alignment.Alignment:
-        mag = self._sum_mag / self._n_mag if (self.params.use_mag and self._n_mag) else None
-        return alignment.align(self._sum_accel / self._n, mag, self.params.declination_rad)
-
-    def _finish_alignment(self) -> None:
-        from_rest = self._n >= self.params.min_rest_samples
-        if from_rest:
-            self._bias = self._sum_gyro / self._n
-        al = self._window_alignment()
-        self._q = al.q_nb.copy()
-        self.summary = AlignmentSummary(al, self._n, self._ended_by_motion, self._bias.copy(), from_rest)
-        if self.params.mode == "fused":
-            mag = self._sum_mag / self._n_mag if (self.params.use_mag and self._n_mag) else None
-            self._fusion = _start_fusion(self.params, self.summary, mag)
-
-    def _moving(self, gyro: NDArray[np.float64], accel: NDArray[np.float64]) -> bool:
-        p = self.params
-        if abs(np.linalg.norm(accel) - p.gravity_m_s2) > p.rest_accel_m_s2:
-            return True
-        if self._n == 0:
-            return False
-        threshold = rest_threshold(self._n, self._sum_gyro, self._sum_sq_gyro, p)
-        return bool(np.any(np.abs(gyro - self._sum_gyro / self._n) > threshold))
+    @property
+    def bias_rad_s(self) -> NDArray[np.float64]:
+        """The latest gyro bias (3,) rad/s: phase 2's; the window's mean rate; or the prior."""
+        if self._phase2 is not None:
+            return self._phase2.bias_rad_s.copy()
+        return self._sums[_SUM_GYRO] / self._n if self._n else self.model.bias_rad_s
 
     def update(
         self, t_usec: int, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike, mag_gauss: ArrayLike | None = None
     ) -> Estimate:
-        """One IMU sample (body FRD, SI) stamped ``t_usec`` (µs, increasing)."""
-        gyro = np.asarray(gyro_rad_s, dtype=float)
-        accel = np.asarray(accel_m_s2, dtype=float)
-        mag = np.zeros(3) if mag_gauss is None else np.asarray(mag_gauss, dtype=float)
+        """One IMU sample (body FRD, SI; field in any unit, None or zeros for none) stamped
+        ``t_usec`` (µs, increasing): :meth:`update_batch` on a one-sample chunk, through
+        preallocated one-row arrays (after the window straight to the phase-2 kernels)."""
+        one = self._one
+        one.gyro[0] = gyro_rad_s
+        one.accel[0] = accel_m_s2
+        if mag_gauss is None:
+            one.mag.fill(0.0)
+        else:
+            one.mag[0] = mag_gauss
+        if self._phase2 is None:
+            one.t[0] = t_usec
+            aligned = self._run(one.t, one.gyro, one.accel, one.mag, one.q, one.rate, one.innov, one.bias) == 0
+        else:
+            aligned = True
+            one.dt[0] = min((t_usec - self._t_prev) * 1e-6, self.params.max_dt_s)
+            self._t_prev = t_usec
+            self._phase2.run_into(one.gyro, one.accel, one.mag, one.dt, one.q, one.rate, one.innov, one.bias)
+        return Estimate(t_usec, one.q[0].copy(), one.rate[0].copy(), one.bias[0].copy(), one.innov[0].copy(), aligned)
+
+    def update_batch(self, t_usec: ArrayLike, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike,
+                     mag_gauss: ArrayLike | None = None) -> BatchResult:
+        """The next N ≥ 0 samples of the run: t (N,) µs increasing, gyro/accel/mag (N, 3) SI (the
+        field in any unit, zeros for none). Returns their outputs; ``bias_rad_s`` is the latest
+        bias, ``summary`` None while the window lasts. Any split of a run into chunks gives the
+        same numbers, bit for bit."""
+        t = np.asarray(t_usec, dtype=np.int64).reshape(-1)
+        n = t.size
+        gyro = np.ascontiguousarray(gyro_rad_s, dtype=np.float64)
+        accel = np.ascontiguousarray(accel_m_s2, dtype=np.float64)
+        mag = np.zeros((n, 3)) if mag_gauss is None else np.ascontiguousarray(mag_gauss, dtype=np.float64)
+        if gyro.shape != (n, 3) or accel.shape != (n, 3) or mag.shape != (n, 3):
+            raise ValueError("gyro, accel and mag must be (N, 3) for N time stamps")
+        q = np.empty((n, 4))
+        rate = np.empty((n, 3))
+        innov = np.empty((n, 3))
+        bias = np.empty((n, 3))
+        k = self._run(t, gyro, accel, mag, q, rate, innov, bias)
+        return BatchResult(q, rate, innov, np.arange(n) >= k, self.bias_rad_s, self.summary, bias)
+
+    def _run(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
+             mag: NDArray[np.float64], q: NDArray[np.float64], rate: NDArray[np.float64],
+             innov: NDArray[np.float64], bias: NDArray[np.float64]) -> int:
+        """A chunk (C-contiguous rows) → its outputs, written in place; returns how many of its
+        rows were in the alignment window (they come first)."""
+        k = self._window(t, gyro, accel, mag, q, rate, innov, bias) if self._phase2 is None and t.size else 0
+        if k < t.size:  # phase 2 (the window ended before or inside this chunk)
+            dt = np.minimum(np.diff(t[k:], prepend=self._t_prev) * 1e-6, self.params.max_dt_s)
+            self._t_prev = int(t[-1])
+            self._phase2.run_into(gyro[k:], accel[k:], mag[k:], dt, q[k:], rate[k:], innov[k:], bias[k:])
+        return k
+
+    def _window(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
+                mag: NDArray[np.float64], q: NDArray[np.float64], rate: NDArray[np.float64],
+                innov: NDArray[np.float64], bias: NDArray[np.float64]) -> int:
+        """Phase 1 on a chunk's first rows: returns how many are in the window (and ends the window
+        when a later row of the chunk ended it), writing their outputs.
+
+        The window takes the run's first sample, then each sample stamped less than
+        ``align_window_s`` after it until one is moving (the decisions and running sums:
+        :func:`_window_kernel`, compiled; the sums add in one order however the run is split).
+        The outputs are the alignment of the window's mean specific force and field so far
+        (:func:`_running_alignment`), rate = gyro − mean gyro, bias = mean gyro, innovation 0.
+        Only rows up to the first ones past ``align_window_s`` (the latest end; t increasing)
+        are looked at, so the cost does not grow with the chunk.
+        """
+        p = self.params
         if self._t0 is None:
-            self._t0 = t_usec
-        innovation = np.zeros(3)
-        if not self.aligned:
-            in_window = (t_usec - self._t0) < self.params.align_window_s * 1e6
-            if in_window and self._n > 0 and self._moving(gyro, accel):
-                self._ended_by_motion = True
-                in_window = False
-            if in_window or self._n == 0:
-                self._n += 1
-                self._sum_gyro += gyro
-                self._sum_sq_gyro += gyro * gyro
-                self._sum_accel += accel
-                if _valid_mag(mag):
-                    self._sum_mag += mag
-                    self._n_mag += 1
-                self._t_prev = t_usec
-                al = self._window_alignment()
-                return Estimate(t_usec, al.q_nb, gyro - self._sum_gyro / self._n,
-                                self._sum_gyro / self._n, innovation, False)
-            self._finish_alignment()
-        dt = min((t_usec - self._t_prev) * 1e-6, self.params.max_dt_s)
-        self._t_prev = t_usec
+            self._t0 = int(t[0])
+        rel = t - self._t0
+        # The first row past the window in time ends it, unless it is the run's first sample: then the next does.
+        limit = min(int(np.searchsorted(rel, p.align_window_s * 1e6, side="left")) + 2, t.size)
+        after = np.empty((limit, _SUM_SIZE))
+        end, by_motion = _window_kernel(rel[:limit], gyro[:limit], accel[:limit], np.linalg.norm(accel[:limit], axis=1),
+                                        mag[:limit], p.use_mag, self._window_prm, self._n, self._sums, after)
+        if end:
+            after, cnt = after[:end], self._n + np.arange(1.0, end + 1.0)[:, None]
+            n_mag = after[:, _SUM_N_MAG]
+            gyro_mean = after[:, _SUM_GYRO] / cnt
+            mag_mean = after[:, _SUM_MAG] / np.maximum(n_mag, 1.0)[:, None]
+            q[:end] = _running_alignment(after[:, _SUM_ACCEL] / cnt, mag_mean, n_mag > 0, p.declination_rad)
+            np.subtract(gyro[:end], gyro_mean, out=rate[:end])
+            bias[:end] = gyro_mean
+            innov[:end] = 0.0
+            self._n += end
+            self._t_prev = int(t[end - 1])
+        if end < limit:  # row ``end`` is past the window or moving
+            self._finish_alignment(ended_by_motion=by_motion)
+        return end
+
+    def _finish_alignment(self, ended_by_motion: bool) -> None:
+        """End the window: bias = its mean rate (from ``min_rest_samples`` on, else the prior),
+        attitude = the alignment of its means; start phase 2 from them."""
+        p = self.params
+        n, sums = self._n, self._sums
+        from_rest = n >= p.min_rest_samples
+        bias = sums[_SUM_GYRO] / n if from_rest else self.model.bias_rad_s
+        mag_mean = sums[_SUM_MAG] / sums[_SUM_N_MAG] if sums[_SUM_N_MAG] else None
+        al = alignment.align(sums[_SUM_ACCEL] / n, mag_mean, p.declination_rad)
+        self.summary = AlignmentSummary(al, n, ended_by_motion, bias.copy(), from_rest)
+        phase2 = _CompiledPhase2 if self.engine == "compiled" else _ReferencePhase2
+        self._phase2 = phase2(p, self.model, self.summary, mag_mean)
+
+
+# The alignment window's sums: Σ gyro, Σ gyro², Σ specific force (3 each), Σ field, samples with a field.
+_SUM_GYRO, _SUM_SQ_GYRO, _SUM_ACCEL, _SUM_MAG, _SUM_N_MAG = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), 12
+_SUM_SIZE = 13
+
+
+class _OneSample:
+    """Preallocated one-row arrays for :meth:`AttitudeEstimator.update`."""
+
+    __slots__ = ("t", "gyro", "accel", "mag", "dt", "q", "rate", "innov", "bias")
+
+    def __init__(self) -> None:
+        self.t = np.zeros(1, dtype=np.int64)
+        self.gyro, self.accel, self.mag = np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3))
+        self.dt = np.zeros(1)
+        self.q = np.zeros((1, 4))
+        self.rate, self.innov, self.bias = np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3))
+
+
+class _CompiledPhase2:
+    """Phase 2 on the compiled kernels; the state (Kalman x, P; fused state or the paper-mode
+    quaternion) lives in arrays that each call advances in place."""
+
+    def __init__(self, p: EstimatorParams, model: GyroModel, summary: AlignmentSummary,
+                 mag_mean: NDArray[np.float64] | None) -> None:
+        self._kalman = kalman.BatchFilter(p.designs(model))
+        self._fusion = fusion_batch.FusionState(_start_fusion(p, summary, mag_mean)) if p.mode == "fused" else None
+        self._q = np.array(summary.alignment.q_nb, dtype=np.float64)
+        self._bias = summary.bias_rad_s.copy()
+
+    @property
+    def bias_rad_s(self) -> NDArray[np.float64]:
+        return self._fusion.bias if self._fusion is not None else self._bias
+
+    def run_into(self, gyro: NDArray[np.float64], accel: NDArray[np.float64], mag: NDArray[np.float64],
+                 dt: NDArray[np.float64], q: NDArray[np.float64], rate: NDArray[np.float64],
+                 innov: NDArray[np.float64], bias: NDArray[np.float64]) -> None:
+        """M samples (C-contiguous rows) → q_nb (M, 4), filtered rate, innovation, bias (M, 3), in place."""
         if self._fusion is not None:
-            self._fusion.update(gyro, accel, mag if self.params.use_mag else None, dt)
-            self._bias = np.array(self._fusion.bias)
-            self._q = self._fusion.q_nb
-        rate = np.array([f.step(z, dt) for f, z in zip(self._filters, gyro - self._bias, strict=True)])
-        innovation = np.array([f.innovation for f in self._filters])
-        if self._fusion is None:
-            self._q = integration.step(self._q, rate, dt)
-        return Estimate(t_usec, self._q.copy(), rate, self._bias.copy(), innovation, True)
+            # Fused: the drift-corrected attitude; the rate filter smooths the output rates.
+            self._fusion.run_into(gyro, accel, mag, dt, q, bias)
+            self._kalman.run_into(gyro - bias, dt, rate, innov)
+            return
+        # Paper: filter the bias-corrected rates and integrate from the alignment.
+        bias[:] = self._bias
+        self._kalman.run_into(gyro - self._bias, dt, rate, innov)
+        if dt.size:
+            integration_batch._integrate(self._q, rate, dt, q)
+            self._q[:] = q[-1]
+
+
+class _ReferencePhase2:
+    """Phase 2 sample by sample on the reference implementations: filterpy's
+    :class:`kalman.AxisFilter` per axis, :meth:`fusion.FusionFilter.update`, :func:`integration.step`."""
+
+    def __init__(self, p: EstimatorParams, model: GyroModel, summary: AlignmentSummary,
+                 mag_mean: NDArray[np.float64] | None) -> None:
+        self._filters = [kalman.AxisFilter(d) for d in p.designs(model)]
+        self._fusion = _start_fusion(p, summary, mag_mean) if p.mode == "fused" else None
+        self._use_mag = p.use_mag
+        self._q = summary.alignment.q_nb.copy()
+        self.bias_rad_s = summary.bias_rad_s.copy()
+
+    def run_into(self, gyro: NDArray[np.float64], accel: NDArray[np.float64], mag: NDArray[np.float64],
+                 dt: NDArray[np.float64], q: NDArray[np.float64], rate: NDArray[np.float64],
+                 innov: NDArray[np.float64], bias: NDArray[np.float64]) -> None:
+        for k in range(dt.size):
+            dt_s = float(dt[k])
+            if self._fusion is not None:
+                self._fusion.update(gyro[k], accel[k], mag[k] if self._use_mag else None, dt_s)
+                self.bias_rad_s = np.array(self._fusion.bias)
+                self._q = self._fusion.q_nb
+            rate[k] = [f.step(z, dt_s) for f, z in zip(self._filters, gyro[k] - self.bias_rad_s, strict=True)]
+            innov[k] = [f.innovation for f in self._filters]
+            if self._fusion is None:
+                self._q = integration.step(self._q, rate[k], dt_s)
+            q[k] = self._q
+            bias[k] = self.bias_rad_s
 
 
 def _start_fusion(p: EstimatorParams, summary: AlignmentSummary, mag_mean: NDArray[np.float64] | None
@@ -252,13 +444,6 @@ def _start_fusion(p: EstimatorParams, summary: AlignmentSummary, mag_mean: NDArr
     f.start(summary.alignment.q_nb, summary.bias_rad_s, summary.alignment.has_heading,
             bias_sigma_rad_s=np.deg2rad(sigma), mag_ref_gauss=mag_mean)
     return f
-
-
-def _run_fused(f: fusion.FusionFilter, gyro: NDArray[np.float64], accel: NDArray[np.float64],
-               mag: NDArray[np.float64] | None, dt: NDArray[np.float64]
-               ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The fused filter over arrays, compiled (:mod:`estimator.fusion_batch`): (q_nb (N, 4), bias (N, 3))."""
-    return fusion_batch.run(f, gyro, accel, mag, dt)
 
 
 def _running_alignment(accel_mean: NDArray[np.float64], mag_mean: NDArray[np.float64], has_mag: NDArray[np.bool_],
@@ -272,15 +457,15 @@ def _running_alignment(accel_mean: NDArray[np.float64], mag_mean: NDArray[np.flo
     (non-finite or zero specific force) raise its ValueError.
     """
     f_norm = np.linalg.norm(accel_mean, axis=1)
-    bad = ~np.all(np.isfinite(accel_mean), axis=1) | (f_norm == 0.0)
-    if np.any(bad):
+    if not (np.isfinite(accel_mean).all() and f_norm.all()):
+        bad = ~np.all(np.isfinite(accel_mean), axis=1) | (f_norm == 0.0)
         alignment.align(accel_mean[int(np.argmax(bad))])  # raises the one-line error
     roll, pitch = alignment.roll_pitch_from_accel(accel_mean)
     m_norm = np.linalg.norm(mag_mean, axis=1)
     usable = has_mag & np.all(np.isfinite(mag_mean), axis=1) & (m_norm > 0.0)
     m_hx, m_hy = alignment.horizontal_field(mag_mean, roll, pitch)
     usable &= np.hypot(m_hx, m_hy) > alignment.MIN_HORIZONTAL_FIELD_FRACTION * m_norm
-    yaw = np.where(usable, alignment.yaw_from_mag(mag_mean, roll, pitch, declination_rad), 0.0)
+    yaw = np.where(usable, quat.wrap_angle(np.arctan2(-m_hy, m_hx) + declination_rad), 0.0)  # yaw_from_mag
     return quat.normalize(quat.from_euler(roll, pitch, yaw))
 
 
@@ -297,31 +482,6 @@ class BatchResult:
     bias_per_sample_rad_s: NDArray[np.float64] | None = None  # (N, 3): the bias removed at each sample
 
 
-def _window_end(t_usec: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
-                p: EstimatorParams) -> tuple[int, bool]:
-    """Index of the first sample after the alignment window, and whether motion ended it.
-
-    Only the samples up to the first one past ``align_window_s`` are looked at (the window
-    ends there at the latest), so the cost does not grow with the log.
-    """
-    limit = int(np.searchsorted(t_usec - t_usec[0], p.align_window_s * 1e6, side="left")) + 1  # t increasing
-    t_usec, gyro, accel = t_usec[:limit], gyro[:limit], accel[:limit]
-    n = t_usec.size
-    in_time = (t_usec - t_usec[0]) < p.align_window_s * 1e6
-    counts = np.arange(1, n + 1)[:, None]
-    sums = np.cumsum(gyro, axis=0)
-    prev_mean = sums / counts
-    threshold = rest_threshold(counts, sums, np.cumsum(gyro * gyro, axis=0), p)
-    moving = np.zeros(n, dtype=bool)
-    moving[1:] = np.any(np.abs(gyro[1:] - prev_mean[:-1]) > threshold[:-1], axis=1)
-    moving |= np.abs(np.linalg.norm(accel, axis=1) - p.gravity_m_s2) > p.rest_accel_m_s2
-    moving[0] = False
-    stop = ~in_time | moving
-    stop[0] = False
-    end = int(np.argmax(stop)) if np.any(stop) else n
-    return end, bool(end < n and moving[end] and in_time[end])
-
-
 def estimate_batch(
     t_usec: ArrayLike,
     gyro_rad_s: ArrayLike,
@@ -331,49 +491,4 @@ def estimate_batch(
     model: GyroModel | None = None,
 ) -> BatchResult:
     """The estimator over one continuous run: t (N,) µs increasing, gyro/accel/mag (N, 3) SI."""
-    p = params or EstimatorParams()
-    model = model or GyroModel()
-    t = np.asarray(t_usec, dtype=np.int64)
-    gyro = np.asarray(gyro_rad_s, dtype=float)
-    accel = np.asarray(accel_m_s2, dtype=float)
-    n = t.size
-    mag = np.zeros((n, 3)) if mag_gauss is None else np.asarray(mag_gauss, dtype=float)
-    q_out = np.empty((n, 4))
-    rate_out = np.empty((n, 3))
-    innov = np.zeros((n, 3))
-    if n == 0:
-        return BatchResult(q_out, rate_out, innov, np.zeros(0, bool), model.bias_rad_s, None, np.zeros((0, 3)))
-
-    end, ended_by_motion = _window_end(t, gyro, accel, p)
-    # Phase 1: the alignment of the samples so far, sample by sample (cumulative means).
-    counts = np.arange(1, end + 1)[:, None]
-    gyro_mean = np.cumsum(gyro[:end], axis=0) / counts
-    accel_mean = np.cumsum(accel[:end], axis=0) / counts
-    has_mag = _valid_mag(mag[:end]) & p.use_mag
-    n_mag = np.cumsum(has_mag)
-    mag_mean = np.cumsum(np.where(has_mag[:, None], mag[:end], 0.0), axis=0) / np.maximum(n_mag, 1)[:, None]
-    q_out[:end] = _running_alignment(accel_mean, mag_mean, n_mag > 0, p.declination_rad)
-    rate_out[:end] = gyro[:end] - gyro_mean
-    aligned = np.arange(n) >= end
-    if end == n:
-        return BatchResult(q_out, rate_out, innov, aligned, gyro_mean[-1], None, gyro_mean)
-
-    from_rest = end >= p.min_rest_samples
-    bias = gyro_mean[-1] if from_rest else model.bias_rad_s
-    al = alignment.align(accel_mean[-1], mag_mean[-1] if n_mag[-1] else None, p.declination_rad)
-    summary = AlignmentSummary(al, end, ended_by_motion, bias.copy(), from_rest)
-
-    dt = np.minimum(np.diff(t)[end - 1:] * 1e-6, p.max_dt_s)
-    if p.mode == "fused":
-        # Phase 2 (fused): the drift-corrected attitude; the rate filter smooths the output rates.
-        f = _start_fusion(p, summary, mag_mean[-1] if n_mag[-1] else None)
-        q_out[end:], bias_series = _run_fused(f, gyro[end:], accel[end:], mag[end:] if p.use_mag else None, dt)
-        rate_out[end:], innov[end:] = kalman.run_batch(p.designs(model), gyro[end:] - bias_series, dt)
-        return BatchResult(q_out, rate_out, innov, aligned, bias_series[-1], summary,
-                           np.concatenate([gyro_mean, bias_series]))
-    # Phase 2 (paper): filter the bias-corrected rates and integrate from the alignment.
-    rates, innov[end:] = kalman.run_batch(p.designs(model), gyro[end:] - bias, dt)
-    rate_out[end:] = rates
-    q_out[end:] = integration_batch.integrate(al.q_nb, rates, dt)
-    return BatchResult(q_out, rate_out, innov, aligned, bias, summary,
-                       np.concatenate([gyro_mean, np.broadcast_to(bias, (n - end, 3))]))
+    return AttitudeEstimator(params, model).update_batch(t_usec, gyro_rad_s, accel_m_s2, mag_gauss)

@@ -17,9 +17,14 @@ in small arrays:
 The equations are those of :mod:`estimator.fusion` (see its docstring): strapdown
 q_gyr ← normalize(q_gyr ⊗ exp(½(ω − b̂)Δt)); inclination from the low-passed specific force
 in I; the 3-state bias Kalman filter with sequential scalar updates; the heading filter
-δ ← δ + (1 − e^(−Δt/τ_mag))·wrap(target − δ). :func:`run` reads the state from a started
-:class:`FusionFilter` and writes the final state back, so online and batch can take turns.
-A test holds batch and online to 1e-9 in every quaternion component.
+δ ← δ + (1 − e^(−Δt/τ_mag))·wrap(target − δ).
+
+:class:`FusionState` holds those arrays, made once from a started :class:`FusionFilter`; each
+:meth:`FusionState.run` advances them in place, so a series fed in chunks (down to one sample,
+as the live estimator does) gives the same numbers, bit for bit, as fed whole. :func:`run` is the
+one-shot form on a :class:`FusionFilter`: it reads the filter's state and writes the final state
+back, so online and batch can take turns. A test holds batch and online to 1e-9 in every
+quaternion component.
 """
 
 from __future__ import annotations
@@ -278,51 +283,92 @@ def _set_lp_state(lp: _Butter2, coef: NDArray[np.float64], s1: NDArray[np.float6
         lp.s2 = [float(v) for v in s2]
 
 
+_NO_MAG = np.zeros((1, 3))  # what the kernel gets for the field when it does not read it
+
+
+class FusionState:
+    """The state of a started :class:`FusionFilter` in arrays (see the module docstring), advanced
+    in place by the compiled kernel. Made once; :meth:`run` costs a few µs plus ≈ 0.3 µs a sample.
+    """
+
+    __slots__ = ("use_mag", "prm", "quat", "scal", "scal2", "bias", "p", "lp_coef", "lp_s1", "lp_s2", "lp_started")
+
+    def __init__(self, f: FusionFilter) -> None:
+        self.use_mag = bool(f.use_mag)
+        self.prm = _param_vector(f.params, f.declination_rad)
+        self.quat = np.array([f.q_gyr, f.q_acc], dtype=np.float64)
+        ref, cand = f.mag_ref, f.mag_candidate
+        self.scal = np.array([f.delta, f.rest_time, float(f.heading_known),
+                              *(ref if ref is not None else (0.0, 0.0)), float(ref is not None),
+                              *(cand if cand is not None else (0.0, 0.0)), float(cand is not None),
+                              f.mag_candidate_time, f.mag_candidate_turn], dtype=np.float64)
+        self.scal2 = np.array([f.mag_undisturbed_time, float(f.samples)], dtype=np.float64)
+        self.bias = np.array(f.bias, dtype=np.float64)
+        self.p = np.array(f.bias_p, dtype=np.float64)
+        states = [_lp_state(lp) for lp in (f.rest_gyr_lp, f.rest_acc_lp, f.acc_lp)]
+        self.lp_coef = np.array([s[0] for s in states], dtype=np.float64)
+        self.lp_s1 = np.array([s[1] for s in states], dtype=np.float64)
+        self.lp_s2 = np.array([s[2] for s in states], dtype=np.float64)
+        self.lp_started = np.array([s[3] for s in states], dtype=np.bool_)
+
+    def write_to(self, f: FusionFilter) -> None:
+        """Copy this state into ``f`` (its diagnostics are reset: the kernel does not keep them)."""
+        quat, scal, scal2 = self.quat, self.scal, self.scal2
+        f.q_gyr = tuple(float(v) for v in quat[0])
+        f.q_acc = tuple(float(v) for v in quat[1])
+        f.delta, f.rest_time, f.heading_known = float(scal[0]), float(scal[1]), bool(scal[2])
+        f.mag_ref = (float(scal[3]), float(scal[4])) if scal[5] else None
+        f.mag_candidate = (float(scal[6]), float(scal[7])) if scal[8] else None
+        f.mag_candidate_time, f.mag_candidate_turn = float(scal[9]), float(scal[10])
+        f.mag_undisturbed_time, f.samples = float(scal2[0]), int(scal2[1])
+        f.bias = [float(v) for v in self.bias]
+        f.bias_p = [[float(v) for v in row] for row in self.p]
+        for lp, coef, s1, s2, started in zip((f.rest_gyr_lp, f.rest_acc_lp, f.acc_lp), self.lp_coef, self.lp_s1,
+                                             self.lp_s2, self.lp_started, strict=True):
+            _set_lp_state(lp, coef, s1, s2, bool(started))
+        f.diag = FusionDiagnostics()
+
+    def run(self, gyro_rad_s: NDArray[np.float64], accel_m_s2: NDArray[np.float64],
+            mag_gauss: NDArray[np.float64] | None, dt_s: NDArray[np.float64]
+            ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``FusionFilter.update`` over the next N samples: gyro (N, 3) rad/s raw, specific force
+        (N, 3) m/s², field (N, 3) or None, Δt (N,) s. Returns (q_nb (N, 4), bias (N, 3) rad/s)
+        after each sample."""
+        gyro = np.ascontiguousarray(gyro_rad_s, dtype=np.float64)
+        accel = np.ascontiguousarray(accel_m_s2, dtype=np.float64)
+        dt = np.ascontiguousarray(dt_s, dtype=np.float64)
+        n = dt.size
+        if gyro.shape != (n, 3) or accel.shape != (n, 3):
+            raise ValueError("gyro and accel must be (N, 3) and dt (N,)")
+        mag = None
+        if self.use_mag and mag_gauss is not None:
+            mag = np.ascontiguousarray(mag_gauss, dtype=np.float64)
+            if mag.shape != (n, 3):
+                raise ValueError("mag must be (N, 3)")
+        q_out = np.empty((n, 4))
+        bias_out = np.empty((n, 3))
+        self.run_into(gyro, accel, mag, dt, q_out, bias_out)
+        return q_out, bias_out
+
+    def run_into(self, gyro: NDArray[np.float64], accel: NDArray[np.float64], mag: NDArray[np.float64] | None,
+                 dt: NDArray[np.float64], q_out: NDArray[np.float64], bias_out: NDArray[np.float64]) -> None:
+        """:meth:`run` writing into ``q_out`` (N, 4) and ``bias_out`` (N, 3); no checks: every
+        array C-contiguous float64 of the right shape (the estimator's per-sample path). A field
+        of zeros is no field."""
+        use_mag = self.use_mag and mag is not None
+        _kernel(gyro, accel, mag if use_mag else _NO_MAG, use_mag, dt, self.prm, self.quat, self.scal, self.scal2,
+                self.bias, self.p, self.lp_coef, self.lp_s1, self.lp_s2, self.lp_started, q_out, bias_out)
+
+
 def run(f: FusionFilter, gyro_rad_s: NDArray[np.float64], accel_m_s2: NDArray[np.float64],
         mag_gauss: NDArray[np.float64] | None, dt_s: NDArray[np.float64]
         ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """``f.update`` over N samples: gyro (N, 3) rad/s raw, specific force (N, 3) m/s², field
     (N, 3) or None, Δt (N,) s. Returns (q_nb (N, 4), bias (N, 3) rad/s) after each sample and
-    leaves ``f`` in the state after the last one (its diagnostics are not kept up to date)."""
-    gyro = np.ascontiguousarray(gyro_rad_s, dtype=np.float64)
-    accel = np.ascontiguousarray(accel_m_s2, dtype=np.float64)
-    dt = np.ascontiguousarray(dt_s, dtype=np.float64)
-    n = dt.size
-    if gyro.shape != (n, 3) or accel.shape != (n, 3):
-        raise ValueError("gyro and accel must be (N, 3) and dt (N,)")
-    use_mag = bool(f.use_mag and mag_gauss is not None)
-    mag = np.ascontiguousarray(mag_gauss, dtype=np.float64) if use_mag else np.zeros((1, 3))
-    if use_mag and mag.shape != (n, 3):
-        raise ValueError("mag must be (N, 3)")
-    quat = np.array([f.q_gyr, f.q_acc], dtype=np.float64)
-    ref, cand = f.mag_ref, f.mag_candidate
-    scal = np.array([f.delta, f.rest_time, float(f.heading_known),
-                     *(ref if ref is not None else (0.0, 0.0)), float(ref is not None),
-                     *(cand if cand is not None else (0.0, 0.0)), float(cand is not None),
-                     f.mag_candidate_time, f.mag_candidate_turn], dtype=np.float64)
-    scal2 = np.array([f.mag_undisturbed_time, float(f.samples)])
-    bias = np.array(f.bias, dtype=np.float64)
-    p = np.array(f.bias_p, dtype=np.float64)
-    filters = (f.rest_gyr_lp, f.rest_acc_lp, f.acc_lp)
-    states = [_lp_state(lp) for lp in filters]
-    lp_coef = np.array([s[0] for s in states], dtype=np.float64)
-    lp_s1 = np.array([s[1] for s in states], dtype=np.float64)
-    lp_s2 = np.array([s[2] for s in states], dtype=np.float64)
-    lp_started = np.array([s[3] for s in states], dtype=np.bool_)
-    q_out = np.empty((n, 4))
-    bias_out = np.empty((n, 3))
-    _kernel(gyro, accel, mag, use_mag, dt, _param_vector(f.params, f.declination_rad), quat, scal, scal2, bias, p,
-            lp_coef, lp_s1, lp_s2, lp_started, q_out, bias_out)
-    f.q_gyr = tuple(float(v) for v in quat[0])
-    f.q_acc = tuple(float(v) for v in quat[1])
-    f.delta, f.rest_time, f.heading_known = float(scal[0]), float(scal[1]), bool(scal[2])
-    f.mag_ref = (float(scal[3]), float(scal[4])) if scal[5] else None
-    f.mag_candidate = (float(scal[6]), float(scal[7])) if scal[8] else None
-    f.mag_candidate_time, f.mag_candidate_turn = float(scal[9]), float(scal[10])
-    f.mag_undisturbed_time, f.samples = float(scal2[0]), int(scal2[1])
-    f.bias = [float(v) for v in bias]
-    f.bias_p = [[float(v) for v in row] for row in p]
-    for lp, coef, s1, s2, started in zip(filters, lp_coef, lp_s1, lp_s2, lp_started, strict=True):
-        _set_lp_state(lp, coef, s1, s2, bool(started))
-    f.diag = FusionDiagnostics()
-    return q_out, bias_out
+    leaves ``f`` in the state after the last one (its diagnostics are not kept up to date).
+    Converts ``f`` to a :class:`FusionState` and back (tens of µs): to feed a stream, keep a
+    :class:`FusionState` instead."""
+    state = FusionState(f)
+    out = state.run(gyro_rad_s, accel_m_s2, mag_gauss, dt_s)
+    state.write_to(f)
+    return out

@@ -19,8 +19,11 @@ The equations are the paper's (eqs. 27–32), which are filterpy's::
   rate passes with gain exactly one (the innovation must vanish, so ê → 0 and
   ω̂ → z), while the AR error and the white noise are filtered out.
 
-:class:`AxisFilter` is the online (sample-by-sample) filter on filterpy;
-:func:`run_batch` is the same recursion over arrays for all axes at once.
+:class:`AxisFilter` is the online (sample-by-sample) filter on filterpy, the reference;
+:class:`BatchFilter` is the same recursion for all axes at once, compiled, with its state
+(x (A, n), P (A, n, n)) kept in arrays so that it can be fed chunk after chunk (one sample or a
+whole log); :func:`run_batch` runs one such filter over a whole series. filterpy and scipy are
+imported only where used (their import costs ≈ 1 s of start-up that the compiled path does not need).
 """
 
 from __future__ import annotations
@@ -29,9 +32,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
-from filterpy.kalman import KalmanFilter
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg import solve_discrete_are
 
 from estimator.ar_model import GyroAxisModel, companion, stationary_covariance, stationary_variance
 
@@ -140,6 +141,8 @@ class AxisFilter:
     """Online filter of one gyro axis on filterpy's :class:`KalmanFilter`."""
 
     def __init__(self, design: FilterDesign) -> None:
+        from filterpy.kalman import KalmanFilter  # lazy: filterpy pulls in scipy.stats (≈ 1 s)
+
         self.design = design
         self._started = False
         kf = KalmanFilter(dim_x=design.dim, dim_z=1)
@@ -168,43 +171,78 @@ class AxisFilter:
         return self._kf.x[:, 0].copy()
 
 
+class BatchFilter:
+    """The recursion of :class:`AxisFilter` for A axes at once, compiled (:func:`_kalman_kernel`),
+    with its state in arrays that each :meth:`run` advances in place.
+
+    ``designs``: one per axis, of one dimension n. State: x (A, n) from the designs' x₀, and
+    P (A, n, n), set at the first sample: the steady-state covariance for that sample's Δt
+    (:func:`steady_state_covariance`) for ``steady_start`` designs, else p₀ — as
+    :class:`AxisFilter` does. Feeding a series in chunks gives the same numbers, bit for bit,
+    as feeding it whole.
+    """
+
+    def __init__(self, designs: list[FilterDesign]) -> None:
+        if len({d.dim for d in designs}) > 1:
+            raise ValueError("all axes need filters of one dimension")
+        self.designs = list(designs)
+        self.f = np.ascontiguousarray(np.stack([d.f for d in designs]), dtype=np.float64)
+        self.h = np.ascontiguousarray(np.stack([d.h[0] for d in designs]), dtype=np.float64)
+        self.out_row = np.ascontiguousarray(np.stack([d.out for d in designs]), dtype=np.float64)
+        self.r = np.array([d.r for d in designs], dtype=np.float64)
+        self.q_const = np.ascontiguousarray(np.stack([d.q_const for d in designs]), dtype=np.float64)
+        self.q_rate = np.ascontiguousarray(np.stack([d.q_rate for d in designs]), dtype=np.float64)
+        self.scale = np.array([d.scale for d in designs], dtype=np.float64)
+        self.x = np.ascontiguousarray(np.stack([d.x0 for d in designs]), dtype=np.float64)
+        self.p: NDArray[np.float64] | None = None  # set at the first sample
+
+    @property
+    def axes(self) -> int:
+        return len(self.designs)
+
+    def run(self, z_rad_s: ArrayLike, dt_s: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Filter the next N measurements ``z_rad_s`` (N, A) taken ``dt_s`` (N,) after their
+        previous ones. Returns (filtered rates (N, A), innovations (N, A)) in rad/s."""
+        z = np.ascontiguousarray(z_rad_s, dtype=np.float64)
+        dt = np.ascontiguousarray(dt_s, dtype=np.float64)
+        if z.ndim != 2 or z.shape[1] != self.axes or dt.shape != (z.shape[0],):
+            raise ValueError("z must be (N, axes) and dt (N,)")
+        rates = np.empty_like(z)
+        innov = np.empty_like(z)
+        self.run_into(z, dt, rates, innov)
+        return rates, innov
+
+    def run_into(self, z: NDArray[np.float64], dt: NDArray[np.float64], rates: NDArray[np.float64],
+                 innov: NDArray[np.float64]) -> None:
+        """:meth:`run` writing into ``rates`` and ``innov`` (N, A); no checks: every array
+        C-contiguous float64 of the right shape (the estimator's per-sample path)."""
+        if self.p is None:
+            if dt.size == 0:
+                return
+            self.p = np.ascontiguousarray(np.stack(
+                [steady_state_covariance(d, dt[0]) if d.steady_start else d.p0 for d in self.designs]),
+                dtype=np.float64)
+        _kalman_kernel(self.f, self.h, self.out_row, self.r, self.q_const, self.q_rate, self.scale, self.x, self.p,
+                       z, dt, rates, innov)
+
+
 def run_batch(
     designs: list[FilterDesign], z_rad_s: ArrayLike, dt_s: ArrayLike
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The recursion of :class:`AxisFilter` for all axes over arrays, in one compiled loop
-    (:func:`_kalman_kernel`, numba; the online filter is filterpy's, and a test holds the two
-    to 1e-9).
+    (a new :class:`BatchFilter`; the online filter is filterpy's, and a test holds the two
+    to 1e-12).
 
     ``designs``: one per axis (same dimension); ``z_rad_s`` (N, A); ``dt_s`` (N,).
     Returns (filtered rates (N, A), innovations (N, A)) in rad/s.
     """
-    z = np.asarray(z_rad_s, dtype=float)
-    dt = np.asarray(dt_s, dtype=float)
-    n_axes = len(designs)
-    if z.ndim != 2 or z.shape[1] != n_axes or dt.shape != (z.shape[0],):
-        raise ValueError("z must be (N, axes) and dt (N,)")
-    scale = np.array([d.scale for d in designs])
-    f = np.stack([d.f for d in designs])
-    h = np.stack([d.h[0] for d in designs])
-    out_row = np.stack([d.out for d in designs])
-    r = np.array([d.r for d in designs])
-    q_const = np.stack([d.q_const for d in designs])
-    q_rate = np.stack([d.q_rate for d in designs])
-    x = np.stack([d.x0 for d in designs]).astype(float)
-    if z.shape[0] == 0:
-        return np.empty_like(z), np.empty_like(z)
-    p = np.stack([steady_state_covariance(d, dt[0]) if d.steady_start else d.p0 for d in designs]).astype(float)
-    rates = np.empty_like(z)
-    innov = np.empty_like(z)
-    _kalman_kernel(np.ascontiguousarray(f), np.ascontiguousarray(h), np.ascontiguousarray(out_row), r,
-                   np.ascontiguousarray(q_const), np.ascontiguousarray(q_rate), np.ascontiguousarray(x),
-                   np.ascontiguousarray(p), np.ascontiguousarray(z * scale), np.ascontiguousarray(dt), rates, innov)
-    return rates / scale, innov / scale
+    return BatchFilter(designs).run(z_rad_s, dt_s)
 
 
 @numba.njit(cache=True, nogil=True)
-def _kalman_kernel(f, h, out_row, r, q_const, q_rate, x, p, zs, dt, rates, innov):  # pragma: no cover - compiled
-    """The recursion of :func:`run_batch` per axis ``a`` and sample ``k`` (eqs. 27–32)::
+def _kalman_kernel(f, h, out_row, r, q_const, q_rate, scale, x, p, z, dt, rates, innov):  # pragma: no cover
+    """The recursion of :class:`BatchFilter` per axis ``a`` and sample ``k`` (eqs. 27–32), on the
+    measurement in the filter's units z_k·scale_a; outputs are divided by scale_a back to rad/s::
 
         x⁻ = F x;  P⁻ = F P Fᵀ + Q_const + Q_rate·Δt_k;  s = h·P⁻h + r;  K = P⁻h / s
         y = z_k − h·x⁻;  x = x⁻ + K y;  P = (I − K hᵀ) P⁻ (I − K hᵀ)ᵀ + K Kᵀ r   (Joseph form,
@@ -252,7 +290,7 @@ def _kalman_kernel(f, h, out_row, r, q_const, q_rate, x, p, zs, dt, rates, innov
             for i in range(dim):
                 hph += ha[i] * ph[i]
             s = hph + r[a]
-            y = zs[k, a] - hx
+            y = z[k, a] * scale[a] - hx
             for i in range(dim):
                 gain[i] = ph[i] / s
                 xa[i] = xp[i] + gain[i] * y
@@ -264,8 +302,8 @@ def _kalman_kernel(f, h, out_row, r, q_const, q_rate, x, p, zs, dt, rates, innov
             out = 0.0
             for i in range(dim):
                 out += out_row[a, i] * xa[i]
-            rates[k, a] = out
-            innov[k, a] = y
+            rates[k, a] = out / scale[a]
+            innov[k, a] = y / scale[a]
 
 
 def steady_state_covariance(design: FilterDesign, dt_s: float) -> NDArray[np.float64]:
@@ -275,6 +313,8 @@ def steady_state_covariance(design: FilterDesign, dt_s: float) -> NDArray[np.flo
     applies one measurement update; falls back to ``p0`` when it has no solution
     (e.g. no process noise on the rate).
     """
+    from scipy.linalg import solve_discrete_are  # lazy: scipy.linalg costs ≈ 0.2 s to import
+
     h = design.h
     try:
         prior = solve_discrete_are(design.f.T, h.T, design.q(dt_s), np.array([[design.r]]))

@@ -133,3 +133,22 @@ def test_running_alignment_equals_align_per_sample() -> None:
         assert np.abs(q[k] - expected).max() < 1e-12
     with pytest.raises(ValueError, match="finite, nonzero"):
         _running_alignment(np.vstack([accel[:3], [0.0, 0.0, 0.0]]), mag[:4], has_mag[:4], 0.0)
+
+
+@pytest.mark.parametrize("use_mag", [True, False])
+def test_state_in_chunks_equals_one_run(use_mag: bool) -> None:
+    """FusionState keeps its arrays between calls: chunks of any length (one sample, empty)
+    continue bit for bit, and write_to gives the FusionFilter that run() leaves."""
+    gyro, accel, mag, dt = broad_like(seed=13, duration_s=40.0)
+    mag_in = mag if use_mag else None
+    f_whole = started(use_mag, True)
+    q_whole, b_whole = fusion_batch.run(f_whole, gyro, accel, mag_in, dt)
+    state = fusion_batch.FusionState(started(use_mag, True))
+    bounds = [0, 1, 2, 2, 500, 501, 3000, 6999, dt.size]
+    parts = [state.run(gyro[a:b], accel[a:b], None if mag_in is None else mag_in[a:b], dt[a:b])
+             for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    np.testing.assert_array_equal(np.concatenate([q for q, _ in parts]), q_whole)
+    np.testing.assert_array_equal(np.concatenate([b for _, b in parts]), b_whole)
+    f = started(use_mag, True)
+    state.write_to(f)
+    assert_same_state(f, f_whole)

@@ -132,3 +132,42 @@ def test_rate_augmented_tracks_a_rate_step_with_short_lag():
 def test_run_batch_checks_shapes():
     with pytest.raises(ValueError):
         kalman.run_batch([kalman.rate_augmented(MODEL)] * 3, np.zeros((10, 2)), np.zeros(10))
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.sampled_from(["augmented", "static", "dynamic"]), st.integers(0, 1000),
+       st.lists(st.integers(0, 300), max_size=6))
+def test_batch_filter_in_chunks_equals_one_run(kind, seed, cuts):
+    """BatchFilter keeps x and P between calls: any split (empty chunks too, even first) gives the
+    numbers of one run bit for bit; P starts at the steady state for the first sample's Δt."""
+    rng = np.random.default_rng(seed)
+    if kind == "augmented":
+        designs = [kalman.rate_augmented(GyroAxisModel(ar=(0.3 * a, 0.1)), 0.01) for a in (1, 2, -1)]
+    else:
+        designs = [kalman.paper_literal(MODEL.ar, kalman.PAPER_TUNINGS[kind])] * 3
+    z = np.cumsum(rng.normal(0, 0.01, (300, 3)), axis=0)
+    dt = rng.uniform(0.002, 0.01, 300)
+    whole, whole_innov = kalman.run_batch(designs, z, dt)
+    f = kalman.BatchFilter(designs)
+    bounds = [0, *sorted(cuts), 300]
+    parts = [f.run(z[a:b], dt[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    np.testing.assert_array_equal(np.concatenate([r for r, _ in parts]), whole)
+    np.testing.assert_array_equal(np.concatenate([i for _, i in parts]), whole_innov)
+
+
+def test_batch_filter_starts_from_the_steady_state_of_the_first_dt():
+    design = kalman.rate_augmented(MODEL)
+    f = kalman.BatchFilter([design])
+    f.run(np.zeros((0, 1)), np.zeros(0))
+    assert f.p is None  # no sample yet
+    online = kalman.AxisFilter(design)
+    for k, dt in enumerate((0.004, 0.005, 0.006)):
+        rate, _ = f.run(np.array([[0.01 * k]]), np.array([dt]))
+        assert abs(online.step(0.01 * k, dt) - rate[0, 0]) < 1e-15
+    np.testing.assert_allclose(f.p[0], online._kf.P, rtol=1e-9, atol=1e-20)
+    np.testing.assert_allclose(f.x[0], online.state, rtol=1e-9, atol=1e-20)
+
+
+def test_batch_filter_checks_dimensions():
+    with pytest.raises(ValueError, match="one dimension"):
+        kalman.BatchFilter([kalman.rate_augmented(MODEL), kalman.paper_literal(MODEL.ar)])
