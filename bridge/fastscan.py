@@ -125,30 +125,22 @@ def _frame_at(buf, n, pos, v2_full, v2_extra, v1_base, v1_full, v1_extra):  # pr
 
 
 @numba.njit(cache=True, nogil=True)
-def _frame_buffer(buf, i, expect, acc, eof, v2_full, v2_extra, v1_base, v1_full, v1_extra
-                  ):  # pragma: no cover - compiled
-    """One pass of bridge.tlog._iter_records' inner loop over ``buf`` (held bytes + a chunk).
+def _frame_exact(buf, i, expect, acc, eof, stop, v2_full, v2_extra, v1_base, v1_full, v1_extra, pos_out, len_out,
+                 r, counts):  # pragma: no cover - compiled
+    """bridge.tlog._iter_records' inner loop over ``buf`` from ``i`` while ``i < stop``.
 
-    Returns (frame starts (R,), frame lengths (R,), i, expect, acc, skipped, bad, unknown,
-    truncated) with positions relative to ``buf``.
+    Accepted records go to ``pos_out``/``len_out`` from slot ``r``; ``counts`` += skipped,
+    bad, unknown, truncated. Returns (r, i, expect, acc, stopped for more bytes).
     """
     n = buf.size
-    cap = n // 16 + 2  # a record is at least 8 + 8 bytes
-    pos_out = np.empty(cap, np.int64)
-    len_out = np.empty(cap, np.int64)
-    r = 0
-    skipped = 0
-    bad = 0
-    unknown = 0
-    truncated = False
-    while i < n:
+    while i < stop:
         b = buf[i]
         if b != 0xFD and b != 0xFE:
             i += 1
             continue
         status, length = _frame_at(buf, n, i, v2_full, v2_extra, v1_base, v1_full, v1_extra)
         if status == _OK:
-            skipped += i - 8 - acc
+            counts[0] += i - 8 - acc
             pos_out[r] = i
             len_out[r] = length
             r += 1
@@ -158,16 +150,151 @@ def _frame_buffer(buf, i, expect, acc, eof, v2_full, v2_extra, v1_base, v1_full,
             continue
         if status == _NEED_MORE:
             if not eof:
-                break
+                return r, i, expect, acc, True
             if i == expect or length != 0:
-                truncated = True
+                counts[3] = 1
         elif status == _UNKNOWN:
             if i == expect:
-                unknown += 1
+                counts[2] += 1
         else:
-            bad += 1
+            counts[1] += 1
         i += 1
-    return pos_out[:r], len_out[:r], i, expect, acc, skipped, bad, unknown, truncated
+    return r, i, expect, acc, False
+
+
+@numba.njit(cache=True, nogil=True)
+def _contiguous(buf, i, v2_full, v1_base, v1_full, pos_out, len_out, r, most):  # pragma: no cover - compiled
+    """Up to ``most`` frame candidates that follow each other from ``i`` (each after its 8-byte
+    timestamp), judged by their headers alone, into ``pos_out``/``len_out`` from slot ``r``:
+    stops at the first position that does not hold a known, plausible, complete frame.
+    Returns the end slot."""
+    n = buf.size
+    end = r + most
+    while i + 10 <= n and r < end:
+        magic = buf[i]
+        plen = np.int64(buf[i + 1])
+        if magic == 0xFD:
+            incompat = buf[i + 2]
+            if (incompat & 0xFE) != 0:
+                break
+            msgid = np.int64(buf[i + 7]) | (np.int64(buf[i + 8]) << 8) | (np.int64(buf[i + 9]) << 16)
+            if msgid >= v2_full.size or v2_full[msgid] < 0 or plen > v2_full[msgid]:
+                break
+            total = 12 + plen + (13 if incompat != 0 else 0)
+        elif magic == 0xFE:
+            msgid = np.int64(buf[i + 5])
+            if v1_full[msgid] < 0 or plen < v1_base[msgid] or plen > v1_full[msgid]:
+                break
+            total = 8 + plen
+        else:
+            break
+        if i + total > n:
+            break
+        pos_out[r] = i
+        len_out[r] = total
+        r += 1
+        i += total + 8
+    return r
+
+
+@numba.njit(cache=True, nogil=True)
+def _crc_byte(crc, b):  # pragma: no cover - compiled
+    """One byte of the MCRF4XX (X.25) CRC, as in :func:`_crc_x25`."""
+    tmp = (np.int64(b) ^ crc) & 0xFF
+    tmp = (tmp ^ (tmp << 4)) & 0xFF
+    return ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+
+
+@numba.njit(cache=True, nogil=True)
+def _crc_span(buf, p, v2_extra, v1_extra):  # pragma: no cover - compiled
+    """(start, end, crc_extra) of the CRC of the frame at ``p``: header after the magic, payload."""
+    plen = np.int64(buf[p + 1])
+    if buf[p] == 0xFD:
+        msgid = np.int64(buf[p + 7]) | (np.int64(buf[p + 8]) << 8) | (np.int64(buf[p + 9]) << 16)
+        return p + 1, p + 10 + plen, v2_extra[msgid]
+    return p + 1, p + 6 + plen, v1_extra[np.int64(buf[p + 5])]
+
+
+@numba.njit(cache=True, nogil=True)
+def _crc_checks(buf, end, crc):  # pragma: no cover - compiled
+    return crc == (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8))
+
+
+@numba.njit(cache=True, nogil=True)
+def _first_bad_crc(buf, pos, r0, r1, v2_extra, v1_extra):  # pragma: no cover - compiled
+    """Index of the first candidate in [r0, r1) whose CRC fails (r1 when none).
+
+    Two frames at a time, their bytes interleaved: each CRC is a serial chain of dependent
+    steps, so two independent chains keep the processor busy (≈1.5× one at a time).
+    """
+    k = r0
+    while k + 1 < r1:
+        s1, e1, x1 = _crc_span(buf, pos[k], v2_extra, v1_extra)
+        s2, e2, x2 = _crc_span(buf, pos[k + 1], v2_extra, v1_extra)
+        c1 = np.int64(0xFFFF)
+        c2 = np.int64(0xFFFF)
+        common = min(e1 - s1, e2 - s2)
+        for j in range(common):
+            c1 = _crc_byte(c1, buf[s1 + j])
+            c2 = _crc_byte(c2, buf[s2 + j])
+        for j in range(s1 + common, e1):
+            c1 = _crc_byte(c1, buf[j])
+        for j in range(s2 + common, e2):
+            c2 = _crc_byte(c2, buf[j])
+        if not _crc_checks(buf, e1, _crc_byte(c1, x1)):
+            return k
+        if not _crc_checks(buf, e2, _crc_byte(c2, x2)):
+            return k + 1
+        k += 2
+    if k < r1:
+        s1, e1, x1 = _crc_span(buf, pos[k], v2_extra, v1_extra)
+        if not _crc_checks(buf, e1, _crc_x25(buf, s1, e1, x1)):
+            return k
+    return r1
+
+
+# After a frame that breaks the contiguous run, the exact scan takes this many bytes before the
+# contiguous run is tried again, with this many candidates at first, doubling while they check.
+_EXACT_WINDOW = 4096
+_FIRST_RUN, _LONGEST_RUN = 64, 16384
+
+
+def _frame_buffer(buf, i, expect, acc, eof, v2_full, v2_extra, v1_base, v1_full, v1_extra):
+    """One pass of bridge.tlog._iter_records' inner loop over ``buf`` (held bytes + a chunk).
+
+    Returns (frame starts (R,), frame lengths (R,), i, expect, acc, skipped, bad, unknown,
+    truncated) with positions relative to ``buf``.
+
+    Fast path: where records follow each other with no byte between them (an intact log), the
+    exact loop would accept each frame at once; so the run of header-plausible frames is
+    found first (:func:`_contiguous`), then their CRCs checked (:func:`_first_bad_crc`).
+    The frames before the first failing one are exactly what the exact loop accepts; from
+    there :func:`_frame_exact` takes over for a window, and so on.
+    """
+    n = buf.size
+    cap = n // 16 + 2  # a record is at least 8 + 8 bytes
+    pos_out = np.empty(cap, np.int64)
+    len_out = np.empty(cap, np.int64)
+    counts = np.zeros(4, np.int64)
+    r = 0
+    run = _FIRST_RUN
+    while i < n:
+        if buf[i] == 0xFD or buf[i] == 0xFE:
+            r1 = _contiguous(buf, i, v2_full, v1_base, v1_full, pos_out, len_out, r, min(run, cap - r))
+            if r1 > r:
+                f = _first_bad_crc(buf, pos_out, r, r1, v2_extra, v1_extra)
+                run = min(2 * run, _LONGEST_RUN) if f == r1 else _FIRST_RUN
+                if f > r:
+                    counts[0] += int(pos_out[r]) - 8 - acc
+                    acc = int(pos_out[f - 1] + len_out[f - 1])
+                    i = expect = acc + 8
+                    r = f
+                    continue
+        r, i, expect, acc, more = _frame_exact(buf, i, expect, acc, eof, min(n, i + _EXACT_WINDOW), v2_full, v2_extra,
+                                               v1_base, v1_full, v1_extra, pos_out, len_out, r, counts)
+        if more:
+            break
+    return pos_out[:r], len_out[:r], i, expect, acc, int(counts[0]), int(counts[1]), int(counts[2]), bool(counts[3])
 
 
 @dataclass
@@ -214,12 +341,7 @@ def records(path: str | os.PathLike[str], stats: TlogStats, chunk_bytes: int = D
         stats.truncated_tail |= truncated
         stats.records += pos.size
         if pos.size:
-            v2 = buf[pos] == MAGIC_V2
-            hi = np.where(v2, buf[pos + 7].astype(np.int64) | (buf[pos + 8].astype(np.int64) << 8)
-                          | (buf[pos + 9].astype(np.int64) << 16), 0)
-            msgid = np.where(v2, hi, buf[np.where(v2, pos, pos + 5)].astype(np.int64))
-            sysid = buf[pos + np.where(v2, 5, 3)].astype(np.int64)
-            header = np.where(v2, HEADER_LEN_V2, HEADER_LEN_V1).astype(np.int64)
+            msgid, sysid, header = _headers(buf, pos)
             yield Chunk(buf, pos, length, header, msgid, sysid, first)
             first += pos.size
         k = chunk_end(stats, buf.size, acc, i, expect, eof)
@@ -229,6 +351,25 @@ def records(path: str | os.PathLike[str], stats: TlogStats, chunk_bytes: int = D
         i -= k
         expect -= k
         acc = 0
+
+
+@numba.njit(cache=True, nogil=True)
+def _headers(buf, pos):  # pragma: no cover - compiled
+    """msgid, sysid and header length (R,) of the frames starting at ``pos``."""
+    msgid = np.empty(pos.size, np.int64)
+    sysid = np.empty(pos.size, np.int64)
+    header = np.empty(pos.size, np.int64)
+    for k in range(pos.size):
+        p = pos[k]
+        if buf[p] == 0xFD:
+            msgid[k] = np.int64(buf[p + 7]) | (np.int64(buf[p + 8]) << 8) | (np.int64(buf[p + 9]) << 16)
+            sysid[k] = buf[p + 5]
+            header[k] = HEADER_LEN_V2
+        else:
+            msgid[k] = buf[p + 5]
+            sysid[k] = buf[p + 3]
+            header[k] = HEADER_LEN_V1
+    return msgid, sysid, header
 
 
 _FORMAT_DTYPES = {"b": "i1", "B": "u1", "h": "<i2", "H": "<u2", "i": "<i4", "I": "<u4", "q": "<i8", "Q": "<u8",
