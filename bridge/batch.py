@@ -21,7 +21,7 @@ from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 
-from bridge import calibfile, logformat
+from bridge import calibfile, logformat, outputs
 from bridge.errors import ConfigError, InputError, MavattError, TransportError
 
 logger = logging.getLogger(__name__)
@@ -78,13 +78,12 @@ def process_log(job: LogJob, options: ReplayOptions) -> dict:
         if not os.path.isfile(job.path):
             raise InputError(f"{job.path}: no such file" if not os.path.exists(job.path) else f"{job.path}: not a file")
         cal = calibfile.load(options.calib) if options.calib else None
-        result = replay.replay_file(job.path, options, cal)
         for out in (*job.outputs, *([job.plot] if job.plot else [])):
             parent = os.path.dirname(out)
             if parent:
                 os.makedirs(parent, exist_ok=True)
-        replay.write_outputs(job.path, result, list(job.outputs), job.plot, options.imu)
-        row.update(ok=True, summary=result.summary)
+        sinks = outputs.open_sinks(job.path, logformat.sniff(job.path), list(job.outputs), job.plot)
+        row.update(ok=True, summary=replay.replay_into(job.path, options, cal, sinks))
     except MavattError as exc:
         row["error"] = str(exc)
     except MemoryError:

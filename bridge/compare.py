@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -65,3 +67,171 @@ def difference(reference: str, q_est: ArrayLike, q_ref: ArrayLike, has_heading: 
     yaw = _rms_max(quat.wrap_angle(y1 - y2)) if has_heading else (None, None)
     total = _rms_max(quat.angle_between(q_est, q_ref)) if has_heading else (None, None)
     return Difference(reference, int(q_est.shape[0]), *roll, *pitch, *yaw, *total)
+
+
+class DifferenceSums:
+    """The sums behind :func:`difference`, added up over pieces of the paired attitudes (compiled:
+    :func:`_add_pairs` computes what :func:`difference` does with numpy, pair by pair)."""
+
+    def __init__(self, reference: str) -> None:
+        self.reference = reference
+        self.samples = 0
+        self.sum_sq = np.zeros(4)  # roll, pitch, yaw, total: Σ deg²
+        self.max = np.zeros(4)
+
+    def add(self, q_est: NDArray[np.float64], q_ref: NDArray[np.float64]) -> None:
+        if q_est.shape[0] == 0:
+            return
+        _add_pairs(np.ascontiguousarray(q_est, dtype=np.float64), np.ascontiguousarray(q_ref, dtype=np.float64),
+                   self.sum_sq, self.max)
+        self.samples += q_est.shape[0]
+
+    def result(self, has_heading: bool) -> Difference | None:
+        if self.samples == 0:
+            return None
+        rms = np.sqrt(self.sum_sq / self.samples)
+        values = [(float(rms[j]), float(self.max[j])) if (j < 2 or has_heading) else (None, None) for j in range(4)]
+        return Difference(self.reference, self.samples, *values[0], *values[1], *values[2], *values[3])
+
+
+@numba.njit(cache=True, nogil=True)
+def _euler(w, x, y, z):  # pragma: no cover - compiled
+    """quaternion.to_euler of one quaternion, the gimbal-lock branch included."""
+    sin_pitch = min(1.0, max(-1.0, 2.0 * (w * y - x * z)))
+    pitch = math.asin(sin_pitch)
+    if abs(sin_pitch) >= 1.0 - 1e-12:
+        return 0.0, pitch, _wrap(-2.0 * (1.0 if sin_pitch > 0 else -1.0) * math.atan2(x, w))
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+@numba.njit(cache=True, nogil=True)
+def _wrap(a):  # pragma: no cover - compiled
+    """quaternion.wrap_angle: to (-π, π], with numpy's floored modulo."""
+    two_pi = 2.0 * math.pi
+    m = (math.pi - a) % two_pi  # Python's float % is floored like np.mod
+    return math.pi - m
+
+
+@numba.njit(cache=True, nogil=True)
+def _add_pairs(q_est, q_ref, sum_sq, max_abs):  # pragma: no cover - compiled
+    """Per pair: |Δroll|, |Δpitch|, |Δyaw| (wrapped) and the rotation angle of p ⊗ q*, in degrees,
+    into ``sum_sq`` (4,) (squares) and ``max_abs`` (4,)."""
+    deg = 180.0 / math.pi
+    for k in range(q_est.shape[0]):
+        pw, px, py, pz = q_est[k, 0], q_est[k, 1], q_est[k, 2], q_est[k, 3]
+        qw, qx, qy, qz = q_ref[k, 0], q_ref[k, 1], q_ref[k, 2], q_ref[k, 3]
+        r1, p1, y1 = _euler(pw, px, py, pz)
+        r2, p2, y2 = _euler(qw, qx, qy, qz)
+        pn = math.sqrt(pw * pw + px * px + py * py + pz * pz)
+        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        pw, px, py, pz = pw / pn, px / pn, py / pn, pz / pn
+        qw, qx, qy, qz = qw / qn, -qx / qn, -qy / qn, -qz / qn  # conjugate
+        dw = pw * qw - px * qx - py * qy - pz * qz
+        dx = pw * qx + px * qw + py * qz - pz * qy
+        dy = pw * qy - px * qz + py * qw + pz * qx
+        dz = pw * qz + px * qy - py * qx + pz * qw
+        errors = (abs(_wrap(r1 - r2)), abs(p1 - p2), abs(_wrap(y1 - y2)),
+                  abs(2.0 * math.atan2(math.sqrt(dx * dx + dy * dy + dz * dz), abs(dw))))
+        for j in range(4):
+            e = errors[j] * deg
+            sum_sq[j] += e * e
+            if e > max_abs[j]:
+                max_abs[j] = e
+
+
+@dataclass
+class _Run:
+    first_record: int
+    t: NDArray[np.int64]
+    q: NDArray[np.float64]
+    aligned: NDArray[np.bool_]
+    closed: bool = False
+    pending: list[tuple[NDArray[np.int64], NDArray[np.float64]]] | None = None
+
+    @classmethod
+    def empty(cls, first_record: int) -> _Run:
+        return cls(first_record, np.zeros(0, np.int64), np.zeros((0, 4)), np.zeros(0, bool))
+
+
+class StreamPairing:
+    """:func:`pair_by_time` and :func:`difference` for a replay that streams, run by run.
+
+    A reference belongs to the run among whose records it lies (run k spans the records from
+    its first sample's to the next run's first sample's; references before the first run go
+    to the first run); it pairs with the nearest of that run's estimates within
+    ``tolerance_usec`` and counts when that estimate is aligned. Estimates of the current run
+    come in order (:meth:`estimates`), references as the log gives them (:meth:`references`).
+    A reference waits until an estimate at or after its time exists (then later estimates
+    cannot be nearer) or its run ends. A run keeps its last ``tail`` estimates before the
+    current chunk, so a reference older than that (never in a sane log) pairs among the kept ones.
+    """
+
+    MAX_PENDING = 1 << 18
+
+    def __init__(self, tolerance_usec: float, tail: int = 1 << 15) -> None:
+        self.tolerance_usec = tolerance_usec
+        self.tail = tail
+        self.sums: DifferenceSums | None = None
+        self._runs: list[_Run] = []
+        self._first_run_started = False
+
+    def start_run(self, first_record: int) -> None:
+        """The next estimates begin a run at input record ``first_record``."""
+        if not self._first_run_started:  # the first run also owns every record before it
+            self._first_run_started = True
+            if not self._runs:
+                self._runs.append(_Run.empty(0))
+            return
+        self._runs[-1].closed = True
+        self._runs.append(_Run.empty(first_record))
+
+    def estimates(self, t_usec: NDArray[np.int64], q_nb: NDArray[np.float64], aligned: NDArray[np.bool_]) -> None:
+        run = self._runs[-1]
+        # The last ``tail`` of the earlier estimates, and all of this chunk's (its references follow).
+        run.t = np.concatenate([run.t[-self.tail:], t_usec])
+        run.q = np.concatenate([run.q[-self.tail:], q_nb])
+        run.aligned = np.concatenate([run.aligned[-self.tail:], aligned])
+        self._settle(run)
+
+    def references(self, kind: str, record_index: NDArray[np.int64], t_usec: NDArray[np.int64],
+                   q_nb: NDArray[np.float64]) -> None:
+        if self.sums is None:
+            self.sums = DifferenceSums(kind)
+        if not self._runs:
+            self._runs.append(_Run.empty(0))  # no estimate yet: these go to the first run
+        firsts = np.array([r.first_record for r in self._runs])
+        owner = np.maximum(np.searchsorted(firsts, record_index, side="right") - 1, 0)
+        for k in np.unique(owner):
+            run = self._runs[int(k)]
+            sel = owner == k
+            run.pending = (run.pending or []) + [(t_usec[sel], q_nb[sel])]
+            self._settle(run)
+        # Runs before the current one are complete once their references (recorded before the
+        # current run's first record, so never in a later chunk) have been taken.
+        for run in self._runs[:-1]:
+            self._settle(run)
+        self._runs = self._runs[-1:]
+
+    def finish(self, has_heading: bool) -> Difference | None:
+        for run in self._runs:
+            run.closed = True
+            self._settle(run)
+        self._runs = []
+        return self.sums.result(has_heading) if self.sums is not None else None
+
+    def _settle(self, run: _Run) -> None:
+        """Pair the run's waiting references whose nearest estimate is known."""
+        if not run.pending:
+            return
+        t_ref = np.concatenate([p[0] for p in run.pending])
+        q_ref = np.concatenate([p[1] for p in run.pending])
+        latest = int(run.t[-1]) if run.t.size else None
+        ready = np.ones(t_ref.size, bool) if run.closed or t_ref.size > self.MAX_PENDING else (
+            t_ref <= latest if latest is not None else np.zeros(t_ref.size, bool))
+        if ready.any():
+            i_est, i_ref = pair_by_time(run.t, t_ref[ready], self.tolerance_usec)
+            keep = run.aligned[i_est]
+            self.sums.add(run.q[i_est[keep]], q_ref[ready][i_ref[keep]])
+        run.pending = [(t_ref[~ready], q_ref[~ready])] if not ready.all() else None

@@ -12,7 +12,8 @@ Python instead (their whole row), so the output is always exactly Python's.
 from __future__ import annotations
 
 import math
-from typing import TextIO
+from collections.abc import Iterator
+from typing import BinaryIO, TextIO
 
 import numba
 import numpy as np
@@ -217,8 +218,9 @@ def _format_rows(table, kinds, precs, out, row_end, fallback):  # pragma: no cov
         row_end[r] = pos
 
 
-def write_table(f: TextIO, table: NDArray[np.float64], fmt: str) -> None:
-    """Write ``table`` (N, C) as ``np.savetxt(f, table, fmt=fmt, delimiter=",")`` would, in blocks."""
+def table_blocks(table: NDArray[np.float64], fmt: str) -> Iterator[bytes | memoryview]:
+    """The ASCII bytes of ``np.savetxt(f, table, fmt=fmt, delimiter=",")`` for ``table`` (N, C),
+    as consecutive pieces (views of a block buffer: write each before asking for the next)."""
     table = np.ascontiguousarray(table, dtype=np.float64)
     if table.ndim != 2:
         raise ValueError("table must be (N, C)")
@@ -232,12 +234,23 @@ def write_table(f: TextIO, table: NDArray[np.float64], fmt: str) -> None:
         row_end = np.empty(block.shape[0], np.int64)
         fallback = np.zeros(block.shape[0], np.bool_)
         _format_rows(block, kinds, precs, out, row_end, fallback)
-        if not fallback.any():
-            f.write(out[:row_end[-1]].tobytes().decode("ascii"))
-            continue
+        view = memoryview(out)
         start = 0
-        for r in np.flatnonzero(fallback):
-            f.write(out[start:row_end[r]].tobytes().decode("ascii"))
-            f.write(py_fmt % tuple(block[r]))
-            start = row_end[r]
-        f.write(out[start:row_end[-1]].tobytes().decode("ascii"))
+        for r in np.flatnonzero(fallback).tolist():
+            yield view[start:row_end[r]]
+            yield (py_fmt % tuple(block[r])).encode("ascii")
+            start = int(row_end[r])
+        yield view[start:row_end[-1]]
+
+
+def write_table_bytes(f: BinaryIO, table: NDArray[np.float64], fmt: str) -> None:
+    """Write ``table`` (N, C) to the binary file ``f`` as ``np.savetxt(f, table, fmt=fmt,
+    delimiter=",")`` would, without decoding to text."""
+    for piece in table_blocks(table, fmt):
+        f.write(piece)
+
+
+def write_table(f: TextIO, table: NDArray[np.float64], fmt: str) -> None:
+    """Write ``table`` (N, C) to the text file ``f`` as ``np.savetxt(f, table, fmt=fmt, delimiter=",")`` would."""
+    for piece in table_blocks(table, fmt):
+        f.write(bytes(piece).decode("ascii"))

@@ -133,8 +133,24 @@ class Samples:
     has_mag: bool
 
 
-def to_si(stream: RawStream, scale: units.RawScale = units.ARDUPILOT_SCALE) -> Samples:
-    """Convert a stream's fields to SI, flagging saturated and non-finite samples."""
+def mag_factor(stream: RawStream) -> float:
+    """The factor :func:`to_si` applies to a stream's magnetometer: for HIGHRES_IMU
+    :func:`bridge.units.highres_mag_scale` of the median field norm, else 1."""
+    if not stream.source.floats:
+        return 1.0
+    _, v, _ = stream.arrays()
+    norms = np.linalg.norm(np.where(np.isfinite(v[:, 6:9]), v[:, 6:9], 0.0), axis=1)
+    present = norms > 0
+    return units.highres_mag_scale(float(np.median(norms[present]))) if present.any() else 1.0
+
+
+def to_si(stream: RawStream, scale: units.RawScale = units.ARDUPILOT_SCALE, magnetometer_factor: float | None = None
+          ) -> Samples:
+    """Convert a stream's fields to SI, flagging saturated and non-finite samples.
+
+    ``magnetometer_factor``: HIGHRES_IMU's field factor decided once for the whole stream (a
+    streaming reader decides it on the log's start); None: :func:`mag_factor` of this stream.
+    """
     t, v, _ = stream.arrays()
     acc, gyro, mag = v[:, 0:3], v[:, 3:6], v[:, 6:9]
     finite = np.all(np.isfinite(v[:, :6]), axis=1)
@@ -142,13 +158,10 @@ def to_si(stream: RawStream, scale: units.RawScale = units.ARDUPILOT_SCALE) -> S
     rescaled = False
     if stream.source.floats:
         saturated = np.zeros(t.size, dtype=bool)
-        norms = np.linalg.norm(mag, axis=1)
-        present = norms > 0
-        if present.any():
-            factor = units.highres_mag_scale(float(np.median(norms[present])))
-            if factor != 1.0:
-                rescaled = True
-                mag = mag * factor
+        factor = mag_factor(stream) if magnetometer_factor is None else magnetometer_factor
+        if factor != 1.0:
+            rescaled = True
+            mag = mag * factor
         gyro_si, acc_si, mag_si = gyro.astype(float), acc.astype(float), mag
     else:
         limit = (units.INT16_MIN, units.INT16_MAX)

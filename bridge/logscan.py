@@ -14,7 +14,7 @@ from __future__ import annotations
 import logging
 import os
 from collections import Counter, defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,6 +24,7 @@ from bridge import fastscan, timeline, timeline_batch
 from bridge.codec import MavlinkCodec, _make_frame
 from bridge.errors import InputError
 from bridge.imu_messages import BY_MSGID, BY_NAME, FIELDS, RawStream, Samples, choose_stream, sample_row, to_si
+from bridge.prefetch import prefetch
 from bridge.timeline import TimeStats
 from bridge.tlog import TlogReader, TlogStats
 from bridge.tlog import logger as _tlog_logger
@@ -165,32 +166,49 @@ def scan_per_frame(path: str | os.PathLike[str], progress: Callable[[int], None]
 _DECODED_IDS = np.array(sorted(DECODED), dtype=np.int64)
 
 
-def scan_bulk(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None,
-              chunk_bytes: int = fastscan.DEFAULT_CHUNK_BYTES) -> LogContents:
-    """Read a .tlog once in chunks (:mod:`bridge.fastscan`): framing compiled, payloads decoded
-    per message type with numpy. PARAM_VALUE (a few per log) still goes through pymavlink.
+@dataclass
+class DecodedChunk:
+    """What one chunk of a log holds for mavatt, decoded: per (sysid, IMU source name) the raw
+    samples (t (N,) µs, fields (N, 9) in message units, record index (N,)), and per (sysid,
+    reference kind) the attitudes (record index (M,), t (M,) µs, q_nb (M, 4))."""
 
-    The result equals :func:`scan_per_frame`'s, except that streams hold numpy arrays and
-    reference tracks an (N, 4) ``q_nb`` array. Memory: one chunk plus the decoded samples.
+    streams: dict[tuple[int, str], tuple[np.ndarray, np.ndarray, np.ndarray]]
+    references: dict[tuple[int, str], tuple[np.ndarray, np.ndarray, np.ndarray]]
+    bytes_read: int
+
+
+@dataclass
+class ChunkScan:
+    """A tlog read chunk by chunk (:mod:`bridge.fastscan`): framing compiled, payloads decoded
+    per message type with numpy; PARAM_VALUE (a few per log) through pymavlink.
+
+    Iterate :meth:`chunks` once; ``stats``, ``counts`` (by msgid) and ``params`` fill as it
+    goes. Memory: one chunk.
     """
-    stats = TlogStats()
-    codec = MavlinkCodec()
-    counts: Counter = Counter()
-    stream_parts: dict[tuple[int, str], list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
-    ref_parts: dict[tuple[int, str], list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
-    params: dict[tuple[int, str], float] = {}
-    last_imu_time: dict[int, int] = defaultdict(int)
 
-    for chunk in fastscan.records(path, stats, chunk_bytes):
-        if progress is not None:
-            progress(stats.bytes_total)
+    path: str
+    chunk_bytes: int = fastscan.DEFAULT_CHUNK_BYTES
+    stats: TlogStats = field(default_factory=TlogStats)
+    counts: Counter = field(default_factory=Counter)
+    params: dict[tuple[int, str], float] = field(default_factory=dict)
+    codec: MavlinkCodec = field(default_factory=MavlinkCodec)
+    _last_imu_time: dict[int, int] = field(default_factory=lambda: defaultdict(int))
+
+    def chunks(self) -> Iterator[DecodedChunk]:
+        for chunk in fastscan.records(self.path, self.stats, self.chunk_bytes):
+            yield self._decode(chunk)
+
+    def _decode(self, chunk: fastscan.Chunk) -> DecodedChunk:
         ids = chunk.msgid
         uniq, first, cnt = np.unique(ids, return_index=True, return_counts=True)
         for j in np.argsort(first, kind="stable"):
-            counts[int(uniq[j])] += int(cnt[j])
+            self.counts[int(uniq[j])] += int(cnt[j])
+        streams: dict[tuple[int, str], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        references: dict[tuple[int, str], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        out = DecodedChunk(streams, references, self.stats.bytes_total)
         sel_all = np.flatnonzero(np.isin(ids, _DECODED_IDS))
         if not sel_all.size:
-            continue
+            return out
         keys = ids[sel_all] * 256 + chunk.sysid[sel_all]
         group_keys, group_first = np.unique(keys, return_index=True)
         groups = [(int(g) >> 8, int(g) & 0xFF, sel_all[keys == g]) for g in group_keys[np.argsort(group_first)]]
@@ -207,16 +225,16 @@ def scan_bulk(path: str | os.PathLike[str], progress: Callable[[int], None] | No
                 t = t * 1000
             values = np.column_stack([arr[f].astype(float) for f in FIELDS])
             rec = chunk.first_record + sel
-            stream_parts.setdefault((sysid, source.name), []).append((t, values, rec))
+            streams[(sysid, source.name)] = (t, values, rec)
             imu_rec[sysid].append(rec)
             imu_t[sysid].append(t)
-        previous_imu_time = dict(last_imu_time)
+        previous_imu_time = dict(self._last_imu_time)
         imu_sorted: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for sysid in imu_rec:
             rec = np.concatenate(imu_rec[sysid])
             order = np.argsort(rec, kind="stable")
             imu_sorted[sysid] = (rec[order], np.concatenate(imu_t[sysid])[order])
-            last_imu_time[sysid] = int(imu_sorted[sysid][1][-1])
+            self._last_imu_time[sysid] = int(imu_sorted[sysid][1][-1])
 
         for msgid, sysid, sel in groups:
             if msgid in BY_MSGID or msgid == PARAM_VALUE:
@@ -235,32 +253,65 @@ def scan_bulk(path: str | os.PathLike[str], progress: Callable[[int], None] | No
             else:  # SIMSTATE
                 kind, t = "SIMSTATE", _latest_before(rec, imu_sorted.get(sysid), previous_imu_time.get(sysid, 0))
                 q = _from_euler_each(arr["roll"], arr["pitch"], arr["yaw"])
-            ref_parts.setdefault((sysid, kind), []).append((rec, t, q))
+            references[(sysid, kind)] = (rec, t, q)
 
         for k in sel_all[ids[sel_all] == PARAM_VALUE]:
-            msg = codec.decode(_make_frame(chunk.frame_bytes(int(k)), 0, int(chunk.length[k]), True))
+            msg = self.codec.decode(_make_frame(chunk.frame_bytes(int(k)), 0, int(chunk.length[k]), True))
             if msg is None:
                 continue
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
-            params[(int(chunk.sysid[k]), name.rstrip("\x00"))] = float(msg.param_value)
+            self.params[(int(chunk.sysid[k]), name.rstrip("\x00"))] = float(msg.param_value)
+        return out
+
+    def finish(self) -> None:
+        """After the last chunk: one line about damage, or InputError when no record was found."""
+        stats = self.stats
+        if stats.records == 0:
+            raise InputError(f"{self.path}: not a telemetry log (no MAVLink records found)")
+        if stats.bytes_skipped or stats.truncated_tail:
+            _tlog_logger.info("%s: %d records, %d of %d bytes skipped, %d bad frames, %d unknown msgids%s",
+                              self.path, stats.records, stats.bytes_skipped, stats.bytes_total, stats.bad_frames,
+                              stats.unknown_msgid, ", truncated tail" if stats.truncated_tail else "")
+
+    def contents(self, chunks: list[DecodedChunk]) -> LogContents:
+        """The :class:`LogContents` of ``chunks`` (all or the first of this scan's)."""
+        stream_parts: dict[tuple[int, str], list] = defaultdict(list)
+        ref_parts: dict[tuple[int, str], list] = defaultdict(list)
+        for c in chunks:
+            for key, part in c.streams.items():
+                stream_parts[key].append(part)
+            for key, part in c.references.items():
+                ref_parts[key].append(part)
+        streams = {}
+        for (sysid, name), parts in stream_parts.items():
+            t, values, rec = (np.concatenate(p) for p in zip(*parts, strict=True))
+            streams[(sysid, name)] = RawStream(sysid, BY_NAME[name], t, values, rec)
+        references = {}
+        for (sysid, kind), parts in ref_parts.items():
+            rec, t, q = (np.concatenate(p) for p in zip(*parts, strict=True))
+            references[(sysid, kind)] = ReferenceTrack(kind, rec.tolist(), t.tolist(), q)
+        named = Counter({message_name(k): v for k, v in self.counts.items()})
+        return LogContents(self.path, self.stats, self.codec.stats.decode_errors, named, streams, references,
+                           dict(self.params))
+
+
+def scan_bulk(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None,
+              chunk_bytes: int = fastscan.DEFAULT_CHUNK_BYTES) -> LogContents:
+    """Read a .tlog once in chunks (:class:`ChunkScan`).
+
+    The result equals :func:`scan_per_frame`'s, except that streams hold numpy arrays and
+    reference tracks an (N, 4) ``q_nb`` array. Memory: one chunk plus the decoded samples.
+    """
+    reader = ChunkScan(os.fspath(path), chunk_bytes)
+    chunks = []
+    for c in reader.chunks():
+        if progress is not None:
+            progress(c.bytes_read)
+        chunks.append(c)
     if progress is not None:
-        progress(stats.bytes_total)
-    if stats.records == 0:
-        raise InputError(f"{os.fspath(path)}: not a telemetry log (no MAVLink records found)")
-    if stats.bytes_skipped or stats.truncated_tail:
-        _tlog_logger.info("%s: %d records, %d of %d bytes skipped, %d bad frames, %d unknown msgids%s",
-                          os.fspath(path), stats.records, stats.bytes_skipped, stats.bytes_total, stats.bad_frames,
-                          stats.unknown_msgid, ", truncated tail" if stats.truncated_tail else "")
-    streams = {}
-    for (sysid, name), parts in stream_parts.items():
-        t, values, rec = (np.concatenate(p) for p in zip(*parts, strict=True))
-        streams[(sysid, name)] = RawStream(sysid, BY_NAME[name], t, values, rec)
-    references = {}
-    for (sysid, kind), parts in ref_parts.items():
-        rec, t, q = (np.concatenate(p) for p in zip(*parts, strict=True))
-        references[(sysid, kind)] = ReferenceTrack(kind, rec.tolist(), t.tolist(), q)
-    named = Counter({message_name(k): v for k, v in counts.items()})
-    return LogContents(os.fspath(path), stats, codec.stats.decode_errors, named, streams, references, params)
+        progress(reader.stats.bytes_total)
+    reader.finish()
+    return reader.contents(chunks)
 
 
 def _latest_before(rec: np.ndarray, imu: tuple[np.ndarray, np.ndarray] | None, earlier_t_usec: int) -> np.ndarray:
@@ -282,6 +333,30 @@ def _from_euler_each(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np
     return quat.from_euler(roll.astype(float), pitch.astype(float), yaw.astype(float))
 
 
+def _onboard(path: str, kind: str, progress: Callable[[int], None] | None) -> LogContents | None:
+    from bridge import dataflash, ulog
+
+    if kind == "dataflash":
+        return dataflash.scan(path, progress)
+    if kind == "ulog":
+        return ulog.scan(path, progress)
+    return None
+
+
+def _not_a_log(path: str, kind: str) -> None:
+    if kind == "empty":
+        raise InputError(f"{path}: not a telemetry log, DataFlash or ULog (empty file)")
+    if kind == "unknown" and os.path.getsize(path) < 64:
+        raise InputError(f"{path}: not a telemetry log, DataFlash .bin or ULog .ulg")
+
+
+def _no_records(path: str, kind: str, exc: InputError) -> InputError:
+    if kind == "unknown":
+        return InputError(f"{path}: not a telemetry log, DataFlash .bin or ULog .ulg "
+                          "(no MAVLink records, no DataFlash or ULog header)")
+    return exc
+
+
 def scan_any(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None) -> LogContents:
     """Read a .tlog, DataFlash .bin or PX4 .ulg, recognized by content (:mod:`bridge.logformat`).
 
@@ -290,25 +365,106 @@ def scan_any(path: str | os.PathLike[str], progress: Callable[[int], None] | Non
     autopilot's estimate (ArduPilot ATT, else XKQ; PX4 vehicle_attitude) and truth as
     :meth:`LogContents.truth` finds it; ``stats`` counts the onboard reader's messages and damage.
     """
-    from bridge import dataflash, logformat, ulog
+    from bridge import logformat
 
+    path = os.fspath(path)
     kind = logformat.sniff(path)
-    if kind == "dataflash":
-        return dataflash.scan(path, progress)
-    if kind == "ulog":
-        return ulog.scan(path, progress)
-    if kind == "empty":
-        raise InputError(f"{os.fspath(path)}: not a telemetry log, DataFlash or ULog (empty file)")
-    if kind == "unknown" and os.path.getsize(path) < 64:
-        raise InputError(f"{os.fspath(path)}: not a telemetry log, DataFlash .bin or ULog .ulg")
+    onboard = _onboard(path, kind, progress)
+    if onboard is not None:
+        return onboard
+    _not_a_log(path, kind)
     # A tlog, or something unknown: the tlog reader resynchronizes on MAVLink frames anywhere in it.
     try:
         return scan(path, progress)
     except InputError as exc:
-        if kind == "unknown":
-            raise InputError(f"{os.fspath(path)}: not a telemetry log, DataFlash .bin or ULog .ulg "
-                             "(no MAVLink records, no DataFlash or ULog header)") from exc
-        raise
+        raise _no_records(path, kind, exc) from exc
+
+
+# Choices that need a view of the whole log (the IMU stream, the magnetometer's units, the
+# declination parameter) are made on its first part when a log is streamed.
+DECIDE_BYTES = 16 << 20
+
+
+class StreamedLog:
+    """Any log (as :func:`scan_any` reads it) as a sequence of :class:`DecodedChunk`, in memory
+    bounded by the chunk size for a tlog (onboard logs are read whole, as one chunk).
+
+    ``prefix`` is the :class:`LogContents` of the first ``decide_bytes`` of a tlog (all of it
+    when shorter), read when the object is made; :meth:`chunks` then yields every chunk from
+    the start, those already read first. ``stats`` is complete after the last chunk.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], progress: Callable[[int], None] | None = None,
+                 decide_bytes: int | None = None, chunk_bytes: int | None = None) -> None:
+        from bridge import logformat
+
+        decide_bytes = DECIDE_BYTES if decide_bytes is None else decide_bytes
+        chunk_bytes = fastscan.DEFAULT_CHUNK_BYTES if chunk_bytes is None else chunk_bytes
+
+        self.path = os.fspath(path)
+        self._progress = progress
+        kind = logformat.sniff(self.path)
+        onboard = _onboard(self.path, kind, progress)
+        if onboard is not None:
+            self.format = kind
+            self.prefix = onboard
+            self.stats = onboard.stats
+            self._held = [DecodedChunk(
+                {key: s.arrays() for key, s in onboard.streams.items()},
+                {key: (np.asarray(r.record_index, np.int64), np.asarray(r.t_usec, np.int64),
+                       np.asarray(r.q_nb, float).reshape(-1, 4)) for key, r in onboard.references.items()},
+                0)]
+            self._rest: Iterator[DecodedChunk] = iter(())
+            self._scan: ChunkScan | None = None
+            return
+        _not_a_log(self.path, kind)
+        self.format = "tlog"
+        self._scan = ChunkScan(self.path, chunk_bytes)
+        self.stats = self._scan.stats
+        # Reading and decoding run a few chunks ahead in a thread, overlapping the consumer's work.
+        self._rest = prefetch(self._scan.chunks())
+        self._held = []
+        self._kind = kind
+        self._finished = False
+        for c in self._rest:
+            self._held.append(c)
+            if progress is not None:
+                progress(c.bytes_read)
+            if c.bytes_read >= decide_bytes:
+                break
+        else:
+            self._finish()
+        self.prefix = self._scan.contents(self._held)
+
+    def _finish(self) -> None:
+        if self._finished:
+            return
+        self._finished = True
+        try:
+            self._scan.finish()
+        except InputError as exc:
+            raise _no_records(self.path, self._kind, exc) from exc
+
+    @property
+    def params(self) -> dict[tuple[int, str], float]:
+        """PARAM_VALUEs seen so far (all of them after the last chunk)."""
+        return self._scan.params if self._scan is not None else self.prefix.params
+
+    def forget_prefix(self) -> None:
+        """Drop :attr:`prefix` (its decoded samples) once the choices are made."""
+        self.prefix = None
+
+    def chunks(self) -> Iterator[DecodedChunk]:
+        while self._held:  # handed over one by one, so none outlives its turn
+            yield self._held.pop(0)
+        for c in self._rest:
+            if self._progress is not None:
+                self._progress(c.bytes_read)
+            yield c
+        if self._scan is not None:
+            self._finish()
+            if self._progress is not None:
+                self._progress(self.stats.bytes_total)
 
 
 @dataclass
@@ -325,9 +481,9 @@ class VehicleImu:
     time_stats: TimeStats
 
 
-def vehicle_imu(log: LogContents, imu: str, scale: RawScale = ARDUPILOT_SCALE) -> VehicleImu:
-    """Choose the vehicle (most IMU samples) and its stream (``--imu``), convert to SI and apply
-    the time rules. Raises InputError with one line when nothing usable is there."""
+def choose_vehicle_stream(log: LogContents, imu: str) -> tuple[int, list[int], RawStream]:
+    """The vehicle (most IMU samples), every system with IMU data, and the vehicle's stream
+    that ``--imu`` selects. Raises InputError with one line when there is none."""
     systems = log.systems_with_imu()
     if not systems:
         raise InputError(f"{log.path}: no IMU message (HIGHRES_IMU, RAW_IMU, SCALED_IMU/2/3) in the log; "
@@ -335,7 +491,13 @@ def vehicle_imu(log: LogContents, imu: str, scale: RawScale = ARDUPILOT_SCALE) -
     sysid = systems[0]
     if len(systems) > 1:
         logger.info("the log holds IMU data from systems %s; using system %d (the most samples)", systems, sysid)
-    stream = choose_stream(log.streams, imu, sysid)
+    return sysid, systems, choose_stream(log.streams, imu, sysid)
+
+
+def vehicle_imu(log: LogContents, imu: str, scale: RawScale = ARDUPILOT_SCALE) -> VehicleImu:
+    """Choose the vehicle (most IMU samples) and its stream (``--imu``), convert to SI and apply
+    the time rules. Raises InputError with one line when nothing usable is there."""
+    sysid, systems, stream = choose_vehicle_stream(log, imu)
     samples = to_si(stream, scale)
     if samples.mag_rescaled:
         logger.warning("HIGHRES_IMU magnetometer reads ~10⁶ too large (ArduPilot before 2026 sends µG): "

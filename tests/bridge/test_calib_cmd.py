@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from bridge import calibfile, cli, replay, sim, simulation
+from bridge import calibfile, cli, replay_stream, sim, simulation
 from bridge.codec import MavlinkCodec
 from bridge.tlog import TlogWriter
 from bridge.units import GRAVITY_M_S2
@@ -98,13 +98,13 @@ def test_file_has_spec_keys_and_replay_uses_it(tmp_path, capsys, monkeypatch):
     capsys.readouterr()
 
     seen = []
-    real = replay.estimate_batch
+    real = replay_stream.AttitudeEstimator
 
-    def spy(*args, **kwargs):
-        seen.append(args[5] if len(args) > 5 else kwargs.get("model"))
-        return real(*args, **kwargs)
+    def spy(params, model=None, **kwargs):
+        seen.append(model)
+        return real(params, model, **kwargs)
 
-    monkeypatch.setattr(replay, "estimate_batch", spy)
+    monkeypatch.setattr(replay_stream, "AttitudeEstimator", spy)
     rates = {}
     for name, extra in (("default", []), ("calib", ["--calib", str(out)])):
         csv = tmp_path / f"{name}.csv"

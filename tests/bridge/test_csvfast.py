@@ -59,3 +59,19 @@ def test_ties_and_boundaries_fall_back_exactly() -> None:
 def test_bad_format() -> None:
     with pytest.raises(ValueError, match="unsupported"):
         csvfast.parse_format("%s,%.3f")
+
+
+def test_bytes_writer_matches_text_writer() -> None:
+    rng = np.random.default_rng(2)
+    table = np.column_stack([rng.integers(0, 2**40, 300).astype(float), rng.normal(size=(300, 10))])
+    table[5, 3], table[9, 9] = np.nan, np.inf  # rows Python formats
+    text, raw = io.StringIO(), io.BytesIO()
+    csvfast.write_table(text, table, CSV_FORMAT)
+    csvfast.write_table_bytes(raw, table, CSV_FORMAT)
+    assert raw.getvalue() == text.getvalue().encode()
+    saved = io.StringIO()
+    np.savetxt(saved, table, fmt=CSV_FORMAT, delimiter=",")
+    assert text.getvalue() == saved.getvalue()
+    empty = io.BytesIO()
+    csvfast.write_table_bytes(empty, table[:0], CSV_FORMAT)
+    assert empty.getvalue() == b""

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from bridge import cli, logscan, replay
+from bridge.replay_chunks import Collected
 from estimator import quaternion as quat
 
 G = 9.80665
@@ -63,7 +64,7 @@ class Collect(logging.Handler):
 
 @dataclass
 class Replayed:
-    result: replay.ReplayResult
+    result: Collected
     log: logscan.LogContents
     messages: list[str]
 

@@ -38,3 +38,16 @@ def test_empty_and_single() -> None:
         expected, expected_stats = timeline.classify(t)
         np.testing.assert_array_equal(verdicts, expected)
         assert stats == expected_stats
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_pieces_equal_whole(seed: int) -> None:
+    """A stream classified piece by piece (any split, empty pieces too) gives the whole's verdicts."""
+    t = messy_times(seed)
+    expected, expected_stats = timeline_batch.classify(t)
+    rng = np.random.default_rng(seed)
+    cuts = np.sort(rng.integers(0, t.size, 12))
+    clf = timeline_batch.StreamClassifier()
+    pieces = [clf.classify(p) for p in np.split(t, cuts)]
+    np.testing.assert_array_equal(np.concatenate(pieces), expected)
+    assert clf.stats == expected_stats

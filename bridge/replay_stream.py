@@ -1,0 +1,264 @@
+"""The replay of one log, streamed: read a chunk, estimate its samples, hand them on, forget them.
+
+Memory does not grow with the log (:class:`bridge.logscan.StreamedLog` holds one chunk of a
+tlog at a time; the estimator, the time rules and the comparisons carry only their state),
+so a multi-GB tlog replays in the memory of a short one. What needs a view of the whole log
+is decided on its first part (:data:`bridge.logscan.DECIDE_BYTES`, so on the whole of any
+shorter log): the vehicle and its IMU stream (``--imu auto``), the magnetometer's units, its
+presence, the declination parameter and the pairing tolerance.
+
+Per chunk, the chosen stream's samples are converted to SI (:func:`bridge.imu_messages.to_si`),
+the calibration's accelerometer bias and magnetometer offset removed, duplicates and
+reordered samples dropped by the time rules (:class:`bridge.timeline_batch.StreamClassifier`),
+and each run (a flight-controller reset starts the next) goes through its own
+:class:`estimator.attitude.AttitudeEstimator` in chunks, which gives the numbers of one batch
+over the run. The outputs (:class:`bridge.replay_chunks.Sink`) receive every chunk's
+estimates and references; the summary comes from running sums.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bridge import compare, imu_messages, logscan, timeline, timeline_batch, units
+from bridge.imu_messages import RawStream
+from bridge.replay_chunks import EstimateChunk, ReferenceChunk, Sink, StreamInfo
+from bridge.timeline import Verdict
+from calib.model import Calibration
+from estimator.attitude import AttitudeEstimator, EstimatorParams, GyroModel
+
+logger = logging.getLogger(__name__)
+
+_INTERVAL_BINS = 1 << 20  # intervals (µs) counted exactly below ~1 s; longer ones share the last bin
+
+
+@dataclass
+class _Run:
+    """One run between flight-controller resets: its estimator and what the summary needs."""
+
+    estimator: AttitudeEstimator
+    first_time_usec: int
+    samples: int = 0
+    last_time_usec: int = 0
+
+
+@dataclass
+class _Counts:
+    samples_read: int = 0
+    saturated: int = 0
+    non_finite: int = 0
+    intervals: NDArray[np.int64] = field(default_factory=lambda: np.zeros(_INTERVAL_BINS, np.int64))
+
+    def add_intervals(self, steps: NDArray[np.int64]) -> None:
+        if steps.size:
+            self.intervals += np.bincount(np.minimum(steps, _INTERVAL_BINS - 1), minlength=_INTERVAL_BINS)
+
+    def median_interval(self) -> float:
+        """np.median of every forward interval within runs (exact unless the median is ≥ ~1 s)."""
+        n = int(self.intervals.sum())
+        if n == 0:
+            return float("nan")
+        cum = np.cumsum(self.intervals)
+        lo = int(np.searchsorted(cum, (n - 1) // 2, side="right"))
+        hi = int(np.searchsorted(cum, n // 2, side="right"))
+        return 0.5 * (lo + hi)
+
+
+@dataclass(frozen=True)
+class Setup:
+    """The choices made on the log's first part (see the module docstring)."""
+
+    sysid: int
+    source: imu_messages.ImuSource  # the chosen stream's message
+    magnetometer_factor: float
+    use_mag: bool
+    tolerance_usec: float
+    truth_kind: str | None  # the key of the truth track (its name in the summary: the track's kind)
+    kind_names: dict[str, str]  # reference key → name as the log calls it (onboard logs: ATT, …)
+
+
+def choose(log: logscan.StreamedLog, imu: str, no_mag: bool, scale: units.RawScale) -> Setup:
+    """The vehicle, its stream and the rest of :class:`Setup` from the log's first part."""
+    prefix = log.prefix
+    sysid, _, stream = logscan.choose_vehicle_stream(prefix, imu)
+    factor = imu_messages.mag_factor(stream)
+    if factor != 1.0:
+        logger.warning("HIGHRES_IMU magnetometer reads ~10⁶ too large (ArduPilot before 2026 sends µG): "
+                       "rescaled by 1e-6")
+    samples = imu_messages.to_si(stream, scale, factor)
+    valid_t = samples.t_usec[samples.valid]
+    verdicts, _ = timeline_batch.classify(valid_t)
+    steps = [np.diff(valid_t[r]) for r in timeline.runs(verdicts)]
+    steps_all = np.concatenate(steps) if steps else np.zeros(0, np.int64)
+    interval = float(np.median(steps_all)) if steps_all.size else float("nan")
+    tolerance = max(1.5 * interval, 2000.0) if math.isfinite(interval) else 2000.0
+    if not no_mag and not samples.has_mag:
+        logger.info("no magnetometer data in %s: attitude without absolute heading", stream.source.name.upper())
+    truth = prefix.truth(sysid)
+    truth_key = next((k for k in logscan.TRUTH_PRIORITY if prefix.references.get((sysid, k)) is truth), None)
+    names = {key: track.kind for (sid, key), track in prefix.references.items() if sid == sysid}
+    return Setup(sysid, stream.source, factor, not no_mag and samples.has_mag, tolerance, truth_key, names)
+
+
+class StreamReplay:
+    """Replays one log into ``sinks``: :meth:`run` returns the summary's numbers (a dict)."""
+
+    def __init__(self, log: logscan.StreamedLog, setup: Setup, params: EstimatorParams, model: GyroModel | None,
+                 cal: Calibration | None, scale: units.RawScale, sinks: list[Sink]) -> None:
+        self.log = log
+        self.setup = setup
+        self.params = params
+        self.model = model
+        self.scale = scale
+        self.sinks = sinks
+        self._accel_bias = np.asarray(cal.accel_bias_m_s2) if cal is not None else None
+        self._mag_offset = np.asarray(cal.mag_offset_gauss) if cal is not None else None
+        self._clock = timeline_batch.StreamClassifier()
+        self._pairings = {"vehicle": compare.StreamPairing(setup.tolerance_usec),
+                          "truth": compare.StreamPairing(setup.tolerance_usec)}
+        self._runs: list[_Run] = []
+        self._counts = _Counts()
+        self._truth_kind = setup.truth_kind
+
+    def run(self) -> dict:
+        s = self.setup
+        info = StreamInfo(self.log.path, self.log.format, s.sysid, s.source.name, s.use_mag)
+        for sink in self.sinks:
+            sink.start(info)
+        for chunk in self.log.chunks():
+            part = chunk.streams.get((s.sysid, s.source.name))
+            if part is not None:
+                est = self._estimate(*part)
+                for sink in self.sinks:
+                    sink.estimates(est)
+            self._references(chunk)
+        return self._numbers()
+
+    def _estimate(self, t_usec: NDArray[np.int64], values: NDArray[np.float64],
+                  record_index: NDArray[np.int64]) -> EstimateChunk:
+        """The chunk's samples of the chosen stream, through the time rules and the estimators."""
+        samples = imu_messages.to_si(RawStream(self.setup.sysid, self.setup.source, t_usec, values,
+                                               record_index), self.scale, self.setup.magnetometer_factor)
+        c = self._counts
+        c.samples_read += t_usec.size
+        c.saturated += samples.saturated
+        c.non_finite += samples.non_finite
+        valid = np.flatnonzero(samples.valid)
+        verdicts = self._clock.classify(samples.t_usec[valid])
+        keep = verdicts <= Verdict.RESET
+        used = valid[keep]
+        # A reset starts a new run; so does the first sample of all.
+        starts = np.flatnonzero(verdicts[keep] == Verdict.RESET)
+        if not self._runs and used.size and (starts.size == 0 or starts[0] != 0):
+            starts = np.concatenate([[0], starts])
+        accel = samples.accel_m_s2[used]
+        mag = samples.mag_gauss[used]
+        if self._accel_bias is not None:
+            accel = accel - self._accel_bias
+            mag = np.where(np.any(mag != 0, axis=1, keepdims=True), mag - self._mag_offset, 0.0)
+        t = samples.t_usec[used]
+        gyro = samples.gyro_rad_s[used]
+        rec = record_index[used]
+        pieces = []
+        bounds = np.concatenate([[0], starts, [used.size]]).astype(np.int64)
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            if a == b:
+                continue
+            if a in starts:
+                self._start_run(int(t[a]), int(rec[a]))
+            pieces.append(self._run_piece(t[a:b], gyro[a:b], accel[a:b], mag[a:b]))
+        if pieces:
+            q, rate, innov, bias, aligned = (np.concatenate(p) for p in zip(*pieces, strict=True))
+        else:
+            q, rate, innov, bias, aligned = np.zeros((0, 4)), *(np.zeros((0, 3)),) * 3, np.zeros(0, bool)
+        return EstimateChunk(t, rec, q, rate, gyro, accel, mag, bias, innov, aligned)
+
+    def _start_run(self, t_usec: int, record: int) -> None:
+        if self._runs:
+            logger.debug("run %d starts at record %d (IMU time went back)", len(self._runs) + 1, record)
+        self._runs.append(_Run(AttitudeEstimator(self.params, self.model), t_usec, 0, t_usec))
+        for p in self._pairings.values():
+            p.start_run(record)
+
+    def _run_piece(self, t, gyro, accel, mag):
+        run = self._runs[-1]
+        steps = np.diff(t) if run.samples == 0 else np.diff(np.concatenate([[run.last_time_usec], t]))
+        self._counts.add_intervals(steps)
+        run.samples += t.size
+        run.last_time_usec = int(t[-1])
+        res = run.estimator.update_batch(t, gyro, accel, mag if self.params.use_mag else None)
+        for p in self._pairings.values():
+            p.estimates(t, res.q_nb, res.aligned)
+        return res.q_nb, res.rate_rad_s, res.innovation_rad_s, res.bias_per_sample_rad_s, res.aligned
+
+    def _references(self, chunk: logscan.DecodedChunk) -> None:
+        sysid = self.setup.sysid
+        if self._truth_kind is None:
+            self._truth_kind = next((k for k in logscan.TRUTH_PRIORITY if (sysid, k) in chunk.references), None)
+        for name, kind in (("vehicle", "ATTITUDE"), ("truth", self._truth_kind)):
+            part = chunk.references.get((sysid, kind)) if kind is not None else None
+            if part is None:
+                continue
+            rec, t, q = part
+            label = self.setup.kind_names.get(kind, kind)
+            self._pairings[name].references(label, rec, t, q)
+            ref = ReferenceChunk(label, rec, t, q)
+            for sink in self.sinks:
+                sink.references(name, ref)
+
+    def _numbers(self) -> dict:
+        """The summary's counts, runs and comparisons (:func:`bridge.replay.replay_into` adds the rest)."""
+        c = self._counts
+        stats = self._clock.stats
+        runs = [_run_summary(r) for r in self._runs]
+        has_heading = self.params.use_mag and all(r["has_heading"] for r in runs)
+        interval = c.median_interval()
+        comparisons = {}
+        for name, pairing in self._pairings.items():
+            diff = pairing.finish(has_heading)
+            if diff is not None:
+                comparisons[name] = diff.as_dict()
+        return {
+            "samples_read": c.samples_read,
+            "samples_used": sum(r.samples for r in self._runs),
+            "rate_hz": round(1e6 / interval, 2) if interval > 0 else None,
+            "duration_s": round(sum(r.last_time_usec - r.first_time_usec for r in self._runs) * 1e-6, 3),
+            "rejected_saturated": c.saturated,
+            "rejected_non_finite": c.non_finite,
+            "duplicates": stats.duplicates,
+            "reordered": stats.reordered,
+            "resets": stats.resets,
+            "gaps": stats.gaps,
+            "longest_gap_s": round(stats.longest_gap_usec * 1e-6, 3),
+            "runs": runs,
+            "compare": comparisons,
+            "has_heading": has_heading,
+        }
+
+
+def _run_summary(run: _Run) -> dict:
+    s = run.estimator.summary
+    info = {"first_time_usec": run.first_time_usec, "samples": run.samples}
+    if s is None:
+        info.update(aligned=False, has_heading=False, note="log ends inside the alignment window")
+        return info
+    al = s.alignment
+    info.update(
+        aligned=True,
+        alignment_samples=s.samples,
+        ended_by_motion=s.ended_by_motion,
+        bias_from_rest=s.bias_from_rest,
+        roll_deg=round(math.degrees(al.roll_rad), 4),
+        pitch_deg=round(math.degrees(al.pitch_rad), 4),
+        yaw_deg=round(math.degrees(al.yaw_rad), 4),
+        has_heading=al.has_heading,
+        near_gimbal_lock=al.near_gimbal_lock,
+        gyro_bias_deg_s=[round(math.degrees(b), 5) for b in s.bias_rad_s],
+    )
+    return info
+
