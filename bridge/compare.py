@@ -95,26 +95,6 @@ class DifferenceSums:
 
 
 @numba.njit(cache=True, nogil=True)
-def _euler(w, x, y, z):  # pragma: no cover - compiled
-    """quaternion.to_euler of one quaternion, the gimbal-lock branch included."""
-    sin_pitch = min(1.0, max(-1.0, 2.0 * (w * y - x * z)))
-    pitch = math.asin(sin_pitch)
-    if abs(sin_pitch) >= 1.0 - 1e-12:
-        return 0.0, pitch, _wrap(-2.0 * (1.0 if sin_pitch > 0 else -1.0) * math.atan2(x, w))
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
-
-
-@numba.njit(cache=True, nogil=True)
-def _wrap(a):  # pragma: no cover - compiled
-    """quaternion.wrap_angle: to (-π, π], with numpy's floored modulo."""
-    two_pi = 2.0 * math.pi
-    m = (math.pi - a) % two_pi  # Python's float % is floored like np.mod
-    return math.pi - m
-
-
-@numba.njit(cache=True, nogil=True)
 def _add_pairs(q_est, q_ref, sum_sq, max_abs):  # pragma: no cover - compiled
     """Per pair: |Δroll|, |Δpitch|, |Δyaw| (wrapped) and the rotation angle of p ⊗ q*, in degrees,
     into ``sum_sq`` (4,) (squares) and ``max_abs`` (4,)."""
@@ -122,8 +102,8 @@ def _add_pairs(q_est, q_ref, sum_sq, max_abs):  # pragma: no cover - compiled
     for k in range(q_est.shape[0]):
         pw, px, py, pz = q_est[k, 0], q_est[k, 1], q_est[k, 2], q_est[k, 3]
         qw, qx, qy, qz = q_ref[k, 0], q_ref[k, 1], q_ref[k, 2], q_ref[k, 3]
-        r1, p1, y1 = _euler(pw, px, py, pz)
-        r2, p2, y2 = _euler(qw, qx, qy, qz)
+        r1, p1, y1 = quat.to_euler_scalar(pw, px, py, pz)
+        r2, p2, y2 = quat.to_euler_scalar(qw, qx, qy, qz)
         pn = math.sqrt(pw * pw + px * px + py * py + pz * pz)
         qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         pw, px, py, pz = pw / pn, px / pn, py / pn, pz / pn
@@ -132,7 +112,7 @@ def _add_pairs(q_est, q_ref, sum_sq, max_abs):  # pragma: no cover - compiled
         dx = pw * qx + px * qw + py * qz - pz * qy
         dy = pw * qy - px * qz + py * qw + pz * qx
         dz = pw * qz + px * qy - py * qx + pz * qw
-        errors = (abs(_wrap(r1 - r2)), abs(p1 - p2), abs(_wrap(y1 - y2)),
+        errors = (abs(quat.wrap_angle_scalar(r1 - r2)), abs(p1 - p2), abs(quat.wrap_angle_scalar(y1 - y2)),
                   abs(2.0 * math.atan2(math.sqrt(dx * dx + dy * dy + dz * dz), abs(dw))))
         for j in range(4):
             e = errors[j] * deg

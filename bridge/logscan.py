@@ -223,7 +223,7 @@ class ChunkScan:
             t = arr[source.time_field].astype(np.int64)
             if source.time_field != "time_usec":
                 t = t * 1000
-            values = np.column_stack([arr[f].astype(float) for f in FIELDS])
+            values = _imu_fields(arr)
             rec = chunk.first_record + sel
             streams[(sysid, source.name)] = (t, values, rec)
             imu_rec[sysid].append(rec)
@@ -312,6 +312,18 @@ def scan_bulk(path: str | os.PathLike[str], progress: Callable[[int], None] | No
         progress(reader.stats.bytes_total)
     reader.finish()
     return reader.contents(chunks)
+
+
+def _imu_fields(arr: np.ndarray) -> np.ndarray:
+    """The nine :data:`FIELDS` of decoded IMU messages as floats (M, 9). Every IMU message lays
+    them out one after another with one type, so they are read as one (M, 9) block."""
+    kind = arr.dtype.fields[FIELDS[0]][0]
+    offsets = [arr.dtype.fields[f][1] for f in FIELDS]
+    if offsets != [offsets[0] + k * kind.itemsize for k in range(9)] or any(
+            arr.dtype.fields[f][0] != kind for f in FIELDS):
+        return np.column_stack([arr[f].astype(float) for f in FIELDS])
+    raw = arr.view(np.uint8).reshape(arr.size, arr.dtype.itemsize)
+    return raw[:, offsets[0]:offsets[0] + 9 * kind.itemsize].view(kind).astype(float)
 
 
 def _latest_before(rec: np.ndarray, imu: tuple[np.ndarray, np.ndarray] | None, earlier_t_usec: int) -> np.ndarray:

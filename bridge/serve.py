@@ -617,7 +617,7 @@ class Service:
         compid = self.config.compid
         pack = self.codec.pack
         aq = pack(outputs.attitude_quaternion(t, q, rate), sysid=sysid, compid=compid)
-        roll, pitch, yaw = quat.to_euler(q)
+        roll, pitch, yaw = quat.to_euler_scalar(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
         att = pack(mav.MAVLink_attitude_message((t // 1000) & 0xFFFFFFFF, float(roll), float(pitch), float(yaw),
                                                 float(rate[0]), float(rate[1]), float(rate[2])),
                    sysid=sysid, compid=compid)
@@ -636,7 +636,7 @@ class Service:
         q = v.q_out(est.q_nb)
         rec.imu(v.sysid, t, v.planner.source.name, gyro, accel, mag)
         rec.attitude(v.sysid, t, q)
-        rec.attitude_euler(v.sysid, t, *(math.degrees(float(a)) for a in quat.to_euler(q)))
+        rec.attitude_euler(v.sysid, t, *(math.degrees(a) for a in quat.to_euler_scalar(*(float(c) for c in q))))
         rec.attitude_enu(v.sysid, t, q)
         rec.diagnostics(v.sysid, t, est.aligned, est.bias_rad_s, est.innovation_rad_s, est.rate_rad_s)
 
@@ -653,7 +653,7 @@ class Service:
         if frame.msgid == router.ATTITUDE_QUATERNION:
             msg = outputs.attitude_quaternion(t, q, rate)
         else:
-            roll, pitch, yaw = quat.to_euler(q)
+            roll, pitch, yaw = quat.to_euler_scalar(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
             msg = mav.MAVLink_attitude_message((t // 1000) & 0xFFFFFFFF, float(roll), float(pitch), float(yaw),
                                                float(rate[0]), float(rate[1]), float(rate[2]))
         self._send_ours(self.codec.pack(msg, sysid=frame.sysid, compid=frame.compid, seq=frame.seq))

@@ -16,6 +16,9 @@ All functions accept a single quaternion of shape (4,) or a stack of shape
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -134,6 +137,26 @@ def to_euler(q_nb: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
         locked_yaw = -2.0 * np.sign(sin_pitch) * np.arctan2(x, w)
         roll = np.where(lock, 0.0, roll)
         yaw = np.where(lock, wrap_angle(locked_yaw), yaw)
+    return roll, pitch, yaw
+
+
+@numba.njit(cache=True, nogil=True)
+def wrap_angle_scalar(a: float) -> float:  # pragma: no cover - compiled
+    """:func:`wrap_angle` of one angle (Python's float % is floored like np.mod)."""
+    return math.pi - (math.pi - a) % (2.0 * math.pi)
+
+
+@numba.njit(cache=True, nogil=True)
+def to_euler_scalar(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:  # pragma: no cover
+    """:func:`to_euler` of one quaternion (w, x, y, z), gimbal lock included; compiled, so the
+    compiled loops and the live path (one sample at a time, where numpy's per-call cost
+    dominates) share it. Equal to :func:`to_euler` within an ulp or two (libm, not numpy)."""
+    sin_pitch = min(1.0, max(-1.0, 2.0 * (w * y - x * z)))
+    pitch = math.asin(sin_pitch)
+    if abs(sin_pitch) >= 1.0 - 1e-12:
+        return 0.0, pitch, wrap_angle_scalar(-2.0 * (1.0 if sin_pitch > 0 else -1.0) * math.atan2(x, w))
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
     return roll, pitch, yaw
 
 

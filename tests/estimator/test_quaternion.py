@@ -90,3 +90,28 @@ def test_angle_between_ignores_sign():
 def test_wrap_angle_range():
     a = quat.wrap_angle(np.array([-3 * np.pi, -np.pi, 0.0, np.pi, 3 * np.pi + 0.1]))
     np.testing.assert_allclose(a, [np.pi, np.pi, 0.0, np.pi, -np.pi + 0.1], atol=1e-12)
+
+
+unit_quaternions = st.tuples(*[st.floats(-1, 1, allow_nan=False)] * 4).filter(lambda q: np.linalg.norm(q) > 0.1)
+
+
+@settings(max_examples=300, deadline=None)  # the first call loads the compiled function
+@given(unit_quaternions)
+def test_scalar_euler_equals_the_array_version(q):
+    q = np.asarray(q) / np.linalg.norm(q)
+    expected = quat.to_euler(q)
+    got = quat.to_euler_scalar(*q)
+    np.testing.assert_allclose(got, [float(a) for a in expected], rtol=0, atol=1e-12)
+
+
+@settings(deadline=None)
+@given(angles, st.sampled_from([-np.pi / 2, np.pi / 2]))
+def test_scalar_euler_at_gimbal_lock(yaw, pitch):
+    q = quat.from_euler(0.0, pitch, yaw)
+    np.testing.assert_allclose(quat.to_euler_scalar(*q), [float(a) for a in quat.to_euler(q)], rtol=0, atol=1e-12)
+
+
+@settings(deadline=None)
+@given(st.floats(-50, 50, allow_nan=False))
+def test_scalar_wrap_angle(a):
+    assert quat.wrap_angle_scalar(a) == float(quat.wrap_angle(a))
