@@ -28,6 +28,7 @@ imported only where used (their import costs ≈ 1 s of start-up that the compil
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numba
@@ -172,7 +173,7 @@ class AxisFilter:
 
 
 class BatchFilter:
-    """The recursion of :class:`AxisFilter` for A axes at once, compiled (:func:`_kalman_kernel`),
+    """The recursion of :class:`AxisFilter` for A axes at once, compiled (:func:`_make_kernel`),
     with its state in arrays that each :meth:`run` advances in place.
 
     ``designs``: one per axis, of one dimension n. State: x (A, n) from the designs' x₀, and
@@ -180,9 +181,14 @@ class BatchFilter:
     (:func:`steady_state_covariance`) for ``steady_start`` designs, else p₀ — as
     :class:`AxisFilter` does. Feeding a series in chunks gives the same numbers, bit for bit,
     as feeding it whole.
+
+    Once the covariance recursion repeats itself bit for bit (a constant or periodic Δt), the
+    kernel reuses its gains instead of recomputing them, which gives the same bits (see
+    :func:`_make_kernel`); ``shortcut=False`` computes every step (the tests' reference). The
+    shortcut's state (``ring``, ``ring_dt``, ``cycle_state``) is kept with x and P between runs.
     """
 
-    def __init__(self, designs: list[FilterDesign]) -> None:
+    def __init__(self, designs: list[FilterDesign], shortcut: bool = True) -> None:
         if len({d.dim for d in designs}) > 1:
             raise ValueError("all axes need filters of one dimension")
         self.designs = list(designs)
@@ -195,6 +201,13 @@ class BatchFilter:
         self.scale = np.array([d.scale for d in designs], dtype=np.float64)
         self.x = np.ascontiguousarray(np.stack([d.x0 for d in designs]), dtype=np.float64)
         self.p: NDArray[np.float64] | None = None  # set at the first sample
+        self.shortcut = shortcut
+        axes, dim = self.x.shape
+        self.ring = np.zeros((axes, _RING, dim + 1, dim))
+        self.ring_dt = np.zeros((axes, _RING))
+        self.cycle_state = np.zeros((axes, 6), dtype=np.int64)
+        self.cycle_state[:, _ST_DT_FREE] = [not d.q_rate.any() for d in designs]
+        self._kernel = _KERNELS.get(dim, _kalman_kernel)
 
     @property
     def axes(self) -> int:
@@ -222,8 +235,8 @@ class BatchFilter:
             self.p = np.ascontiguousarray(np.stack(
                 [steady_state_covariance(d, dt[0]) if d.steady_start else d.p0 for d in self.designs]),
                 dtype=np.float64)
-        _kalman_kernel(self.f, self.h, self.out_row, self.r, self.q_const, self.q_rate, self.scale, self.x, self.p,
-                       z, dt, rates, innov)
+        self._kernel(self.f, self.h, self.out_row, self.r, self.q_const, self.q_rate, self.scale, self.x, self.p,
+                     z, dt, rates, innov, self.ring, self.cycle_state, self.ring_dt, self.shortcut)
 
 
 def run_batch(
@@ -239,71 +252,327 @@ def run_batch(
     return BatchFilter(designs).run(z_rad_s, dt_s)
 
 
-@numba.njit(cache=True, nogil=True)
-def _kalman_kernel(f, h, out_row, r, q_const, q_rate, scale, x, p, z, dt, rates, innov):  # pragma: no cover
-    """The recursion of :class:`BatchFilter` per axis ``a`` and sample ``k`` (eqs. 27–32), on the
-    measurement in the filter's units z_k·scale_a; outputs are divided by scale_a back to rad/s::
+# The shortcut of the kernels: the covariance and gain sequence depends only on (P, Δt_k), so once a
+# posterior P_j repeats bit for bit the posterior P_{j−q} of q ≤ _CYCLE_MAX steps before, the steps
+# after it repeat steps j−q+1 … j (in turn, again and again) for as long as their Δt do. At a constant
+# Δt a filter started in steady state gets there within tens of steps (the scipy solution is not the
+# recursion's own fixed point to the last bit), mostly with q = 1, sometimes 2–8 (P alternating in its
+# last bits); a periodic Δt (timestamps rounded to the millisecond at 400 Hz: 2, 3, 2, 3 ms …) gives a
+# cycle of its period.
+_CYCLE_MAX = 8
+_RING = _CYCLE_MAX + 1  # posteriors P_{j−8} … P_j
+# Per-axis integer state (BatchFilter.cycle_state): ring slot of the current posterior, number of
+# recursion steps that led to it since the ring's last restart (at most _CYCLE_MAX counted), cycle
+# period (0: no cycle, the recursion), position in the cycle, ring slot of the cycle's first step,
+# and 1 if the axis has no rate-dependent process noise (Q_rate = 0; set once). Without it Δt enters
+# P⁻ as (F P Fᵀ + Q_const) + 0·Δt, which for a finite Δt adds ±0 to a sum that is never −0 (sums
+# start from +0.0): such an axis's cycle holds for any finite Δt.
+_ST_CUR, _ST_CHAIN, _ST_PERIOD, _ST_POS, _ST_BASE, _ST_DT_FREE = range(6)
+
+
+def _make_kernel(dim: int):
+    """The compiled recursion of :class:`BatchFilter` for state dimension n = ``dim`` (any n for
+    ``dim`` = 0), per axis ``a`` and sample ``k`` (eqs. 27–32), on the measurement in the filter's
+    units z_k·scale_a; outputs are divided by scale_a back to rad/s::
 
         x⁻ = F x;  P⁻ = F P Fᵀ + Q_const + Q_rate·Δt_k;  s = h·P⁻h + r;  K = P⁻h / s
         y = z_k − h·x⁻;  x = x⁻ + K y;  P = (I − K hᵀ) P⁻ (I − K hᵀ)ᵀ + K Kᵀ r   (Joseph form,
         expanded: P⁻ − K(P⁻h)ᵀ − (P⁻h)Kᵀ + s K Kᵀ with s = hᵀP⁻h + r, P⁻ symmetric)
 
     ``x`` (A, n) and ``p`` (A, n, n) are updated in place; outputs ``out_row``·x and y.
+
+    ``ring`` (A, _RING, n + 1, n) holds the last steps' posteriors (ring[a, j, :n]) and the gains
+    that made them (ring[a, j, n]), ``ring_dt`` (A, _RING) their Δt; with ``cycle_state`` (A, 6)
+    (layout ``_ST_*``) they carry the shortcut across calls, and ``p`` is the current posterior on
+    return. With ``shortcut``, once a step's posterior equals (np.array_equal) the one q ≤
+    _CYCLE_MAX steps before, step j+1 is step j−q+1 again if it has the same Δt: it takes that
+    step's gain and posterior instead of computing them (the same inputs to the same arithmetic,
+    so the same bits), and so on around the cycle. The first step whose Δt differs resumes the
+    recursion from the current posterior. ``shortcut=False`` runs the recursion at every step
+    (the tests' reference).
+
+    ``dim`` is a constant of the closure: numba drops the branches for other n and the compiler
+    unrolls the loops on n; for n = 3 and 2 the recursion is written out in scalars, the loops'
+    operations in their order (sums from 0.0, left to right), so the same bits. The axes are the
+    inner loop: their recursions are independent chains that the CPU overlaps. Each kernel
+    compiles (and is cached) on its first call.
     """
-    n_axes, dim = x.shape
-    fp = np.empty((dim, dim))
-    pp = np.empty((dim, dim))
-    xp = np.empty(dim)
-    ph = np.empty(dim)
-    gain = np.empty(dim)
-    for a in range(n_axes):
-        fa = f[a]
-        ha = h[a]
-        pa = p[a]
-        xa = x[a]
+
+    @numba.njit(cache=True, nogil=True)
+    def kernel(f, h, out_row, r, q_const, q_rate, scale, x, p, z, dt, rates, innov, ring, cycle_state, ring_dt,
+               shortcut):  # pragma: no cover
+        n = x.shape[1] if dim == 0 else dim
+        n_axes = x.shape[0]
+        if dim != 2 and dim != 3:  # scratch of the loops
+            xp = np.empty(n)
+            fp = np.empty((n, n))
+            pp = np.empty((n, n))
+            ph = np.empty(n)
+        for a in range(n_axes):
+            # The ring's current posterior is p unless p was set from outside: then restart from p.
+            cur = cycle_state[a, _ST_CUR]
+            same = True
+            for i in range(n):
+                for j in range(n):
+                    if ring[a, cur, i, j] != p[a, i, j]:
+                        same = False
+            if not same:
+                for i in range(n):
+                    for j in range(n):
+                        ring[a, 0, i, j] = p[a, i, j]
+                cycle_state[a, _ST_CUR] = 0
+                cycle_state[a, _ST_CHAIN] = 0
+                cycle_state[a, _ST_PERIOD] = 0
+            if not shortcut:
+                cycle_state[a, _ST_PERIOD] = 0
         for k in range(dt.size):
-            for i in range(dim):
-                acc = 0.0
-                for j in range(dim):
-                    acc += fa[i, j] * xa[j]
-                xp[i] = acc
-            for i in range(dim):
-                for j in range(dim):
-                    acc = 0.0
-                    for m in range(dim):
-                        acc += fa[i, m] * pa[m, j]
-                    fp[i, j] = acc
-            for i in range(dim):
-                for j in range(dim):
-                    acc = 0.0
-                    for m in range(dim):
-                        acc += fp[i, m] * fa[j, m]
-                    pp[i, j] = acc + q_const[a, i, j] + q_rate[a, i, j] * dt[k]
-            hx = 0.0
-            for i in range(dim):
-                acc = 0.0
-                for j in range(dim):
-                    acc += pp[i, j] * ha[j]
-                ph[i] = acc
-                hx += ha[i] * xp[i]
-            hph = 0.0
-            for i in range(dim):
-                hph += ha[i] * ph[i]
-            s = hph + r[a]
-            y = z[k, a] * scale[a] - hx
-            for i in range(dim):
-                gain[i] = ph[i] / s
-                xa[i] = xp[i] + gain[i] * y
-            # Joseph form (I − K hᵀ) P⁻ (I − K hᵀ)ᵀ + K Kᵀ r expanded for the symmetric P⁻:
-            # P⁻ − K (P⁻h)ᵀ − (P⁻h) Kᵀ + (hᵀP⁻h + r) K Kᵀ, O(n²) instead of O(n³).
-            for i in range(dim):
-                for j in range(dim):
-                    pa[i, j] = pp[i, j] - gain[i] * ph[j] - ph[i] * gain[j] + s * gain[i] * gain[j]
-            out = 0.0
-            for i in range(dim):
-                out += out_row[a, i] * xa[i]
-            rates[k, a] = out / scale[a]
-            innov[k, a] = y / scale[a]
+            dtk = dt[k]
+            for a in range(n_axes):
+                slot = -1
+                period = cycle_state[a, _ST_PERIOD]
+                if period != 0:
+                    # In a cycle: this step is the one in ring slot `slot` again if its Δt is.
+                    pos = cycle_state[a, _ST_POS]
+                    slot = cycle_state[a, _ST_BASE] + pos
+                    if slot >= _RING:
+                        slot -= _RING
+                    if dtk == ring_dt[a, slot] or (cycle_state[a, _ST_DT_FREE] != 0 and math.isfinite(dtk)):
+                        pos += 1
+                        cycle_state[a, _ST_POS] = 0 if pos == period else pos
+                        cycle_state[a, _ST_CUR] = slot
+                    else:
+                        # Another Δt: the recursion again from the current posterior, whose ring slot
+                        # is now the end of the chain (the slots after it no longer follow from it).
+                        slot = -1
+                        cycle_state[a, _ST_PERIOD] = 0
+                        cycle_state[a, _ST_CHAIN] = 0
+                if slot >= 0:
+                    # The state update of the full step below, with the gain of `slot`.
+                    if dim == 3:
+                        x0, x1, x2 = x[a, 0], x[a, 1], x[a, 2]
+                        xp0 = ((0.0 + f[a, 0, 0] * x0) + f[a, 0, 1] * x1) + f[a, 0, 2] * x2
+                        xp1 = ((0.0 + f[a, 1, 0] * x0) + f[a, 1, 1] * x1) + f[a, 1, 2] * x2
+                        xp2 = ((0.0 + f[a, 2, 0] * x0) + f[a, 2, 1] * x1) + f[a, 2, 2] * x2
+                        hx = ((0.0 + h[a, 0] * xp0) + h[a, 1] * xp1) + h[a, 2] * xp2
+                        y = z[k, a] * scale[a] - hx
+                        x0 = xp0 + ring[a, slot, 3, 0] * y
+                        x[a, 0] = x0
+                        x1 = xp1 + ring[a, slot, 3, 1] * y
+                        x[a, 1] = x1
+                        x2 = xp2 + ring[a, slot, 3, 2] * y
+                        x[a, 2] = x2
+                        out = ((0.0 + out_row[a, 0] * x0) + out_row[a, 1] * x1) + out_row[a, 2] * x2
+                        rates[k, a] = out / scale[a]
+                        innov[k, a] = y / scale[a]
+                    elif dim == 2:
+                        x0, x1 = x[a, 0], x[a, 1]
+                        xp0 = (0.0 + f[a, 0, 0] * x0) + f[a, 0, 1] * x1
+                        xp1 = (0.0 + f[a, 1, 0] * x0) + f[a, 1, 1] * x1
+                        hx = (0.0 + h[a, 0] * xp0) + h[a, 1] * xp1
+                        y = z[k, a] * scale[a] - hx
+                        x0 = xp0 + ring[a, slot, 2, 0] * y
+                        x[a, 0] = x0
+                        x1 = xp1 + ring[a, slot, 2, 1] * y
+                        x[a, 1] = x1
+                        out = (0.0 + out_row[a, 0] * x0) + out_row[a, 1] * x1
+                        rates[k, a] = out / scale[a]
+                        innov[k, a] = y / scale[a]
+                    else:
+                        hx = 0.0
+                        for i in range(n):
+                            acc = 0.0
+                            for j in range(n):
+                                acc += f[a, i, j] * x[a, j]
+                            xp[i] = acc
+                            hx += h[a, i] * xp[i]
+                        y = z[k, a] * scale[a] - hx
+                        out = 0.0
+                        for i in range(n):
+                            x[a, i] = xp[i] + ring[a, slot, n, i] * y
+                            out += out_row[a, i] * x[a, i]
+                        rates[k, a] = out / scale[a]
+                        innov[k, a] = y / scale[a]
+                    continue
+                chain = cycle_state[a, _ST_CHAIN]
+                if chain < _CYCLE_MAX:
+                    chain += 1
+                    cycle_state[a, _ST_CHAIN] = chain
+                cur = cycle_state[a, _ST_CUR]
+                nxt = cur + 1 if cur + 1 < _RING else 0
+                cycle_state[a, _ST_CUR] = nxt
+                ring_dt[a, nxt] = dtk
+                # The full step: from the posterior in ring slot `cur` to slot `nxt`, its gain to
+                # ring[a, nxt, n].
+                if dim == 3:
+                    f00, f01, f02 = f[a, 0, 0], f[a, 0, 1], f[a, 0, 2]
+                    f10, f11, f12 = f[a, 1, 0], f[a, 1, 1], f[a, 1, 2]
+                    f20, f21, f22 = f[a, 2, 0], f[a, 2, 1], f[a, 2, 2]
+                    h0, h1, h2 = h[a, 0], h[a, 1], h[a, 2]
+                    x0, x1, x2 = x[a, 0], x[a, 1], x[a, 2]
+                    p00, p01, p02 = ring[a, cur, 0, 0], ring[a, cur, 0, 1], ring[a, cur, 0, 2]
+                    p10, p11, p12 = ring[a, cur, 1, 0], ring[a, cur, 1, 1], ring[a, cur, 1, 2]
+                    p20, p21, p22 = ring[a, cur, 2, 0], ring[a, cur, 2, 1], ring[a, cur, 2, 2]
+                    xp0 = ((0.0 + f00 * x0) + f01 * x1) + f02 * x2
+                    xp1 = ((0.0 + f10 * x0) + f11 * x1) + f12 * x2
+                    xp2 = ((0.0 + f20 * x0) + f21 * x1) + f22 * x2
+                    fp00 = ((0.0 + f00 * p00) + f01 * p10) + f02 * p20
+                    fp01 = ((0.0 + f00 * p01) + f01 * p11) + f02 * p21
+                    fp02 = ((0.0 + f00 * p02) + f01 * p12) + f02 * p22
+                    fp10 = ((0.0 + f10 * p00) + f11 * p10) + f12 * p20
+                    fp11 = ((0.0 + f10 * p01) + f11 * p11) + f12 * p21
+                    fp12 = ((0.0 + f10 * p02) + f11 * p12) + f12 * p22
+                    fp20 = ((0.0 + f20 * p00) + f21 * p10) + f22 * p20
+                    fp21 = ((0.0 + f20 * p01) + f21 * p11) + f22 * p21
+                    fp22 = ((0.0 + f20 * p02) + f21 * p12) + f22 * p22
+                    pp00 = (((0.0 + fp00 * f00) + fp01 * f01) + fp02 * f02) + q_const[a, 0, 0] + q_rate[a, 0, 0] * dtk
+                    pp01 = (((0.0 + fp00 * f10) + fp01 * f11) + fp02 * f12) + q_const[a, 0, 1] + q_rate[a, 0, 1] * dtk
+                    pp02 = (((0.0 + fp00 * f20) + fp01 * f21) + fp02 * f22) + q_const[a, 0, 2] + q_rate[a, 0, 2] * dtk
+                    pp10 = (((0.0 + fp10 * f00) + fp11 * f01) + fp12 * f02) + q_const[a, 1, 0] + q_rate[a, 1, 0] * dtk
+                    pp11 = (((0.0 + fp10 * f10) + fp11 * f11) + fp12 * f12) + q_const[a, 1, 1] + q_rate[a, 1, 1] * dtk
+                    pp12 = (((0.0 + fp10 * f20) + fp11 * f21) + fp12 * f22) + q_const[a, 1, 2] + q_rate[a, 1, 2] * dtk
+                    pp20 = (((0.0 + fp20 * f00) + fp21 * f01) + fp22 * f02) + q_const[a, 2, 0] + q_rate[a, 2, 0] * dtk
+                    pp21 = (((0.0 + fp20 * f10) + fp21 * f11) + fp22 * f12) + q_const[a, 2, 1] + q_rate[a, 2, 1] * dtk
+                    pp22 = (((0.0 + fp20 * f20) + fp21 * f21) + fp22 * f22) + q_const[a, 2, 2] + q_rate[a, 2, 2] * dtk
+                    ph0 = ((0.0 + pp00 * h0) + pp01 * h1) + pp02 * h2
+                    ph1 = ((0.0 + pp10 * h0) + pp11 * h1) + pp12 * h2
+                    ph2 = ((0.0 + pp20 * h0) + pp21 * h1) + pp22 * h2
+                    hx = ((0.0 + h0 * xp0) + h1 * xp1) + h2 * xp2
+                    s = (((0.0 + h0 * ph0) + h1 * ph1) + h2 * ph2) + r[a]
+                    y = z[k, a] * scale[a] - hx
+                    g0 = ph0 / s
+                    ring[a, nxt, 3, 0] = g0
+                    g1 = ph1 / s
+                    ring[a, nxt, 3, 1] = g1
+                    g2 = ph2 / s
+                    ring[a, nxt, 3, 2] = g2
+                    x0 = xp0 + g0 * y
+                    x[a, 0] = x0
+                    x1 = xp1 + g1 * y
+                    x[a, 1] = x1
+                    x2 = xp2 + g2 * y
+                    x[a, 2] = x2
+                    ring[a, nxt, 0, 0] = pp00 - g0 * ph0 - ph0 * g0 + s * g0 * g0
+                    ring[a, nxt, 0, 1] = pp01 - g0 * ph1 - ph0 * g1 + s * g0 * g1
+                    ring[a, nxt, 0, 2] = pp02 - g0 * ph2 - ph0 * g2 + s * g0 * g2
+                    ring[a, nxt, 1, 0] = pp10 - g1 * ph0 - ph1 * g0 + s * g1 * g0
+                    ring[a, nxt, 1, 1] = pp11 - g1 * ph1 - ph1 * g1 + s * g1 * g1
+                    ring[a, nxt, 1, 2] = pp12 - g1 * ph2 - ph1 * g2 + s * g1 * g2
+                    ring[a, nxt, 2, 0] = pp20 - g2 * ph0 - ph2 * g0 + s * g2 * g0
+                    ring[a, nxt, 2, 1] = pp21 - g2 * ph1 - ph2 * g1 + s * g2 * g1
+                    ring[a, nxt, 2, 2] = pp22 - g2 * ph2 - ph2 * g2 + s * g2 * g2
+                    rates[k, a] = (((0.0 + out_row[a, 0] * x0) + out_row[a, 1] * x1) + out_row[a, 2] * x2) / scale[a]
+                    innov[k, a] = y / scale[a]
+                elif dim == 2:
+                    f00, f01 = f[a, 0, 0], f[a, 0, 1]
+                    f10, f11 = f[a, 1, 0], f[a, 1, 1]
+                    h0, h1 = h[a, 0], h[a, 1]
+                    x0, x1 = x[a, 0], x[a, 1]
+                    p00, p01 = ring[a, cur, 0, 0], ring[a, cur, 0, 1]
+                    p10, p11 = ring[a, cur, 1, 0], ring[a, cur, 1, 1]
+                    xp0 = (0.0 + f00 * x0) + f01 * x1
+                    xp1 = (0.0 + f10 * x0) + f11 * x1
+                    fp00 = (0.0 + f00 * p00) + f01 * p10
+                    fp01 = (0.0 + f00 * p01) + f01 * p11
+                    fp10 = (0.0 + f10 * p00) + f11 * p10
+                    fp11 = (0.0 + f10 * p01) + f11 * p11
+                    pp00 = ((0.0 + fp00 * f00) + fp01 * f01) + q_const[a, 0, 0] + q_rate[a, 0, 0] * dtk
+                    pp01 = ((0.0 + fp00 * f10) + fp01 * f11) + q_const[a, 0, 1] + q_rate[a, 0, 1] * dtk
+                    pp10 = ((0.0 + fp10 * f00) + fp11 * f01) + q_const[a, 1, 0] + q_rate[a, 1, 0] * dtk
+                    pp11 = ((0.0 + fp10 * f10) + fp11 * f11) + q_const[a, 1, 1] + q_rate[a, 1, 1] * dtk
+                    ph0 = (0.0 + pp00 * h0) + pp01 * h1
+                    ph1 = (0.0 + pp10 * h0) + pp11 * h1
+                    hx = (0.0 + h0 * xp0) + h1 * xp1
+                    s = ((0.0 + h0 * ph0) + h1 * ph1) + r[a]
+                    y = z[k, a] * scale[a] - hx
+                    g0 = ph0 / s
+                    ring[a, nxt, 2, 0] = g0
+                    g1 = ph1 / s
+                    ring[a, nxt, 2, 1] = g1
+                    x0 = xp0 + g0 * y
+                    x[a, 0] = x0
+                    x1 = xp1 + g1 * y
+                    x[a, 1] = x1
+                    ring[a, nxt, 0, 0] = pp00 - g0 * ph0 - ph0 * g0 + s * g0 * g0
+                    ring[a, nxt, 0, 1] = pp01 - g0 * ph1 - ph0 * g1 + s * g0 * g1
+                    ring[a, nxt, 1, 0] = pp10 - g1 * ph0 - ph1 * g0 + s * g1 * g0
+                    ring[a, nxt, 1, 1] = pp11 - g1 * ph1 - ph1 * g1 + s * g1 * g1
+                    rates[k, a] = ((0.0 + out_row[a, 0] * x0) + out_row[a, 1] * x1) / scale[a]
+                    innov[k, a] = y / scale[a]
+                else:
+                    for i in range(n):
+                        acc = 0.0
+                        for j in range(n):
+                            acc += f[a, i, j] * x[a, j]
+                        xp[i] = acc
+                    for i in range(n):
+                        for j in range(n):
+                            acc = 0.0
+                            for m in range(n):
+                                acc += f[a, i, m] * ring[a, cur, m, j]
+                            fp[i, j] = acc
+                    for i in range(n):
+                        for j in range(n):
+                            acc = 0.0
+                            for m in range(n):
+                                acc += fp[i, m] * f[a, j, m]
+                            pp[i, j] = acc + q_const[a, i, j] + q_rate[a, i, j] * dtk
+                    hx = 0.0
+                    for i in range(n):
+                        acc = 0.0
+                        for j in range(n):
+                            acc += pp[i, j] * h[a, j]
+                        ph[i] = acc
+                        hx += h[a, i] * xp[i]
+                    hph = 0.0
+                    for i in range(n):
+                        hph += h[a, i] * ph[i]
+                    s = hph + r[a]
+                    y = z[k, a] * scale[a] - hx
+                    for i in range(n):
+                        g = ph[i] / s
+                        ring[a, nxt, n, i] = g
+                        x[a, i] = xp[i] + g * y
+                    # Joseph form (I − K hᵀ) P⁻ (I − K hᵀ)ᵀ + K Kᵀ r expanded for the symmetric P⁻:
+                    # P⁻ − K (P⁻h)ᵀ − (P⁻h) Kᵀ + (hᵀP⁻h + r) K Kᵀ, O(n²) instead of O(n³).
+                    for i in range(n):
+                        gi = ring[a, nxt, n, i]
+                        for j in range(n):
+                            gj = ring[a, nxt, n, j]
+                            ring[a, nxt, i, j] = pp[i, j] - gi * ph[j] - ph[i] * gj + s * gi * gj
+                    out = 0.0
+                    for i in range(n):
+                        out += out_row[a, i] * x[a, i]
+                    rates[k, a] = out / scale[a]
+                    innov[k, a] = y / scale[a]
+                if shortcut and k & 7 == 0:
+                    # Does the new posterior repeat one of the last `chain` ones? (Checked at every 8th
+                    # sample of a call: a cycle, once there, stays.)
+                    for q in range(1, chain + 1):
+                        old = nxt - q if nxt >= q else nxt - q + _RING
+                        same = True
+                        for i in range(n):
+                            for j in range(n):
+                                if ring[a, nxt, i, j] != ring[a, old, i, j]:
+                                    same = False
+                                    break
+                            if not same:
+                                break
+                        if same:
+                            cycle_state[a, _ST_PERIOD] = q
+                            cycle_state[a, _ST_POS] = 0
+                            cycle_state[a, _ST_BASE] = old + 1 if old + 1 < _RING else 0
+                            break
+        for a in range(n_axes):
+            cur = cycle_state[a, _ST_CUR]
+            for i in range(n):
+                for j in range(n):
+                    p[a, i, j] = ring[a, cur, i, j]
+
+    return kernel
+
+
+_kalman_kernel = _make_kernel(0)  # any n
+_KERNELS = {n: _make_kernel(n) for n in (2, 3, 4)}
 
 
 def steady_state_covariance(design: FilterDesign, dt_s: float) -> NDArray[np.float64]:

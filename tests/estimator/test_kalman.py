@@ -171,3 +171,208 @@ def test_batch_filter_starts_from_the_steady_state_of_the_first_dt():
 def test_batch_filter_checks_dimensions():
     with pytest.raises(ValueError, match="one dimension"):
         kalman.BatchFilter([kalman.rate_augmented(MODEL), kalman.paper_literal(MODEL.ar)])
+
+
+# --- The kernel's shortcut (a repeating posterior reuses the gains of its cycle) and its specialised
+# loops give the bits of the full recursion: checked against the kernel with the shortcut off and
+# against the original kernel transcribed in plain Python (float for float, in the same order).
+
+
+def kernel_by_hand(designs, z, dt):
+    """The original _kalman_kernel (the full recursion at every sample, loops over n) in Python floats."""
+    n_steps, n_axes = z.shape
+    rates, innov = np.empty((n_steps, n_axes)), np.empty((n_steps, n_axes))
+    for a, d in enumerate(designs):
+        n = d.dim
+        f, h, o = d.f.tolist(), d.h[0].tolist(), d.out.tolist()
+        qc, qr, r, sc = d.q_const.tolist(), d.q_rate.tolist(), float(d.r), float(d.scale)
+        p = (kalman.steady_state_covariance(d, dt[0]) if d.steady_start else d.p0).tolist()
+        x = d.x0.tolist()
+        for k in range(n_steps):
+            xp = []
+            for i in range(n):
+                acc = 0.0
+                for j in range(n):
+                    acc += f[i][j] * x[j]
+                xp.append(acc)
+            fp = [[0.0] * n for _ in range(n)]
+            for i in range(n):
+                for j in range(n):
+                    acc = 0.0
+                    for m in range(n):
+                        acc += f[i][m] * p[m][j]
+                    fp[i][j] = acc
+            pp = [[0.0] * n for _ in range(n)]
+            for i in range(n):
+                for j in range(n):
+                    acc = 0.0
+                    for m in range(n):
+                        acc += fp[i][m] * f[j][m]
+                    pp[i][j] = acc + qc[i][j] + qr[i][j] * float(dt[k])
+            hx, ph = 0.0, []
+            for i in range(n):
+                acc = 0.0
+                for j in range(n):
+                    acc += pp[i][j] * h[j]
+                ph.append(acc)
+                hx += h[i] * xp[i]
+            hph = 0.0
+            for i in range(n):
+                hph += h[i] * ph[i]
+            s = hph + r
+            y = float(z[k, a]) * sc - hx
+            gain = [ph[i] / s for i in range(n)]
+            x = [xp[i] + gain[i] * y for i in range(n)]
+            p = [[pp[i][j] - gain[i] * ph[j] - ph[i] * gain[j] + s * gain[i] * gain[j] for j in range(n)]
+                 for i in range(n)]
+            out = 0.0
+            for i in range(n):
+                out += o[i] * x[i]
+            rates[k, a] = out / sc
+            innov[k, a] = y / sc
+    return rates, innov
+
+
+def bits(a):
+    return np.ascontiguousarray(a).view(np.int64)  # ±0 and NaN payloads count
+
+
+def assert_same_bits(got, expected):
+    for g, e in zip(got, expected, strict=True):
+        np.testing.assert_array_equal(bits(g), bits(e))
+
+
+DESIGNS = {
+    "rate_augmented AR(2), n=3": [kalman.rate_augmented(MODEL)] * 3,
+    "rate_augmented per axis, n=3": [kalman.rate_augmented(GyroAxisModel(ar=(0.3 * a, 0.1)), 0.01) for a in (1, 2, -1)],
+    "paper_literal AR(2), n=2": [kalman.paper_literal(MODEL.ar, kalman.DYNAMIC_TUNING)] * 3,
+    "rate_augmented AR(1), n=2": [kalman.rate_augmented(GyroAxisModel(ar=(0.4,)))] * 2,
+    "rate_augmented AR(3), n=4": [kalman.rate_augmented(GyroAxisModel(ar=(0.18, 0.08, 0.02)))] * 3,
+    "rate_augmented AR(4), n=5": [kalman.rate_augmented(GyroAxisModel(ar=(0.2, 0.1, 0.05, 0.02)), 0.01)] * 2,
+    "paper_literal AR(1), n=1": [kalman.paper_literal((0.5,), kalman.STATIC_TUNING)],
+}
+# Process noise on ω at Δt = 0 too, so that a run of Δt = ±0 has a fixed point (the shortcut compares
+# Δt = −0 with +0 there: equal, and 0·Δt adds ±0 to a sum that is never −0, the same bits).
+_NOISY = kalman.rate_augmented(MODEL)
+DESIGNS["rate_augmented + Q_const on ω, n=3"] = [
+    dataclasses.replace(_NOISY, q_const=_NOISY.q_const + np.diag([1e-8, 0.0, 0.0]))] * 3
+N_SHORT = 2000
+
+
+def dt_series(kind, n=N_SHORT, seed=3):
+    rng = np.random.default_rng(seed)
+    if kind == "constant":
+        return np.full(n, 1e-3)
+    if kind == "constant, jitter in the middle":
+        dt = np.full(n, 1e-3)
+        dt[n // 2: n // 2 + 5] = rng.uniform(0.9e-3, 1.1e-3, 5)
+        return dt
+    if kind == "alternating":  # 400 Hz stamped in ms
+        return np.resize([2e-3, 3e-3], n)
+    if kind == "period 3":  # 300 Hz stamped in ms
+        return np.resize([3e-3, 3e-3, 4e-3], n)
+    if kind == "random":
+        return rng.uniform(0.9e-3, 1.1e-3, n)
+    if kind == "odd values":  # runs of +0 and −0 (equal, not the same bits), a huge and an infinite Δt
+        dt = np.full(n, 1e-3)
+        dt[3 * n // 20: 7 * n // 20] = 0.0
+        dt[5 * n // 20: 7 * n // 20: 2] = -0.0
+        dt[9 * n // 20] = 1e300
+        dt[n - 50] = np.inf
+        return dt
+    raise ValueError(kind)
+
+
+DT_KINDS = ["constant", "constant, jitter in the middle", "alternating", "period 3", "random", "odd values"]
+
+
+def measurements(n_axes, n=N_SHORT, seed=4):
+    rng = np.random.default_rng(seed)
+    return np.cumsum(rng.normal(0, 0.01, (n, n_axes)), axis=0) + rng.normal(0, 1e-3, (n, n_axes))
+
+
+@pytest.mark.parametrize("kind", DT_KINDS)
+@pytest.mark.parametrize("name", list(DESIGNS))
+def test_shortcut_gives_the_bits_of_the_full_recursion(name, kind):
+    designs = DESIGNS[name]
+    z = measurements(len(designs))
+    if kind != "odd values":
+        # A NaN measurement late in the series (x stays NaN after it). Not with the infinite Δt:
+        # where a NaN from z meets one from ∞ − ∞ IEEE 754 leaves open which one (sign, payload)
+        # comes out, and the compiled loops and the scalars do not pick alike.
+        z[N_SHORT - 20, 0] = np.nan
+    dt = dt_series(kind)
+    fast = kalman.BatchFilter(designs).run(z, dt)
+    full_filter = kalman.BatchFilter(designs, shortcut=False)
+    full = full_filter.run(z, dt)
+    assert_same_bits(fast, full)
+    assert_same_bits(full, kernel_by_hand(designs, z, dt))
+    assert not full_filter.cycle_state[:, kalman._ST_PERIOD].any()
+
+
+def shortcut_on(f):
+    return f.cycle_state[:, kalman._ST_PERIOD] != 0
+
+
+@pytest.mark.parametrize("name", ["rate_augmented AR(2), n=3", "rate_augmented per axis, n=3",
+                                  "rate_augmented AR(3), n=4", "rate_augmented AR(4), n=5"])
+def test_shortcut_turns_off_at_jitter_and_on_again(name):
+    designs = DESIGNS[name]
+    z, dt = measurements(len(designs)), dt_series("constant, jitter in the middle")
+    f = kalman.BatchFilter(designs)
+    m = N_SHORT // 2
+    first = f.run(z[:m], dt[:m])
+    assert shortcut_on(f).all()  # reached within m samples of a constant Δt
+    p_before = f.p.copy()
+    jitter = f.run(z[m:m + 5], dt[m:m + 5])
+    assert not shortcut_on(f).any()
+    assert not np.array_equal(f.p, p_before)
+    rest = f.run(z[m + 5:], dt[m + 5:])
+    assert shortcut_on(f).all()
+    whole = kalman.BatchFilter(designs, shortcut=False).run(z, dt)
+    assert_same_bits([np.concatenate(c) for c in zip(first, jitter, rest, strict=True)], whole)
+
+
+@pytest.mark.parametrize(("kind", "period"), [("alternating", 2), ("period 3", 3)])
+def test_periodic_dt_gives_a_cycle_of_its_period(kind, period):
+    designs = DESIGNS["rate_augmented AR(2), n=3"]
+    f = kalman.BatchFilter(designs)
+    f.run(measurements(3), dt_series(kind))
+    assert (f.cycle_state[:, kalman._ST_PERIOD] == period).all()
+
+
+def test_without_rate_noise_the_cycle_holds_for_any_finite_dt():
+    """paper_literal has Q_rate = 0: Δt does not enter P (for finite Δt), so jitter keeps its fixed point."""
+    designs = DESIGNS["paper_literal AR(2), n=2"]
+    z, dt = measurements(3), dt_series("random")
+    f = kalman.BatchFilter(designs)
+    fast = f.run(z, dt)
+    assert shortcut_on(f).all()
+    assert_same_bits(fast, kalman.BatchFilter(designs, shortcut=False).run(z, dt))
+
+
+def test_setting_p_restarts_the_recursion_from_it():
+    designs = DESIGNS["rate_augmented AR(2), n=3"]
+    z, dt = measurements(3), dt_series("constant")
+    f, g = kalman.BatchFilter(designs), kalman.BatchFilter(designs, shortcut=False)
+    f.run(z[:1000], dt[:1000])
+    g.run(z[:1000], dt[:1000])
+    assert shortcut_on(f).all()
+    f.p = f.p * 1.5
+    g.p = g.p * 1.5
+    assert_same_bits(f.run(z[1000:], dt[1000:]), g.run(z[1000:], dt[1000:]))
+    assert_same_bits([f.p, f.x], [g.p, g.x])
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.sampled_from(list(DESIGNS)), st.sampled_from(DT_KINDS), st.lists(st.integers(0, 600), max_size=8))
+def test_shortcut_in_chunks_equals_the_full_recursion(name, kind, cuts):
+    """Chunk splits anywhere (before, inside or after a cycle) carry the shortcut's state, bit for bit."""
+    designs = DESIGNS[name]
+    n = 600
+    z, dt = measurements(len(designs), n), dt_series(kind, n)
+    whole = kalman.BatchFilter(designs, shortcut=False).run(z, dt)
+    f = kalman.BatchFilter(designs)
+    bounds = [0, *sorted(cuts), n]
+    parts = [f.run(z[a:b], dt[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    assert_same_bits([np.concatenate([p[i] for p in parts]) for i in (0, 1)], whole)
