@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from bridge import calibfile, imu_messages, outputs, router, stream_rates, units
+from bridge import calibfile, imu_messages, outputs, router, spinloop, stream_rates, units
 from bridge.codec import Frame, MavlinkCodec
 from bridge.errors import ConfigError, InputError, MavattError
 from bridge.mcap_writer import McapRecorder
@@ -110,6 +110,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="send our attitude at most this often (default: for every IMU sample)")
     p.add_argument("--status-interval", type=float, default=5.0, metavar="S",
                    help="seconds between status lines on stderr (default: 5; 0: none)")
+    p.add_argument("--spin-ms", type=float, default=0.0, metavar="MS",
+                   help="low latency: keep polling the sockets for MS ms after the last datagram before "
+                        "sleeping, so the core never idles between IMU samples (costs a core at IMU rates "
+                        "above 1000/MS Hz; helps most on virtual machines, whose idle cores wake slowly; "
+                        "default 0: sleep at once)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
@@ -135,6 +140,7 @@ class ServeConfig:
     speed: float = 1.0
     out_rate_hz: float | None = None
     status_interval_s: float = 5.0
+    spin_s: float = 0.0
     stale_s: float = router.STALE_S
     backoff_initial_s: float = 0.25
     backoff_max_s: float = 5.0
@@ -161,6 +167,8 @@ class ServeConfig:
             raise ConfigError(f"--speed must be >= 0, got {args.speed:g}")
         if args.status_interval < 0:
             raise ConfigError("--status-interval must be >= 0")
+        if not (math.isfinite(args.spin_ms) and 0 <= args.spin_ms <= 1000):
+            raise ConfigError(f"--spin-ms must be in [0, 1000], got {args.spin_ms:g}")
         if args.record and not args.record.lower().endswith(".mcap"):
             raise ConfigError(f"--record {args.record}: the file must end in .mcap")
         if args.tlog and not args.tlog.lower().endswith(".tlog"):
@@ -172,7 +180,7 @@ class ServeConfig:
             literal_tuning=args.literal_tuning, imu=args.imu, imu_rate_hz=args.imu_rate, compid=args.compid,
             replace_attitude=args.replace_attitude, use_mag=not args.no_mag, declination_deg=args.declination_deg,
             record=args.record, tlog=args.tlog, uplink=not args.no_uplink, speed=args.speed,
-            out_rate_hz=args.out_rate, status_interval_s=args.status_interval)
+            out_rate_hz=args.out_rate, status_interval_s=args.status_interval, spin_s=args.spin_ms / 1000.0)
 
 
 # Time and the nine acc/gyro/mag fields lead each IMU message's payload, in this order.
@@ -822,7 +830,7 @@ async def serve(config: ServeConfig) -> Service:
 def run(args: argparse.Namespace) -> int:
     """``mavatt serve``: run until Ctrl-C / SIGTERM (or the end of a played tlog)."""
     config = ServeConfig.from_args(args)
-    service = asyncio.run(serve(config))
+    service = spinloop.run(serve(config), config.spin_s)
     for line in service.summary().splitlines():
         logger.info("%s", line)
     return 0
