@@ -8,7 +8,8 @@ start-up and imports included), with its peak RSS from ``os.wait4``:
 
 * ``pymavlink``: ``mavutil.mavlink_connection(path)`` and ``recv_match(type='RAW_IMU')``
   until None — the bare loop that reads the IMU, nothing else;
-* ``scan``: ``bridge.logscan.scan`` only (read, frame, CRC-check, decode);
+* ``scan``: ``bridge.logscan.scan`` only (read, frame, CRC-check, decode, all of it kept in
+  memory as calib uses it; replay streams instead);
 * ``paper`` / ``fused``: ``python -m bridge replay LOG -o out.csv --mode MODE --no-progress``.
 
 A first ``fused`` run on the short log with an empty numba cache (``NUMBA_CACHE_DIR``) gives
@@ -107,16 +108,16 @@ def main(argv: list[str] | None = None) -> int:
             base, base_rss = run_child([py, "-c", PYMAVLINK_LOOP, str(path)])
             rows.append((label, duration, size_mb, "pymavlink recv_match loop", base, base_rss, 1.0))
             t, rss = run_child([py, "-c", SCAN_ONLY, str(path)])
-            rows.append((label, duration, size_mb, "logscan.scan only", t, rss, base / t))
+            rows.append((label, duration, size_mb, "logscan.scan (whole log in memory)", t, rss, base / t))
             for mode in ("paper", "fused"):
                 t, rss = run_child(replay + [str(path), "-o", out_csv, "--mode", mode, "--no-progress"])
                 rows.append((label, duration, size_mb, f"mavatt replay -o csv --mode {mode}", t, rss, base / t))
     print(f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs; every row a child process, wall time "
           "from start to exit")
-    print(f"{'log':<6} {'IMU samples':>11} {'MB':>6}  {'what':<36} {'time s':>7} {'peak RSS MiB':>12} "
+    print(f"{'log':<6} {'IMU samples':>11} {'MB':>6}  {'what':<38} {'time s':>7} {'peak RSS MiB':>12} "
           f"{'× faster':>8}")
     for label, duration, size_mb, what, t, rss, ratio in rows:
-        print(f"{label:<6} {int(duration * 1000):>11} {size_mb:>6.0f}  {what:<36} {t:>7.2f} {rss:>12.0f} "
+        print(f"{label:<6} {int(duration * 1000):>11} {size_mb:>6.0f}  {what:<38} {t:>7.2f} {rss:>12.0f} "
               f"{ratio:>8.1f}")
     print(f"numba compile (first fused replay of the short log, empty cache): {cold:.2f} s; "
           f"same run with the cache: {warm:.2f} s; one-time cost {cold - warm:.2f} s")
