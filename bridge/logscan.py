@@ -166,6 +166,32 @@ def scan_per_frame(path: str | os.PathLike[str], progress: Callable[[int], None]
 _DECODED_IDS = np.array(sorted(DECODED), dtype=np.int64)
 
 
+def _groups(ids: np.ndarray, sysids: np.ndarray, counts: Counter) -> list[tuple[int, int, np.ndarray]]:
+    """Count the chunk's messages by msgid into ``counts`` (a new msgid enters at its first
+    appearance) and return, for the msgids mavatt decodes, (msgid, sysid, record indices)
+    in the order each pair first appears."""
+    if not ids.size:
+        return []
+    if int(ids.max()) >= 1 << 16:  # MAVLink 2 ids reach 2²⁴: too large for a count table
+        uniq, first, cnt = np.unique(ids, return_index=True, return_counts=True)
+    else:
+        cnt_all = np.bincount(ids)
+        uniq = np.flatnonzero(cnt_all)
+        cnt = cnt_all[uniq]
+        first = np.array([int(np.argmax(ids == m)) if int(m) not in counts else 0 for m in uniq], np.int64)
+    for j in np.argsort(first, kind="stable"):
+        counts[int(uniq[j])] += int(cnt[j])
+    groups = []
+    for m in uniq[np.isin(uniq, _DECODED_IDS)]:
+        mask = ids == m
+        present = np.flatnonzero(np.bincount(sysids[mask], minlength=256))
+        for sid in present:
+            sel = np.flatnonzero(mask) if present.size == 1 else np.flatnonzero(mask & (sysids == sid))
+            groups.append((int(m), int(sid), sel))
+    groups.sort(key=lambda g: int(g[2][0]))
+    return groups
+
+
 @dataclass
 class DecodedChunk:
     """What one chunk of a log holds for mavatt, decoded: per (sysid, IMU source name) the raw
@@ -199,19 +225,12 @@ class ChunkScan:
             yield self._decode(chunk)
 
     def _decode(self, chunk: fastscan.Chunk) -> DecodedChunk:
-        ids = chunk.msgid
-        uniq, first, cnt = np.unique(ids, return_index=True, return_counts=True)
-        for j in np.argsort(first, kind="stable"):
-            self.counts[int(uniq[j])] += int(cnt[j])
         streams: dict[tuple[int, str], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         references: dict[tuple[int, str], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         out = DecodedChunk(streams, references, self.stats.bytes_total)
-        sel_all = np.flatnonzero(np.isin(ids, _DECODED_IDS))
-        if not sel_all.size:
+        groups = _groups(chunk.msgid, chunk.sysid, self.counts)
+        if not groups:
             return out
-        keys = ids[sel_all] * 256 + chunk.sysid[sel_all]
-        group_keys, group_first = np.unique(keys, return_index=True)
-        groups = [(int(g) >> 8, int(g) & 0xFF, sel_all[keys == g]) for g in group_keys[np.argsort(group_first)]]
         # IMU messages first: SIM_STATE/SIMSTATE take the time of the latest IMU message before them.
         imu_rec: dict[int, list[np.ndarray]] = defaultdict(list)
         imu_t: dict[int, list[np.ndarray]] = defaultdict(list)
@@ -255,7 +274,8 @@ class ChunkScan:
                 q = _from_euler_each(arr["roll"], arr["pitch"], arr["yaw"])
             references[(sysid, kind)] = (rec, t, q)
 
-        for k in sel_all[ids[sel_all] == PARAM_VALUE]:
+        param_groups = [g[2] for g in groups if g[0] == PARAM_VALUE]
+        for k in np.sort(np.concatenate(param_groups)) if param_groups else ():
             msg = self.codec.decode(_make_frame(chunk.frame_bytes(int(k)), 0, int(chunk.length[k]), True))
             if msg is None:
                 continue
