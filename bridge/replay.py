@@ -33,7 +33,8 @@ import sys
 
 from bridge import calibfile, imu_messages, logformat, logscan, outputs, replay_stream, units
 from bridge.errors import ConfigError, InputError, MavattError
-from bridge.replay_chunks import Collected, Collector, Sink
+from bridge.replay_chunks import Collected, Collector, Sink, close_all
+from bridge.sink_thread import SinkThread
 from calib.model import Calibration
 from estimator.attitude import MODES, EstimatorParams
 
@@ -115,7 +116,9 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
                 progress=None, *, chunk_bytes: int | None = None, decide_bytes: int | None = None) -> dict:
     """Replay one log into ``sinks`` (:mod:`bridge.replay_stream`, bounded memory) and return
     its summary. On failure every sink is closed with None (it removes its file) and the
-    error propagates. ``chunk_bytes``, ``decide_bytes``: see :class:`bridge.logscan.StreamedLog`."""
+    error propagates. The sinks run in a thread of their own (:class:`bridge.sink_thread.SinkThread`),
+    overlapping the estimation. ``chunk_bytes``, ``decide_bytes``: see :class:`bridge.logscan.StreamedLog`."""
+    sinks = [SinkThread(sinks)] if sinks else []
     try:
         log = logscan.StreamedLog(path, progress, decide_bytes, chunk_bytes)
         scale = _raw_scale(cal)
@@ -160,18 +163,6 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
     })
     close_all(sinks, summary)
     return summary
-
-
-def close_all(sinks: list[Sink], summary: dict) -> None:
-    """Close every sink with the summary; when one fails, the rest are closed as failed (their
-    files removed) and the first error propagates."""
-    for k, sink in enumerate(sinks):
-        try:
-            sink.close(summary)
-        except BaseException:
-            for rest in sinks[k + 1:]:
-                rest.close(None)
-            raise
 
 
 def replay_file(path: str, args: argparse.Namespace, cal: Calibration | None, progress=None,

@@ -77,6 +77,18 @@ class Sink(Protocol):
     def close(self, summary: dict | None) -> None: ...
 
 
+def close_all(sinks: list[Sink], summary: dict) -> None:
+    """Close every sink with the summary; when one fails, the rest are closed as failed (their
+    files removed) and the first error propagates."""
+    for k, sink in enumerate(sinks):
+        try:
+            sink.close(summary)
+        except BaseException:
+            for rest in sinks[k + 1:]:
+                rest.close(None)
+            raise
+
+
 @dataclass
 class Collected:
     """A whole replay in memory: the concatenated :class:`EstimateChunk` fields, the
