@@ -86,6 +86,15 @@ class DifferenceSums:
                    self.sum_sq, self.max)
         self.samples += q_est.shape[0]
 
+    def add_paired(self, est_t_usec: NDArray[np.int64], q_est: NDArray[np.float64], aligned: NDArray[np.bool_],
+                   ref_t_usec: NDArray[np.int64], q_ref: NDArray[np.float64], tolerance_usec: float) -> None:
+        """:meth:`add` of the pairs :func:`pair_by_time` finds whose estimate is ``aligned``
+        (``est_t_usec`` increasing), in one compiled pass."""
+        c = np.ascontiguousarray
+        self.samples += _pair_and_add(c(est_t_usec, np.int64), c(q_est, np.float64), c(aligned, np.bool_),
+                                      c(ref_t_usec, np.int64), c(q_ref, np.float64), float(tolerance_usec),
+                                      self.sum_sq, self.max)
+
     def result(self, has_heading: bool) -> Difference | None:
         if self.samples == 0:
             return None
@@ -98,27 +107,54 @@ class DifferenceSums:
 def _add_pairs(q_est, q_ref, sum_sq, max_abs):  # pragma: no cover - compiled
     """Per pair: |Δroll|, |Δpitch|, |Δyaw| (wrapped) and the rotation angle of p ⊗ q*, in degrees,
     into ``sum_sq`` (4,) (squares) and ``max_abs`` (4,)."""
-    deg = 180.0 / math.pi
     for k in range(q_est.shape[0]):
-        pw, px, py, pz = q_est[k, 0], q_est[k, 1], q_est[k, 2], q_est[k, 3]
-        qw, qx, qy, qz = q_ref[k, 0], q_ref[k, 1], q_ref[k, 2], q_ref[k, 3]
-        r1, p1, y1 = quat.to_euler_scalar(pw, px, py, pz)
-        r2, p2, y2 = quat.to_euler_scalar(qw, qx, qy, qz)
-        pn = math.sqrt(pw * pw + px * px + py * py + pz * pz)
-        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        pw, px, py, pz = pw / pn, px / pn, py / pn, pz / pn
-        qw, qx, qy, qz = qw / qn, -qx / qn, -qy / qn, -qz / qn  # conjugate
-        dw = pw * qw - px * qx - py * qy - pz * qz
-        dx = pw * qx + px * qw + py * qz - pz * qy
-        dy = pw * qy - px * qz + py * qw + pz * qx
-        dz = pw * qz + px * qy - py * qx + pz * qw
-        errors = (abs(quat.wrap_angle_scalar(r1 - r2)), abs(p1 - p2), abs(quat.wrap_angle_scalar(y1 - y2)),
-                  abs(2.0 * math.atan2(math.sqrt(dx * dx + dy * dy + dz * dz), abs(dw))))
-        for j in range(4):
-            e = errors[j] * deg
-            sum_sq[j] += e * e
-            if e > max_abs[j]:
-                max_abs[j] = e
+        _add_pair(q_est, k, q_ref, k, sum_sq, max_abs)
+
+
+@numba.njit(cache=True, nogil=True)
+def _pair_and_add(est_t, est_q, aligned, ref_t, ref_q, tolerance_usec, sum_sq, max_abs):  # pragma: no cover
+    """:func:`pair_by_time` of ``ref_t`` among ``est_t``, then :func:`_add_pairs` of the pairs
+    whose estimate is aligned, in the references' order, without the intermediate arrays.
+    Returns the number of pairs added."""
+    n = est_t.size
+    if n == 0:
+        return 0
+    right = np.searchsorted(est_t, ref_t)
+    added = 0
+    for j in range(ref_t.size):
+        r = min(right[j], n - 1)
+        left = max(r - 1, 0)
+        t = ref_t[j]
+        i = left if abs(est_t[left] - t) <= abs(est_t[r] - t) else r
+        if abs(est_t[i] - t) <= tolerance_usec and aligned[i]:
+            _add_pair(est_q, i, ref_q, j, sum_sq, max_abs)
+            added += 1
+    return added
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _add_pair(q_est, i, q_ref, j, sum_sq, max_abs):  # pragma: no cover - compiled
+    """One pair of :func:`_add_pairs`: row ``i`` of ``q_est`` against row ``j`` of ``q_ref``."""
+    deg = 180.0 / math.pi
+    pw, px, py, pz = q_est[i, 0], q_est[i, 1], q_est[i, 2], q_est[i, 3]
+    qw, qx, qy, qz = q_ref[j, 0], q_ref[j, 1], q_ref[j, 2], q_ref[j, 3]
+    r1, p1, y1 = quat.to_euler_scalar(pw, px, py, pz)
+    r2, p2, y2 = quat.to_euler_scalar(qw, qx, qy, qz)
+    pn = math.sqrt(pw * pw + px * px + py * py + pz * pz)
+    qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    pw, px, py, pz = pw / pn, px / pn, py / pn, pz / pn
+    qw, qx, qy, qz = qw / qn, -qx / qn, -qy / qn, -qz / qn  # conjugate
+    dw = pw * qw - px * qx - py * qy - pz * qz
+    dx = pw * qx + px * qw + py * qz - pz * qy
+    dy = pw * qy - px * qz + py * qw + pz * qx
+    dz = pw * qz + px * qy - py * qx + pz * qw
+    errors = (abs(quat.wrap_angle_scalar(r1 - r2)), abs(p1 - p2), abs(quat.wrap_angle_scalar(y1 - y2)),
+              abs(2.0 * math.atan2(math.sqrt(dx * dx + dy * dy + dz * dz), abs(dw))))
+    for k in range(4):
+        e = errors[k] * deg
+        sum_sq[k] += e * e
+        if e > max_abs[k]:
+            max_abs[k] = e
 
 
 @dataclass
@@ -210,8 +246,9 @@ class StreamPairing:
         latest = int(run.t[-1]) if run.t.size else None
         ready = np.ones(t_ref.size, bool) if run.closed or t_ref.size > self.MAX_PENDING else (
             t_ref <= latest if latest is not None else np.zeros(t_ref.size, bool))
-        if ready.any():
-            i_est, i_ref = pair_by_time(run.t, t_ref[ready], self.tolerance_usec)
-            keep = run.aligned[i_est]
-            self.sums.add(run.q[i_est[keep]], q_ref[ready][i_ref[keep]])
-        run.pending = [(t_ref[~ready], q_ref[~ready])] if not ready.all() else None
+        if ready.all():
+            self.sums.add_paired(run.t, run.q, run.aligned, t_ref, q_ref, self.tolerance_usec)
+            run.pending = None
+        else:
+            self.sums.add_paired(run.t, run.q, run.aligned, t_ref[ready], q_ref[ready], self.tolerance_usec)
+            run.pending = [(t_ref[~ready], q_ref[~ready])]

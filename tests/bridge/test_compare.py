@@ -46,6 +46,25 @@ def test_sums_equal_numpy_difference(has_heading: bool) -> None:
             assert getattr(got, name) == value, name
 
 
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n_est=st.integers(0, 60), n_ref=st.integers(0, 60),
+       tolerance=st.sampled_from([0.0, 400.0, 1500.0, 1e9]))
+def test_compiled_pairing_adds_what_pair_by_time_pairs(seed: int, n_est: int, n_ref: int, tolerance: float) -> None:
+    rng = np.random.default_rng(seed)
+    est_t = np.sort(rng.integers(0, 20_000, n_est)).astype(np.int64)  # increasing, ties allowed
+    ref_t = rng.integers(-2_000, 22_000, n_ref).astype(np.int64)  # any order
+    q_est, q_ref = random_quaternions(rng, n_est), random_quaternions(rng, n_ref)
+    aligned = rng.random(n_est) < 0.8
+    i_est, i_ref = compare.pair_by_time(est_t, ref_t, tolerance)
+    keep = aligned[i_est]
+    expected = compare.DifferenceSums("X")
+    expected.add(q_est[i_est[keep]], q_ref[i_ref[keep]])
+    got = compare.DifferenceSums("X")
+    got.add_paired(est_t, q_est, aligned, ref_t, q_ref, tolerance)
+    assert got.samples == expected.samples
+    assert got.sum_sq.tobytes() == expected.sum_sq.tobytes() and got.max.tobytes() == expected.max.tobytes()
+
+
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), cuts=st.lists(st.integers(0, 400), max_size=6))
 def test_streamed_pairing_equals_whole_runs(seed: int, cuts: list[int]) -> None:
