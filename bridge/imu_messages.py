@@ -152,22 +152,19 @@ def to_si(stream: RawStream, scale: units.RawScale = units.ARDUPILOT_SCALE, magn
     streaming reader decides it on the log's start); None: :func:`mag_factor` of this stream.
     """
     t, v, _ = stream.arrays()
-    acc, gyro, mag = v[:, 0:3], v[:, 3:6], v[:, 6:9]
-    finite = np.all(np.isfinite(v[:, :6]), axis=1)
-    mag = np.where(np.isfinite(mag), mag, 0.0)
     rescaled = False
     if stream.source.floats:
+        acc, gyro, mag = v[:, 0:3], v[:, 3:6], v[:, 6:9]
+        finite = np.all(np.isfinite(v[:, :6]), axis=1)
+        mag_si = np.where(np.isfinite(mag), mag, 0.0)
         saturated = np.zeros(t.size, dtype=bool)
         factor = mag_factor(stream) if magnetometer_factor is None else magnetometer_factor
         if factor != 1.0:
             rescaled = True
-            mag = mag * factor
-        gyro_si, acc_si, mag_si = gyro.astype(float), acc.astype(float), mag
+            mag_si = mag_si * factor
+        gyro_si, acc_si = gyro.astype(float), acc.astype(float)
     else:
-        limit = (units.INT16_MIN, units.INT16_MAX)
-        saturated = np.any(np.isin(v[:, :6], limit), axis=1)
-        gyro_si, acc_si, mag_si = units.scaled_to_si(np.where(finite[:, None], acc, 0),
-                                                     np.where(finite[:, None], gyro, 0), mag, scale)
+        gyro_si, acc_si, mag_si, finite, saturated = units.scaled_rows_to_si(v, scale)
     valid = finite & ~saturated
     return Samples(
         t_usec=t,

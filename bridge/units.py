@@ -20,8 +20,10 @@ Inside mavatt everything is SI: rad/s, m/s², gauss.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -84,6 +86,45 @@ def scaled_to_si(
         acc * scale.accel_m_s2_per_count,
         np.asarray(mag, dtype=float) * scale.mag_gauss_per_count,
     )
+
+
+def scaled_rows_to_si(values: NDArray[np.float64], scale: RawScale = ARDUPILOT_SCALE) -> tuple[NDArray, ...]:
+    """Rows of RAW_IMU / SCALED_IMU* fields (N, 9: accel, gyro, mag counts, as floats) → gyro
+    rad/s, accel m/s², mag gauss (N, 3 each), ``finite`` and ``saturated`` (N,), in one compiled
+    pass. The numbers of :func:`scaled_to_si` after what :func:`bridge.imu_messages.to_si` does
+    first: a row with a non-finite gyro or accel field has zero gyro and accel, a non-finite
+    mag field is 0; a row is saturated when a gyro or accel field sits at an int16 limit."""
+    v = np.ascontiguousarray(values, dtype=np.float64)
+    n = v.shape[0]
+    gyro, acc, mag = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    finite, saturated = np.empty(n, np.bool_), np.empty(n, np.bool_)
+    _scaled_rows(v, scale.accel_m_s2_per_count, scale.gyro_rad_s_per_count, scale.mag_gauss_per_count,
+                 scale.truncated, gyro, acc, mag, finite, saturated)
+    return gyro, acc, mag, finite, saturated
+
+
+@numba.njit(cache=True, nogil=True)
+def _scaled_rows(v, acc_scale, gyro_scale, mag_scale, truncated, gyro, acc, mag, finite, saturated
+                 ):  # pragma: no cover - compiled
+    for k in range(v.shape[0]):
+        ok = True
+        sat = False
+        for j in range(6):
+            x = v[k, j]
+            ok = ok and math.isfinite(x)
+            sat = sat or x == INT16_MIN or x == INT16_MAX
+        finite[k] = ok
+        saturated[k] = sat
+        for j in range(3):
+            a = v[k, j] if ok else 0.0
+            g = v[k, 3 + j] if ok else 0.0
+            if truncated:  # _untruncate: x + ½·sign(x)
+                a = a + 0.5 * (1.0 if a > 0 else (-1.0 if a < 0 else 0.0))
+                g = g + 0.5 * (1.0 if g > 0 else (-1.0 if g < 0 else 0.0))
+            acc[k, j] = a * acc_scale
+            gyro[k, j] = g * gyro_scale
+            m = v[k, 6 + j]
+            mag[k, j] = (m if math.isfinite(m) else 0.0) * mag_scale
 
 
 def si_to_scaled(

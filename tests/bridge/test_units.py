@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from bridge import units
@@ -196,3 +198,32 @@ def test_round_trip_si_to_scaled_to_si_within_one_count() -> None:
     # untruncation centres the error: at most half a count away from zero
     assert np.max(np.abs(gyro_back - gyro)[np.abs(gyro) >= 1e-3]) <= 0.5e-3 + 1e-12
     assert abs(np.mean(gyro_back - gyro)) < 2e-5
+
+
+def _scaled_rows_numpy(v: np.ndarray, scale: units.RawScale) -> tuple[np.ndarray, ...]:
+    """What to_si did with numpy before the compiled pass: the reference for scaled_rows_to_si."""
+    acc, gyro, mag = v[:, 0:3], v[:, 3:6], v[:, 6:9]
+    finite = np.all(np.isfinite(v[:, :6]), axis=1)
+    mag = np.where(np.isfinite(mag), mag, 0.0)
+    saturated = np.any(np.isin(v[:, :6], (units.INT16_MIN, units.INT16_MAX)), axis=1)
+    gyro_si, acc_si, mag_si = units.scaled_to_si(np.where(finite[:, None], acc, 0),
+                                                 np.where(finite[:, None], gyro, 0), mag, scale)
+    return gyro_si, acc_si, mag_si, finite, saturated
+
+
+_FIELD_VALUES = st.one_of(st.integers(units.INT16_MIN, units.INT16_MAX).map(float),
+                          st.sampled_from([0.0, -0.0, np.nan, np.inf, -np.inf, float(units.INT16_MIN),
+                                           float(units.INT16_MAX), 0.25, -7.5]))
+
+
+@settings(max_examples=200, deadline=None)
+@given(rows=st.lists(st.lists(_FIELD_VALUES, min_size=9, max_size=9), max_size=40),
+       truncated=st.booleans(), gyro_scale=st.sampled_from([1e-3, 0.0010652, 2.5e-4]))
+def test_compiled_scaled_rows_match_the_numpy_conversion_bit_for_bit(rows, truncated, gyro_scale) -> None:
+    v = np.array(rows, dtype=float).reshape(-1, 9)
+    scale = units.RawScale(gyro_rad_s_per_count=gyro_scale, truncated=truncated)
+    got = units.scaled_rows_to_si(v, scale)
+    want = _scaled_rows_numpy(v, scale)
+    for g, w in zip(got, want, strict=True):
+        assert g.dtype == w.dtype and g.shape == w.shape
+        assert g.tobytes() == w.tobytes()
