@@ -64,17 +64,41 @@ def _tables() -> tuple[NDArray[np.int64], ...]:
 _TABLES = _tables()
 
 
+def _crc_tables() -> NDArray[np.int64]:
+    """Slicing-by-8 tables of the MCRF4XX (X.25) CRC, reflected polynomial 0x8408: row k maps a
+    byte to its effect on the register after it and k more bytes."""
+    t = np.zeros((8, 256), np.int64)
+    for i in range(256):
+        c = i
+        for _ in range(8):
+            c = (c >> 1) ^ 0x8408 if c & 1 else c >> 1
+        t[0, i] = c
+    for k in range(1, 8):
+        t[k] = (t[k - 1] >> 8) ^ t[0, t[k - 1] & 0xFF]
+    return t
+
+
+_CRC = _crc_tables()
+
+
 @numba.njit(cache=True, nogil=True)
 def _crc_x25(buf, start, end, extra):  # pragma: no cover - compiled
-    """MCRF4XX (X.25) CRC of buf[start:end] then the byte ``extra``, from 0xFFFF."""
+    """MCRF4XX (X.25) CRC of buf[start:end] then the byte ``extra``, from 0xFFFF.
+
+    Eight bytes a step (slicing-by-8): the register meets only the first two, the other six
+    index their tables directly, so the eight lookups run in parallel (≈4× byte by byte).
+    """
+    t = _CRC
     crc = np.int64(0xFFFF)
-    for k in range(start, end):
-        tmp = (np.int64(buf[k]) ^ crc) & 0xFF
-        tmp = (tmp ^ (tmp << 4)) & 0xFF
-        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
-    tmp = (extra ^ crc) & 0xFF
-    tmp = (tmp ^ (tmp << 4)) & 0xFF
-    return ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+    j = start
+    while j + 8 <= end:
+        crc = (t[7, (crc ^ buf[j]) & 0xFF] ^ t[6, ((crc >> 8) ^ buf[j + 1]) & 0xFF] ^ t[5, buf[j + 2]]
+               ^ t[4, buf[j + 3]] ^ t[3, buf[j + 4]] ^ t[2, buf[j + 5]] ^ t[1, buf[j + 6]] ^ t[0, buf[j + 7]])
+        j += 8
+    while j < end:
+        crc = (crc >> 8) ^ t[0, (crc ^ buf[j]) & 0xFF]
+        j += 1
+    return (crc >> 8) ^ t[0, (crc ^ extra) & 0xFF]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -198,57 +222,17 @@ def _contiguous(buf, i, v2_full, v1_base, v1_full, pos_out, len_out, r, most):  
 
 
 @numba.njit(cache=True, nogil=True)
-def _crc_byte(crc, b):  # pragma: no cover - compiled
-    """One byte of the MCRF4XX (X.25) CRC, as in :func:`_crc_x25`."""
-    tmp = (np.int64(b) ^ crc) & 0xFF
-    tmp = (tmp ^ (tmp << 4)) & 0xFF
-    return ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
-
-
-@numba.njit(cache=True, nogil=True)
-def _crc_span(buf, p, v2_extra, v1_extra):  # pragma: no cover - compiled
-    """(start, end, crc_extra) of the CRC of the frame at ``p``: header after the magic, payload."""
-    plen = np.int64(buf[p + 1])
-    if buf[p] == 0xFD:
-        msgid = np.int64(buf[p + 7]) | (np.int64(buf[p + 8]) << 8) | (np.int64(buf[p + 9]) << 16)
-        return p + 1, p + 10 + plen, v2_extra[msgid]
-    return p + 1, p + 6 + plen, v1_extra[np.int64(buf[p + 5])]
-
-
-@numba.njit(cache=True, nogil=True)
-def _crc_checks(buf, end, crc):  # pragma: no cover - compiled
-    return crc == (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8))
-
-
-@numba.njit(cache=True, nogil=True)
 def _first_bad_crc(buf, pos, r0, r1, v2_extra, v1_extra):  # pragma: no cover - compiled
-    """Index of the first candidate in [r0, r1) whose CRC fails (r1 when none).
-
-    Two frames at a time, their bytes interleaved: each CRC is a serial chain of dependent
-    steps, so two independent chains keep the processor busy (≈1.5× one at a time).
-    """
-    k = r0
-    while k + 1 < r1:
-        s1, e1, x1 = _crc_span(buf, pos[k], v2_extra, v1_extra)
-        s2, e2, x2 = _crc_span(buf, pos[k + 1], v2_extra, v1_extra)
-        c1 = np.int64(0xFFFF)
-        c2 = np.int64(0xFFFF)
-        common = min(e1 - s1, e2 - s2)
-        for j in range(common):
-            c1 = _crc_byte(c1, buf[s1 + j])
-            c2 = _crc_byte(c2, buf[s2 + j])
-        for j in range(s1 + common, e1):
-            c1 = _crc_byte(c1, buf[j])
-        for j in range(s2 + common, e2):
-            c2 = _crc_byte(c2, buf[j])
-        if not _crc_checks(buf, e1, _crc_byte(c1, x1)):
-            return k
-        if not _crc_checks(buf, e2, _crc_byte(c2, x2)):
-            return k + 1
-        k += 2
-    if k < r1:
-        s1, e1, x1 = _crc_span(buf, pos[k], v2_extra, v1_extra)
-        if not _crc_checks(buf, e1, _crc_x25(buf, s1, e1, x1)):
+    """Index of the first candidate in [r0, r1) whose CRC fails (r1 when none)."""
+    for k in range(r0, r1):
+        p = pos[k]
+        plen = np.int64(buf[p + 1])
+        if buf[p] == 0xFD:
+            msgid = np.int64(buf[p + 7]) | (np.int64(buf[p + 8]) << 8) | (np.int64(buf[p + 9]) << 16)
+            end, extra = p + 10 + plen, v2_extra[msgid]
+        else:
+            end, extra = p + 6 + plen, v1_extra[np.int64(buf[p + 5])]
+        if _crc_x25(buf, p + 1, end, extra) != (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8)):
             return k
     return r1
 

@@ -14,7 +14,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as v20
+from pymavlink.generator.mavcrc import x25crc
 
 from bridge import fastscan, logscan
 from bridge.errors import InputError
@@ -222,3 +225,13 @@ def test_wire_dtype_matches_pymavlink() -> None:
     row = np.frombuffer(payload, dt)[0]
     for name in msg.fieldnames:
         np.testing.assert_array_equal(np.asarray(row[name], dtype=float), np.asarray(getattr(msg, name), dtype=float))
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.binary(max_size=300), start=st.integers(0, 12), extra=st.integers(0, 255))
+def test_sliced_crc_equals_pymavlinks_x25(data: bytes, start: int, extra: int) -> None:
+    start = min(start, len(data))
+    expected = x25crc(data[start:])
+    expected.accumulate(bytes([extra]))
+    buf = np.frombuffer(data, np.uint8)
+    assert fastscan._crc_x25(buf, start, len(data), extra) == expected.crc
