@@ -22,6 +22,7 @@ import logging
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -55,8 +56,7 @@ class _Counts:
     intervals: NDArray[np.int64] = field(default_factory=lambda: np.zeros(_INTERVAL_BINS, np.int64))
 
     def add_intervals(self, steps: NDArray[np.int64]) -> None:
-        if steps.size:
-            self.intervals += np.bincount(np.minimum(steps, _INTERVAL_BINS - 1), minlength=_INTERVAL_BINS)
+        _count_into(self.intervals, np.ascontiguousarray(steps, np.int64))
 
     def median_interval(self) -> float:
         """np.median of every forward interval within runs (exact unless the median is ≥ ~1 s)."""
@@ -67,6 +67,14 @@ class _Counts:
         lo = int(np.searchsorted(cum, (n - 1) // 2, side="right"))
         hi = int(np.searchsorted(cum, n // 2, side="right"))
         return 0.5 * (lo + hi)
+
+
+@numba.njit(cache=True, nogil=True)
+def _count_into(counts, steps):  # pragma: no cover - compiled
+    """counts[step clipped to the bins] += 1 for each step (a histogram that never reallocates)."""
+    last = counts.size - 1
+    for s in steps:
+        counts[max(0, min(s, last))] += 1
 
 
 @dataclass(frozen=True)
