@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v20 import ardupilotmega as _v20
 
 from bridge.codec import _V1_INFO, _V2_INFO, HEADER_LEN_V1, HEADER_LEN_V2, MAGIC_V1, MAGIC_V2
-from bridge.tlog import TlogStats, chunk_end, read_chunks
+from bridge.tlog import TlogStats, chunk_end, open_log, read_into
 
 __all__ = ["Chunk", "payloads", "records", "wire_dtype"]
 
@@ -303,38 +303,46 @@ class Chunk:
 
 def records(path: str | os.PathLike[str], stats: TlogStats, chunk_bytes: int = DEFAULT_CHUNK_BYTES
             ) -> Iterator[Chunk]:
-    """Stream the tlog's records chunk by chunk, filling ``stats`` as TlogReader does."""
+    """Stream the tlog's records chunk by chunk, filling ``stats`` as TlogReader does.
+
+    The chunks share one buffer: a :class:`Chunk`'s ``data`` is valid until the next chunk is
+    asked for (its decoded payloads are copies and stay valid).
+    """
     if chunk_bytes < 1:
         raise ValueError(f"chunk_bytes must be >= 1, got {chunk_bytes}")
     held = np.zeros(0, np.uint8)
     i = expect = _TS_LEN
     acc = 0
     first = 0
-    chunks = read_chunks(os.fspath(path), chunk_bytes)
-    while True:
-        chunk = next(chunks, b"")
-        eof = not chunk
-        stats.bytes_total += len(chunk)
-        new = np.frombuffer(chunk, np.uint8)
-        buf = np.concatenate((held, new)) if held.size else new
-        pos, length, i, expect, acc, skipped, bad, unknown, truncated = _frame_buffer(
-            buf, i, expect, acc, eof, *_TABLES)
-        stats.bytes_skipped += skipped
-        stats.bad_frames += bad
-        stats.unknown_msgid += unknown
-        stats.truncated_tail |= truncated
-        stats.records += pos.size
-        if pos.size:
-            msgid, sysid, header = _headers(buf, pos)
-            yield Chunk(buf, pos, length, header, msgid, sysid, first)
-            first += pos.size
-        k = chunk_end(stats, buf.size, acc, i, expect, eof)
-        if k is None:
-            return
-        held = buf[k:].copy()
-        i -= k
-        expect -= k
-        acc = 0
+    store = np.empty(0, np.uint8)
+    with open_log(os.fspath(path)) as f:
+        while True:
+            # The bytes held over from the last chunk, then the next chunk_bytes of the file.
+            if store.size < held.size + chunk_bytes:
+                store = np.empty(held.size + chunk_bytes, np.uint8)
+            store[:held.size] = held
+            got = read_into(f, store[held.size:held.size + chunk_bytes])
+            eof = got == 0
+            stats.bytes_total += got
+            buf = store[:held.size + got]
+            pos, length, i, expect, acc, skipped, bad, unknown, truncated = _frame_buffer(
+                buf, i, expect, acc, eof, *_TABLES)
+            stats.bytes_skipped += skipped
+            stats.bad_frames += bad
+            stats.unknown_msgid += unknown
+            stats.truncated_tail |= truncated
+            stats.records += pos.size
+            if pos.size:
+                msgid, sysid, header = _headers(buf, pos)
+                yield Chunk(buf, pos, length, header, msgid, sysid, first)
+                first += pos.size
+            k = chunk_end(stats, buf.size, acc, i, expect, eof)
+            if k is None:
+                return
+            held = buf[k:].copy()
+            i -= k
+            expect -= k
+            acc = 0
 
 
 @numba.njit(cache=True, nogil=True)

@@ -20,7 +20,7 @@ import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from types import TracebackType
-from typing import BinaryIO
+from typing import TYPE_CHECKING, BinaryIO
 
 from bridge.codec import (
     _BAD_CRC,
@@ -36,6 +36,9 @@ from bridge.codec import (
     _scan,
 )
 from bridge.errors import InputError, MavattError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 logger = logging.getLogger(__name__)
 
@@ -148,14 +151,33 @@ def _with_eof(chunks: Iterator[bytes]) -> Iterator[bytes]:
     yield b""
 
 
+def open_log(name: str) -> BinaryIO:
+    """The log opened for reading, unbuffered; OS errors as :class:`InputError`."""
+    try:
+        return open(name, "rb", buffering=0)
+    except OSError as exc:
+        raise InputError(f"cannot open tlog {name}: {exc.strerror or exc}") from exc
+
+
+def read_into(f: BinaryIO, out: np.ndarray) -> int:
+    """Fill ``out`` (uint8) from ``f`` as far as the file goes: the bytes read (0 at the end)."""
+    view = memoryview(out).cast("B")
+    done = 0
+    while done < len(view):
+        try:
+            n = f.readinto(view[done:])
+        except OSError as exc:
+            raise InputError(f"cannot read tlog {f.name}: {exc.strerror or exc}") from exc
+        if not n:
+            break
+        done += n
+    return done
+
+
 def read_chunks(path: str | os.PathLike[str], chunk_size: int) -> Iterator[bytes]:
     """The file's bytes in chunks, mapping OS errors to :class:`InputError`."""
     name = os.fspath(path)
-    try:
-        f = open(name, "rb")
-    except OSError as exc:
-        raise InputError(f"cannot open tlog {name}: {exc.strerror or exc}") from exc
-    with f:
+    with open_log(name) as f:
         while True:
             try:
                 chunk = f.read(chunk_size)
