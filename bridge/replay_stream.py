@@ -164,14 +164,16 @@ class StreamReplay:
         starts = np.flatnonzero(verdicts[keep] == Verdict.RESET)
         if not self._runs and used.size and (starts.size == 0 or starts[0] != 0):
             starts = np.concatenate([[0], starts])
-        accel = samples.accel_m_s2[used]
-        mag = samples.mag_gauss[used]
+        # Every sample of a chunk is used, in the common case: then no copies.
+        pick = (lambda a: a) if used.size == t_usec.size else (lambda a: a[used])
+        accel = pick(samples.accel_m_s2)
+        mag = pick(samples.mag_gauss)
         if self._accel_bias is not None:
             accel = accel - self._accel_bias
             mag = np.where(np.any(mag != 0, axis=1, keepdims=True), mag - self._mag_offset, 0.0)
-        t = samples.t_usec[used]
-        gyro = samples.gyro_rad_s[used]
-        rec = record_index[used]
+        t = pick(samples.t_usec)
+        gyro = pick(samples.gyro_rad_s)
+        rec = pick(record_index)
         pieces = []
         bounds = np.concatenate([[0], starts, [used.size]]).astype(np.int64)
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
@@ -180,7 +182,9 @@ class StreamReplay:
             if a in starts:
                 self._start_run(int(t[a]), int(rec[a]))
             pieces.append(self._run_piece(t[a:b], gyro[a:b], accel[a:b], mag[a:b]))
-        if pieces:
+        if len(pieces) == 1:
+            q, rate, innov, bias, aligned = pieces[0]
+        elif pieces:
             q, rate, innov, bias, aligned = (np.concatenate(p) for p in zip(*pieces, strict=True))
         else:
             q, rate, innov, bias, aligned = np.zeros((0, 4)), *(np.zeros((0, 3)),) * 3, np.zeros(0, bool)
