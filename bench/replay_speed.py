@@ -13,7 +13,9 @@ start-up and imports included), with its peak RSS from ``os.wait4``:
 * ``paper`` / ``fused``: ``python -m bridge replay LOG -o out.csv --mode MODE --no-progress``.
 
 A first ``fused`` run on the short log with an empty numba cache (``NUMBA_CACHE_DIR``) gives
-the one-time compile cost. Usage::
+the one-time compile cost. From the two lengths, each command's time is split into a fixed
+part (start-up, imports, loading the compiled kernels) and a cost per sample; the ratio of the
+per-sample costs is what the speed-up tends to on ever longer logs. Usage::
 
     python bench/replay_speed.py [--duration-s 1000] [--keep DIR]
 """
@@ -102,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
                             cold_env)
         warm, _ = run_child(replay + [str(logs["short"][0]), "-o", out_csv, "--mode", "fused", "--no-progress"],
                             cold_env)
+        imports, _ = run_child([py, "-c", "import bridge.replay, bridge.outputs"])
         rows = []
         for label, (path, duration) in logs.items():
             size_mb = path.stat().st_size / 1e6
@@ -121,7 +124,26 @@ def main(argv: list[str] | None = None) -> int:
               f"{ratio:>8.1f}")
     print(f"numba compile (first fused replay of the short log, empty cache): {cold:.2f} s; "
           f"same run with the cache: {warm:.2f} s; one-time cost {cold - warm:.2f} s")
+    print_linear_fit(rows, imports)
     return 0
+
+
+def print_linear_fit(rows: list[tuple], imports: float) -> None:
+    """Each command's time as fixed + per-sample cost, from the two log lengths; the ratio of the
+    per-sample costs is what the speed-up tends to on ever longer logs."""
+    times: dict[str, dict[str, tuple[float, float]]] = {}
+    for label, duration, _, what, t, _, _ in rows:
+        times.setdefault(what, {})[label] = (duration * 1000.0, t)
+    fits = {}
+    for what, by_label in times.items():
+        (n_long, t_long), (n_short, t_short) = by_label["long"], by_label["short"]
+        per_sample = (t_long - t_short) / (n_long - n_short)
+        fits[what] = (t_long - per_sample * n_long, per_sample)
+    base = fits["pymavlink recv_match loop"][1]
+    print(f"start-up (python + imports of bridge.replay, no work): {imports:.2f} s")
+    print(f"{'what':<38} {'fixed s':>8} {'µs/sample':>10} {'× per sample':>12}")
+    for what, (fixed, per_sample) in fits.items():
+        print(f"{what:<38} {fixed:>8.2f} {per_sample * 1e6:>10.2f} {base / per_sample:>12.1f}")
 
 
 if __name__ == "__main__":
