@@ -99,15 +99,29 @@ class ScanStats:
     counts: Counter = field(default_factory=Counter)  # by type name
 
 
+@dataclass
+class Window:
+    """The wanted messages indexed over one stretch of the log: per type id, their byte offsets
+    and ordinals (positions among all accepted messages)."""
+
+    offsets: dict[int, list[int]]
+    ordinals: dict[int, list[int]]
+    start: int = 0  # the byte where its indexing began
+
+
 class DataFlashReader:
-    """Index a DataFlash log once; decode chosen message types into numpy arrays.
+    """Index a DataFlash log; decode chosen message types into numpy arrays.
+
+    The index is resumable: :meth:`index_to` goes on from where it stopped, and :meth:`take`
+    hands over what was indexed since the last take (a :class:`Window`), so a log can be read
+    stretch by stretch in bounded memory. By default the whole file is indexed at once.
 
     ``messages(name)`` → (ordinal (N,) int64: the message's position among all accepted messages,
     structured array (N,) with the FMT's column names; multipliers applied in :meth:`column`).
     """
 
     def __init__(self, path: str | os.PathLike[str], wanted: tuple[str, ...] = WANTED,
-                 progress: Callable[[int], None] | None = None) -> None:
+                 progress: Callable[[int], None] | None = None, *, index_all: bool = True) -> None:
         self.path = os.fspath(path)
         try:
             with open(self.path, "rb") as f:
@@ -119,11 +133,21 @@ class DataFlashReader:
         self.by_name: dict[str, MessageFormat] = {}
         self.stats = ScanStats(bytes_total=len(self._buf))
         self._wanted = set(wanted)
-        self._offsets: dict[int, list[int]] = {}
-        self._ordinals: dict[int, list[int]] = {}
-        self._index(progress)
+        self._window = Window({}, {})
+        self._progress = progress
+        # Where the index stands: the next position, messages so far, start of a skipped run.
+        self._lengths = [0] * 256
+        self._lengths[FMT_TYPE] = FMT_LENGTH
+        self._per_type = [0] * 256
+        self.pos = 0
+        self._count = 0
+        self._skip_from = -1
+        self._next_progress = 1 << 22
+        self.done = False
+        if index_all:
+            self.index_to(len(self._buf))
 
-    def _add_format(self, pos: int, lengths: list[int]) -> None:
+    def _add_format(self, pos: int) -> None:
         body = self._buf[pos + 3:pos + FMT_LENGTH]
         try:
             type_id, length = body[0], body[1]
@@ -140,25 +164,37 @@ class DataFlashReader:
             return
         self.formats[type_id] = mf
         self.by_name[name] = mf
-        lengths[type_id] = length
+        self._lengths[type_id] = length
         if name in self._wanted:
-            self._offsets.setdefault(type_id, [])
-            self._ordinals.setdefault(type_id, [])
+            self._window.offsets.setdefault(type_id, [])
+            self._window.ordinals.setdefault(type_id, [])
 
-    def _index(self, progress: Callable[[int], None] | None) -> None:
+    def take(self) -> Window:
+        """What was indexed since the last take (or the start)."""
+        window = self._window
+        self._window = Window({t: [] for t in window.offsets}, {t: [] for t in window.ordinals}, self.pos)
+        return window
+
+    def index_to(self, limit: int) -> None:
+        """Index the messages that start before byte ``limit`` (all of them once ``limit`` is the
+        file's size; then :attr:`done` is set and :attr:`stats` complete)."""
+        if self.done:
+            return
         buf = self._buf
         n = len(buf)
-        lengths = [0] * 256
-        lengths[FMT_TYPE] = FMT_LENGTH
-        offsets, ordinals = self._offsets, self._ordinals
-        per_type = [0] * 256
+        lengths = self._lengths
+        offsets, ordinals = self._window.offsets, self._window.ordinals
+        per_type = self._per_type
         stats = self.stats
         find = buf.find
-        pos = 0
-        count = 0
-        skip_from = -1
-        next_progress = 1 << 22
-        while pos + 3 <= n:
+        pos, count, skip_from = self.pos, self._count, self._skip_from
+        progress = self._progress
+        limit = min(limit, n)
+        ended = False
+        while pos < limit:
+            if pos + 3 > n:
+                ended = True
+                break
             ok = False
             if buf[pos] == 0xA3 and buf[pos + 1] == 0x95:
                 t = buf[pos + 2]
@@ -167,6 +203,7 @@ class DataFlashReader:
                     end = pos + length
                     if end > n:
                         stats.truncated_tail = True
+                        ended = True
                         break
                     # No checksum in DataFlash: accept when the next message starts right after (or the
                     # file ends there); before damage, when no message start hides in this one's body
@@ -184,7 +221,8 @@ class DataFlashReader:
                 stats.resyncs += 1
                 skip_from = -1
             if t == FMT_TYPE:
-                self._add_format(pos, lengths)
+                self._add_format(pos)
+                offsets, ordinals = self._window.offsets, self._window.ordinals
             else:
                 lst = offsets.get(t)
                 if lst is not None:
@@ -193,32 +231,48 @@ class DataFlashReader:
             per_type[t] += 1
             count += 1
             pos = end
-            if progress is not None and pos >= next_progress:
+            if progress is not None and pos >= self._next_progress:
                 progress(pos)
-                next_progress = pos + (1 << 22)
-        if skip_from >= 0:  # garbage up to the end: not a resync inside the file
-            stats.bytes_skipped += pos - skip_from
+                self._next_progress = pos + (1 << 22)
+        self.pos, self._count, self._skip_from = pos, count, skip_from
+        stats.messages = count
+        if ended or pos >= n:
+            self._finish()
+
+    def _finish(self) -> None:
+        buf, pos, stats = self._buf, self.pos, self.stats
+        n = len(buf)
+        self.done = True
+        if self._skip_from >= 0:  # garbage up to the end: not a resync inside the file
+            stats.bytes_skipped += pos - self._skip_from
         stats.bytes_skipped += n - pos if pos < n else 0
         if 0 < n - pos < 3 and pos < n and not stats.truncated_tail:
             stats.truncated_tail = buf[pos] == 0xA3
-        stats.messages = count
         names = {t: mf.name for t, mf in self.formats.items()}
         names[FMT_TYPE] = "FMT"
-        stats.counts = Counter({names.get(t, f"type {t}"): c for t, c in enumerate(per_type) if c})
-        if progress is not None:
-            progress(n)
+        stats.counts = Counter({names.get(t, f"type {t}"): c for t, c in enumerate(self._per_type) if c})
+        if self._progress is not None:
+            self._progress(n)
 
-    def messages(self, name: str) -> tuple[NDArray[np.int64], np.ndarray]:
-        """All accepted messages of one type: (ordinals (N,), structured records (N,))."""
+    def release(self, upto: int) -> None:
+        """Let the OS drop the mapped pages before byte ``upto`` from this process (a log read
+        stretch by stretch then stays small in memory; the file's pages stay cached)."""
+        if isinstance(self._buf, mmap.mmap) and upto >= mmap.PAGESIZE and hasattr(mmap, "MADV_DONTNEED"):
+            self._buf.madvise(mmap.MADV_DONTNEED, 0, upto - upto % mmap.PAGESIZE)
+
+    def messages(self, name: str, window: Window | None = None) -> tuple[NDArray[np.int64], np.ndarray]:
+        """The accepted messages of one type indexed in ``window`` (default: those not taken yet,
+        all of them for a reader that indexed the whole file): (ordinals (N,), records (N,))."""
+        window = self._window if window is None else window
         mf = self.by_name.get(name)
-        if mf is None or mf.type_id not in self._offsets:
+        if mf is None or mf.type_id not in window.offsets:
             return np.zeros(0, np.int64), np.zeros(0, np.dtype([("_head", "S3")]))
         dt = mf.dtype()
-        offs = np.asarray(self._offsets[mf.type_id], dtype=np.int64)
+        offs = np.asarray(window.offsets[mf.type_id], dtype=np.int64)
         raw = np.frombuffer(self._buf, dtype=np.uint8)
         rows = raw[offs[:, None] + np.arange(mf.length)]
         recs = rows.reshape(-1).view(dt) if offs.size else np.zeros(0, dt)
-        return np.asarray(self._ordinals[mf.type_id], dtype=np.int64), recs
+        return np.asarray(window.ordinals[mf.type_id], dtype=np.int64), recs
 
     def column(self, name: str, recs: np.ndarray, col: str) -> NDArray:
         """One column of ``recs`` as DFReader gives it (multiplier applied, e.g. ``c`` → ×0.01)."""
@@ -238,98 +292,156 @@ def is_dataflash(head: bytes) -> bool:
     return len(head) >= 5 and head[:3] == b"\xa3\x95\x80" and head[3] == FMT_TYPE and head[4] == FMT_LENGTH
 
 
-def scan(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None):
-    """Read a DataFlash ``.bin`` into a :class:`~bridge.logscan.LogContents` (see module docstring)."""
-    from bridge.logscan import LogContents, ReferenceTrack
-    from estimator import quaternion as quat
+@dataclass(frozen=True)
+class Choices:
+    """What the decoding needs decided for the whole log: the system id (SYSID_THISMAV from PARM,
+    else 1), the parameters, which message is the vehicle's attitude, and the XKQ core used."""
 
-    reader = DataFlashReader(path, progress=progress)
-    try:
-        st = reader.stats
-        if st.messages == 0:
-            raise InputError(f"{reader.path}: not a DataFlash log (no intact message found)")
-        params: dict[str, float] = {}
-        _, parm = reader.messages("PARM")
-        if parm.size:
-            for name, value in zip(parm["Name"], parm["Value"], strict=True):
-                params[name.rstrip(b"\x00").decode("ascii", errors="replace")] = float(value)
-        sysid = int(params.get("SYSID_THISMAV", 1)) or 1
-        if params.get("COMPASS_AUTODEC") and params.get("COMPASS_DEC") == 0.0:
-            # PARM holds the value at log start; with COMPASS_AUTODEC the autopilot then learns the
-            # declination from its GPS position without logging it. 0 here is "not learned yet".
-            del params["COMPASS_DEC"]
+    sysid: int
+    params: dict[str, float]
+    vehicle_kind: str | None  # "ATT", else "XKQ", else None (neither seen)
+    xkq_core: int | None  # the lowest core seen; None: no XKQ seen
+
+
+def choose(reader: DataFlashReader, window: Window, warn: bool = True) -> Choices:
+    """The :class:`Choices` from the messages of ``window`` (the whole log, or its first part)."""
+    params: dict[str, float] = {}
+    _, parm = reader.messages("PARM", window)
+    if parm.size:
+        for name, value in zip(parm["Name"], parm["Value"], strict=True):
+            params[name.rstrip(b"\x00").decode("ascii", errors="replace")] = float(value)
+    sysid = int(params.get("SYSID_THISMAV", 1)) or 1
+    if params.get("COMPASS_AUTODEC") and params.get("COMPASS_DEC") == 0.0:
+        # PARM holds the value at log start; with COMPASS_AUTODEC the autopilot then learns the
+        # declination from its GPS position without logging it. 0 here is "not learned yet".
+        del params["COMPASS_DEC"]
+        if warn:
             logger.warning("%s: COMPASS_DEC is 0 in the log while COMPASS_AUTODEC is on (the autopilot's "
                            "learned value is not logged): give --declination-deg for true heading", reader.path)
+    _, xkq = reader.messages("XKQ", window)
+    core = (int(xkq["C"].min()) if "C" in xkq.dtype.names else 0) if xkq.size else None
+    has = {name: reader.messages(name, window)[0].size > 0 for name in ("ATT", "XKQ")}
+    vehicle = "ATT" if has["ATT"] else ("XKQ" if has["XKQ"] else None)
+    return Choices(sysid, params, vehicle, core)
 
-        streams: dict[tuple[int, str], RawStream] = {}
-        imu_ord, imu = reader.messages("IMU")
-        mag_t = np.zeros(0, np.int64)
-        mag_gauss = np.zeros((0, 3))
-        _, mag = reader.messages("MAG")
-        if mag.size:
-            primary = mag["I"] == 0 if "I" in mag.dtype.names else np.ones(mag.size, bool)
-            mag = mag[primary]
-            mag_t = mag["TimeUS"].astype(np.int64)
-            mag_gauss = units.dataflash_mag_to_gauss(
-                np.column_stack([reader.column("MAG", mag, c) for c in ("MagX", "MagY", "MagZ")]))
-            order = np.argsort(mag_t, kind="stable")  # for the hold look-up only
-            mag_t, mag_gauss = mag_t[order], mag_gauss[order]
-        # Instances: the I field (ArduPilot 4.0 on), or separate IMU2/IMU3 message types (older logs).
-        parts = [("IMU", imu_ord, imu, imu["I"] if "I" in imu.dtype.names else np.zeros(imu.size, np.uint8))]
-        for k, old_name in ((1, "IMU2"), (2, "IMU3")):
-            o, r = reader.messages(old_name)
-            if r.size:
-                parts.append((old_name, o, r, np.full(r.size, k, np.uint8)))
-        for msg_name, ordinal, recs, inst in parts:
-            for i in np.unique(inst):
-                name = f"imu{int(i)}"
-                source = ONBOARD_BY_NAME.get(name)
-                if source is None or (sysid, name) in streams:
+
+def mag_samples(reader: DataFlashReader, window: Window) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """The primary magnetometer's (instance 0) samples in ``window``: t (M,) µs, field (M, 3) gauss."""
+    _, mag = reader.messages("MAG", window)
+    if not mag.size:
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    primary = mag["I"] == 0 if "I" in mag.dtype.names else np.ones(mag.size, bool)
+    mag = mag[primary]
+    mgauss = np.column_stack([reader.column("MAG", mag, c) for c in ("MagX", "MagY", "MagZ")])
+    gauss = units.dataflash_mag_to_gauss(mgauss)
+    return mag["TimeUS"].astype(np.int64), gauss
+
+
+def decode(reader: DataFlashReader, window: Window, choices: Choices, mag_t: NDArray[np.int64],
+           mag_gauss: NDArray[np.float64], log_ignored: bool = True) -> tuple[dict, dict]:
+    """The IMU streams and reference attitudes of ``window``'s messages, as arrays.
+
+    Streams: (sysid, "imu0"/…) → (t (N,) µs, values (N, 9): accel, gyro, the held magnetometer
+    sample (:func:`hold_latest` among ``mag_t``/``mag_gauss``, in log order), ordinals (N,)).
+    References: (sysid, kind) → (ordinals (M,), t (M,) µs, q_nb (M, 4)) for ATT, XKQ (the chosen
+    core) and SIM, and the vehicle's under (sysid, "ATTITUDE").
+    """
+    from estimator import quaternion as quat
+
+    sysid = choices.sysid
+    order = np.argsort(mag_t, kind="stable")  # for the hold look-up only
+    mag_t, mag_gauss = mag_t[order], mag_gauss[order]
+    streams: dict[tuple[int, str], tuple] = {}
+    imu_ord, imu = reader.messages("IMU", window)
+    # Instances: the I field (ArduPilot 4.0 on), or separate IMU2/IMU3 message types (older logs).
+    parts = [("IMU", imu_ord, imu, imu["I"] if "I" in imu.dtype.names else np.zeros(imu.size, np.uint8))]
+    for k, old_name in ((1, "IMU2"), (2, "IMU3")):
+        o, r = reader.messages(old_name, window)
+        if r.size:
+            parts.append((old_name, o, r, np.full(r.size, k, np.uint8)))
+    for msg_name, ordinal, recs, inst in parts:
+        for i in np.unique(inst):
+            name = f"imu{int(i)}"
+            source = ONBOARD_BY_NAME.get(name)
+            if source is None or (sysid, name) in streams:
+                if log_ignored:
                     logger.info("IMU instance %d ignored (mavatt reads instances 0-2)", int(i))
-                    continue
-                sel = inst == i
-                rec = recs[sel]
-                t = rec["TimeUS"].astype(np.int64)
-                acc = np.column_stack([reader.column(msg_name, rec, c) for c in ("AccX", "AccY", "AccZ")])
-                gyro = np.column_stack([reader.column(msg_name, rec, c) for c in ("GyrX", "GyrY", "GyrZ")])
-                values = np.column_stack([acc, gyro, hold_latest(mag_t, mag_gauss, t)]).astype(float)
-                streams[(sysid, name)] = RawStream(sysid, source, t, values, ordinal[sel])
+                continue
+            sel = inst == i
+            rec = recs[sel]
+            t = rec["TimeUS"].astype(np.int64)
+            acc = np.column_stack([reader.column(msg_name, rec, c) for c in ("AccX", "AccY", "AccZ")])
+            gyro = np.column_stack([reader.column(msg_name, rec, c) for c in ("GyrX", "GyrY", "GyrZ")])
+            values = np.column_stack([acc, gyro, hold_latest(mag_t, mag_gauss, t)]).astype(float)
+            streams[(sysid, name)] = (t, values, ordinal[sel])
 
-        references: dict[tuple[int, str], ReferenceTrack] = {}
+    references: dict[tuple[int, str], tuple] = {}
+    att_ord, att = reader.messages("ATT", window)
+    if att.size:
+        rpy = [np.radians(reader.column("ATT", att, c).astype(float)) for c in ("Roll", "Pitch", "Yaw")]
+        references[(sysid, "ATT")] = (att_ord, att["TimeUS"].astype(np.int64), quat.from_euler(*rpy))
+    xkq_ord, xkq = reader.messages("XKQ", window)
+    if xkq.size:
+        core = xkq["C"] if "C" in xkq.dtype.names else np.zeros(xkq.size, np.uint8)
+        sel = core == choices.xkq_core  # the first core (the primary unless the EKF switched lanes)
+        q = np.column_stack([xkq[c][sel].astype(float) for c in ("Q1", "Q2", "Q3", "Q4")])
+        references[(sysid, "XKQ")] = (xkq_ord[sel], xkq["TimeUS"][sel].astype(np.int64), q)
+    sim_ord, sim = reader.messages("SIM", window)
+    if sim.size:
+        if "Q1" in sim.dtype.names:
+            q = np.column_stack([sim[c].astype(float) for c in ("Q1", "Q2", "Q3", "Q4")])
+        else:
+            q = quat.from_euler(*[np.radians(reader.column("SIM", sim, c).astype(float))
+                                  for c in ("Roll", "Pitch", "Yaw")])
+        references[(sysid, "SIM")] = (sim_ord, sim["TimeUS"].astype(np.int64), q)
+    vehicle = references.get((sysid, choices.vehicle_kind)) if choices.vehicle_kind else None
+    if vehicle is not None:
+        references[(sysid, "ATTITUDE")] = vehicle  # the key replay compares as "vehicle"
+    return streams, references
 
-        def add_track(kind: str, ordinal: NDArray[np.int64], t: NDArray[np.int64], q: NDArray) -> None:
-            track = ReferenceTrack(kind, ordinal.tolist(), t.tolist(), list(np.asarray(q, dtype=float)))
-            references[(sysid, kind)] = track
 
-        att_ord, att = reader.messages("ATT")
-        if att.size:
-            rpy = [np.radians(reader.column("ATT", att, c).astype(float)) for c in ("Roll", "Pitch", "Yaw")]
-            add_track("ATT", att_ord, att["TimeUS"].astype(np.int64), quat.from_euler(*rpy))
-        xkq_ord, xkq = reader.messages("XKQ")
-        if xkq.size:
-            core = xkq["C"] if "C" in xkq.dtype.names else np.zeros(xkq.size, np.uint8)
-            sel = core == core.min()  # the first core (the primary unless the EKF switched lanes)
-            q = np.column_stack([xkq[c][sel].astype(float) for c in ("Q1", "Q2", "Q3", "Q4")])
-            add_track("XKQ", xkq_ord[sel], xkq["TimeUS"][sel].astype(np.int64), q)
-        sim_ord, sim = reader.messages("SIM")
-        if sim.size:
-            if "Q1" in sim.dtype.names:
-                q = np.column_stack([sim[c].astype(float) for c in ("Q1", "Q2", "Q3", "Q4")])
-            else:
-                q = quat.from_euler(*[np.radians(reader.column("SIM", sim, c).astype(float))
-                                      for c in ("Roll", "Pitch", "Yaw")])
-            add_track("SIM", sim_ord, sim["TimeUS"].astype(np.int64), q)
-        vehicle = references.get((sysid, "ATT")) or references.get((sysid, "XKQ"))
-        if vehicle is not None:
-            references[(sysid, "ATTITUDE")] = vehicle  # the key replay compares as "vehicle"
+def tlog_stats(st: ScanStats, into: TlogStats | None = None) -> TlogStats:
+    """The reader's counts in the fields a tlog's stats has (filling ``into`` when given)."""
+    into = into if into is not None else TlogStats()
+    into.records, into.bytes_total, into.bytes_skipped = st.messages, st.bytes_total, st.bytes_skipped
+    into.bad_frames, into.unknown_msgid, into.truncated_tail = st.resyncs, st.bad_formats, st.truncated_tail
+    return into
 
-        stats = TlogStats(records=st.messages, bytes_total=st.bytes_total, bytes_skipped=st.bytes_skipped,
-                          bad_frames=st.resyncs, unknown_msgid=st.bad_formats, truncated_tail=st.truncated_tail)
-        if st.resyncs or st.truncated_tail:
-            logger.warning("%s: %d bytes skipped (%d corrupted block(s)%s)", reader.path, st.bytes_skipped,
+
+def warn_damage(reader: DataFlashReader) -> None:
+    st = reader.stats
+    if st.resyncs or st.truncated_tail:
+        logger.warning("%s: %d bytes skipped (%d corrupted block(s)%s)", reader.path, st.bytes_skipped,
                        st.resyncs, "; the last message cut off" if st.truncated_tail else "")
-        return LogContents(reader.path, stats, 0, st.counts, streams, references,
-                           {(sysid, k): v for k, v in params.items()})
+
+
+def contents(reader: DataFlashReader, window: Window, choices: Choices, streams: dict, references: dict):
+    """A :class:`~bridge.logscan.LogContents` of decoded arrays (:func:`decode`)."""
+    from bridge.logscan import LogContents, ReferenceTrack
+
+    raw = {key: RawStream(key[0], ONBOARD_BY_NAME[key[1]], *arrays) for key, arrays in streams.items()}
+    tracks: dict[tuple[int, str], ReferenceTrack] = {}
+    for key, (ordinal, t, q) in references.items():
+        if key[1] == "ATTITUDE":
+            continue
+        tracks[key] = ReferenceTrack(key[1], ordinal.tolist(), t.tolist(), list(np.asarray(q, dtype=float)))
+    if (choices.sysid, "ATTITUDE") in references:
+        tracks[(choices.sysid, "ATTITUDE")] = tracks[(choices.sysid, choices.vehicle_kind)]
+    return LogContents(reader.path, tlog_stats(reader.stats), 0, reader.stats.counts, raw, tracks,
+                       {(choices.sysid, k): v for k, v in choices.params.items()})
+
+
+def scan(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None):
+    """Read a DataFlash ``.bin`` into a :class:`~bridge.logscan.LogContents` (see module docstring)."""
+    reader = DataFlashReader(path, progress=progress)
+    try:
+        if reader.stats.messages == 0:
+            raise InputError(f"{reader.path}: not a DataFlash log (no intact message found)")
+        window = reader.take()
+        choices = choose(reader, window)
+        streams, references = decode(reader, window, choices, *mag_samples(reader, window))
+        warn_damage(reader)
+        return contents(reader, window, choices, streams, references)
     finally:
         reader.close()
 

@@ -419,10 +419,11 @@ DECIDE_BYTES = 16 << 20
 
 class StreamedLog:
     """Any log (as :func:`scan_any` reads it) as a sequence of :class:`DecodedChunk`, in memory
-    bounded by the chunk size for a tlog (onboard logs are read whole, as one chunk).
+    bounded by the chunk size for a tlog and a DataFlash log (:mod:`bridge.dataflash_stream`);
+    a ULog is read whole, as one chunk.
 
-    ``prefix`` is the :class:`LogContents` of the first ``decide_bytes`` of a tlog (all of it
-    when shorter), read when the object is made; :meth:`chunks` then yields every chunk from
+    ``prefix`` is the :class:`LogContents` of the first ``decide_bytes`` of a tlog or DataFlash
+    log (all of it when shorter), read when the object is made; :meth:`chunks` then yields every chunk from
     the start, those already read first. ``stats`` is complete after the last chunk.
     """
 
@@ -436,6 +437,15 @@ class StreamedLog:
         self.path = os.fspath(path)
         self._progress = progress
         kind = logformat.sniff(self.path)
+        self._scan: ChunkScan | None = None
+        if kind == "dataflash":  # read stretch by stretch
+            from bridge.dataflash_stream import DataFlashStream
+
+            stream = DataFlashStream(self.path, progress, decide_bytes, chunk_bytes)
+            self.format, self.prefix, self.stats = kind, stream.prefix, stream.stats
+            self._held = [stream.first_chunk]
+            self._rest = prefetch(stream.chunks())
+            return
         onboard = _onboard(self.path, kind, progress)
         if onboard is not None:
             self.format = kind
@@ -447,7 +457,6 @@ class StreamedLog:
                        np.asarray(r.q_nb, float).reshape(-1, 4)) for key, r in onboard.references.items()},
                 0)]
             self._rest: Iterator[DecodedChunk] = iter(())
-            self._scan: ChunkScan | None = None
             return
         _not_a_log(self.path, kind)
         self.format = "tlog"

@@ -83,3 +83,16 @@ def hand_made_bin(n_imu: int = 2000, seed: int = 0, compass_dec_rad: float = 0.1
             out += message("SIM", int(t[k]), 0, 0, 0, 584.0, -353632620, 1491652370, 1.0, 0.0, 0.0, 0.0)
     return HandMadeLog(bytes(out), t, offsets, gyro.astype(float), accel.astype(float),
                        np.asarray(mag_t, np.int64), np.asarray(mag_v, float))
+
+
+def old_imu_types_bin(n: int) -> bytes:
+    """A log from before ArduPilot 4.0: no instance field, the second IMU as its own type IMU2
+    (gyro x 0.01 and 0.02 rad/s), ``n`` samples of each at 1 kHz."""
+    body = struct.Struct("<Qffffff")
+    data = bytearray(fmt_message(128, "FMT", "BBnNZ", "Type,Length,Name,Format,Columns"))
+    data += fmt_message(130, "IMU", "Qffffff", "TimeUS,GyrX,GyrY,GyrZ,AccX,AccY,AccZ")
+    data += fmt_message(131, "IMU2", "Qffffff", "TimeUS,GyrX,GyrY,GyrZ,AccX,AccY,AccZ")
+    for k in range(n):
+        data += b"\xa3\x95\x82" + body.pack(1000 * k, 0.01, 0.0, 0.0, 0.0, 0.0, -9.8)
+        data += b"\xa3\x95\x83" + body.pack(1000 * k, 0.02, 0.0, 0.0, 0.0, 0.0, -9.8)
+    return bytes(data)

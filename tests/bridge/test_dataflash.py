@@ -19,7 +19,7 @@ import pytest
 from pymavlink import DFReader, mavutil
 
 from bridge import cli, dataflash, imu_messages, logscan
-from tests.bridge.onboard_logs import hand_made_bin, message_length
+from tests.bridge.onboard_logs import hand_made_bin, message_length, old_imu_types_bin
 
 BIN_NAME = "sitl/sitl_copter_flight.bin"
 
@@ -235,17 +235,7 @@ def test_real_log_replay_against_sim_truth_and_att(replay_11mb):
 
 def test_old_logs_with_imu2_message_types(tmp_path):
     """Before ArduPilot 4.0: no instance field, the second IMU as its own type IMU2."""
-    import struct
-
-    from tests.bridge.onboard_logs import fmt_message
-
-    body = struct.Struct("<Qffffff")
-    data = bytearray(fmt_message(128, "FMT", "BBnNZ", "Type,Length,Name,Format,Columns"))
-    data += fmt_message(130, "IMU", "Qffffff", "TimeUS,GyrX,GyrY,GyrZ,AccX,AccY,AccZ")
-    data += fmt_message(131, "IMU2", "Qffffff", "TimeUS,GyrX,GyrY,GyrZ,AccX,AccY,AccZ")
-    for k in range(100):
-        data += b"\xa3\x95\x82" + body.pack(1000 * k, 0.01, 0.0, 0.0, 0.0, 0.0, -9.8)
-        data += b"\xa3\x95\x83" + body.pack(1000 * k, 0.02, 0.0, 0.0, 0.0, 0.0, -9.8)
+    data = old_imu_types_bin(100)
     log = logscan.scan_any(write(tmp_path, bytes(data)))
     assert set(log.streams) == {(1, "imu0"), (1, "imu1")}
     assert np.asarray(log.streams[(1, "imu1")].values)[:, 3] == pytest.approx(0.02)

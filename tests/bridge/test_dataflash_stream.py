@@ -1,0 +1,148 @@
+"""DataFlash logs read stretch by stretch (bridge.dataflash_stream) against the whole-log read
+(dataflash.scan): the same samples, held magnetometer, references and stats for any stretch size,
+on hand-made logs (MAG logged before or after later IMU messages, damaged, cut off, old IMU2
+types) and the shared SITL log; and a replay that streams gives the whole log's numbers."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bridge import dataflash, replay
+from bridge.dataflash_stream import DataFlashStream
+from bridge.errors import InputError
+from tests.bridge.onboard_logs import TYPES, fmt_message, hand_made_bin, message, message_length, old_imu_types_bin
+
+# (decide_bytes, chunk_bytes): the first part always covers these logs' FMT and PARM block.
+SIZES = [(1 << 30, 1 << 20), (4096, 777), (2000, 5000), (20_000, 64), (2000, 1)]
+
+
+def late_mag_bin(n_imu: int = 1200) -> bytes:
+    """400 Hz IMU; each MAG sample logged three IMU messages after its own time has passed."""
+    out = bytearray(fmt_message(128, "FMT", "BBnNZ", "Type,Length,Name,Format,Columns"))
+    for name, (type_id, fmt, cols) in TYPES.items():
+        out += fmt_message(type_id, name, fmt, cols)
+    out += message("PARM", 0, b"SYSID_THISMAV", 3.0)
+    for k in range(n_imu):
+        t = 1_000_000 + 2500 * k
+        out += message("IMU", t, 0, 0.001 * (k % 7), 0.0, 0.0, 0.0, 0.0, -9.8)
+        if k % 16 == 8:
+            out += message("MAG", t - 3 * 2500 - 50, 0, 200 + k // 16, -3, 400)
+        if k % 40 == 0:
+            out += message("ATT", t, 1.0, 2.0, float(k % 360))
+    return bytes(out)
+
+
+def damaged_bin() -> bytes:
+    log = hand_made_bin(n_imu=1500, seed=4)
+    data = bytearray(log.data)
+    start, length = log.imu_offsets[700], 3 * message_length("IMU")
+    data[start:start + length] = np.random.default_rng(2).integers(0, 0xA3, length, dtype=np.uint8).tobytes()
+    data[log.imu_offsets[1100] + 2] = 72  # a corrupted type byte
+    return bytes(data[:log.imu_offsets[-1] + 17])  # cut inside the last IMU message
+
+
+LOGS = {
+    "hand made": lambda: hand_made_bin(n_imu=1500).data,
+    "late MAG": late_mag_bin,
+    "old IMU2 types": lambda: old_imu_types_bin(300),
+    "damaged and cut": damaged_bin,
+}
+
+
+def streamed(path: Path, decide: int, chunk: int) -> tuple[DataFlashStream, dict, dict]:
+    """Every chunk of a streamed read, concatenated per stream and per reference key."""
+    stream = DataFlashStream(path, None, decide, chunk)
+    streams: dict = {}
+    refs: dict = {}
+    for c in [stream.first_chunk, *stream.chunks()]:
+        for key, arrays in c.streams.items():
+            streams.setdefault(key, []).append(arrays)
+        for key, arrays in c.references.items():
+            refs.setdefault(key, []).append(arrays)
+    join = {key: [np.concatenate(p) for p in zip(*parts, strict=True)] for key, parts in streams.items()}
+    join_refs = {key: [np.concatenate(p) for p in zip(*parts, strict=True)] for key, parts in refs.items()}
+    return stream, join, join_refs
+
+
+def assert_streamed_equals_scan(path: Path, decide: int, chunk: int,
+                                params: tuple[tuple[int, str], ...] | None = None) -> None:
+    """``params``: the parameters to compare (None: all; a real log changes some in flight, and
+    the streamed read takes them from its first part)."""
+    whole = dataflash.scan(path)
+    stream, streams, refs = streamed(path, decide, chunk)
+    assert set(streams) == set(whole.streams)
+    for key, (t, values, ordinal) in streams.items():
+        wt, wv, wo = whole.streams[key].arrays()
+        np.testing.assert_array_equal(t, wt)
+        np.testing.assert_array_equal(values, wv)  # the held magnetometer included
+        np.testing.assert_array_equal(ordinal, wo)
+    assert set(refs) == set(whole.references)
+    for key, (ordinal, t, q) in refs.items():
+        track = whole.references[key]
+        np.testing.assert_array_equal(ordinal, track.record_index)
+        np.testing.assert_array_equal(t, track.t_usec)
+        np.testing.assert_array_equal(q, np.asarray(track.q_nb).reshape(-1, 4))
+    assert stream.stats == whole.stats
+    if params is None:
+        assert stream.prefix.params == whole.params  # every PARM of these logs comes first
+    else:
+        assert {k: stream.prefix.params.get(k) for k in params} == {k: whole.params.get(k) for k in params}
+
+
+# The late MAG samples come ~150 bytes after IMU messages of later time: stretches shorter than
+# that lag are not enough look-ahead (the reader's stretches are megabytes).
+CASES = [(name, d, c) for name in LOGS for d, c in SIZES if name != "late MAG" or c >= 777]
+
+
+@pytest.mark.parametrize("name, decide, chunk", CASES)
+def test_any_stretch_size_reads_what_the_whole_log_read_gives(tmp_path, name, decide, chunk) -> None:
+    path = tmp_path / "log.bin"
+    path.write_bytes(LOGS[name]())
+    assert_streamed_equals_scan(path, decide, chunk)
+
+
+def test_no_intact_message_is_one_error_line(tmp_path) -> None:
+    path = tmp_path / "noise.bin"
+    # A DataFlash start whose FMT body hides another message start: not accepted, nothing else is.
+    path.write_bytes(b"\xa3\x95\x80\x80\x59" + b"\xa3\x95" + bytes(300))
+    with pytest.raises(InputError, match="not a DataFlash log"):
+        DataFlashStream(path, None, 64, 64)
+
+
+def test_abandoned_chunks_close_the_reader(tmp_path) -> None:
+    path = tmp_path / "log.bin"
+    path.write_bytes(hand_made_bin(n_imu=1500).data)
+    stream = DataFlashStream(path, None, 4096, 4096)
+    chunks = stream.chunks()
+    next(chunks)
+    chunks.close()
+    assert stream.reader._buf.closed
+
+
+def test_shared_sitl_log_streamed(shared_data, tmp_path) -> None:
+    src = shared_data / "sitl/sitl_copter_flight.bin"
+    if not src.is_file():
+        pytest.skip(f"{src} not found")
+    path = tmp_path / "head.bin"
+    with open(src, "rb") as f:
+        path.write_bytes(f.read(3_000_000))
+    keys = tuple((1, name) for name in ("SYSID_THISMAV", "COMPASS_DEC", "COMPASS_AUTODEC"))
+    assert_streamed_equals_scan(path, 300_000, 250_000, keys)
+
+
+def test_replay_of_a_streamed_bin_equals_the_whole_read(tmp_path) -> None:
+    path = tmp_path / "flight.bin"
+    path.write_bytes(hand_made_bin(n_imu=6000).data)
+    args = argparse.Namespace(imu="auto", no_mag=False, mode="fused", literal_tuning="dynamic",
+                              declination_deg=None, calib=None)
+    whole = replay.replay_file(str(path), args, None)
+    parts = replay.replay_file(str(path), args, None, chunk_bytes=3000, decide_bytes=20_000)
+    assert parts.summary == whole.summary
+    for name in ("t_usec", "record_index", "q_nb", "rate_rad_s", "mag_gauss", "bias_rad_s", "aligned"):
+        np.testing.assert_array_equal(getattr(parts, name), getattr(whole, name), err_msg=name)
+    for key in whole.references:
+        np.testing.assert_array_equal(parts.references[key].q_nb, whole.references[key].q_nb)
