@@ -10,7 +10,9 @@ sample's own time (boot time, ns).
 attitudes among its samples when the next chunk begins), so the file does not depend on how the
 log was cut into chunks. The JSON of each message is formatted in bulk from templates, to the
 bytes ``json.dumps`` gives the recorder's own dictionaries, and goes straight to the recorder's
-MCAP writer (its per-message dictionaries and ``json.dumps`` cost ~10 µs a message).
+MCAP file in batches (:class:`bridge.mcap_bulk.BulkMcapWriter`: the file ``McapRecorder``'s
+writer makes, without its ~10 µs a message for dictionaries and ``json.dumps`` and its
+``add_message``'s as much again).
 """
 
 from __future__ import annotations
@@ -18,12 +20,14 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import fields
+from typing import BinaryIO
 
 import numpy as np
 from numpy.typing import NDArray
 
 from bridge.errors import MavattError
-from bridge.mcap_writer import McapRecorder
+from bridge.mcap_bulk import BulkMcapWriter
+from bridge.mcap_writer import SCHEMAS, TOPIC_SCHEMAS
 from bridge.outputs import remove_partial
 from bridge.replay_chunks import EstimateChunk, ReferenceChunk, StreamInfo, concat_references
 from estimator import quaternion as quat
@@ -134,18 +138,26 @@ class McapSink:
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = os.fspath(path)
         self.messages = 0
-        self._rec: McapRecorder | None = None
+        self._file: BinaryIO | None = None
+        self._writer: BulkMcapWriter | None = None
         self._pending: EstimateChunk | None = None
         self._pending_refs: list[ReferenceChunk] = []
         self._samples = 0  # sequence number of the next sample's messages
         self._vehicle = 0  # and of the next vehicle attitude
 
     def start(self, info: StreamInfo) -> None:
-        self._rec = rec = McapRecorder(self.path, chunk_size=1 << 20)  # a file, not a live link: larger chunks
+        try:
+            self._file = open(self.path, "wb")
+        except OSError as exc:
+            raise MavattError(f"cannot write {self.path}: {exc.strerror or exc}") from exc
+        # McapRecorder's file: its schemas, in its order; its channels (one vehicle: no /sysN prefix).
+        self._writer = w = BulkMcapWriter(self._file, chunk_size=1 << 20)
+        schema = {name: w.register_schema(name, "jsonschema", json.dumps(doc).encode())
+                  for name, doc in SCHEMAS.items()}
+        self._channel = lambda topic: w.register_channel(topic, "json", schema[TOPIC_SCHEMAS[topic]])
+        self._sample_channels = np.array([self._channel(topic) for topic in SAMPLE_TOPICS], np.uint16)
+        self._vehicle_channel: int | None = None
         self._format = SampleMessages(info.sysid, info.imu)
-        # The recorder's own channels, straight to its writer (see the module docstring).
-        self._sample_channels = [rec._channel(info.sysid, topic) for topic in SAMPLE_TOPICS]
-        self._vehicle_channel = lambda: rec._channel(info.sysid, VEHICLE_TOPIC)
 
     def estimates(self, chunk: EstimateChunk) -> None:
         self._flush()
@@ -156,27 +168,26 @@ class McapSink:
             self._pending_refs.append(chunk)
 
     def close(self, summary: dict | None) -> None:
-        rec, self._rec = self._rec, None
-        if rec is None:
+        f, self._file = self._file, None
+        if f is None:
             return
         done = False
         try:
             if summary is not None:
-                self._flush(rec)
-                rec.close()
+                self._flush()
+                self._writer.finish()
+                f.close()
                 done = True
+        except OSError as exc:
+            raise MavattError(f"cannot write {self.path}: {exc.strerror or exc}") from exc
         finally:
-            self._pending, self._pending_refs = None, []
+            self._pending, self._pending_refs, self._writer = None, [], None
             if not done:  # the replay or this file failed: no partial file
-                try:
-                    rec.close()
-                except MavattError:
-                    pass
+                f.close()
                 remove_partial(self.path)
 
-    def _flush(self, rec: McapRecorder | None = None) -> None:
+    def _flush(self) -> None:
         """Write the held chunk: its samples, and its vehicle attitudes among them by record."""
-        rec = rec or self._rec
         chunk, refs = self._pending, self._pending_refs
         self._pending, self._pending_refs = None, []
         n = len(chunk) if chunk is not None else 0
@@ -184,47 +195,49 @@ class McapSink:
             track = concat_references(refs)
             v_t, v_data = vehicle_messages(track)
             before = (np.searchsorted(chunk.record_index, track.record_index, side="right") if n
-                      else np.zeros(len(v_t), np.int64)).tolist()  # samples before each
+                      else np.zeros(len(v_t), np.int64))  # samples before each
+            if self._vehicle_channel is None:
+                self._vehicle_channel = self._channel(VEHICLE_TOPIC)
         else:
-            v_t, v_data, before = [], [], []
-        add = rec._writer.add_message
-        m = 0
+            v_t, v_data, before = [], [], np.zeros(0, np.int64)
         try:
+            m = 0
             for b0 in range(0, n, FORMAT_BLOCK):  # formatted a block at a time: bounded memory
                 b1 = min(n, b0 + FORMAT_BLOCK)
-                t_ns, data = self._format.format(_rows(chunk, slice(b0, b1)))
-                k = b0
-                while m < len(v_t) and before[m] < b1:
-                    self._add_samples(add, t_ns, data, k - b0, before[m] - b0)
-                    k = before[m]
-                    self._add_vehicle(add, v_t[m], v_data[m])
-                    m += 1
-                self._add_samples(add, t_ns, data, k - b0, b1 - b0)
-            for j in range(m, len(v_t)):
-                self._add_vehicle(add, v_t[j], v_data[j])
+                m1 = int(np.searchsorted(before, b1, side="left")) if b1 < n else len(v_t)
+                self._write_block(_rows(chunk, slice(b0, b1)), before[m:m1] - b0, v_t[m:m1], v_data[m:m1])
+                m = m1
+            if m < len(v_t):  # a chunk without samples
+                self._write_block(None, before[m:] * 0, v_t[m:], v_data[m:])
         except OSError as exc:
             raise MavattError(f"cannot write {self.path}: {exc.strerror or exc}") from exc
 
-    def _add_vehicle(self, add, t_ns: int, data: bytes) -> None:
-        add(self._vehicle_channel(), t_ns, data, t_ns, self._vehicle & 0xFFFFFFFF)
-        self._vehicle += 1
-        self.messages += 1
-
-    def _add_samples(self, add, t_ns: list[int], data: list[list[bytes]], k0: int, k1: int) -> None:
-        """Rows k0..k1-1 of a formatted block, five messages each."""
-        c_imu, c_att, c_euler, c_enu, c_diag = self._sample_channels
-        d_imu, d_att, d_euler, d_enu, d_diag = data
-        seq0 = self._samples - k0
-        for k in range(k0, k1):
-            t = t_ns[k]
-            s = (seq0 + k) & 0xFFFFFFFF
-            add(c_imu, t, d_imu[k], t, s)
-            add(c_att, t, d_att[k], t, s)
-            add(c_euler, t, d_euler[k], t, s)
-            add(c_enu, t, d_enu[k], t, s)
-            add(c_diag, t, d_diag[k], t, s)
-        self._samples += k1 - k0
-        self.messages += 5 * (k1 - k0)
+    def _write_block(self, rows: EstimateChunk | None, before: NDArray[np.int64], v_t: list[int],
+                     v_data: list[bytes]) -> None:
+        """Five messages per sample of ``rows``, the vehicle's after ``before`` samples each."""
+        k = len(rows) if rows is not None else 0
+        channel = np.tile(self._sample_channels, k)
+        seq = np.repeat(self._samples + np.arange(k, dtype=np.int64), 5)
+        if k:
+            t_ns, data = self._format.format(rows)
+            times = np.repeat(np.asarray(t_ns, np.uint64), 5)
+            payload = [d for row in zip(*data, strict=True) for d in row]
+        else:
+            times, payload = np.zeros(0, np.uint64), []
+        if v_t:
+            at = 5 * before  # the vehicle's go in before these sample messages
+            channel = np.insert(channel, at, self._vehicle_channel)
+            seq = np.insert(seq, at, self._vehicle + np.arange(len(v_t)))
+            times = np.insert(times, at, np.asarray(v_t, np.uint64))
+            objects = np.empty(len(payload), object)
+            objects[:] = payload
+            vehicle = np.empty(len(v_data), object)
+            vehicle[:] = v_data
+            payload = np.insert(objects, at, vehicle).tolist()
+            self._vehicle += len(v_t)
+        self._writer.add_messages(channel, times, times, seq, payload)
+        self._samples += k
+        self.messages += len(payload)
 
 
 def _rows(chunk: EstimateChunk, s: slice) -> EstimateChunk:

@@ -98,7 +98,7 @@ EULER = {
 }
 SCHEMAS = {"foxglove.FrameTransform": FRAME_TRANSFORM, "mavatt.Imu": IMU, "mavatt.Diagnostics": DIAGNOSTICS,
            "mavatt.Euler": EULER}
-_TOPICS = {"/imu": "mavatt.Imu", "/attitude": "foxglove.FrameTransform",
+TOPIC_SCHEMAS = {"/imu": "mavatt.Imu", "/attitude": "foxglove.FrameTransform",
            "/vehicle/attitude": "foxglove.FrameTransform", "/diagnostics": "mavatt.Diagnostics",
            "/attitude/euler": "mavatt.Euler", "/attitude/enu": "foxglove.FrameTransform"}
 _ZERO = {"x": 0.0, "y": 0.0, "z": 0.0}
@@ -155,7 +155,7 @@ class McapRecorder:
         cid = self._channels.get(key)
         if cid is None:
             cid = self._writer.register_channel(self._prefix(sysid) + topic, "json",
-                                                self._schema_ids[_TOPICS[topic]])
+                                                self._schema_ids[TOPIC_SCHEMAS[topic]])
             self._channels[key] = cid
         return cid
 
