@@ -66,6 +66,13 @@ FORMAT_CHARS: dict[str, tuple[str, float | None]] = {
     "Q": ("<u8", None),
 }
 WANTED = ("IMU", "IMU2", "IMU3", "MAG", "ATT", "XKQ", "SIM", "PARM")
+# The columns mavatt reads of each wanted type, numbers (or, for PARM's Name, text); a FMT that
+# describes a wanted type without them (a corrupted FMT message) is not used.
+_IMU_COLUMNS = ("TimeUS", "GyrX", "GyrY", "GyrZ", "AccX", "AccY", "AccZ")
+NEEDED = {"IMU": _IMU_COLUMNS, "IMU2": _IMU_COLUMNS, "IMU3": _IMU_COLUMNS, "MAG": ("TimeUS", "MagX", "MagY", "MagZ"),
+          "ATT": ("TimeUS", "Roll", "Pitch", "Yaw"), "XKQ": ("TimeUS", "Q1", "Q2", "Q3", "Q4"),
+          "SIM": ("TimeUS",), "PARM": ("Value",)}
+_TEXT = set("nNZa")
 
 
 @dataclass
@@ -75,6 +82,21 @@ class MessageFormat:
     length: int  # whole message, header included
     format: str
     columns: list[str]
+
+    def usable(self) -> bool:
+        """The columns mavatt reads of this type (:data:`NEEDED`) are there, as numbers; and
+        optional ones it reads (instance ``I``, core ``C``, SIM's quaternion) are numbers too."""
+        kinds = dict(zip(self.columns, self.format, strict=False))
+        needed = NEEDED.get(self.name, ())
+        optional = ("I", "C", "Q1", "Q2", "Q3", "Q4")
+        if any(kinds.get(c) in _TEXT or c not in kinds for c in needed):
+            return False
+        if any(kinds.get(c) in _TEXT for c in optional):
+            return False
+        if self.name == "SIM":  # the quaternion, else the Euler angles
+            return all(c in kinds for c in ("Q1", "Q2", "Q3", "Q4")) or all(
+                c in kinds and kinds[c] not in _TEXT for c in ("Roll", "Pitch", "Yaw"))
+        return self.name != "PARM" or kinds.get("Name") in ("N", "n", "Z")
 
     def dtype(self) -> np.dtype:
         """Structured dtype of one whole message (3 header bytes, then the fields), packed."""
@@ -157,6 +179,8 @@ class DataFlashReader:
             mf = MessageFormat(type_id, name, length, fmt, columns)
             if type_id != FMT_TYPE:
                 mf.dtype()  # validates the field types against the length
+            if name in self._wanted and not mf.usable():
+                raise ValueError(f"FMT {name}: not the columns mavatt reads")
         except (UnicodeDecodeError, KeyError, ValueError, IndexError, TypeError):
             self.stats.bad_formats += 1
             return
@@ -346,6 +370,12 @@ def decode(reader: DataFlashReader, window: Window, choices: Choices, mag_t: NDA
     References: (sysid, kind) → (ordinals (M,), t (M,) µs, q_nb (M, 4)) for ATT, XKQ (the chosen
     core) and SIM, and the vehicle's under (sysid, "ATTITUDE").
     """
+    with np.errstate(invalid="ignore", over="ignore"):  # a damaged message's garbage converts quietly
+        return _decode(reader, window, choices, mag_t, mag_gauss, log_ignored)
+
+
+def _decode(reader: DataFlashReader, window: Window, choices: Choices, mag_t: NDArray[np.int64],
+            mag_gauss: NDArray[np.float64], log_ignored: bool) -> tuple[dict, dict]:
     from estimator import quaternion as quat
 
     sysid = choices.sysid

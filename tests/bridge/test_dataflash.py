@@ -165,6 +165,18 @@ def test_unusable_bin_exits_2_with_one_line(tmp_path, data, words, capsys):
     assert rc == 2 and len(err) == 1 and words in err[0] and "Traceback" not in err[0]
 
 
+@pytest.mark.parametrize("column, char", [("GyrX", b"X"), ("AccZ", b"\xff")])
+def test_a_corrupted_imu_format_is_not_used_and_said_in_one_line(tmp_path, column, char, capsys):
+    data = bytearray(hand_made_bin(n_imu=500).data)
+    fmt_at = data.index(b"TimeUS,I,GyrX")  # the IMU FMT message's column names
+    data[fmt_at + data[fmt_at:].index(column.encode())] = char[0]
+    log = logscan.scan_any(write(tmp_path, bytes(data)))
+    assert not log.streams and log.stats.unknown_msgid == 1  # the FMT is counted as unusable
+    rc = cli.main(["replay", str(write(tmp_path, bytes(data))), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and "no IMU message" in err[-1] and not any("Traceback" in line for line in err)
+
+
 # --------------------------------------------------------------------------- the shared SITL log
 @pytest.fixture(scope="module")
 def shared_bin(shared_data) -> Path:

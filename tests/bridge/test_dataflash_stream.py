@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from bridge import dataflash, replay
 from bridge.dataflash_stream import DataFlashStream
@@ -69,16 +71,19 @@ def streamed(path: Path, decide: int, chunk: int) -> tuple[DataFlashStream, dict
 
 
 def assert_streamed_equals_scan(path: Path, decide: int, chunk: int,
-                                params: tuple[tuple[int, str], ...] | None = None) -> None:
+                                params: tuple[tuple[int, str], ...] | None = None, held_mag: bool = True) -> None:
     """``params``: the parameters to compare (None: all; a real log changes some in flight, and
-    the streamed read takes them from its first part)."""
+    the streamed read takes them from its first part); ``held_mag``: compare the held
+    magnetometer too (equal while MAG time goes forward)."""
     whole = dataflash.scan(path)
     stream, streams, refs = streamed(path, decide, chunk)
     assert set(streams) == set(whole.streams)
     for key, (t, values, ordinal) in streams.items():
         wt, wv, wo = whole.streams[key].arrays()
         np.testing.assert_array_equal(t, wt)
-        np.testing.assert_array_equal(values, wv)  # the held magnetometer included
+        np.testing.assert_array_equal(values[:, :6], wv[:, :6])
+        if held_mag:
+            np.testing.assert_array_equal(values[:, 6:], wv[:, 6:])
         np.testing.assert_array_equal(ordinal, wo)
     assert set(refs) == set(whole.references)
     for key, (ordinal, t, q) in refs.items():
@@ -146,3 +151,51 @@ def test_replay_of_a_streamed_bin_equals_the_whole_read(tmp_path) -> None:
         np.testing.assert_array_equal(getattr(parts, name), getattr(whole, name), err_msg=name)
     for key in whole.references:
         np.testing.assert_array_equal(parts.references[key].q_nb, whole.references[key].q_nb)
+
+
+_BASE = hand_made_bin(n_imu=3000, seed=9).data
+
+
+def mangle(data: bytes, ops: list[tuple[str, int, int]], seed: int, cut: int | None) -> bytes:
+    rng = np.random.default_rng(seed)
+    out = bytearray(data)
+    for op, at, n in ops:
+        at %= len(out) + 1
+        noise = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        if op == "overwrite":
+            out[at:at + n] = noise[:len(out) - at]
+        elif op == "insert":
+            out[at:at] = noise
+        else:
+            del out[at:at + n]
+    return bytes(out[:cut] if cut is not None else out)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1),
+       ops=st.lists(st.tuples(st.sampled_from(["overwrite", "insert", "delete"]), st.integers(0, 10**6),
+                              st.integers(1, 300)), max_size=6),
+       cut=st.one_of(st.none(), st.integers(0, 200_000)), decide=st.sampled_from([20_000, 1 << 30]),
+       chunk=st.sampled_from([97, 4096, 1 << 20]))
+def test_mangled_logs_read_streamed_as_read_whole(tmp_path_factory, seed, ops, cut, decide, chunk) -> None:
+    path = tmp_path_factory.mktemp("mangled") / "log.bin"
+    path.write_bytes(mangle(_BASE, ops, seed, cut))
+    try:
+        dataflash.scan(path)
+    except InputError:
+        with pytest.raises(InputError):
+            streamed(path, decide, chunk)
+        return
+    reader = dataflash.DataFlashReader(path)
+    try:
+        window = reader.take()
+        ordinal, t = (np.concatenate(p) for p in zip(*[
+            (o, r["TimeUS"].astype(np.int64) if r.size else np.zeros(0, np.int64))
+            for o, r in (reader.messages(name, window) for name in ("IMU", "IMU2", "IMU3", "MAG"))], strict=True))
+    finally:
+        reader.close()
+    # Garbage in a message's time may break the order of time in the log: then the held
+    # magnetometer may differ (the streamed read looks for it among earlier stretches' latest
+    # sample, this stretch's and the next's; the whole read among all).
+    forward = bool(np.all(np.diff(t[np.argsort(ordinal, kind="stable")]) >= 0))
+    assert_streamed_equals_scan(path, decide, chunk, params=(), held_mag=forward)
