@@ -130,8 +130,9 @@ def scan(path: str | os.PathLike[str], progress: Callable[[int], None] | None = 
     try:
         with contextlib.redirect_stdout(chatter):
             ulog = ULog(path, TOPICS, disable_str_exceptions=True)
-    except (ValueError, IndexError, KeyError, TypeError, struct.error, UnicodeDecodeError, EOFError) as exc:
-        raise InputError(f"{path}: unreadable ULog ({type(exc).__name__}: {exc})") from exc
+    except Exception as exc:  # pyulog meets damage with many kinds (ULogException, OSError, struct.error, …)
+        first = (str(exc).splitlines() or [""])[0]
+        raise InputError(f"{path}: unreadable ULog ({type(exc).__name__}: {first})") from exc
     for line in chatter.getvalue().splitlines():
         logger.debug("pyulog: %s", line)
     if progress is not None:

@@ -11,9 +11,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from pyulog import ULog
 
 from bridge import cli, logscan, ulog
+from bridge.errors import InputError
 
 FLIGHT = "px4/px4_auav_x21_flight.ulg"
 SITL = "px4/px4_sitl_events.ulg"
@@ -142,3 +145,42 @@ def test_cut_definitions_exit_2_one_line(sitl, tmp_path, cut, capsys):
 def test_walk_counts_an_intact_log(sitl):
     stats = ulog.walk(sitl)
     assert stats.bytes_skipped == 0 and stats.bad_frames == 0 and not stats.truncated_tail and stats.records > 1000
+
+
+def _mangle(data: bytes, ops: list[tuple[str, int, int]], seed: int, cut: int | None) -> bytes:
+    rng = np.random.default_rng(seed)
+    out = bytearray(data)
+    for op, at, n in ops:
+        at %= len(out) + 1
+        noise = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        if op == "overwrite":
+            out[at:at + n] = noise[:len(out) - at]
+        elif op == "insert":
+            out[at:at] = noise
+        else:
+            del out[at:at + n]
+    return bytes(out[:cut] if cut is not None else out)
+
+
+@pytest.fixture(scope="module")
+def sitl_head(sitl) -> bytes:
+    return sitl.read_bytes()[:400_000]  # the definitions and a few seconds of data
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**32 - 1),
+       ops=st.lists(st.tuples(st.sampled_from(["overwrite", "insert", "delete"]), st.integers(0, 10**6),
+                              st.integers(1, 500)), min_size=1, max_size=5),
+       cut=st.one_of(st.none(), st.integers(0, 400_000)))
+def test_mangled_ulogs_read_or_fail_in_one_line(tmp_path, sitl_head, seed, ops, cut):
+    """Random damage anywhere (the header and definitions included): a read, or InputError."""
+    path = tmp_path / f"m{seed}.ulg"
+    path.write_bytes(_mangle(sitl_head, ops, seed, cut))
+    try:
+        log = logscan.scan_any(path)
+    except InputError as exc:
+        assert "\n" not in str(exc)
+        return
+    for s in log.streams.values():
+        t, values, _ = s.arrays()
+        assert t.shape[0] == values.shape[0] and values.shape[1] == 9
