@@ -217,13 +217,19 @@ class StreamPairing:
             self.sums = DifferenceSums(kind)
         if not self._runs:
             self._runs.append(_Run.empty(0))  # no estimate yet: these go to the first run
-        firsts = np.array([r.first_record for r in self._runs])
-        owner = np.maximum(np.searchsorted(firsts, record_index, side="right") - 1, 0)
-        for k in np.unique(owner):
-            run = self._runs[int(k)]
-            sel = owner == k
-            run.pending = (run.pending or []) + [(t_usec[sel], q_nb[sel])]
-            self._settle(run)
+        last = self._runs[-1]
+        if record_index.size and int(record_index.min()) >= last.first_record:
+            # All in the current run (the usual case: no reset in this chunk).
+            last.pending = (last.pending or []) + [(t_usec, q_nb)]
+            self._settle(last)
+        else:
+            firsts = np.array([r.first_record for r in self._runs])
+            owner = np.maximum(np.searchsorted(firsts, record_index, side="right") - 1, 0)
+            for k in np.unique(owner):
+                run = self._runs[int(k)]
+                sel = owner == k
+                run.pending = (run.pending or []) + [(t_usec[sel], q_nb[sel])]
+                self._settle(run)
         # Runs before the current one are complete once their references (recorded before the
         # current run's first record, so never in a later chunk) have been taken.
         for run in self._runs[:-1]:
