@@ -36,7 +36,7 @@ from pymavlink.dialects.v20 import ardupilotmega as _v20
 from bridge.codec import _V1_INFO, _V2_INFO, HEADER_LEN_V1, HEADER_LEN_V2, MAGIC_V1, MAGIC_V2
 from bridge.tlog import TlogStats, chunk_end, open_log, read_into
 
-__all__ = ["Chunk", "payloads", "records", "wire_dtype"]
+__all__ = ["Chunk", "field", "payloads", "records", "wire_dtype"]
 
 DEFAULT_CHUNK_BYTES = 8 << 20
 _TS_LEN = 8
@@ -411,6 +411,14 @@ def payloads(chunk: Chunk, sel: NDArray[np.int64], msgid: int) -> np.ndarray:
     dt = wire_dtype(msgid)
     raw = _gather(chunk.data, chunk.pos[sel], chunk.header_len[sel], dt.itemsize)
     return raw.view(dt).reshape(-1)
+
+
+def field(chunk: Chunk, sel: NDArray[np.int64], msgid: int, name: str) -> np.ndarray:
+    """One field of records ``sel`` (all of ``msgid``), decoded as :func:`payloads` decodes it,
+    gathering only the payload bytes up to the field's end."""
+    kind, offset = wire_dtype(msgid).fields[name][:2]
+    raw = _gather(chunk.data, chunk.pos[sel], chunk.header_len[sel], offset + kind.itemsize)
+    return np.ascontiguousarray(raw[:, offset:]).view(kind).reshape(-1)
 
 
 @numba.njit(cache=True, nogil=True)

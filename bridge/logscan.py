@@ -37,6 +37,7 @@ ATTITUDE, SIMSTATE, SIM_STATE, HIL_STATE_QUATERNION, PARAM_VALUE = 30, 164, 108,
 DECODED = set(BY_MSGID) | {ATTITUDE, SIMSTATE, SIM_STATE, HIL_STATE_QUATERNION, PARAM_VALUE}
 # Truth, best first: MAVLink (tlog), then onboard logs (ArduPilot SITL's SIM, PX4 SITL's ground truth).
 TRUTH_PRIORITY = ("HIL_STATE_QUATERNION", "SIM_STATE", "SIMSTATE", "SIM", "vehicle_attitude_groundtruth")
+TRUTH_MSGIDS = {"HIL_STATE_QUATERNION": HIL_STATE_QUATERNION, "SIM_STATE": SIM_STATE, "SIMSTATE": SIMSTATE}
 
 
 def message_name(msgid: int) -> str:
@@ -218,6 +219,10 @@ class ChunkScan:
     counts: Counter = field(default_factory=Counter)
     params: dict[tuple[int, str], float] = field(default_factory=dict)
     codec: MavlinkCodec = field(default_factory=MavlinkCodec)
+    # msgids decoded in full (None: all of DECODED); of the other IMU messages only the time is
+    # decoded, for the timing of SIM_STATE/SIMSTATE. Set between chunks (a replay sets it once
+    # its choices are made: one IMU stream and its references).
+    decode_only: frozenset[int] | None = None
     _last_imu_time: dict[int, int] = field(default_factory=lambda: defaultdict(int))
 
     def chunks(self) -> Iterator[DecodedChunk]:
@@ -231,6 +236,7 @@ class ChunkScan:
         groups = _groups(chunk.msgid, chunk.sysid, self.counts)
         if not groups:
             return out
+        only = self.decode_only
         # IMU messages first: SIM_STATE/SIMSTATE take the time of the latest IMU message before them.
         imu_rec: dict[int, list[np.ndarray]] = defaultdict(list)
         imu_t: dict[int, list[np.ndarray]] = defaultdict(list)
@@ -238,13 +244,16 @@ class ChunkScan:
             source = BY_MSGID.get(msgid)
             if source is None:
                 continue
-            arr = fastscan.payloads(chunk, sel, msgid)
-            t = arr[source.time_field].astype(np.int64)
+            rec = chunk.first_record + sel
+            if only is None or msgid in only:
+                arr = fastscan.payloads(chunk, sel, msgid)
+                t = arr[source.time_field].astype(np.int64)
+            else:
+                t = fastscan.field(chunk, sel, msgid, source.time_field).astype(np.int64)
             if source.time_field != "time_usec":
                 t = t * 1000
-            values = _imu_fields(arr)
-            rec = chunk.first_record + sel
-            streams[(sysid, source.name)] = (t, values, rec)
+            if only is None or msgid in only:
+                streams[(sysid, source.name)] = (t, _imu_fields(arr), rec)
             imu_rec[sysid].append(rec)
             imu_t[sysid].append(t)
         previous_imu_time = dict(self._last_imu_time)
@@ -256,7 +265,7 @@ class ChunkScan:
             self._last_imu_time[sysid] = int(imu_sorted[sysid][1][-1])
 
         for msgid, sysid, sel in groups:
-            if msgid in BY_MSGID or msgid == PARAM_VALUE:
+            if msgid in BY_MSGID or msgid == PARAM_VALUE or (only is not None and msgid not in only):
                 continue
             arr = fastscan.payloads(chunk, sel, msgid)
             rec = chunk.first_record + sel
@@ -490,6 +499,12 @@ class StreamedLog:
     def params(self) -> dict[tuple[int, str], float]:
         """PARAM_VALUEs seen so far (all of them after the last chunk)."""
         return self._scan.params if self._scan is not None else self.prefix.params
+
+    def decode_only(self, msgids: set[int]) -> None:
+        """From the next chunk the reading thread takes on, decode only ``msgids`` (and
+        PARAM_VALUE) in full — a tlog's; the other logs are decoded as they are."""
+        if self._scan is not None:
+            self._scan.decode_only = frozenset(msgids | {PARAM_VALUE})
 
     def forget_prefix(self) -> None:
         """Drop :attr:`prefix` (its decoded samples) once the choices are made."""

@@ -123,6 +123,7 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
         log = logscan.StreamedLog(path, progress, decide_bytes, chunk_bytes)
         scale = _raw_scale(cal)
         setup = replay_stream.choose(log, args.imu, args.no_mag, scale)
+        log.decode_only(replay_stream.needed_msgids(setup))
         declination_deg, declination_source = _declination(args.declination_deg, cal, log.prefix.params,
                                                             setup.sysid)
         params = EstimatorParams(mode=args.mode, literal_tuning=args.literal_tuning, use_mag=setup.use_mag,

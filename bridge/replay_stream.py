@@ -113,6 +113,14 @@ def choose(log: logscan.StreamedLog, imu: str, no_mag: bool, scale: units.RawSca
     return Setup(sysid, stream.source, factor, not no_mag and samples.has_mag, tolerance, truth_key, names)
 
 
+def needed_msgids(setup: Setup) -> set[int]:
+    """The MAVLink messages a replay with ``setup`` reads: its IMU stream's, ATTITUDE and the
+    truth's (every truth message while none was seen on the log's first part)."""
+    truth = ({logscan.TRUTH_MSGIDS[setup.truth_kind]} if setup.truth_kind in logscan.TRUTH_MSGIDS
+             else set(logscan.TRUTH_MSGIDS.values()))
+    return {setup.source.msgid, logscan.ATTITUDE} | truth
+
+
 class StreamReplay:
     """Replays one log into ``sinks``: :meth:`run` returns the summary's numbers (a dict)."""
 

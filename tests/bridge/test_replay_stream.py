@@ -105,3 +105,58 @@ def test_choices_on_the_first_part_of_a_long_log(tmp_path: Path) -> None:
     np.testing.assert_allclose(part.q_nb, whole.q_nb, rtol=0, atol=1e-12)
     assert part.summary["imu"] == whole.summary["imu"]
     assert part.summary["samples_used"] == whole.summary["samples_used"]
+
+
+def multi_imu_tlog(path: Path, n: int = 3000) -> None:
+    """RAW_IMU and SCALED_IMU2 of one vehicle, SIM_STATE (timed by the latest IMU message of any
+    type) after one or the other, ATTITUDE now and then."""
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    from bridge.codec import MavlinkCodec
+    from bridge.tlog import TlogWriter
+
+    codec = MavlinkCodec()
+    rng = np.random.default_rng(5)
+    with TlogWriter(path) as out:
+        for k in range(n):
+            t = 1_000_000 + 5000 * k
+            msgs = [mav.MAVLink_raw_imu_message(t, 0, 0, -1000, *rng.integers(-5, 5, 3), 200, 10, 400, 0, 0),
+                    mav.MAVLink_scaled_imu2_message(t // 1000 + 2, 0, 0, -1000, 1, 2, 3, 200, 10, 400, 0)]
+            if k % 2:
+                msgs.reverse()  # SIM_STATE's latest IMU message is SCALED_IMU2 every other loop
+            msgs.append(mav.MAVLink_sim_state_message(1.0, 0.0, 0.0, 0.0, 0.1, 0.2, 0.3, 0, 0, 0, 0, 0, 0, 0,
+                                                      0, 0, 0, 0, 0, 0, 0))
+            if k % 10 == 0:
+                msgs.append(mav.MAVLink_attitude_message(t // 1000, 0.01, 0.02, 0.03, 0, 0, 0))
+            for m in msgs:
+                out.write(1_700_000_000_000_000 + t, codec.pack(m, sysid=1, compid=1))
+
+
+def test_decoding_only_the_chosen_stream_changes_nothing_it_reads(tmp_path: Path) -> None:
+    path = tmp_path / "multi.tlog"
+    multi_imu_tlog(path)
+    full = list(logscan.ChunkScan(str(path), 20_000).chunks())
+    narrow_scan = logscan.ChunkScan(str(path), 20_000, decode_only=frozenset({27, 30, 108, 22}))
+    narrow = list(narrow_scan.chunks())
+    assert len(full) == len(narrow) > 5
+    for a, b in zip(full, narrow, strict=True):
+        assert set(b.streams) == {(1, "raw_imu")} and (1, "scaled_imu2") in a.streams
+        for x, y in zip(a.streams[(1, "raw_imu")], b.streams[(1, "raw_imu")], strict=True):
+            np.testing.assert_array_equal(x, y)
+        assert set(a.references) == set(b.references) == {(1, "SIM_STATE"), (1, "ATTITUDE")}
+        for key in a.references:  # SIM_STATE times from the latest IMU message of either type
+            for x, y in zip(a.references[key], b.references[key], strict=True):
+                np.testing.assert_array_equal(x, y)
+    t_sim = np.concatenate([c.references[(1, "SIM_STATE")][1] for c in narrow])
+    assert np.any(t_sim % 5000 == 0) and np.any(t_sim % 5000 == 2000)  # both IMU types timed them
+
+
+def test_a_replay_reads_only_what_it_uses(tmp_path: Path) -> None:
+    path = tmp_path / "multi.tlog"
+    multi_imu_tlog(path)
+    full = replay.replay_file(str(path), args_for(path, "--imu", "raw_imu"), None, chunk_bytes=8192,
+                              decide_bytes=1 << 30)
+    streamed = replay.replay_file(str(path), args_for(path, "--imu", "raw_imu"), None, chunk_bytes=8192,
+                                  decide_bytes=30_000)  # decode_only from the second part on
+    assert streamed.summary == full.summary
+    np.testing.assert_array_equal(streamed.q_nb, full.q_nb)
