@@ -18,6 +18,7 @@ part (start-up, imports, loading the compiled kernels) and a cost per sample; th
 per-sample costs is what the speed-up tends to on ever longer logs. Usage::
 
     python bench/replay_speed.py [--duration-s 1000] [--keep DIR]
+    python bench/replay_speed.py --sitl-copies 40    # SITL's telemetry mix, ~1 M samples
 """
 
 from __future__ import annotations
@@ -58,6 +59,21 @@ print(write_tlog(sys.argv[1], motion, meas, imu="raw_imu", armed=True))
 """
 
 
+SITL_TLOG = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "sitl" / "sitl_copter_flight.tlog"
+COUNT_RAW_IMU = """
+import sys
+from bridge import logscan
+print(len(logscan.scan(sys.argv[1]).streams[(1, "raw_imu")].t_usec))
+"""
+
+
+def concatenate(source: Path, copies: int, path: Path) -> None:
+    data = source.read_bytes()
+    with open(path, "wb") as f:
+        for _ in range(copies):
+            f.write(data)
+
+
 def generate(path: Path, duration_s: float) -> None:
     """Write a simulated 1 kHz RAW_IMU flight of ``duration_s`` (seed 7), in a child process:
     a child's peak RSS starts from its parent's at fork, so this process must stay small."""
@@ -85,17 +101,32 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration-s", type=float, default=1000.0, help="long log's length (s at 1 kHz)")
     parser.add_argument("--keep", metavar="DIR", help="write the logs here and keep them (default: a temp dir)")
+    parser.add_argument("--sitl-copies", type=int, metavar="N",
+                        help="instead of the simulated flight: N copies (and N/4) of the shared ArduPilot SITL "
+                             f"tlog end to end ({SITL_TLOG.name}: telemetry as SITL streams it, ~9 messages "
+                             "per IMU sample; each copy a reboot to mavatt)")
     args = parser.parse_args(argv)
     py = sys.executable
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(args.keep) if args.keep else Path(tmp)
         folder.mkdir(parents=True, exist_ok=True)
         logs = {}
-        for label, duration in (("long", args.duration_s), ("short", args.duration_s / 4)):
-            path = folder / f"flight_{duration:g}s.tlog"
-            if not path.is_file():
-                generate(path, duration)
-            logs[label] = (path, duration)
+        if args.sitl_copies:
+            if not SITL_TLOG.is_file():
+                parser.error(f"{SITL_TLOG} not found")
+            per_copy = int(subprocess.run([py, "-c", COUNT_RAW_IMU, str(SITL_TLOG)], check=True, capture_output=True,
+                                          text=True).stdout)
+            for label, copies in (("long", args.sitl_copies), ("short", max(1, args.sitl_copies // 4))):
+                path = folder / f"sitl_x{copies}.tlog"
+                if not path.is_file():
+                    concatenate(SITL_TLOG, copies, path)
+                logs[label] = (path, copies * per_copy)
+        else:
+            for label, duration in (("long", args.duration_s), ("short", args.duration_s / 4)):
+                path = folder / f"flight_{duration:g}s.tlog"
+                if not path.is_file():
+                    generate(path, duration)
+                logs[label] = (path, int(duration * 1000))
         out_csv = str(Path(tmp) / "out.csv")
 
         cold_env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(tmp) / "numba-cold"))
@@ -106,21 +137,21 @@ def main(argv: list[str] | None = None) -> int:
                             cold_env)
         imports, _ = run_child([py, "-c", "import bridge.replay, bridge.outputs"])
         rows = []
-        for label, (path, duration) in logs.items():
+        for label, (path, samples) in logs.items():
             size_mb = path.stat().st_size / 1e6
             base, base_rss = run_child([py, "-c", PYMAVLINK_LOOP, str(path)])
-            rows.append((label, duration, size_mb, "pymavlink recv_match loop", base, base_rss, 1.0))
+            rows.append((label, samples, size_mb, "pymavlink recv_match loop", base, base_rss, 1.0))
             t, rss = run_child([py, "-c", SCAN_ONLY, str(path)])
-            rows.append((label, duration, size_mb, "logscan.scan (whole log in memory)", t, rss, base / t))
+            rows.append((label, samples, size_mb, "logscan.scan (whole log in memory)", t, rss, base / t))
             for mode in ("paper", "fused"):
                 t, rss = run_child(replay + [str(path), "-o", out_csv, "--mode", mode, "--no-progress"])
-                rows.append((label, duration, size_mb, f"mavatt replay -o csv --mode {mode}", t, rss, base / t))
+                rows.append((label, samples, size_mb, f"mavatt replay -o csv --mode {mode}", t, rss, base / t))
     print(f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs; every row a child process, wall time "
           "from start to exit")
     print(f"{'log':<6} {'IMU samples':>11} {'MB':>6}  {'what':<38} {'time s':>7} {'peak RSS MiB':>12} "
           f"{'× faster':>8}")
-    for label, duration, size_mb, what, t, rss, ratio in rows:
-        print(f"{label:<6} {int(duration * 1000):>11} {size_mb:>6.0f}  {what:<38} {t:>7.2f} {rss:>12.0f} "
+    for label, samples, size_mb, what, t, rss, ratio in rows:
+        print(f"{label:<6} {samples:>11} {size_mb:>6.0f}  {what:<38} {t:>7.2f} {rss:>12.0f} "
               f"{ratio:>8.1f}")
     print(f"numba compile (first fused replay of the short log, empty cache): {cold:.2f} s; "
           f"same run with the cache: {warm:.2f} s; one-time cost {cold - warm:.2f} s")
@@ -132,8 +163,8 @@ def print_linear_fit(rows: list[tuple], imports: float) -> None:
     """Each command's time as fixed + per-sample cost, from the two log lengths; the ratio of the
     per-sample costs is what the speed-up tends to on ever longer logs."""
     times: dict[str, dict[str, tuple[float, float]]] = {}
-    for label, duration, _, what, t, _, _ in rows:
-        times.setdefault(what, {})[label] = (duration * 1000.0, t)
+    for label, samples, _, what, t, _, _ in rows:
+        times.setdefault(what, {})[label] = (float(samples), t)
     fits = {}
     for what, by_label in times.items():
         (n_long, t_long), (n_short, t_short) = by_label["long"], by_label["short"]
