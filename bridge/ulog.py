@@ -55,10 +55,38 @@ def is_ulog(head: bytes) -> bool:
     return head[:7] == MAGIC
 
 
-def walk(path: str | os.PathLike[str]) -> TlogStats:
-    """Count a ULog's messages and damage by walking the message headers (nothing decoded)."""
-    with open(path, "rb") as f:
-        buf = f.read()
+_DEFINITIONS = frozenset(b"IMFPQB")  # what pyulog's definitions loop parses
+_DATA_START = frozenset(b"ALC")  # the first of these ends the definitions
+
+
+def cut_in_definitions(buf: bytes) -> bool:
+    """True when a corrupted message header in ``buf``'s definitions claims a message that runs
+    past the end of the file. pyulog's definitions loop steps back over a corrupted header to go
+    on one byte further; from the end of the file that step lands before the header, and the
+    loop may go round forever (a fuzz test found such a log). The walk below follows the
+    positions that loop takes until it meets the first data message."""
+    n = len(buf)
+    pos = HEADER_LEN
+    while pos + 3 <= n:
+        size, mtype = struct.unpack_from("<HB", buf, pos)
+        if mtype in _DATA_START:
+            return False
+        corrupt = mtype not in _DEFINITIONS and (mtype == 0 or size == 0 or size > MAX_MESSAGE_SIZE)
+        if corrupt:
+            if pos + 3 + size > n:
+                return True
+            pos += 1
+        else:
+            pos += 3 + size
+    return False
+
+
+def walk(path: str | os.PathLike[str], buf: bytes | None = None) -> TlogStats:
+    """Count a ULog's messages and damage by walking the message headers (nothing decoded);
+    ``buf``: the file's bytes when already read."""
+    if buf is None:
+        with open(path, "rb") as f:
+            buf = f.read()
     n = len(buf)
     stats = TlogStats(bytes_total=n)
     if n < HEADER_LEN:
@@ -123,9 +151,15 @@ def scan(path: str | os.PathLike[str], progress: Callable[[int], None] | None = 
 
     path = os.fspath(path)
     try:
-        stats = walk(path)
+        with open(path, "rb") as f:
+            buf = f.read()
     except OSError as exc:
         raise InputError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+    stats = walk(path, buf)
+    if cut_in_definitions(buf):
+        raise InputError(f"{path}: unreadable ULog (a damaged message header in its definitions runs past the "
+                         "end of the file)")
+    del buf
     chatter = io.StringIO()  # pyulog prints its corruption notes; keep stdout for the summary
     try:
         with contextlib.redirect_stdout(chatter):

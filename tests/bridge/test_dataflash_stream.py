@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from bridge import dataflash, replay
 from bridge.dataflash_stream import DataFlashStream
 from bridge.errors import InputError
+from tests.bridge.damage import OPS, mangle
 from tests.bridge.onboard_logs import TYPES, fmt_message, hand_made_bin, message, message_length, old_imu_types_bin
 
 # (decide_bytes, chunk_bytes): the first part always covers these logs' FMT and PARM block.
@@ -156,25 +157,9 @@ def test_replay_of_a_streamed_bin_equals_the_whole_read(tmp_path) -> None:
 _BASE = hand_made_bin(n_imu=3000, seed=9).data
 
 
-def mangle(data: bytes, ops: list[tuple[str, int, int]], seed: int, cut: int | None) -> bytes:
-    rng = np.random.default_rng(seed)
-    out = bytearray(data)
-    for op, at, n in ops:
-        at %= len(out) + 1
-        noise = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
-        if op == "overwrite":
-            out[at:at + n] = noise[:len(out) - at]
-        elif op == "insert":
-            out[at:at] = noise
-        else:
-            del out[at:at + n]
-    return bytes(out[:cut] if cut is not None else out)
-
-
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1),
-       ops=st.lists(st.tuples(st.sampled_from(["overwrite", "insert", "delete"]), st.integers(0, 10**6),
-                              st.integers(1, 300)), max_size=6),
+       ops=OPS,
        cut=st.one_of(st.none(), st.integers(0, 200_000)), decide=st.sampled_from([20_000, 1 << 30]),
        chunk=st.sampled_from([97, 4096, 1 << 20]))
 def test_mangled_logs_read_streamed_as_read_whole(tmp_path_factory, seed, ops, cut, decide, chunk) -> None:

@@ -17,6 +17,7 @@ from pyulog import ULog
 
 from bridge import cli, logscan, ulog
 from bridge.errors import InputError
+from tests.bridge.damage import OPS, mangle
 
 FLIGHT = "px4/px4_auav_x21_flight.ulg"
 SITL = "px4/px4_sitl_events.ulg"
@@ -147,21 +148,6 @@ def test_walk_counts_an_intact_log(sitl):
     assert stats.bytes_skipped == 0 and stats.bad_frames == 0 and not stats.truncated_tail and stats.records > 1000
 
 
-def _mangle(data: bytes, ops: list[tuple[str, int, int]], seed: int, cut: int | None) -> bytes:
-    rng = np.random.default_rng(seed)
-    out = bytearray(data)
-    for op, at, n in ops:
-        at %= len(out) + 1
-        noise = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
-        if op == "overwrite":
-            out[at:at + n] = noise[:len(out) - at]
-        elif op == "insert":
-            out[at:at] = noise
-        else:
-            del out[at:at + n]
-    return bytes(out[:cut] if cut is not None else out)
-
-
 @pytest.fixture(scope="module")
 def sitl_head(sitl) -> bytes:
     return sitl.read_bytes()[:400_000]  # the definitions and a few seconds of data
@@ -169,13 +155,12 @@ def sitl_head(sitl) -> bytes:
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(seed=st.integers(0, 2**32 - 1),
-       ops=st.lists(st.tuples(st.sampled_from(["overwrite", "insert", "delete"]), st.integers(0, 10**6),
-                              st.integers(1, 500)), min_size=1, max_size=5),
+       ops=OPS,
        cut=st.one_of(st.none(), st.integers(0, 400_000)))
 def test_mangled_ulogs_read_or_fail_in_one_line(tmp_path, sitl_head, seed, ops, cut):
     """Random damage anywhere (the header and definitions included): a read, or InputError."""
     path = tmp_path / f"m{seed}.ulg"
-    path.write_bytes(_mangle(sitl_head, ops, seed, cut))
+    path.write_bytes(mangle(sitl_head, ops, seed, cut))
     try:
         log = logscan.scan_any(path)
     except InputError as exc:
@@ -184,3 +169,28 @@ def test_mangled_ulogs_read_or_fail_in_one_line(tmp_path, sitl_head, seed, ops, 
     for s in log.streams.values():
         t, values, _ = s.arrays()
         assert t.shape[0] == values.shape[0] and values.shape[1] == 9
+
+
+def test_a_corrupted_header_running_past_the_end_in_the_definitions_is_an_error_not_a_hang(sitl, tmp_path):
+    """pyulog's definitions loop steps back over a corrupted header; when the header's message
+    runs past the end of the file the step lands before it, and pyulog may loop forever (the
+    damage below, found by the fuzz test above, makes it)."""
+    import subprocess
+    import sys
+
+    data = bytearray(sitl.read_bytes())
+    pos = ulog.HEADER_LEN  # a message boundary in the definitions (formats, parameters)
+    while pos < 6000:
+        pos += 3 + int.from_bytes(data[pos:pos + 2], "little")
+    data[pos:pos + 3] = b"\x88\x13\x00"  # now a header of message type 0, 5000 bytes long
+    assert ulog.cut_in_definitions(bytes(data[:pos + 100]))  # and the file cut inside that message
+    assert not ulog.cut_in_definitions(bytes(data))  # not cut: pyulog skips it a byte at a time
+    assert not ulog.cut_in_definitions(sitl.read_bytes()[:900_000])  # cut in the data section
+    looping = mangle(sitl.read_bytes()[:400_000], [("overwrite", 348, 6), ("overwrite", 50920, 348),
+                                                   ("overwrite", 50920, 348)], 524369, 93934)
+    path = tmp_path / "looping.ulg"
+    path.write_bytes(looping)
+    done = subprocess.run([sys.executable, "-m", "bridge", "replay", str(path), "--no-progress"],
+                          capture_output=True, text=True, timeout=120)
+    err = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(err) == 1 and "runs past the end of the file" in err[0]
