@@ -20,15 +20,13 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import fields
-from typing import BinaryIO
 
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge.errors import MavattError
 from bridge.mcap_bulk import BulkMcapWriter
 from bridge.mcap_writer import SCHEMAS, TOPIC_SCHEMAS
-from bridge.outputs import remove_partial
+from bridge.outputs import OutputFile, finish_output
 from bridge.replay_chunks import EstimateChunk, ReferenceChunk, StreamInfo, concat_references
 from estimator import quaternion as quat
 
@@ -138,7 +136,7 @@ class McapSink:
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = os.fspath(path)
         self.messages = 0
-        self._file: BinaryIO | None = None
+        self._file: OutputFile | None = None
         self._writer: BulkMcapWriter | None = None
         self._pending: EstimateChunk | None = None
         self._pending_refs: list[ReferenceChunk] = []
@@ -146,10 +144,7 @@ class McapSink:
         self._vehicle = 0  # and of the next vehicle attitude
 
     def start(self, info: StreamInfo) -> None:
-        try:
-            self._file = open(self.path, "wb")
-        except OSError as exc:
-            raise MavattError(f"cannot write {self.path}: {exc.strerror or exc}") from exc
+        self._file = OutputFile(self.path)  # every OS error a one-line MavattError
         # McapRecorder's file: its schemas, in its order; its channels (one vehicle: no /sysN prefix).
         self._writer = w = BulkMcapWriter(self._file, chunk_size=1 << 20)
         schema = {name: w.register_schema(name, "jsonschema", json.dumps(doc).encode())
@@ -169,22 +164,16 @@ class McapSink:
 
     def close(self, summary: dict | None) -> None:
         f, self._file = self._file, None
-        if f is None:
-            return
-        done = False
         try:
-            if summary is not None:
+            if f is not None and summary is not None:
                 self._flush()
                 self._writer.finish()
-                f.close()
-                done = True
-        except OSError as exc:
-            raise MavattError(f"cannot write {self.path}: {exc.strerror or exc}") from exc
+        except BaseException:
+            f.discard()  # no partial file
+            raise
         finally:
             self._pending, self._pending_refs, self._writer = None, [], None
-            if not done:  # the replay or this file failed: no partial file
-                f.close()
-                remove_partial(self.path)
+        finish_output(f, summary)
 
     def _flush(self) -> None:
         """Write the held chunk: its samples, and its vehicle attitudes among them by record."""
@@ -200,17 +189,14 @@ class McapSink:
                 self._vehicle_channel = self._channel(VEHICLE_TOPIC)
         else:
             v_t, v_data, before = [], [], np.zeros(0, np.int64)
-        try:
-            m = 0
-            for b0 in range(0, n, FORMAT_BLOCK):  # formatted a block at a time: bounded memory
-                b1 = min(n, b0 + FORMAT_BLOCK)
-                m1 = int(np.searchsorted(before, b1, side="left")) if b1 < n else len(v_t)
-                self._write_block(_rows(chunk, slice(b0, b1)), before[m:m1] - b0, v_t[m:m1], v_data[m:m1])
-                m = m1
-            if m < len(v_t):  # a chunk without samples
-                self._write_block(None, before[m:] * 0, v_t[m:], v_data[m:])
-        except OSError as exc:
-            raise MavattError(f"cannot write {self.path}: {exc.strerror or exc}") from exc
+        m = 0
+        for b0 in range(0, n, FORMAT_BLOCK):  # formatted a block at a time: bounded memory
+            b1 = min(n, b0 + FORMAT_BLOCK)
+            m1 = int(np.searchsorted(before, b1, side="left")) if b1 < n else len(v_t)
+            self._write_block(_rows(chunk, slice(b0, b1)), before[m:m1] - b0, v_t[m:m1], v_data[m:m1])
+            m = m1
+        if m < len(v_t):  # a chunk without samples
+            self._write_block(None, before[m:] * 0, v_t[m:], v_data[m:])
 
     def _write_block(self, rows: EstimateChunk | None, before: NDArray[np.int64], v_t: list[int],
                      v_data: list[bytes]) -> None:

@@ -49,7 +49,7 @@ def attitude_quaternion(t_usec: int, q_nb: NDArray[np.float64], rate: NDArray[np
 # --------------------------------------------------------------------------- output files
 
 
-class _OutputFile:
+class OutputFile:
     """A binary output file: every OS error becomes ``MavattError("cannot write PATH: reason")``."""
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
@@ -122,10 +122,10 @@ class CsvSink:
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = os.fspath(path)
-        self._out: _OutputFile | None = None
+        self._out: OutputFile | None = None
 
     def start(self, info: StreamInfo) -> None:
-        self._out = _OutputFile(self.path)
+        self._out = OutputFile(self.path)
         self._out.write((CSV_HEADER + "\n").encode("ascii"))
 
     def estimates(self, chunk: EstimateChunk) -> None:
@@ -136,10 +136,10 @@ class CsvSink:
         pass
 
     def close(self, summary: dict | None) -> None:
-        _finish(self._out, summary)
+        finish_output(self._out, summary)
 
 
-def _finish(out: _OutputFile | None, summary: dict | None) -> None:
+def finish_output(out: OutputFile | None, summary: dict | None) -> None:
     """Close ``out`` after a replay; remove it when the replay failed (``summary`` None)."""
     if out is None:
         return
@@ -279,7 +279,7 @@ class AnnotatedTlogSink:
         self.path = os.fspath(path)
         self.compid = compid
         self.records_written = 0
-        self._out: _OutputFile | None = None
+        self._out: OutputFile | None = None
         self._source: Iterator[fastscan.Chunk] | None = None
         self._cur: fastscan.Chunk | None = None
         self._k = 0  # next record of _cur to copy
@@ -292,7 +292,7 @@ class AnnotatedTlogSink:
     def start(self, info: StreamInfo) -> None:
         self._sysid, self._input = info.sysid, info.input_path
         self._source = fastscan.records(info.input_path, TlogStats(), SOURCE_CHUNK_BYTES)
-        self._out = _OutputFile(self.path)
+        self._out = OutputFile(self.path)
 
     def estimates(self, chunk: EstimateChunk) -> None:
         n = len(chunk)
@@ -365,7 +365,7 @@ class AnnotatedTlogSink:
         if self._source is not None:
             self._source.close()  # the input file
         self._source = self._cur = None
-        _finish(self._out, summary)
+        finish_output(self._out, summary)
 
 
 # --------------------------------------------------------------------------- onboard log → tlog
@@ -422,13 +422,13 @@ class OnboardTlogSink:
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = os.fspath(path)
         self.records_written = 0
-        self._out: _OutputFile | None = None
+        self._out: OutputFile | None = None
         self._info: StreamInfo | None = None
         self._parts: list[tuple[np.ndarray, ...]] = []
 
     def start(self, info: StreamInfo) -> None:
         self._info = info
-        self._out = _OutputFile(self.path)
+        self._out = OutputFile(self.path)
 
     def estimates(self, chunk: EstimateChunk) -> None:
         if len(chunk):
@@ -445,7 +445,7 @@ class OnboardTlogSink:
                 self._out.discard()
                 raise
         self._parts = []
-        _finish(self._out, summary)
+        finish_output(self._out, summary)
 
     def _write(self) -> None:
         if not self._parts:
