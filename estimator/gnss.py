@@ -116,3 +116,32 @@ def to_local_ned(lat_deg: NDArray | float, lon_deg: NDArray | float, alt_m: NDAr
     WGS-84 ellipsoid (through ECEF: no flat-earth error however far from the origin)."""
     d = geodetic_to_ecef(lat_deg, lon_deg, alt_m) - geodetic_to_ecef(*origin)
     return d @ ecef_to_ned_matrix(origin[0], origin[1]).T
+
+
+def ecef_to_geodetic(xyz_m: NDArray) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Earth-centred Earth-fixed (m), (..., 3) → WGS-84 (lat°, lon°, height m), each (...).
+
+    Fixed-point iteration on the latitude, φ ← atan2(z + e²·N(φ)·sin φ, p) with p the distance from the
+    axis: it contracts by about e² ≈ 0.0067 a step, so six steps reach rounding error for any point
+    outside the Earth's core (poles included); the height h = p·cos φ + z·sin φ − a·√(1 − e² sin² φ)
+    holds at any latitude."""
+    xyz = np.asarray(xyz_m, dtype=np.float64)
+    x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
+    p = np.hypot(x, y)
+    lat = np.arctan2(z, p * (1.0 - WGS84_E2))
+    for _ in range(6):
+        s = np.sin(lat)
+        n = WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * s * s)
+        lat = np.arctan2(z + WGS84_E2 * n * s, p)
+    s, c = np.sin(lat), np.cos(lat)
+    h = p * c + z * s - WGS84_A_M * np.sqrt(1.0 - WGS84_E2 * s * s)
+    return np.degrees(lat), np.degrees(np.arctan2(y, x)), h
+
+
+def from_local_ned(ned_m: NDArray, origin: tuple[float, float, float]
+                   ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The inverse of :func:`to_local_ned`: positions (..., 3) in metres north, east, down of ``origin``
+    (lat°, lon°, alt m) → (lat°, lon°, alt m), each (...), exact on the WGS-84 ellipsoid."""
+    ned = np.asarray(ned_m, dtype=np.float64)
+    ecef = geodetic_to_ecef(*origin) + ned @ ecef_to_ned_matrix(origin[0], origin[1])
+    return ecef_to_geodetic(ecef)
