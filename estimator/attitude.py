@@ -39,11 +39,12 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from estimator import alignment, fusion, fusion_batch, integration, integration_batch, kalman
+from estimator import aided, aided_batch, alignment, fusion, fusion_batch, integration, integration_batch, kalman
 from estimator import quaternion as quat
 from estimator.ar_model import GyroAxisModel
+from estimator.gnss import GnssFixes
 
-MODES = ("fused", "paper", "paper-literal")
+MODES = ("aided", "fused", "paper", "paper-literal")
 STANDARD_GRAVITY_M_S2 = 9.80665
 
 
@@ -68,7 +69,8 @@ class GyroModel:
 class EstimatorParams:
     """Tuning of the paper-mode estimator. SI units.
 
-    mode: "fused" (drift-free: the paper's start plus accelerometer and magnetometer
+    mode: "aided" (GNSS-aided error-state filter, :mod:`estimator.aided`; unaided until the
+        first fix), "fused" (drift-free: the paper's start plus accelerometer and magnetometer
         corrections and online bias, :mod:`estimator.fusion`), "paper" (steps 1–5 with
         the rate-augmented filter) or "paper-literal" (the paper's filter as printed).
     align_window_s: longest start-up rest window (s); motion ends it earlier. A long
@@ -83,12 +85,16 @@ class EstimatorParams:
     min_rest_samples: fewer rest samples than this and the bias stays the prior.
     use_mag: use the magnetometer for the initial heading.
     declination_rad: magnetic declination (east positive) added to the heading.
+    declination_known: False when ``declination_rad`` is only a placeholder: aided mode then
+        takes the declination from the World Magnetic Model at the first fix.
+    decimal_year: the date for the World Magnetic Model when a fix carries none.
     literal_tuning: the paper's "static" or "dynamic" tuning for paper-literal.
     rate_walk_rad_s_sqrt_s: paper mode's random walk of the true rate.
     max_dt_s: longest interval one sample's rate is integrated over; a longer gap
         integrates only this much (the motion inside a gap is unknown).
     gravity_m_s2: local gravity.
     fusion: tuning of fused mode.
+    aided: tuning of aided mode.
     """
 
     mode: str = "fused"
@@ -100,11 +106,14 @@ class EstimatorParams:
     min_rest_samples: int = 20
     use_mag: bool = True
     declination_rad: float = 0.0
+    declination_known: bool = True
+    decimal_year: float | None = None
     literal_tuning: str = "dynamic"
     rate_walk_rad_s_sqrt_s: float = kalman.DEFAULT_RATE_WALK_RAD_S_SQRT_S
     max_dt_s: float = 0.1
     gravity_m_s2: float = STANDARD_GRAVITY_M_S2
     fusion: fusion.FusionParams = field(default_factory=fusion.FusionParams)
+    aided: aided.AidedParams = field(default_factory=aided.AidedParams)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -235,6 +244,12 @@ class AttitudeEstimator:
         self._window_prm = np.array([p.align_window_s * 1e6, p.rest_gyro_rad_s, p.rest_sigmas, p.rest_gyro_floor_rad_s,
                                      p.min_rest_samples, p.gravity_m_s2, p.rest_accel_m_s2], dtype=np.float64)
         self.summary: AlignmentSummary | None = None
+        # Aided mode: receiver fixes not yet applied (arrival order), the first usable fix's place
+        # (lat°, lon°, alt m, UTC µs), and the declination in use (from the first fix when not given).
+        self._pending = GnssFixes.empty()
+        self._place: tuple[float, float, float, int] | None = None
+        self.declination_rad = p.declination_rad
+        self.gnss_fixes_during_alignment = 0
         # Phase 2, from the end of the window.
         self._phase2: _CompiledPhase2 | _ReferencePhase2 | None = None
         self._one = _OneSample()
@@ -250,12 +265,24 @@ class AttitudeEstimator:
             return self._phase2.bias_rad_s.copy()
         return self._sums[_SUM_GYRO] / self._n if self._n else self.model.bias_rad_s
 
+    @property
+    def gnss_counts(self) -> aided.AidedCounts | None:
+        """What aided mode did with the receiver's fixes (None in the other modes)."""
+        if self.params.mode != "aided":
+            return None
+        if self._phase2 is None:
+            return aided.AidedCounts()
+        return self._phase2.counts
+
     def update(
-        self, t_usec: int, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike, mag_gauss: ArrayLike | None = None
+        self, t_usec: int, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike, mag_gauss: ArrayLike | None = None,
+        gnss: GnssFixes | None = None,
     ) -> Estimate:
         """One IMU sample (body FRD, SI; field in any unit, None or zeros for none) stamped
         ``t_usec`` (µs, increasing): :meth:`update_batch` on a one-sample chunk, through
-        preallocated one-row arrays (after the window straight to the phase-2 kernels)."""
+        preallocated one-row arrays (after the window straight to the phase-2 kernels).
+        ``gnss``: receiver fixes that arrived since the previous sample (aided mode)."""
+        self._receive(gnss)
         one = self._one
         one.gyro[0] = gyro_rad_s
         one.accel[0] = accel_m_s2
@@ -270,15 +297,21 @@ class AttitudeEstimator:
             aligned = True
             one.dt[0] = min((t_usec - self._t_prev) * 1e-6, self.params.max_dt_s)
             self._t_prev = t_usec
-            self._phase2.run_into(one.gyro, one.accel, one.mag, one.dt, one.q, one.rate, one.innov, one.bias)
+            one.t[0] = t_usec
+            self._phase2.run_into(one.t, one.gyro, one.accel, one.mag, one.dt, one.q, one.rate, one.innov, one.bias)
         return Estimate(t_usec, one.q[0].copy(), one.rate[0].copy(), one.bias[0].copy(), one.innov[0].copy(), aligned)
 
     def update_batch(self, t_usec: ArrayLike, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike,
-                     mag_gauss: ArrayLike | None = None) -> BatchResult:
+                     mag_gauss: ArrayLike | None = None, gnss: GnssFixes | None = None) -> BatchResult:
         """The next N ≥ 0 samples of the run: t (N,) µs increasing, gyro/accel/mag (N, 3) SI (the
         field in any unit, zeros for none). Returns their outputs; ``bias_rad_s`` is the latest
         bias, ``summary`` None while the window lasts. Any split of a run into chunks gives the
-        same numbers, bit for bit."""
+        same numbers, bit for bit.
+
+        ``gnss``: receiver fixes in arrival order (aided mode; ignored otherwise), those that
+        arrived up to this chunk's last sample (later ones wait for the samples of their time).
+        Each is applied after the first sample stamped at or after its arrival."""
+        self._receive(gnss)
         t = np.asarray(t_usec, dtype=np.int64).reshape(-1)
         n = t.size
         gyro = np.ascontiguousarray(gyro_rad_s, dtype=np.float64)
@@ -302,8 +335,40 @@ class AttitudeEstimator:
         if k < t.size:  # phase 2 (the window ended before or inside this chunk)
             dt = np.minimum(np.diff(t[k:], prepend=self._t_prev) * 1e-6, self.params.max_dt_s)
             self._t_prev = int(t[-1])
-            self._phase2.run_into(gyro[k:], accel[k:], mag[k:], dt, q[k:], rate[k:], innov[k:], bias[k:])
+            self._phase2.run_into(t[k:], gyro[k:], accel[k:], mag[k:], dt, q[k:], rate[k:], innov[k:], bias[k:])
         return k
+
+    def _receive(self, gnss: GnssFixes | None) -> None:
+        """Queue the fixes of an update (aided mode); a phase-2 engine takes them from the queue."""
+        if gnss is None or not len(gnss) or self.params.mode != "aided":
+            return
+        if self._phase2 is not None:
+            self._phase2.receive(gnss)
+        else:
+            self._pending = GnssFixes.concatenate([self._pending, gnss])
+
+    def _window_fixes(self, t_last: int) -> int | None:
+        """Fixes that arrived during the window (up to ``t_last``): the first usable one places the
+        vehicle (the declination from the World Magnetic Model there, unless given); the rest are
+        counted. Returns the arrival time of a fix that changed the declination, else None."""
+        pend = self._pending
+        n = int(np.searchsorted(pend.t_arrival_usec, t_last, side="right")) if len(pend) else 0
+        if not n:
+            return None
+        changed = None
+        if self._place is None:
+            usable = np.flatnonzero(pend.usable()[:n])
+            if usable.size:
+                i = int(usable[0])
+                self._place = (float(pend.lat_deg[i]), float(pend.lon_deg[i]), float(pend.alt_m[i]),
+                               int(pend.utc_usec[i]))
+                dec = aided.declination_at(self._place, self.params.decimal_year)
+                if dec is not None and not self.params.declination_known:
+                    self.declination_rad = dec
+                    changed = int(pend.t_arrival_usec[i])
+        self.gnss_fixes_during_alignment += n
+        self._pending = pend.take(slice(n, None))
+        return changed
 
     def _window(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
                 mag: NDArray[np.float64], q: NDArray[np.float64], rate: NDArray[np.float64],
@@ -333,7 +398,14 @@ class AttitudeEstimator:
             n_mag = after[:, _SUM_N_MAG]
             gyro_mean = after[:, _SUM_GYRO] / cnt
             mag_mean = after[:, _SUM_MAG] / np.maximum(n_mag, 1.0)[:, None]
-            q[:end] = _running_alignment(after[:, _SUM_ACCEL] / cnt, mag_mean, n_mag > 0, p.declination_rad)
+            # Aided mode: the declination may come from a fix that arrived in the window, for the rows from it on.
+            old_declination = self.declination_rad
+            placed_at = self._window_fixes(int(t[end - 1])) if p.mode == "aided" else None
+            cut = end if placed_at is None else int(np.searchsorted(t[:end], placed_at, side="left"))
+            accel_mean, has = after[:, _SUM_ACCEL] / cnt, n_mag > 0
+            q[:cut] = _running_alignment(accel_mean[:cut], mag_mean[:cut], has[:cut], old_declination)
+            if cut < end:
+                q[cut:end] = _running_alignment(accel_mean[cut:], mag_mean[cut:], has[cut:], self.declination_rad)
             np.subtract(gyro[:end], gyro_mean, out=rate[:end])
             bias[:end] = gyro_mean
             innov[:end] = 0.0
@@ -351,8 +423,16 @@ class AttitudeEstimator:
         from_rest = n >= p.min_rest_samples
         bias = sums[_SUM_GYRO] / n if from_rest else self.model.bias_rad_s
         mag_mean = sums[_SUM_MAG] / sums[_SUM_N_MAG] if sums[_SUM_N_MAG] else None
-        al = alignment.align(sums[_SUM_ACCEL] / n, mag_mean, p.declination_rad)
+        al = alignment.align(sums[_SUM_ACCEL] / n, mag_mean, self.declination_rad)
         self.summary = AlignmentSummary(al, n, ended_by_motion, bias.copy(), from_rest)
+        if p.mode == "aided":
+            start = aided.Start(al.q_nb, bias.copy(), al.has_heading, from_rest, mag_mean, self.declination_rad,
+                                p.declination_known or self._place is not None)
+            phase2 = _CompiledAided if self.engine == "compiled" else _ReferenceAided
+            self._phase2 = phase2(p, self.model, start, self._t_prev, self._place)
+            self._phase2.receive(self._pending)
+            self._pending = GnssFixes.empty()
+            return
         phase2 = _CompiledPhase2 if self.engine == "compiled" else _ReferencePhase2
         self._phase2 = phase2(p, self.model, self.summary, mag_mean)
 
@@ -390,8 +470,8 @@ class _CompiledPhase2:
     def bias_rad_s(self) -> NDArray[np.float64]:
         return self._fusion.bias if self._fusion is not None else self._bias
 
-    def run_into(self, gyro: NDArray[np.float64], accel: NDArray[np.float64], mag: NDArray[np.float64],
-                 dt: NDArray[np.float64], q: NDArray[np.float64], rate: NDArray[np.float64],
+    def run_into(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
+                 mag: NDArray[np.float64], dt: NDArray[np.float64], q: NDArray[np.float64], rate: NDArray[np.float64],
                  innov: NDArray[np.float64], bias: NDArray[np.float64]) -> None:
         """M samples (C-contiguous rows) → q_nb (M, 4), filtered rate, innovation, bias (M, 3), in place."""
         if self._fusion is not None:
@@ -419,8 +499,8 @@ class _ReferencePhase2:
         self._q = summary.alignment.q_nb.copy()
         self.bias_rad_s = summary.bias_rad_s.copy()
 
-    def run_into(self, gyro: NDArray[np.float64], accel: NDArray[np.float64], mag: NDArray[np.float64],
-                 dt: NDArray[np.float64], q: NDArray[np.float64], rate: NDArray[np.float64],
+    def run_into(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
+                 mag: NDArray[np.float64], dt: NDArray[np.float64], q: NDArray[np.float64], rate: NDArray[np.float64],
                  innov: NDArray[np.float64], bias: NDArray[np.float64]) -> None:
         for k in range(dt.size):
             dt_s = float(dt[k])
@@ -434,6 +514,79 @@ class _ReferencePhase2:
                 self._q = integration.step(self._q, rate[k], dt_s)
             q[k] = self._q
             bias[k] = self.bias_rad_s
+
+
+class _CompiledAided:
+    """Aided phase 2 on the compiled engine (:class:`aided_batch.AidedState`); the output rates
+    through the per-axis rate filters, as in fused mode."""
+
+    def __init__(self, p: EstimatorParams, model: GyroModel, start: aided.Start, t_usec: int,
+                 place: tuple[float, float, float, int] | None) -> None:
+        self._kalman = kalman.BatchFilter(p.designs(model))
+        self._state = aided_batch.AidedState(p.aided, p.use_mag, p.gravity_m_s2, p.decimal_year, start, t_usec)
+        if place is not None:
+            self._state.place(*place)
+
+    @property
+    def bias_rad_s(self) -> NDArray[np.float64]:
+        return self._state.bias_rad_s
+
+    @property
+    def counts(self) -> aided.AidedCounts:
+        return self._state.counts
+
+    def receive(self, gnss: GnssFixes) -> None:
+        self._state.receive(gnss)
+
+    def run_into(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
+                 mag: NDArray[np.float64], dt: NDArray[np.float64], q: NDArray[np.float64], rate: NDArray[np.float64],
+                 innov: NDArray[np.float64], bias: NDArray[np.float64]) -> None:
+        self._state.run_into(t, gyro, accel, mag, dt, q, bias)
+        self._kalman.run_into(gyro - bias, dt, rate, innov)
+
+
+class _ReferenceAided:
+    """Aided phase 2 sample by sample on :class:`aided.AidedFilter`; the output rates through
+    filterpy's per-axis filters, as in fused mode."""
+
+    def __init__(self, p: EstimatorParams, model: GyroModel, start: aided.Start, t_usec: int,
+                 place: tuple[float, float, float, int] | None) -> None:
+        self._filters = [kalman.AxisFilter(d) for d in p.designs(model)]
+        self._filter = f = aided.AidedFilter(p.aided, p.use_mag, p.gravity_m_s2, p.decimal_year)
+        f.start(start, t_usec)
+        if place is not None:
+            f.place(*place)
+        self._fixes: list[GnssFixes] = []
+        self._use_mag = p.use_mag
+
+    @property
+    def bias_rad_s(self) -> NDArray[np.float64]:
+        return self._filter.bg.copy()
+
+    @property
+    def counts(self) -> aided.AidedCounts:
+        return self._filter.counts
+
+    def receive(self, gnss: GnssFixes) -> None:
+        if len(gnss):
+            self._fixes.append(gnss)
+
+    def run_into(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
+                 mag: NDArray[np.float64], dt: NDArray[np.float64], q: NDArray[np.float64], rate: NDArray[np.float64],
+                 innov: NDArray[np.float64], bias: NDArray[np.float64]) -> None:
+        f = self._filter
+        fixes = GnssFixes.concatenate(self._fixes)
+        j = 0
+        for k in range(dt.size):
+            f.update(int(t[k]), gyro[k], accel[k], mag[k] if self._use_mag else None, float(dt[k]))
+            while j < len(fixes) and fixes.t_arrival_usec[j] <= t[k]:
+                f.fix(fixes, j)
+                j += 1
+            q[k] = f.q
+            bias[k] = f.bg
+            rate[k] = [a.step(z, float(dt[k])) for a, z in zip(self._filters, gyro[k] - f.bg, strict=True)]
+            innov[k] = [a.innovation for a in self._filters]
+        self._fixes = [fixes.take(slice(j, None))] if j < len(fixes) else []
 
 
 def _start_fusion(p: EstimatorParams, summary: AlignmentSummary, mag_mean: NDArray[np.float64] | None

@@ -26,7 +26,7 @@ WGS84_A_M = 6378137.0
 WGS84_F = 1.0 / 298.257223563
 WGS84_E2 = WGS84_F * (2.0 - WGS84_F)
 
-FIX_3D = 3  # GPS_FIX_TYPE_3D_FIX and better (DGPS 4, RTK float 5, RTK fixed 6); DataFlash Status and ULog fix_type alike
+FIX_3D = 3  # 3-D fix and better (DGPS 4, RTK float 5, RTK fixed 6): MAVLink, DataFlash Status, ULog alike
 
 
 @dataclass(frozen=True)

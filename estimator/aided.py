@@ -1,0 +1,543 @@
+"""GNSS-aided attitude (SPEC §2.7, mode ``aided``): a loosely coupled error-state Kalman filter.
+
+A multicopter's accelerometer measures its own acceleration plus gravity, so no
+accelerometer-only "down" survives turns and velocity changes. With the receiver's velocity
+and position the two separate: the strapdown navigation (attitude, velocity, position)
+predicts where the vehicle goes, and every fix corrects the whole state through the
+correlations a tilt error builds up (a tilt δθ makes the velocity drift at g·δθ).
+
+Nominal state: q_nb (body FRD → NED), v_n (m/s), p_n (m, north-east-down of the first fix),
+gyro bias b_g (rad/s), accelerometer bias b_a (m/s²). Error state (15,), in this order:
+
+    δx = [δθ (3, NED), δv (3), δp (3), δb_g (3), δb_a (3)],   R_true = (I + [δθ]×)·R_nb
+
+(a "global" attitude error, Groves 2013 §14.2; Solà 2017 §7). Continuous error dynamics:
+
+    δθ' = −R_nb·δb_g − R_nb·n_g
+    δv' = −[R_nb·f_b]×·δθ − R_nb·δb_a − R_nb·n_a
+    δp' = δv,   δb_g' = n_bg,   δb_a' = n_ba
+
+The nominal state moves with every IMU sample (exact quaternion exponential, trapezoidal
+velocity and position); the covariance moves once per *epoch* (``cov_epoch_s``, and always
+before a measurement) on the accumulated Δt and NED velocity increment — as EKF3 predicts on
+accumulated delta angles and velocities — first order: Φ = I + F·T with
+F_vθ·T = −[Δv_n]×, and Q = diag(σ_g², σ_a², 0, σ_bg², σ_ba²)·T.
+
+Measurements, each as sequential scalar updates (diagonal R), Joseph form:
+
+* **GNSS position and velocity**: z = fix − state *at the fix's sample time* (a short history
+  of the nominal state is kept, ``max_fix_age_s``): a receiver's solution is 0.1–0.3 s old
+  when it arrives, and comparing it with the current state would read every acceleration as
+  a tilt. H selects δp / δv (the error is taken as unchanged over the delay). A fix is gated
+  component-wise at ``gnss_gate_sigmas``; a position rejected for ``gnss_reset_s`` in a row
+  resets the position to the receiver's (a receiver that re-initialized).
+* **Magnetometer heading**: the field rotated into NED with the current attitude should point
+  at the declination: z = wrap(declination − atan2(m_n,y, m_n,x)), H = e_z on δθ. Used at
+  ``mag_rate_hz``, when the field's norm and dip match the reference (norm learned at the
+  start, dip from the World Magnetic Model once a fix has placed the vehicle) and the
+  innovation passes its gate.
+* **Unaided** (before the first fix, and after ``gnss_timeout_s`` without an accepted one):
+  velocity and position are frozen and decoupled, and once per epoch the mean specific force
+  measures the tilt as an attitude-and-heading filter would: z = (−g_n − f̄_n)_xy =
+  (−[f̄_n]×·δθ − R_nb·δb_a)_xy. When a fix returns, velocity and position restart from it.
+
+:class:`AidedFilter` is the reference form (numpy, one sample at a time): the independent
+check of the compiled engine (:mod:`estimator.aided_batch`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from estimator import gnss as gnss_mod
+from estimator import quaternion as quat
+
+DEG = math.pi / 180.0
+N_STATES = 15
+HISTORY_MAX = 4096  # samples of state history at most (the compiled engine's ring)
+TH, VEL, POS, BG, BA = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
+
+
+@dataclass(frozen=True)
+class AidedParams:
+    """Tuning of ``aided`` mode; one set for every vehicle and log. SI units unless named.
+
+    gyro_noise_rad_s_sqrt_hz, accel_noise_m_s2_sqrt_hz: white noise densities of the rate and
+        the specific force as the filter models them (vibration and unmodelled errors
+        included, so well above a datasheet's).
+    gyro_bias_walk_rad_s_sqrt_s, accel_bias_walk_m_s2_sqrt_s: random walk of the biases.
+    cov_epoch_s: longest interval between covariance predictions.
+    tilt_sigma_init_deg, yaw_sigma_init_deg: 1σ of the alignment's attitude (yaw without a
+        magnetometer: ``yaw_sigma_no_heading_deg``).
+    gyro_bias_sigma_rest_deg_s / _init_deg_s: 1σ of the start-up bias from a rest window / a prior.
+    accel_bias_sigma_m_s2: 1σ of the accelerometer bias at the start; ``accel_bias_clip_m_s2``
+        and ``gyro_bias_clip_deg_s`` bound the estimates.
+    gnss_pos_sigma_floor_m / _default_m, gnss_alt_sigma_floor_m / _default_m,
+    gnss_vel_sigma_floor_m_s / _default_m_s: 1σ of a fix's horizontal position, altitude and
+        velocity: the receiver's reported accuracy when it gives one, never below the floor;
+        the default when it gives none. ``gnss_vel_d_extra_sigma_m_s`` is added (in quadrature)
+        to a receiver's vertical velocity.
+    gnss_gate_sigmas: innovation gate (each component, in σ of the innovation).
+    gnss_reset_s: a position rejected this long in a row resets the position to the fix.
+    gnss_timeout_s: without an accepted fix this long, the filter goes unaided.
+    max_fix_age_s: the state history kept for late fixes; an older fix is dropped as stale.
+    mag_rate_hz: heading updates per second at most.
+    mag_heading_sigma_deg: 1σ of one heading measurement.
+    mag_norm_th, mag_dip_th_deg: a field whose norm differs from the reference by more than
+        this fraction, or its dip by more than this, is disturbed and not used.
+    mag_gate_sigmas: heading innovation gate; ``mag_reset_s``: rejected this long in a row,
+        the heading is taken from the field again (a start from a wrong heading).
+    tilt_accel_sigma_m_s2, tilt_corr_s: unaided tilt measurement: 1σ of the specific force's
+        deviation from gravity, correlated over ``tilt_corr_s``; plus its norm's distance
+        from g (an acceleration) in quadrature.
+    """
+
+    gyro_noise_rad_s_sqrt_hz: float = 2e-3
+    accel_noise_m_s2_sqrt_hz: float = 0.15
+    gyro_bias_walk_rad_s_sqrt_s: float = 5e-5
+    accel_bias_walk_m_s2_sqrt_s: float = 1e-3
+    cov_epoch_s: float = 0.02
+    tilt_sigma_init_deg: float = 2.0
+    yaw_sigma_init_deg: float = 10.0
+    yaw_sigma_no_heading_deg: float = 180.0
+    gyro_bias_sigma_rest_deg_s: float = 0.05
+    gyro_bias_sigma_init_deg_s: float = 0.5
+    accel_bias_sigma_m_s2: float = 0.1
+    gyro_bias_clip_deg_s: float = 5.0
+    accel_bias_clip_m_s2: float = 2.0
+    gnss_pos_sigma_floor_m: float = 0.5
+    gnss_pos_sigma_default_m: float = 2.0
+    gnss_alt_sigma_floor_m: float = 1.0
+    gnss_alt_sigma_default_m: float = 4.0
+    gnss_vel_sigma_floor_m_s: float = 0.15
+    gnss_vel_sigma_default_m_s: float = 0.3
+    gnss_vel_d_extra_sigma_m_s: float = 0.2
+    gnss_gate_sigmas: float = 5.0
+    gnss_reset_s: float = 5.0
+    gnss_timeout_s: float = 2.5
+    max_fix_age_s: float = 0.6
+    mag_rate_hz: float = 10.0
+    mag_heading_sigma_deg: float = 5.0
+    mag_norm_th: float = 0.15
+    mag_dip_th_deg: float = 8.0
+    mag_gate_sigmas: float = 5.0
+    mag_reset_s: float = 10.0
+    tilt_accel_sigma_m_s2: float = 0.5
+    tilt_corr_s: float = 1.0
+
+
+@dataclass
+class AidedCounts:
+    """What the filter did with its inputs, for the summary."""
+
+    fixes_used: int = 0
+    fixes_rejected: int = 0  # gated out (position or velocity)
+    fixes_no_fix: int = 0  # not a usable 3-D fix
+    fixes_stale: int = 0  # older than the state history
+    position_resets: int = 0
+    gnss_restarts: int = 0  # unaided → aided (the first fix included)
+    mag_used: int = 0
+    mag_disturbed: int = 0
+    mag_rejected: int = 0
+
+
+@dataclass
+class AidedDiagnostics:
+    """Latest innovations and flags."""
+
+    aided: bool = False
+    pos_innovation_m: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    vel_innovation_m_s: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    heading_innovation_rad: float = 0.0
+    mag_disturbed: bool = False
+
+
+def skew(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """[v]×, the matrix of v × (·)."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def wrap(a: float) -> float:
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+def field_norm_dip(m_n: NDArray[np.float64]) -> tuple[float, float]:
+    """Norm and dip (rad, positive down) of a field in NED."""
+    norm = float(np.linalg.norm(m_n))
+    return norm, (math.asin(max(-1.0, min(1.0, m_n[2] / norm))) if norm > 0.0 else 0.0)
+
+
+@dataclass
+class Start:
+    """Where the filter starts: the alignment's attitude, bias and field (see :meth:`AidedFilter.start`)."""
+
+    q_nb: NDArray[np.float64]
+    gyro_bias_rad_s: NDArray[np.float64]
+    has_heading: bool
+    bias_from_rest: bool
+    mag_ref_b: NDArray[np.float64] | None  # the rest window's mean field (body), any unit
+    declination_rad: float
+    declination_known: bool  # False: take it from the World Magnetic Model at the first fix
+
+
+class AidedFilter:
+    """The reference aided filter: :meth:`start`, then :meth:`update` per IMU sample and
+    :meth:`fix` per receiver fix once its arrival time has come (before the next sample)."""
+
+    def __init__(self, params: AidedParams | None = None, use_mag: bool = True,
+                 gravity_m_s2: float = 9.80665, decimal_year: float | None = None) -> None:
+        self.params = params or AidedParams()
+        self.use_mag = use_mag
+        self.g_n = np.array([0.0, 0.0, gravity_m_s2])
+        self.fallback_decimal_year = decimal_year
+        self.counts = AidedCounts()
+        self.diag = AidedDiagnostics()
+
+    # ------------------------------------------------------------------ start
+    def start(self, s: Start, t_usec: int) -> None:
+        p = self.params
+        self.q = quat.normalize(s.q_nb)
+        self.v = np.zeros(3)
+        self.pos = np.zeros(3)
+        self.bg = np.array(s.gyro_bias_rad_s, dtype=float)
+        self.ba = np.zeros(3)
+        yaw_sigma = (p.yaw_sigma_init_deg if s.has_heading else p.yaw_sigma_no_heading_deg) * DEG
+        bias_sigma = (p.gyro_bias_sigma_rest_deg_s if s.bias_from_rest else p.gyro_bias_sigma_init_deg_s) * DEG
+        P = np.zeros((N_STATES, N_STATES))
+        P[0, 0] = P[1, 1] = (p.tilt_sigma_init_deg * DEG) ** 2
+        P[2, 2] = yaw_sigma**2
+        P[BG, BG] = np.eye(3) * bias_sigma**2
+        P[BA, BA] = np.eye(3) * p.accel_bias_sigma_m_s2**2
+        self.P = P
+        self.t_usec = t_usec
+        self.aided = False
+        self.origin: tuple[float, float, float] | None = None
+        self.declination = s.declination_rad
+        self.declination_known = s.declination_known
+        self.expected_dip: float | None = None
+        self.mag_norm_ref: float | None = None
+        if s.mag_ref_b is not None and np.any(s.mag_ref_b):
+            self.mag_norm_ref, dip = field_norm_dip(quat.rotate(self.q, s.mag_ref_b))
+            self.expected_dip = dip
+        self.heading_known = s.has_heading
+        self.last_accept_usec = t_usec
+        self.pos_reject_since: int | None = None
+        self.mag_reject_since: int | None = None
+        self.last_mag_usec: int | None = None
+        self.epoch_dt = 0.0
+        self.epoch_dv = np.zeros(3)
+        self.history: deque[tuple[int, NDArray[np.float64], NDArray[np.float64]]] = deque()
+        self.history.append((t_usec, self.pos.copy(), self.v.copy()))
+
+    # ------------------------------------------------------------------ one IMU sample
+    def update(self, t_usec: int, gyro_rad_s, accel_m_s2, mag, dt_s: float) -> None:
+        """One IMU sample stamped ``t_usec``: body FRD gyro (rad/s, raw) and specific force
+        (m/s²), field (any unit; None or zeros for none), Δt (s) since the previous sample."""
+        p = self.params
+        gyro = np.asarray(gyro_rad_s, dtype=float)
+        f_b = np.asarray(accel_m_s2, dtype=float) - self.ba
+        q0 = self.q
+        self.q = quat.normalize(quat.multiply(q0, quat.exp((gyro - self.bg) * dt_s)))
+        f_n = 0.5 * (quat.rotate(q0, f_b) + quat.rotate(self.q, f_b))
+        if self.aided:
+            v0 = self.v
+            self.v = v0 + (f_n + self.g_n) * dt_s
+            self.pos = self.pos + 0.5 * (v0 + self.v) * dt_s
+        self.epoch_dt += dt_s
+        self.epoch_dv += f_n * dt_s
+        self.t_usec = t_usec
+        self.history.append((t_usec, self.pos.copy(), self.v.copy()))
+        if len(self.history) > HISTORY_MAX:
+            self.history.popleft()
+        horizon = t_usec - p.max_fix_age_s * 1e6
+        while len(self.history) > 2 and self.history[1][0] <= horizon:
+            self.history.popleft()
+        if self.aided and t_usec - self.last_accept_usec > p.gnss_timeout_s * 1e6:
+            self._go_unaided()
+        if self.epoch_dt >= p.cov_epoch_s:
+            self._end_epoch()
+            if self.use_mag and mag is not None:
+                self._magnetometer(np.asarray(mag, dtype=float))
+
+    def _go_unaided(self) -> None:
+        self._predict()
+        self.aided = False
+        self.diag.aided = False
+        self.v = np.zeros(3)
+        for blk in (VEL, POS):
+            d = np.diag(self.P)[blk].copy()
+            self.P[blk, :] = 0.0
+            self.P[:, blk] = 0.0
+            self.P[blk, blk] = np.diag(d)
+
+    def _end_epoch(self) -> None:
+        dv = self.epoch_dv.copy()
+        T = self.epoch_dt
+        self._predict()
+        if not self.aided and T > 0.0:
+            self._tilt(dv / T, T)
+
+    # ------------------------------------------------------------------ covariance prediction
+    def _predict(self) -> None:
+        """Φ P Φᵀ + Q over the epoch since the last prediction (first order in T)."""
+        T = self.epoch_dt
+        if T <= 0.0:
+            return
+        p = self.params
+        R = quat.to_dcm(self.q)
+        F = np.eye(N_STATES)
+        F[TH, BG] = -R * T
+        Q = np.zeros(N_STATES)
+        Q[TH] = p.gyro_noise_rad_s_sqrt_hz**2 * T
+        Q[BG] = p.gyro_bias_walk_rad_s_sqrt_s**2 * T
+        Q[BA] = p.accel_bias_walk_m_s2_sqrt_s**2 * T
+        if self.aided:
+            F[VEL, TH] = -skew(self.epoch_dv)
+            F[VEL, BA] = -R * T
+            F[POS, VEL] = np.eye(3) * T
+            Q[VEL] = p.accel_noise_m_s2_sqrt_hz**2 * T
+        self.P = F @ self.P @ F.T + np.diag(Q)
+        self.P = 0.5 * (self.P + self.P.T)
+        self.epoch_dt = 0.0
+        self.epoch_dv = np.zeros(3)
+
+    # ------------------------------------------------------------------ measurement updates
+    def _update(self, rows: list[tuple[int | NDArray[np.float64], float, float]]) -> None:
+        """Scalar measurements y_i = h_i·δx + v_i, var(v_i) = r_i, one after another (Joseph
+        form); each innovation is taken against the error state the earlier ones estimated, and
+        the error state is folded into the nominal state once at the end. ``h_i`` is a row
+        (15,) or the index of the one state it measures."""
+        dx = np.zeros(N_STATES)
+        eye = np.eye(N_STATES)
+        for h, y, r in rows:
+            if isinstance(h, int):
+                h = eye[h]
+            ph = self.P @ h
+            k = ph / (float(h @ ph) + r)
+            dx = dx + k * (y - float(h @ dx))
+            a = eye - np.outer(k, h)
+            self.P = a @ self.P @ a.T + r * np.outer(k, k)
+        self.P = 0.5 * (self.P + self.P.T)
+        self._inject(dx)
+
+    def _inject(self, dx: NDArray[np.float64]) -> None:
+        p = self.params
+        self.q = quat.normalize(quat.multiply(quat.exp(dx[TH]), self.q))
+        self.v = self.v + dx[VEL]
+        self.pos = self.pos + dx[POS]
+        clip_g = p.gyro_bias_clip_deg_s * DEG
+        self.bg = np.clip(self.bg + dx[BG], -clip_g, clip_g)
+        self.ba = np.clip(self.ba + dx[BA], -p.accel_bias_clip_m_s2, p.accel_bias_clip_m_s2)
+        # The history moves with the state, so the next late fix compares against corrected values.
+        for _, pos, vel in self.history:
+            pos += dx[POS]
+            vel += dx[VEL]
+
+    def _tilt(self, f_n: NDArray[np.float64], T: float) -> None:
+        p = self.params
+        z = -self.g_n - f_n
+        excess = abs(float(np.linalg.norm(f_n)) - self.g_n[2])
+        r = (p.tilt_accel_sigma_m_s2**2 + excess**2) * max(p.tilt_corr_s / T, 1.0)
+        H_th = -skew(f_n)
+        R = quat.to_dcm(self.q)
+        rows = []
+        for i in range(2):
+            h = np.zeros(N_STATES)
+            h[TH] = H_th[i]
+            h[BA] = -R[i]
+            rows.append((h, float(z[i]), r))
+        self._update(rows)
+
+    def _state_at(self, t_usec: int) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """Nominal position and velocity at ``t_usec``, interpolated in the history; None when
+        older than it."""
+        hist = self.history
+        if t_usec >= hist[-1][0]:
+            return hist[-1][1].copy(), hist[-1][2].copy()
+        if t_usec < hist[0][0]:
+            return None
+        for k in range(len(hist) - 1, 0, -1):
+            t0, p0, v0 = hist[k - 1]
+            if t0 <= t_usec:
+                t1, p1, v1 = hist[k]
+                a = (t_usec - t0) / (t1 - t0) if t1 > t0 else 1.0
+                return p0 + a * (p1 - p0), v0 + a * (v1 - v0)
+        return None
+
+    def fix(self, fixes: gnss_mod.GnssFixes, k: int) -> None:
+        """Receiver fix ``k`` of ``fixes``, which has arrived (its arrival ≤ the last sample's time)."""
+        p = self.params
+        c = self.counts
+        if not fixes.usable()[k]:
+            c.fixes_no_fix += 1
+            return
+        lat, lon, alt = float(fixes.lat_deg[k]), float(fixes.lon_deg[k]), float(fixes.alt_m[k])
+        if self.origin is None:
+            self.place(lat, lon, alt, int(fixes.utc_usec[k]))
+        t_fix = int(fixes.t_usec[k])
+        then = self._state_at(t_fix)
+        if then is None:
+            c.fixes_stale += 1
+            return
+        pos_then, vel_then = then
+        z_pos = gnss_mod.to_local_ned(lat, lon, alt, self.origin)
+        vel = np.asarray(fixes.vel_ned_m_s[k], dtype=float)
+        sig_h = _sigma(float(fixes.h_acc_m[k]), p.gnss_pos_sigma_floor_m, p.gnss_pos_sigma_default_m)
+        sig_v = _sigma(float(fixes.v_acc_m[k]), p.gnss_alt_sigma_floor_m, p.gnss_alt_sigma_default_m)
+        sig_vel = _sigma(float(fixes.speed_acc_m_s[k]), p.gnss_vel_sigma_floor_m_s, p.gnss_vel_sigma_default_m_s)
+        now = self.t_usec
+        self._predict()
+        if not self.aided:
+            self._restart(z_pos - pos_then, np.where(np.isfinite(vel), vel - vel_then, 0.0),
+                          np.isfinite(vel), (sig_h, sig_h, sig_v), sig_vel)
+            self.last_accept_usec = now
+            c.fixes_used += 1
+            return
+        # Innovations against the state at the fix's own time, gated on P before this fix.
+        y_pos = z_pos - pos_then
+        r_pos = np.array([sig_h, sig_h, sig_v]) ** 2
+        s_pos = np.diag(self.P)[POS] + r_pos
+        pos_ok = bool(np.all(y_pos**2 <= p.gnss_gate_sigmas**2 * s_pos))
+        vel_rows = [i for i in range(3) if math.isfinite(vel[i])]
+        y_vel = vel - vel_then
+        r_vel = np.array([sig_vel**2 if i < 2 else sig_vel**2 + p.gnss_vel_d_extra_sigma_m_s**2 for i in range(3)])
+        s_vel = np.diag(self.P)[VEL] + r_vel
+        vel_ok = all(y_vel[i] ** 2 <= p.gnss_gate_sigmas**2 * s_vel[i] for i in vel_rows)
+        self.diag.pos_innovation_m = y_pos
+        self.diag.vel_innovation_m_s = np.where(np.isfinite(y_vel), y_vel, 0.0)
+        if pos_ok:
+            self.pos_reject_since = None
+        elif self.pos_reject_since is None:
+            self.pos_reject_since = now
+        if not pos_ok and now - self.pos_reject_since >= p.gnss_reset_s * 1e6:
+            self._reset_position(y_pos, (sig_h, sig_h, sig_v))
+            self.pos_reject_since = None
+            c.position_resets += 1
+            pos_ok = True
+            y_pos = np.zeros(3)
+        if not (pos_ok and vel_ok):
+            c.fixes_rejected += 1
+            if not vel_ok and not pos_ok:
+                return
+        rows = []
+        if vel_ok:
+            rows += [(3 + i, float(y_vel[i]), float(r_vel[i])) for i in vel_rows]
+        if pos_ok:
+            rows += [(6 + i, float(y_pos[i]), float(r_pos[i])) for i in range(3)]
+        self._update(rows)
+        self.last_accept_usec = now
+        if pos_ok and vel_ok:
+            c.fixes_used += 1
+
+    def place(self, lat_deg: float, lon_deg: float, alt_m: float, utc_usec: int) -> None:
+        """The first usable fix: the origin of the local NED position, and the earth field there
+        (World Magnetic Model): the expected dip and, unless given, the declination (the heading
+        turns by the change at once)."""
+        self.origin = (lat_deg, lon_deg, alt_m)
+        ef = earth_field_at((lat_deg, lon_deg, alt_m, utc_usec), self.fallback_decimal_year)
+        if ef is None:
+            return
+        self.expected_dip = math.radians(ef.inclination_deg)
+        if not self.declination_known:
+            self.set_declination(math.radians(ef.declination_deg))
+
+    def set_declination(self, declination_rad: float) -> None:
+        """A new declination: the heading (magnetic + declination) turns by the change."""
+        delta = declination_rad - self.declination
+        self.q = quat.normalize(quat.multiply(quat.exp(np.array([0.0, 0.0, delta])), self.q))
+        self.declination = declination_rad
+        self.declination_known = True
+
+    def _restart(self, dpos, dvel, vel_given, sig_pos, sig_vel) -> None:
+        """Unaided → aided: velocity and position from the fix (moved to now by the history
+        offsets), their covariance fresh and uncorrelated."""
+        p = self.params
+        self.pos = self.pos + dpos
+        self.v = self.v + dvel
+        for _, pos, vel in self.history:
+            pos += dpos
+            vel += dvel
+        for blk in (VEL, POS):
+            self.P[blk, :] = 0.0
+            self.P[:, blk] = 0.0
+        sv = [sig_vel if vel_given[i] else 3.0 * p.gnss_vel_sigma_default_m_s for i in range(3)]
+        self.P[VEL, VEL] = np.diag(np.square(sv))
+        self.P[POS, POS] = np.diag(np.square(sig_pos))
+        self.aided = True
+        self.diag.aided = True
+        self.counts.gnss_restarts += 1
+
+    def _reset_position(self, dpos, sig_pos) -> None:
+        self.pos = self.pos + dpos
+        for _, pos, _v in self.history:
+            pos += dpos
+        self.P[POS, :] = 0.0
+        self.P[:, POS] = 0.0
+        self.P[POS, POS] = np.diag(np.square(sig_pos))
+
+    def _magnetometer(self, m_b: NDArray[np.float64]) -> None:
+        p = self.params
+        if not (np.all(np.isfinite(m_b)) and np.any(m_b)):
+            return
+        if self.last_mag_usec is not None and self.t_usec - self.last_mag_usec < 1e6 / p.mag_rate_hz - 1.0:
+            return
+        self.last_mag_usec = self.t_usec
+        m_n = quat.rotate(self.q, m_b)
+        norm, dip = field_norm_dip(m_n)
+        if self.mag_norm_ref is None:
+            self.mag_norm_ref = norm
+        dip_ref = self.expected_dip if self.expected_dip is not None else dip
+        disturbed = abs(norm - self.mag_norm_ref) > p.mag_norm_th * self.mag_norm_ref or abs(dip - dip_ref) > (
+            p.mag_dip_th_deg * DEG)
+        self.diag.mag_disturbed = disturbed
+        if disturbed or math.hypot(m_n[0], m_n[1]) < 0.05 * norm:
+            self.counts.mag_disturbed += 1
+            return
+        y = wrap(self.declination - math.atan2(m_n[1], m_n[0]))
+        if not self.heading_known:
+            self.q = quat.normalize(quat.multiply(quat.exp(np.array([0.0, 0.0, y])), self.q))
+            self.heading_known = True
+            return
+        r = (p.mag_heading_sigma_deg * DEG) ** 2
+        s = self.P[2, 2] + r
+        self.diag.heading_innovation_rad = y
+        if y * y > p.mag_gate_sigmas**2 * s:
+            if self.mag_reject_since is None:
+                self.mag_reject_since = self.t_usec
+            if self.t_usec - self.mag_reject_since < p.mag_reset_s * 1e6:
+                self.counts.mag_rejected += 1
+                return
+            self.P[2, 2] = max(self.P[2, 2], y * y)  # heading reset: trust the field again
+        self.mag_reject_since = None
+        self._update([(2, y, r)])
+        self.counts.mag_used += 1
+
+
+def earth_field_at(place: tuple[float, float, float, int], fallback_decimal_year: float | None):
+    """The World Magnetic Model's field at (lat°, lon°, alt m, UTC µs or 0), dated by the fix's UTC
+    or else ``fallback_decimal_year``; None when neither dates it or the place is invalid."""
+    from estimator import geomag
+
+    lat, lon, alt, utc_usec = place
+    year = geomag.decimal_year_from_unix(utc_usec * 1e-6) if utc_usec > 0 else fallback_decimal_year
+    if year is None:
+        return None
+    try:
+        return geomag.earth_field(lat, lon, alt, year)
+    except ValueError:
+        return None
+
+
+def declination_at(place: tuple[float, float, float, int], fallback_decimal_year: float | None) -> float | None:
+    """The model's declination (rad) at ``place`` (see :func:`earth_field_at`), or None."""
+    ef = earth_field_at(place, fallback_decimal_year)
+    return None if ef is None else math.radians(ef.declination_deg)
+
+
+def _sigma(reported: float, floor: float, default: float) -> float:
+    return max(reported, floor) if math.isfinite(reported) and reported > 0.0 else default

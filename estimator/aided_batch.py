@@ -1,0 +1,614 @@
+"""The aided filter (:mod:`estimator.aided`) over arrays, compiled with numba.
+
+:class:`estimator.aided.AidedFilter` is the reference: numpy, one sample at a time, dense
+15×15 algebra. :class:`AidedState` runs the same recursion in one compiled loop over a chunk,
+with the state in small arrays that each call advances in place (any split of a run gives
+the same numbers), and the algebra written for the structure of the problem:
+
+* the covariance prediction P ← Φ·P·Φᵀ + Q as two left-multiplications by the sparse
+  Φ = I + F·T (its identity, −R·T and −[Δv_n]× blocks), P ← Φ·(Φ·P)ᵀ, about a sixth of the
+  dense product's work;
+* each scalar update in the expanded Joseph form P ← P − k·phᵀ − ph·kᵀ + s·k·kᵀ
+  (ph = P·h, s = hᵀ·ph + r, k = ph/s), O(n²), with ph a column of P when h selects one state.
+
+State: ``nom`` (16,) = q_nb (4), v_n (3), p_n (3), b_g (3), b_a (3); ``P`` (15, 15); ``sc``
+(the scalars, layout ``_S_*``); ``counts`` (``aided.AidedCounts`` in field order); the state
+history for late fixes, a ring of ``HISTORY`` rows (time, p_n, v_n).
+
+Tests hold it to the reference to 1e-9 in every quaternion component, however it is fed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from estimator import aided
+from estimator.gnss import WGS84_A_M, WGS84_E2, GnssFixes
+
+HISTORY = aided.HISTORY_MAX
+
+# scalars
+(_S_T, _S_AIDED, _S_EPOCH_DT, _S_DV, _S_LAST_ACCEPT, _S_POS_REJECT, _S_MAG_REJECT, _S_LAST_MAG, _S_DECL,
+ _S_DECL_KNOWN, _S_DIP, _S_NORM_REF, _S_HEADING, _S_ORIGIN, _S_PLACE_DIP, _S_PLACE_DECL, _S_G) = (
+    0, 1, 2, 3, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 18, 19, 20)
+_N_SCALARS = 21
+_PARAMS = tuple(f.name for f in dataclasses.fields(aided.AidedParams))
+_P = {name: i for i, name in enumerate(_PARAMS)}
+_COUNTS = tuple(f.name for f in dataclasses.fields(aided.AidedCounts))
+_C = {name: i for i, name in enumerate(_COUNTS)}
+
+# parameter indices, as compile-time constants
+P_GYRO_NOISE, P_ACCEL_NOISE, P_BG_WALK, P_BA_WALK, P_EPOCH = (
+    _P["gyro_noise_rad_s_sqrt_hz"], _P["accel_noise_m_s2_sqrt_hz"], _P["gyro_bias_walk_rad_s_sqrt_s"],
+    _P["accel_bias_walk_m_s2_sqrt_s"], _P["cov_epoch_s"])
+P_BG_CLIP, P_BA_CLIP = _P["gyro_bias_clip_deg_s"], _P["accel_bias_clip_m_s2"]
+P_POS_FLOOR, P_POS_DEF, P_ALT_FLOOR, P_ALT_DEF = (_P["gnss_pos_sigma_floor_m"], _P["gnss_pos_sigma_default_m"],
+                                                  _P["gnss_alt_sigma_floor_m"], _P["gnss_alt_sigma_default_m"])
+P_VEL_FLOOR, P_VEL_DEF, P_VEL_D_EXTRA = (_P["gnss_vel_sigma_floor_m_s"], _P["gnss_vel_sigma_default_m_s"],
+                                         _P["gnss_vel_d_extra_sigma_m_s"])
+P_GATE, P_RESET, P_TIMEOUT, P_AGE = (_P["gnss_gate_sigmas"], _P["gnss_reset_s"], _P["gnss_timeout_s"],
+                                     _P["max_fix_age_s"])
+P_MAG_RATE, P_MAG_SIGMA, P_MAG_NORM, P_MAG_DIP, P_MAG_GATE, P_MAG_RESET = (
+    _P["mag_rate_hz"], _P["mag_heading_sigma_deg"], _P["mag_norm_th"], _P["mag_dip_th_deg"], _P["mag_gate_sigmas"],
+    _P["mag_reset_s"])
+P_TILT_SIGMA, P_TILT_CORR = _P["tilt_accel_sigma_m_s2"], _P["tilt_corr_s"]
+C_USED, C_REJECTED, C_NO_FIX, C_STALE, C_RESETS, C_RESTARTS, C_MAG_USED, C_MAG_DISTURBED, C_MAG_REJECTED = (
+    _C["fixes_used"], _C["fixes_rejected"], _C["fixes_no_fix"], _C["fixes_stale"], _C["position_resets"],
+    _C["gnss_restarts"], _C["mag_used"], _C["mag_disturbed"], _C["mag_rejected"])
+DEG = aided.DEG
+
+
+@numba.njit(cache=True, nogil=True)
+def _dcm(q, R):  # pragma: no cover - compiled
+    """R (3, 3) ← the rotation matrix of the unit quaternion q (body → NED)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    R[0, 0] = 1.0 - 2.0 * (y * y + z * z)
+    R[0, 1] = 2.0 * (x * y - w * z)
+    R[0, 2] = 2.0 * (x * z + w * y)
+    R[1, 0] = 2.0 * (x * y + w * z)
+    R[1, 1] = 1.0 - 2.0 * (x * x + z * z)
+    R[1, 2] = 2.0 * (y * z - w * x)
+    R[2, 0] = 2.0 * (x * z - w * y)
+    R[2, 1] = 2.0 * (y * z + w * x)
+    R[2, 2] = 1.0 - 2.0 * (x * x + y * y)
+
+
+@numba.njit(cache=True, nogil=True)
+def _rotate(q, v0, v1, v2):  # pragma: no cover - compiled
+    """q ⊗ v ⊗ q* for a unit quaternion."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    tx = 2.0 * (y * v2 - z * v1)
+    ty = 2.0 * (z * v0 - x * v2)
+    tz = 2.0 * (x * v1 - y * v0)
+    return v0 + w * tx + (y * tz - z * ty), v1 + w * ty + (z * tx - x * tz), v2 + w * tz + (x * ty - y * tx)
+
+
+@numba.njit(cache=True, nogil=True)
+def _left_rotate(q, a0, a1, a2):  # pragma: no cover - compiled
+    """q ← normalize(exp(a) ⊗ q), with the sign of quaternion.normalize (w ≥ 0)."""
+    angle = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    half = 0.5 * angle
+    s = math.sin(half) / angle if angle > 0.0 else 0.5
+    pw, px, py, pz = math.cos(half), s * a0, s * a1, s * a2
+    qw, qx, qy, qz = q[0], q[1], q[2], q[3]
+    _set_normalized(q, pw * qw - px * qx - py * qy - pz * qz, pw * qx + px * qw + py * qz - pz * qy,
+                    pw * qy - px * qz + py * qw + pz * qx, pw * qz + px * qy - py * qx + pz * qw)
+
+
+@numba.njit(cache=True, nogil=True)
+def _set_normalized(q, w, x, y, z):  # pragma: no cover - compiled
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0:
+        n = -n
+    q[0], q[1], q[2], q[3] = w / n, x / n, y / n, z / n
+
+
+@numba.njit(cache=True, nogil=True)
+def _phi_left(M, R, dv, T, aided):  # pragma: no cover - compiled
+    """M ← Φ·M in place, Φ = I + F·T (see aided.AidedFilter._predict): rows of δθ get −R·T·M_bg;
+    aided, rows of δv get −[Δv]×·M_θ − R·T·M_ba and rows of δp get T·M_v (old rows on the right)."""
+    n = M.shape[1]
+    for c in range(n):
+        th0, th1, th2 = M[0, c], M[1, c], M[2, c]
+        g0, g1, g2 = M[9, c], M[10, c], M[11, c]
+        M[0, c] = th0 - T * (R[0, 0] * g0 + R[0, 1] * g1 + R[0, 2] * g2)
+        M[1, c] = th1 - T * (R[1, 0] * g0 + R[1, 1] * g1 + R[1, 2] * g2)
+        M[2, c] = th2 - T * (R[2, 0] * g0 + R[2, 1] * g1 + R[2, 2] * g2)
+        if aided:
+            v0, v1, v2 = M[3, c], M[4, c], M[5, c]
+            a0, a1, a2 = M[12, c], M[13, c], M[14, c]
+            # −[Δv]×·θ = θ × Δv
+            M[3, c] = v0 + (th1 * dv[2] - th2 * dv[1]) - T * (R[0, 0] * a0 + R[0, 1] * a1 + R[0, 2] * a2)
+            M[4, c] = v1 + (th2 * dv[0] - th0 * dv[2]) - T * (R[1, 0] * a0 + R[1, 1] * a1 + R[1, 2] * a2)
+            M[5, c] = v2 + (th0 * dv[1] - th1 * dv[0]) - T * (R[2, 0] * a0 + R[2, 1] * a1 + R[2, 2] * a2)
+            M[6, c] += T * v0
+            M[7, c] += T * v1
+            M[8, c] += T * v2
+
+
+@numba.njit(cache=True, nogil=True)
+def _predict(nom, P, sc, prm, R, work):  # pragma: no cover - compiled
+    """Φ·P·Φᵀ + Q over the epoch since the last prediction (aided.AidedFilter._predict)."""
+    T = sc[_S_EPOCH_DT]
+    if T <= 0.0:
+        return
+    aided = sc[_S_AIDED] != 0.0
+    _dcm(nom[0:4], R)
+    dv = sc[_S_DV:_S_DV + 3]
+    _phi_left(P, R, dv, T, aided)  # P ← Φ·P
+    for i in range(15):
+        for j in range(15):
+            work[i, j] = P[j, i]
+    _phi_left(work, R, dv, T, aided)  # Φ·(Φ·P)ᵀ = Φ·P·Φᵀ
+    qg = prm[P_GYRO_NOISE] ** 2 * T
+    qbg = prm[P_BG_WALK] ** 2 * T
+    qba = prm[P_BA_WALK] ** 2 * T
+    qv = prm[P_ACCEL_NOISE] ** 2 * T if aided else 0.0
+    for i in range(15):
+        for j in range(15):
+            P[i, j] = 0.5 * (work[i, j] + work[j, i])
+    for i in range(3):
+        P[i, i] += qg
+        P[3 + i, 3 + i] += qv
+        P[9 + i, 9 + i] += qbg
+        P[12 + i, 12 + i] += qba
+    sc[_S_EPOCH_DT] = 0.0
+    sc[_S_DV] = sc[_S_DV + 1] = sc[_S_DV + 2] = 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _scalar(P, dx, h, idx, y, r, ph, k):  # pragma: no cover - compiled
+    """One scalar measurement of the sequence (aided.AidedFilter._update): h a row (15,), or the
+    state ``idx`` ≥ 0 alone. Updates the error state dx and P in place (expanded Joseph form)."""
+    n = 15
+    if idx >= 0:
+        for i in range(n):
+            ph[i] = P[i, idx]
+        hdx = dx[idx]
+        s = ph[idx] + r
+    else:
+        hdx = 0.0
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += P[i, j] * h[j]
+            ph[i] = acc
+            hdx += h[i] * dx[i]
+        s = r
+        for i in range(n):
+            s += h[i] * ph[i]
+    innovation = y - hdx
+    for i in range(n):
+        k[i] = ph[i] / s
+        dx[i] += k[i] * innovation
+    for i in range(n):
+        for j in range(i, n):
+            v = P[i, j] - k[i] * ph[j] - ph[i] * k[j] + s * k[i] * k[j]
+            P[i, j] = v
+            P[j, i] = v
+
+
+@numba.njit(cache=True, nogil=True)
+def _inject(nom, dx, prm, hist, hs):  # pragma: no cover - compiled
+    """Fold the error state into the nominal state (aided.AidedFilter._inject), the history too."""
+    _left_rotate(nom[0:4], dx[0], dx[1], dx[2])
+    for i in range(3):
+        nom[4 + i] += dx[3 + i]
+        nom[7 + i] += dx[6 + i]
+    clip_g = prm[P_BG_CLIP] * DEG
+    clip_a = prm[P_BA_CLIP]
+    for i in range(3):
+        nom[10 + i] = min(max(nom[10 + i] + dx[9 + i], -clip_g), clip_g)
+        nom[13 + i] = min(max(nom[13 + i] + dx[12 + i], -clip_a), clip_a)
+    _shift_history(hist, hs, dx[6], dx[7], dx[8], dx[3], dx[4], dx[5])
+
+
+@numba.njit(cache=True, nogil=True)
+def _shift_history(hist, hs, p0, p1, p2, v0, v1, v2):  # pragma: no cover - compiled
+    size = hist.shape[0]
+    for m in range(hs[1]):
+        r = (hs[0] + m) % size
+        hist[r, 1] += p0
+        hist[r, 2] += p1
+        hist[r, 3] += p2
+        hist[r, 4] += v0
+        hist[r, 5] += v1
+        hist[r, 6] += v2
+
+
+@numba.njit(cache=True, nogil=True)
+def _decouple(P, first):  # pragma: no cover - compiled
+    """Zero the rows and columns of states first..first+2 except their diagonal."""
+    for i in range(first, first + 3):
+        d = P[i, i]
+        for j in range(15):
+            P[i, j] = 0.0
+            P[j, i] = 0.0
+        P[i, i] = d
+
+
+@numba.njit(cache=True, nogil=True)
+def _ecef(lat_deg, lon_deg, alt):  # pragma: no cover - compiled
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    s, c = math.sin(lat), math.cos(lat)
+    n = WGS84_A_M / math.sqrt(1.0 - WGS84_E2 * s * s)
+    return (n + alt) * c * math.cos(lon), (n + alt) * c * math.sin(lon), (n * (1.0 - WGS84_E2) + alt) * s
+
+
+@numba.njit(cache=True, nogil=True)
+def _local_ned(lat, lon, alt, o_lat, o_lon, o_alt):  # pragma: no cover - compiled
+    """gnss.to_local_ned for one point."""
+    x, y, z = _ecef(lat, lon, alt)
+    x0, y0, z0 = _ecef(o_lat, o_lon, o_alt)
+    dx, dy, dz = x - x0, y - y0, z - z0
+    la, lo = math.radians(o_lat), math.radians(o_lon)
+    sl, cl, so, co = math.sin(la), math.cos(la), math.sin(lo), math.cos(lo)
+    return (-sl * co * dx - sl * so * dy + cl * dz, -so * dx + co * dy, -cl * co * dx - cl * so * dy - sl * dz)
+
+
+@numba.njit(cache=True, nogil=True)
+def _sigma(reported, floor, default):  # pragma: no cover - compiled
+    return max(reported, floor) if (math.isfinite(reported) and reported > 0.0) else default
+
+
+@numba.njit(cache=True, nogil=True)
+def _set_declination(nom, sc, declination):  # pragma: no cover - compiled
+    _left_rotate(nom[0:4], 0.0, 0.0, declination - sc[_S_DECL])
+    sc[_S_DECL] = declination
+    sc[_S_DECL_KNOWN] = 1.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc, j,
+         R, work, dx, h, ph, kk):  # pragma: no cover - compiled
+    """Receiver fix j (aided.AidedFilter.fix)."""
+    if not f_usable[j]:
+        counts[C_NO_FIX] += 1
+        return
+    lat, lon, alt = f_lat[j], f_lon[j], f_alt[j]
+    if sc[_S_ORIGIN] != sc[_S_ORIGIN]:  # first usable fix: the origin, and the earth field there
+        sc[_S_ORIGIN], sc[_S_ORIGIN + 1], sc[_S_ORIGIN + 2] = lat, lon, alt
+        if sc[_S_PLACE_DIP] == sc[_S_PLACE_DIP]:
+            sc[_S_DIP] = sc[_S_PLACE_DIP]
+        if sc[_S_DECL_KNOWN] == 0.0 and sc[_S_PLACE_DECL] == sc[_S_PLACE_DECL]:
+            _set_declination(nom, sc, sc[_S_PLACE_DECL])
+    # the state at the fix's own time, from the history
+    size = hist.shape[0]
+    t_fix = float(f_t[j])
+    newest = (hs[0] + hs[1] - 1) % size
+    if t_fix >= hist[newest, 0]:
+        row_a, row_b, a = newest, newest, 0.0
+    elif t_fix < hist[hs[0], 0]:
+        counts[C_STALE] += 1
+        return
+    else:
+        m = hs[1] - 1
+        while m > 0 and hist[(hs[0] + m - 1) % size, 0] > t_fix:
+            m -= 1
+        row_a, row_b = (hs[0] + m - 1) % size, (hs[0] + m) % size
+        t0, t1 = hist[row_a, 0], hist[row_b, 0]
+        a = (t_fix - t0) / (t1 - t0) if t1 > t0 else 1.0
+    pos_then = np.empty(3)
+    vel_then = np.empty(3)
+    for i in range(3):
+        pos_then[i] = hist[row_a, 1 + i] + a * (hist[row_b, 1 + i] - hist[row_a, 1 + i])
+        vel_then[i] = hist[row_a, 4 + i] + a * (hist[row_b, 4 + i] - hist[row_a, 4 + i])
+    z0, z1, z2 = _local_ned(lat, lon, alt, sc[_S_ORIGIN], sc[_S_ORIGIN + 1], sc[_S_ORIGIN + 2])
+    y_pos = np.array([z0 - pos_then[0], z1 - pos_then[1], z2 - pos_then[2]])
+    sig_h = _sigma(f_hacc[j], prm[P_POS_FLOOR], prm[P_POS_DEF])
+    sig_v = _sigma(f_vacc[j], prm[P_ALT_FLOOR], prm[P_ALT_DEF])
+    sig_vel = _sigma(f_sacc[j], prm[P_VEL_FLOOR], prm[P_VEL_DEF])
+    now = sc[_S_T]
+    _predict(nom, P, sc, prm, R, work)
+    r_pos = np.array([sig_h * sig_h, sig_h * sig_h, sig_v * sig_v])
+    if sc[_S_AIDED] == 0.0:  # restart: velocity and position from the fix
+        for i in range(3):
+            dvel = f_vel[j, i] - vel_then[i] if math.isfinite(f_vel[j, i]) else 0.0
+            nom[7 + i] += y_pos[i]
+            nom[4 + i] += dvel
+            for mm in range(hs[1]):
+                r = (hs[0] + mm) % size
+                hist[r, 1 + i] += y_pos[i]
+                hist[r, 4 + i] += dvel
+        for first in (3, 6):
+            for i in range(first, first + 3):
+                for c in range(15):
+                    P[i, c] = 0.0
+                    P[c, i] = 0.0
+        for i in range(3):
+            sv = sig_vel if math.isfinite(f_vel[j, i]) else 3.0 * prm[P_VEL_DEF]
+            P[3 + i, 3 + i] = sv * sv
+            P[6 + i, 6 + i] = r_pos[i]
+        sc[_S_AIDED] = 1.0
+        counts[C_RESTARTS] += 1
+        sc[_S_LAST_ACCEPT] = now
+        counts[C_USED] += 1
+        return
+    gate2 = prm[P_GATE] ** 2
+    pos_ok = True
+    for i in range(3):
+        if not y_pos[i] ** 2 <= gate2 * (P[6 + i, 6 + i] + r_pos[i]):
+            pos_ok = False
+    y_vel = np.empty(3)
+    r_vel = np.empty(3)
+    vel_ok = True
+    for i in range(3):
+        y_vel[i] = f_vel[j, i] - vel_then[i]
+        r_vel[i] = sig_vel * sig_vel + (prm[P_VEL_D_EXTRA] ** 2 if i == 2 else 0.0)
+        if math.isfinite(y_vel[i]) and not y_vel[i] ** 2 <= gate2 * (P[3 + i, 3 + i] + r_vel[i]):
+            vel_ok = False
+    if pos_ok:
+        sc[_S_POS_REJECT] = np.nan
+    elif sc[_S_POS_REJECT] != sc[_S_POS_REJECT]:
+        sc[_S_POS_REJECT] = now
+    if not pos_ok and now - sc[_S_POS_REJECT] >= prm[P_RESET] * 1e6:
+        for i in range(3):
+            nom[7 + i] += y_pos[i]
+        _shift_history(hist, hs, y_pos[0], y_pos[1], y_pos[2], 0.0, 0.0, 0.0)
+        for i in range(6, 9):
+            for c in range(15):
+                P[i, c] = 0.0
+                P[c, i] = 0.0
+        for i in range(3):
+            P[6 + i, 6 + i] = r_pos[i]
+            y_pos[i] = 0.0
+        sc[_S_POS_REJECT] = np.nan
+        counts[C_RESETS] += 1
+        pos_ok = True
+    if not (pos_ok and vel_ok):
+        counts[C_REJECTED] += 1
+        if not vel_ok and not pos_ok:
+            return
+    dx[:] = 0.0
+    if vel_ok:
+        for i in range(3):
+            if math.isfinite(y_vel[i]):
+                _scalar(P, dx, h, 3 + i, y_vel[i], r_vel[i], ph, kk)
+    if pos_ok:
+        for i in range(3):
+            _scalar(P, dx, h, 6 + i, y_pos[i], r_pos[i], ph, kk)
+    _inject(nom, dx, prm, hist, hs)
+    sc[_S_LAST_ACCEPT] = now
+    if pos_ok and vel_ok:
+        counts[C_USED] += 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, hist, hs, dx, h, ph, kk):  # pragma: no cover - compiled
+    """A heading update from the field (aided.AidedFilter._magnetometer)."""
+    if not (math.isfinite(m0) and math.isfinite(m1) and math.isfinite(m2)) or (m0 == 0.0 and m1 == 0.0 and m2 == 0.0):
+        return
+    t = sc[_S_T]
+    if sc[_S_LAST_MAG] == sc[_S_LAST_MAG] and t - sc[_S_LAST_MAG] < 1e6 / prm[P_MAG_RATE] - 1.0:
+        return
+    sc[_S_LAST_MAG] = t
+    n0, n1, n2 = _rotate(nom[0:4], m0, m1, m2)
+    norm = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    dip = math.asin(max(-1.0, min(1.0, n2 / norm))) if norm > 0.0 else 0.0
+    if sc[_S_NORM_REF] != sc[_S_NORM_REF]:
+        sc[_S_NORM_REF] = norm
+    dip_ref = sc[_S_DIP] if sc[_S_DIP] == sc[_S_DIP] else dip
+    disturbed = (abs(norm - sc[_S_NORM_REF]) > prm[P_MAG_NORM] * sc[_S_NORM_REF]
+                 or abs(dip - dip_ref) > prm[P_MAG_DIP] * DEG)
+    if disturbed or math.hypot(n0, n1) < 0.05 * norm:
+        counts[C_MAG_DISTURBED] += 1
+        return
+    y = sc[_S_DECL] - math.atan2(n1, n0)
+    y = math.atan2(math.sin(y), math.cos(y))
+    if sc[_S_HEADING] == 0.0:
+        _left_rotate(nom[0:4], 0.0, 0.0, y)
+        sc[_S_HEADING] = 1.0
+        return
+    r = (prm[P_MAG_SIGMA] * DEG) ** 2
+    s = P[2, 2] + r
+    if y * y > prm[P_MAG_GATE] ** 2 * s:
+        if sc[_S_MAG_REJECT] != sc[_S_MAG_REJECT]:
+            sc[_S_MAG_REJECT] = t
+        if t - sc[_S_MAG_REJECT] < prm[P_MAG_RESET] * 1e6:
+            counts[C_MAG_REJECTED] += 1
+            return
+        P[2, 2] = max(P[2, 2], y * y)
+    sc[_S_MAG_REJECT] = np.nan
+    dx[:] = 0.0
+    _scalar(P, dx, h, 2, y, r, ph, kk)
+    _inject(nom, dx, prm, hist, hs)
+    counts[C_MAG_USED] += 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk):  # pragma: no cover - compiled
+    """The unaided tilt measurement from the epoch's mean specific force (aided.AidedFilter._tilt)."""
+    g = sc[_S_G]
+    z0, z1 = -f0, -f1
+    excess = abs(math.sqrt(f0 * f0 + f1 * f1 + f2 * f2) - g)
+    r = (prm[P_TILT_SIGMA] ** 2 + excess * excess) * max(prm[P_TILT_CORR] / T, 1.0)
+    _dcm(nom[0:4], R)
+    dx[:] = 0.0
+    # rows x, y of −[f]× and of −R
+    h[:] = 0.0
+    h[1], h[2] = f2, -f1
+    h[12], h[13], h[14] = -R[0, 0], -R[0, 1], -R[0, 2]
+    _scalar(P, dx, h, -1, z0, r, ph, kk)
+    h[:] = 0.0
+    h[0], h[2] = -f2, f0
+    h[12], h[13], h[14] = -R[1, 0], -R[1, 1], -R[1, 2]
+    _scalar(P, dx, h, -1, z1, r, ph, kk)
+    _inject(nom, dx, prm, hist, hs)
+
+
+@numba.njit(cache=True, nogil=True)
+def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs, f_t, f_arr, f_usable,
+            f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc, q_out, bias_out):  # pragma: no cover - compiled
+    """AidedFilter.update + fix over N samples; returns how many fixes were taken."""
+    R = np.empty((3, 3))
+    work = np.empty((15, 15))
+    dx = np.empty(15)
+    h = np.empty(15)
+    ph = np.empty(15)
+    kk = np.empty(15)
+    size = hist.shape[0]
+    j = 0
+    n_fix = f_t.size
+    for k in range(t.size):
+        d = dt[k]
+        # strapdown: q ← normalize(q ⊗ exp((ω − b_g)Δt)); f_n the mean of the rotated specific force
+        q = nom[0:4]
+        q0w, q0x, q0y, q0z = q[0], q[1], q[2], q[3]
+        b0, b1, b2 = accel[k, 0] - nom[13], accel[k, 1] - nom[14], accel[k, 2] - nom[15]
+        a0, a1, a2 = (gyro[k, 0] - nom[10]) * d, (gyro[k, 1] - nom[11]) * d, (gyro[k, 2] - nom[12]) * d
+        angle = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        half = 0.5 * angle
+        s = math.sin(half) / angle if angle > 0.0 else 0.5
+        ew, ex, ey, ez = math.cos(half), s * a0, s * a1, s * a2
+        _set_normalized(q, q0w * ew - q0x * ex - q0y * ey - q0z * ez, q0w * ex + q0x * ew + q0y * ez - q0z * ey,
+                        q0w * ey - q0x * ez + q0y * ew + q0z * ex, q0w * ez + q0x * ey - q0y * ex + q0z * ew)
+        u0, u1, u2 = _rotate(np.array([q0w, q0x, q0y, q0z]), b0, b1, b2)
+        w0, w1, w2 = _rotate(q, b0, b1, b2)
+        fn0, fn1, fn2 = 0.5 * (u0 + w0), 0.5 * (u1 + w1), 0.5 * (u2 + w2)
+        if sc[_S_AIDED] != 0.0:
+            v0, v1, v2 = nom[4], nom[5], nom[6]
+            nom[4] = v0 + fn0 * d
+            nom[5] = v1 + fn1 * d
+            nom[6] = v2 + (fn2 + sc[_S_G]) * d
+            nom[7] += 0.5 * (v0 + nom[4]) * d
+            nom[8] += 0.5 * (v1 + nom[5]) * d
+            nom[9] += 0.5 * (v2 + nom[6]) * d
+        sc[_S_EPOCH_DT] += d
+        sc[_S_DV] += fn0 * d
+        sc[_S_DV + 1] += fn1 * d
+        sc[_S_DV + 2] += fn2 * d
+        sc[_S_T] = float(t[k])
+        # history: append, then drop the oldest while the next is past the horizon (or the ring is full)
+        if hs[1] == size:
+            hs[0] = (hs[0] + 1) % size
+            hs[1] -= 1
+        r = (hs[0] + hs[1]) % size
+        hist[r, 0] = float(t[k])
+        for i in range(3):
+            hist[r, 1 + i] = nom[7 + i]
+            hist[r, 4 + i] = nom[4 + i]
+        hs[1] += 1
+        horizon = float(t[k]) - prm[P_AGE] * 1e6
+        while hs[1] > 2 and hist[(hs[0] + 1) % size, 0] <= horizon:
+            hs[0] = (hs[0] + 1) % size
+            hs[1] -= 1
+        if sc[_S_AIDED] != 0.0 and sc[_S_T] - sc[_S_LAST_ACCEPT] > prm[P_TIMEOUT] * 1e6:
+            _predict(nom, P, sc, prm, R, work)
+            sc[_S_AIDED] = 0.0
+            nom[4] = nom[5] = nom[6] = 0.0
+            _decouple(P, 3)
+            _decouple(P, 6)
+        if sc[_S_EPOCH_DT] >= prm[P_EPOCH]:
+            T = sc[_S_EPOCH_DT]
+            f0, f1, f2 = sc[_S_DV] / T, sc[_S_DV + 1] / T, sc[_S_DV + 2] / T
+            _predict(nom, P, sc, prm, R, work)
+            if sc[_S_AIDED] == 0.0:
+                _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk)
+            if use_mag:
+                _magnetometer(nom, P, sc, counts, prm, mag[k, 0], mag[k, 1], mag[k, 2], hist, hs, dx, h, ph, kk)
+        while j < n_fix and f_arr[j] <= t[k]:
+            _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc,
+                 j, R, work, dx, h, ph, kk)
+            j += 1
+        for i in range(4):
+            q_out[k, i] = nom[i]
+        for i in range(3):
+            bias_out[k, i] = nom[10 + i]
+    return j
+
+
+class AidedState:
+    """The aided filter's state in arrays, started like :meth:`aided.AidedFilter.start`; each
+    :meth:`run_into` advances it in place over the next samples and the fixes that arrived."""
+
+    def __init__(self, params: aided.AidedParams, use_mag: bool, gravity_m_s2: float,
+                 decimal_year: float | None, start: aided.Start, t_usec: int) -> None:
+        ref = aided.AidedFilter(params, use_mag, gravity_m_s2, decimal_year)
+        ref.start(start, t_usec)
+        self._ref = ref  # only for place(): the earth field (Python) at the first fix
+        self.use_mag = use_mag
+        self.prm = np.array([float(getattr(params, name)) for name in _PARAMS])
+        self.nom = np.concatenate([ref.q, ref.v, ref.pos, ref.bg, ref.ba])
+        self.P = ref.P.copy()
+        nan = math.nan
+        sc = np.full(_N_SCALARS, nan)
+        sc[_S_T] = float(t_usec)
+        sc[_S_AIDED] = 0.0
+        sc[_S_EPOCH_DT] = 0.0
+        sc[_S_DV:_S_DV + 3] = 0.0
+        sc[_S_LAST_ACCEPT] = float(t_usec)
+        sc[_S_DECL] = ref.declination
+        sc[_S_DECL_KNOWN] = float(ref.declination_known)
+        sc[_S_DIP] = nan if ref.expected_dip is None else ref.expected_dip
+        sc[_S_NORM_REF] = nan if ref.mag_norm_ref is None else ref.mag_norm_ref
+        sc[_S_HEADING] = float(ref.heading_known)
+        sc[_S_G] = gravity_m_s2
+        self.sc = sc
+        self.counts_array = np.zeros(len(_COUNTS), np.int64)
+        self.hist = np.zeros((HISTORY, 7))
+        self.hist[0, 0] = float(t_usec)
+        self.hs = np.array([0, 1], np.int64)
+        self._fixes = GnssFixes.empty()
+        self._decimal_year = decimal_year
+
+    @property
+    def counts(self) -> aided.AidedCounts:
+        return aided.AidedCounts(*(int(v) for v in self.counts_array))
+
+    @property
+    def bias_rad_s(self) -> NDArray[np.float64]:
+        return self.nom[10:13].copy()
+
+    @property
+    def q_nb(self) -> NDArray[np.float64]:
+        return self.nom[0:4].copy()
+
+    def place(self, lat_deg: float, lon_deg: float, alt_m: float, utc_usec: int) -> None:
+        """The origin and earth field now (as :meth:`aided.AidedFilter.place`)."""
+        self.sc[_S_ORIGIN:_S_ORIGIN + 3] = lat_deg, lon_deg, alt_m
+        self._set_place_field((lat_deg, lon_deg, alt_m, utc_usec))
+        sc = self.sc
+        if sc[_S_PLACE_DIP] == sc[_S_PLACE_DIP]:
+            sc[_S_DIP] = sc[_S_PLACE_DIP]
+        if sc[_S_DECL_KNOWN] == 0.0 and sc[_S_PLACE_DECL] == sc[_S_PLACE_DECL]:
+            _set_declination(self.nom, sc, sc[_S_PLACE_DECL])
+
+    def _set_place_field(self, place: tuple[float, float, float, int]) -> None:
+        ef = aided.earth_field_at(place, self._decimal_year)
+        if ef is not None:
+            self.sc[_S_PLACE_DIP] = math.radians(ef.inclination_deg)
+            self.sc[_S_PLACE_DECL] = math.radians(ef.declination_deg)
+
+    def receive(self, gnss: GnssFixes) -> None:
+        """Queue fixes (arrival order); the first usable one, while the origin is unset, has its
+        earth field looked up now (Python), for the kernel to apply when it takes that fix."""
+        if not len(gnss):
+            return
+        sc = self.sc
+        if sc[_S_ORIGIN] != sc[_S_ORIGIN] and sc[_S_PLACE_DIP] != sc[_S_PLACE_DIP]:
+            pending_usable = np.flatnonzero(GnssFixes.concatenate([self._fixes, gnss]).usable())
+            if pending_usable.size:
+                both = GnssFixes.concatenate([self._fixes, gnss])
+                i = int(pending_usable[0])
+                self._set_place_field((float(both.lat_deg[i]), float(both.lon_deg[i]), float(both.alt_m[i]),
+                                       int(both.utc_usec[i])))
+        self._fixes = GnssFixes.concatenate([self._fixes, gnss]) if len(self._fixes) else gnss
+
+    def run_into(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
+                 mag: NDArray[np.float64], dt: NDArray[np.float64], q_out: NDArray[np.float64],
+                 bias_out: NDArray[np.float64]) -> None:
+        """M samples (C-contiguous rows) → q_nb (M, 4) and the gyro bias (M, 3), in place."""
+        f = self._fixes
+        vel = np.ascontiguousarray(f.vel_ned_m_s, dtype=np.float64).reshape(-1, 3)
+        taken = _kernel(t, gyro, accel, mag, self.use_mag, dt, self.prm, self.nom, self.P, self.sc, self.counts_array,
+                        self.hist, self.hs, f.t_usec.astype(np.int64), f.t_arrival_usec.astype(np.int64), f.usable(),
+                        f.lat_deg.astype(np.float64), f.lon_deg.astype(np.float64), f.alt_m.astype(np.float64), vel,
+                        f.h_acc_m.astype(np.float64), f.v_acc_m.astype(np.float64),
+                        f.speed_acc_m_s.astype(np.float64), q_out, bias_out)
+        if taken:
+            self._fixes = f.take(slice(taken, None))
