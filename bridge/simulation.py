@@ -1,4 +1,5 @@
-"""Simulated vehicles: scenarios → true motion; an MPU-9250-like error model → measurements.
+"""Simulated vehicles: scenarios → true motion; an MPU-9250-like error model → measurements;
+a GNSS receiver model → its fixes (:func:`measure_gnss`).
 
 Pure numpy/scipy (no I/O, no MAVLink); :mod:`bridge.sim` turns the result into a .tlog.
 
@@ -26,7 +27,9 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import linalg, signal
 
 from bridge.units import GRAVITY_M_S2
+from estimator import geomag
 from estimator import quaternion as quat
+from estimator.gnss import GnssFixes, from_local_ned
 
 FloatArray = NDArray[np.float64]
 
@@ -43,15 +46,55 @@ def field_ned_from_elements(
     return np.array([horizontal * np.cos(d), horizontal * np.sin(d), intensity_gauss * np.sin(i)])
 
 
-# ArduPilot SITL's default home (CMAC, Canberra: −35.363261°, 149.165230°, 584 m): WMM field
-# 0.5800 G, declination +12.797° (east), inclination −65.765° (southern hemisphere: the
-# field points up). NED ≈ (0.2322, 0.0527, −0.5289) G.
+# ArduPilot SITL's default home (CMAC, Canberra: −35.363261°, 149.165230°, 584 m): the field
+# ArduPilot SITL simulates there (its declination tables), 0.5800 G, declination +12.797°
+# (east), inclination −65.765° (southern hemisphere: the field points up). NED ≈ (0.2322,
+# 0.0527, −0.5289) G. The scenarios' default; ``mavatt sim`` takes the WMM field at its home
+# and date instead (:func:`earth_field_at`: WMM2025 on 2026-01-01 there gives 12.672°).
 _SITL_FIELD = field_ned_from_elements(0.5800, 12.797, -65.765)
 SITL_HOME_FIELD_NED_GAUSS: tuple[float, float, float] = (
     float(_SITL_FIELD[0]), float(_SITL_FIELD[1]), float(_SITL_FIELD[2]))
 SITL_HOME_LAT_DEG = -35.363261
 SITL_HOME_LON_DEG = 149.165230
 SITL_HOME_ALT_M = 584.0
+# The simulated date: UTC at boot time 0, 2026-01-01T00:00:00Z (fixed, so runs are reproducible).
+SIM_DATE_UNIX_S = 1_767_225_600
+
+
+@dataclass(frozen=True)
+class Place:
+    """A place on the WGS-84 ellipsoid: latitude, longitude (degrees, north and east positive)
+    and altitude (m). The simulated world has no geoid: its mean sea level is the ellipsoid, so
+    the altitude is both the MSL altitude a receiver reports and the ellipsoid height."""
+
+    lat_deg: float = SITL_HOME_LAT_DEG
+    lon_deg: float = SITL_HOME_LON_DEG
+    alt_m: float = SITL_HOME_ALT_M
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.lat_deg) and -90.0 <= self.lat_deg <= 90.0):
+            raise ValueError(f"latitude must be in -90..90 deg, got {self.lat_deg}")
+        if not (np.isfinite(self.lon_deg) and -180.0 <= self.lon_deg <= 180.0):
+            raise ValueError(f"longitude must be in -180..180 deg, got {self.lon_deg}")
+        if not (np.isfinite(self.alt_m) and geomag.MIN_ALT_M <= self.alt_m <= 20_000.0):
+            raise ValueError(f"altitude must be in {geomag.MIN_ALT_M:g}..20000 m, got {self.alt_m}")
+
+    def as_tuple(self) -> tuple[float, float, float]:
+        """(lat°, lon°, alt m), the ``origin`` of :mod:`estimator.gnss`."""
+        return (self.lat_deg, self.lon_deg, self.alt_m)
+
+
+SITL_HOME = Place()
+
+
+def earth_field_at(place: Place = SITL_HOME, date_unix_s: float = SIM_DATE_UNIX_S
+                   ) -> geomag.EarthField:
+    """The World Magnetic Model's field at ``place`` on ``date_unix_s`` (UTC, s since 1970):
+    declination, inclination, intensity and ``ned_gauss`` (3,) — the field a simulated vehicle
+    there senses (``field_ned_gauss`` of the scenarios). A flight's few hundred metres change
+    it by far less than the magnetometer's noise, so one value at home serves the whole flight."""
+    return geomag.earth_field(place.lat_deg, place.lon_deg, place.alt_m,
+                              geomag.decimal_year_from_unix(date_unix_s))
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 
@@ -689,4 +732,243 @@ def measure(motion: Motion, model: ImuErrorModel, seed: int) -> ImuMeasurements:
         gyro_white_rad_s=gyro_white,
         accel_white_m_s2=accel_white,
         mag_noise_gauss=mag_noise,
+    )
+
+
+# --------------------------------------------------------------------------- GNSS receiver
+_GNSS_SPAWN_KEY = 0x474E5353  # "GNSS": the receiver's noise, independent of measure()'s streams
+
+
+@dataclass(frozen=True)
+class GnssReceiverParams:
+    """A GNSS receiver as ArduPilot's GPS driver reports it (SI; per-axis 1σ).
+
+    Timing:
+
+    * ``rate_hz``: fixes per second (5, a u-blox M8/M9 as ArduPilot configures it).
+    * ``delay_s``, ``delay_jitter_s``: a fix's message arrives ``delay_s`` ± ``jitter`` (uniform)
+      after its sample time (the receiver computes, then sends at 115200 baud, then the
+      autopilot's driver parses it: 0.1–0.3 s; ArduPilot's GPS_DELAY_MS default for a u-blox is
+      120 ms, the telemetry link adds more). Jitter at most the delay and below half a period,
+      so fixes never arrive before they are measured nor out of order.
+
+    Errors (position in the local NED frame, m; velocity m/s):
+
+    * ``*_markov_std_m``, ``markov_time_constant_s``: a first-order Gauss–Markov error per axis
+      (stationary std σ, correlation exp(−Δt/τ)): the slowly wandering part from the
+      atmosphere, orbits and multipath. Horizontal 0.6 m (a single-frequency receiver with
+      SBAS in open sky: CEP ≈ 1.18·σ ≈ 0.7 m), vertical 1.2 m (VDOP > HDOP), τ = 100 s.
+    * ``*_white_std_m``: white position noise per fix (receiver thermal noise): 0.1 m
+      horizontal, 0.2 m vertical.
+    * ``horiz_vel_std_m_s``, ``vert_vel_std_m_s``: white velocity noise per fix (Doppler):
+      0.07 and 0.1 m/s.
+
+    What the receiver reports besides: ``fix_type`` (3: 3-D fix), ``satellites`` and
+    ``hdop``/``vdop`` (constant); its accuracies (:meth:`h_acc_m`, :meth:`v_acc_m`,
+    :meth:`vel_acc_m_s`) are the model's own 1σ, at least 1 mm (mm/s): a receiver reports 0 only
+    for "unknown".
+    """
+
+    rate_hz: float = 5.0
+    delay_s: float = 0.2
+    delay_jitter_s: float = 0.02
+    horiz_markov_std_m: float = 0.6
+    vert_markov_std_m: float = 1.2
+    markov_time_constant_s: float = 100.0
+    horiz_white_std_m: float = 0.1
+    vert_white_std_m: float = 0.2
+    horiz_vel_std_m_s: float = 0.07
+    vert_vel_std_m_s: float = 0.1
+    fix_type: int = 3
+    satellites: int = 16
+    hdop: float = 0.8
+    vdop: float = 1.3
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.rate_hz) and 0.0 < self.rate_hz <= 100.0):
+            raise ValueError(f"GNSS rate must be in (0, 100] Hz, got {self.rate_hz}")
+        if not (np.isfinite(self.delay_s) and 0.0 <= self.delay_s <= 5.0):
+            raise ValueError(f"GNSS delay must be in 0..5 s, got {self.delay_s}")
+        if not (np.isfinite(self.delay_jitter_s) and 0.0 <= self.delay_jitter_s <= self.delay_s
+                and 2.0 * self.delay_jitter_s < 1.0 / self.rate_hz):
+            raise ValueError(f"GNSS delay jitter {self.delay_jitter_s} s must be in 0..delay "
+                             f"({self.delay_s} s) and below half a period ({0.5 / self.rate_hz} s)")
+        stds = (self.horiz_markov_std_m, self.vert_markov_std_m, self.horiz_white_std_m,
+                self.vert_white_std_m, self.horiz_vel_std_m_s, self.vert_vel_std_m_s)
+        if not all(np.isfinite(v) and v >= 0.0 for v in stds):
+            raise ValueError(f"GNSS error stds must be >= 0, got {stds}")
+        if not (np.isfinite(self.markov_time_constant_s) and self.markov_time_constant_s > 0.0):
+            raise ValueError(f"Gauss-Markov time constant must be > 0 s, got {self.markov_time_constant_s}")
+        if self.fix_type < 3:
+            raise ValueError(f"the simulated receiver has a 3-D fix or better, got fix_type {self.fix_type}")
+
+    @classmethod
+    def ideal(cls, rate_hz: float = 5.0, delay_s: float = 0.2, delay_jitter_s: float = 0.0
+              ) -> GnssReceiverParams:
+        """No position or velocity errors; the timing (rate, delay; no jitter) kept."""
+        return cls(rate_hz=rate_hz, delay_s=delay_s, delay_jitter_s=delay_jitter_s,
+                   horiz_markov_std_m=0.0, vert_markov_std_m=0.0, horiz_white_std_m=0.0,
+                   vert_white_std_m=0.0, horiz_vel_std_m_s=0.0, vert_vel_std_m_s=0.0)
+
+    def h_acc_m(self) -> float:
+        """Reported horizontal position accuracy: the per-axis 1σ of the error model, ≥ 1 mm."""
+        return max(float(np.hypot(self.horiz_markov_std_m, self.horiz_white_std_m)), 1e-3)
+
+    def v_acc_m(self) -> float:
+        """Reported vertical position accuracy, 1σ, ≥ 1 mm."""
+        return max(float(np.hypot(self.vert_markov_std_m, self.vert_white_std_m)), 1e-3)
+
+    def vel_acc_m_s(self) -> float:
+        """Reported speed accuracy: the horizontal velocity noise's 1σ, ≥ 1 mm/s."""
+        return max(self.horiz_vel_std_m_s, 1e-3)
+
+
+@dataclass(frozen=True, eq=False)  # arrays: no element-wise ==
+class GnssMeasurements:
+    """What the simulated receiver reports, and the truth behind it, for N fixes in time order.
+
+    * ``fixes``: the receiver's solution as :class:`estimator.gnss.GnssFixes` (floats, before
+      MAVLink's rounding; the full NED velocity, down included). ``t_usec`` is the sample
+      time; ``t_arrival_usec`` the time of the IMU sample the fix's message follows in the
+      stream (the latest at or before its arrival), as a reader of the log sees it;
+      ``utc_usec`` = date + sample time.
+    * ``arrival_usec`` (N,) int64: when the message arrives, µs on the boot clock
+      (sample time + delay ± jitter); ``after_sample`` (N,) int64: the index of that IMU sample.
+    * ``true_pos_n_m``, ``true_vel_n_m_s`` (N, 3): the truth at the sample time (NED from home).
+    * ``pos_markov_n_m``, ``pos_white_n_m``, ``vel_error_n_m_s`` (N, 3): the realized errors;
+      the reported position is home + truth + markov + white, exactly.
+    * ``satellites`` (N,) int64, ``hdop``, ``vdop`` (N,): reported as such.
+    * ``home``, ``date_unix_s``, ``params``: what it was simulated with.
+    """
+
+    fixes: GnssFixes
+    arrival_usec: np.ndarray
+    after_sample: np.ndarray
+    true_pos_n_m: FloatArray
+    true_vel_n_m_s: FloatArray
+    pos_markov_n_m: FloatArray
+    pos_white_n_m: FloatArray
+    vel_error_n_m_s: FloatArray
+    satellites: np.ndarray
+    hdop: FloatArray
+    vdop: FloatArray
+    home: Place
+    date_unix_s: float
+    params: GnssReceiverParams
+
+    def __len__(self) -> int:
+        return len(self.arrival_usec)
+
+    @property
+    def date_usec(self) -> int:
+        """UTC of boot time 0, µs since 1970."""
+        return int(round(self.date_unix_s * 1e6))
+
+
+def gauss_markov(std: float, time_constant_s: float, dt_s: float, n: int, rng: np.random.Generator,
+                 n_axes: int = 1) -> FloatArray:
+    """A stationary first-order Gauss–Markov series (n, n_axes) sampled every ``dt_s``:
+    ``x_k = φ x_{k−1} + w_k``, φ = exp(−dt/τ), w ~ N(0, σ²(1 − φ²)) (the exact discretization of
+    dx/dt = −x/τ + noise), starting in its stationary distribution N(0, σ²)."""
+    phi = float(np.exp(-dt_s / time_constant_s))
+    return ar_drift((phi,), std * np.sqrt(1.0 - phi * phi), n, rng, n_axes)
+
+
+def _interp_rows(t: np.ndarray, tp: np.ndarray, fp: FloatArray) -> FloatArray:
+    """Linear interpolation of each column of ``fp`` (n, 3) at ``t``."""
+    t, tp = t.astype(np.float64), tp.astype(np.float64)
+    return np.stack([np.interp(t, tp, fp[:, j]) for j in range(fp.shape[1])], axis=1)
+
+
+def measure_gnss(
+    motion: Motion,
+    params: GnssReceiverParams,
+    seed: int,
+    *,
+    home: Place = SITL_HOME,
+    date_unix_s: float = SIM_DATE_UNIX_S,
+) -> GnssMeasurements:
+    """The fixes a receiver on ``motion`` (position ``pos_n_m`` NED from ``home``; None: at
+    home, at rest) reports through ``params``; noise from ``seed``.
+
+    Sample times: every 1/rate s from a phase in [0, 1/rate) after the first IMU sample (the
+    receiver's epochs are on GPS time, not the boot clock), in whole milliseconds as ArduPilot's
+    driver stamps them, without drift. The truth
+    there is interpolated linearly between IMU samples (the motion is smooth at their rate).
+    Only fixes that arrive by the last IMU sample are reported (the run ends first).
+
+    Position error = Gauss–Markov + white per NED axis, velocity error white
+    (:class:`GnssReceiverParams`); the reported position is the exact geodetic point
+    (:func:`estimator.gnss.from_local_ned`). The random streams (phase, Gauss–Markov, white
+    position, velocity, delay jitter) are independent children of a seed sequence of ``seed``
+    of their own, so the receiver's noise is independent of :func:`measure`'s with the same
+    seed, and changing one error term does not change the others.
+    """
+    t_imu = np.asarray(motion.t_usec, dtype=np.int64)
+    if len(t_imu) < 2:
+        raise ValueError("measure_gnss needs at least 2 motion samples")
+    n_imu = len(t_imu)
+    pos = np.zeros((n_imu, 3)) if motion.pos_n_m is None else np.asarray(motion.pos_n_m, float)
+    vel = np.zeros((n_imu, 3)) if motion.vel_n_m_s is None else np.asarray(motion.vel_n_m_s, float)
+    p = params
+    rng_phase, rng_markov, rng_white, rng_vel, rng_jitter = (
+        np.random.default_rng(s)
+        for s in np.random.SeedSequence(seed, spawn_key=(_GNSS_SPAWN_KEY,)).spawn(5))
+
+    # Sample times in whole milliseconds (ArduPilot's GPS driver keeps its fix times in ms).
+    period_ms = 1e3 / p.rate_hz
+    first = (int(t_imu[0]) // 1000 + 1 + int(rng_phase.integers(0, max(int(period_ms), 1)))) * 1000
+    n_max = int((t_imu[-1] - first) // (period_ms * 1000.0)) + 1 if t_imu[-1] >= first else 0
+    t_fix = first + 1000 * np.round(np.arange(n_max) * period_ms).astype(np.int64)
+    jitter_s = rng_jitter.uniform(-p.delay_jitter_s, p.delay_jitter_s, n_max)
+    arrival = t_fix + np.round((p.delay_s + jitter_s) * 1e6).astype(np.int64)
+    arrival = np.maximum(arrival, t_fix)  # never before its sample (rounding)
+    keep = (t_fix <= t_imu[-1]) & (arrival <= t_imu[-1])
+
+    # Every stream is drawn in fix order (and the phase first): a longer run of the same seed
+    # starts with the same fixes.
+    dt_s = 1.0 / p.rate_hz
+    std_h = np.array([p.horiz_markov_std_m, p.horiz_markov_std_m, p.vert_markov_std_m])
+    markov = gauss_markov(1.0, p.markov_time_constant_s, dt_s, n_max, rng_markov, 3) * std_h
+    white = rng_white.standard_normal((n_max, 3)) * np.array(
+        [p.horiz_white_std_m, p.horiz_white_std_m, p.vert_white_std_m])
+    vel_err = rng_vel.standard_normal((n_max, 3)) * np.array(
+        [p.horiz_vel_std_m_s, p.horiz_vel_std_m_s, p.vert_vel_std_m_s])
+    t_fix, arrival, markov, white, vel_err = (a[keep] for a in (t_fix, arrival, markov, white, vel_err))
+    n = len(t_fix)
+
+    true_pos = _interp_rows(t_fix, t_imu, pos) if n else np.zeros((0, 3))
+    true_vel = _interp_rows(t_fix, t_imu, vel) if n else np.zeros((0, 3))
+    lat, lon, alt = from_local_ned(true_pos + markov + white, home.as_tuple())
+    after = np.searchsorted(t_imu, arrival, side="right") - 1
+    date_usec = int(round(date_unix_s * 1e6))
+    fixes = GnssFixes(
+        t_usec=t_fix,
+        t_arrival_usec=t_imu[after],
+        fix_type=np.full(n, p.fix_type, dtype=np.int64),
+        lat_deg=np.asarray(lat, dtype=np.float64).reshape(n),
+        lon_deg=np.asarray(lon, dtype=np.float64).reshape(n),
+        alt_m=np.asarray(alt, dtype=np.float64).reshape(n),
+        vel_ned_m_s=true_vel + vel_err,
+        h_acc_m=np.full(n, p.h_acc_m()),
+        v_acc_m=np.full(n, p.v_acc_m()),
+        speed_acc_m_s=np.full(n, p.vel_acc_m_s()),
+        receiver=np.zeros(n, dtype=np.int64),
+        utc_usec=date_usec + t_fix,
+    )
+    return GnssMeasurements(
+        fixes=fixes,
+        arrival_usec=arrival,
+        after_sample=after.astype(np.int64),
+        true_pos_n_m=true_pos,
+        true_vel_n_m_s=true_vel,
+        pos_markov_n_m=markov,
+        pos_white_n_m=white,
+        vel_error_n_m_s=vel_err,
+        satellites=np.full(n, p.satellites, dtype=np.int64),
+        hdop=np.full(n, p.hdop),
+        vdop=np.full(n, p.vdop),
+        home=home,
+        date_unix_s=float(date_unix_s),
+        params=p,
     )

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from bridge import simulation as sim
 from bridge.units import GRAVITY_M_S2
+from estimator import geomag, gnss
 from estimator import quaternion as quat
 
 G = GRAVITY_M_S2
@@ -345,3 +346,210 @@ def test_autopilot_lowpass_keeps_dc_and_removes_high_frequencies() -> None:
     filtered = sim.measure(m, sim.ImuErrorModel.mpu9250(), seed=3)
     np.testing.assert_allclose(filtered.gyro_rad_s.mean(axis=0), raw.gyro_rad_s.mean(axis=0), atol=2e-5)
     assert np.all(filtered.gyro_rad_s.std(axis=0) < 0.7 * raw.gyro_rad_s.std(axis=0))
+
+
+# ----------------------------------------------------------------------------- place, field
+def test_earth_field_at_home_is_the_wmm_with_a_declination_far_from_zero() -> None:
+    f = sim.earth_field_at()
+    assert (f.model, f.extrapolated, f.decimal_year) == ("WMM2025", False, 2026.0)
+    assert f.declination_deg == pytest.approx(12.67, abs=0.05)  # NOAA's calculator: 12.67° E
+    assert f.inclination_deg == pytest.approx(-66.05, abs=0.05)
+    direct = geomag.earth_field(*sim.SITL_HOME.as_tuple(), geomag.decimal_year_from_unix(sim.SIM_DATE_UNIX_S))
+    np.testing.assert_array_equal(f.ned_gauss, direct.ned_gauss)
+    # Within 0.13° and 0.3 % of the constant the scenarios default to (ArduPilot SITL's own field there).
+    assert np.degrees(np.arccos(f.ned_gauss @ FIELD / np.linalg.norm(f.ned_gauss) / np.linalg.norm(FIELD))) < 0.4
+    # Elsewhere, elsewhen: another field.
+    other = sim.earth_field_at(sim.Place(47.4, 8.5, 400.0), sim.SIM_DATE_UNIX_S)
+    assert other.declination_deg == pytest.approx(3.6, abs=0.5) and other.inclination_deg > 60.0
+
+
+def test_a_scenario_senses_the_field_it_is_given() -> None:
+    f = sim.earth_field_at(sim.Place(60.0, -150.0, 0.0))
+    m = sim.stationary(1.0, 50.0, (0.1, -0.2, 1.0), field_ned_gauss=f.ned_gauss)
+    np.testing.assert_allclose(quat.rotate(m.q_nb, m.mag_b_gauss), np.broadcast_to(f.ned_gauss, (50, 3)),
+                               atol=1e-15)
+
+
+@pytest.mark.parametrize("bad", [{"lat_deg": 91.0}, {"lon_deg": -181.0}, {"alt_m": float("nan")},
+                                 {"alt_m": -2000.0}])
+def test_place_rejects_impossible_coordinates(bad: dict[str, float]) -> None:
+    with pytest.raises(ValueError):
+        sim.Place(**bad)
+
+
+# ----------------------------------------------------------------------------- GNSS receiver
+DEFAULT_GNSS = sim.GnssReceiverParams()
+
+
+@pytest.fixture(scope="module")
+def flight_gnss(flight: sim.Motion) -> sim.GnssMeasurements:
+    return sim.measure_gnss(flight, DEFAULT_GNSS, seed=3)
+
+
+@pytest.fixture(scope="module")
+def long_rest() -> sim.Motion:
+    """4000 s at rest, IMU at 10 Hz: 20 000 fixes."""
+    return sim.stationary(4000.0, 10.0)
+
+
+def test_gnss_defaults_are_the_documented_numbers() -> None:
+    p = DEFAULT_GNSS
+    assert (p.rate_hz, p.delay_s, p.delay_jitter_s) == (5.0, 0.2, 0.02)
+    assert (p.horiz_markov_std_m, p.vert_markov_std_m, p.markov_time_constant_s) == (0.6, 1.2, 100.0)
+    assert (p.horiz_white_std_m, p.vert_white_std_m, p.horiz_vel_std_m_s, p.vert_vel_std_m_s) == (0.1, 0.2, 0.07, 0.1)
+    assert p.fix_type == 3 and p.satellites == 16 and (p.hdop, p.vdop) == (0.8, 1.3)
+    assert p.h_acc_m() == pytest.approx(np.hypot(0.6, 0.1)) and p.v_acc_m() == pytest.approx(np.hypot(1.2, 0.2))
+    assert p.vel_acc_m_s() == 0.07
+    ideal = sim.GnssReceiverParams.ideal()
+    assert (ideal.h_acc_m(), ideal.v_acc_m(), ideal.vel_acc_m_s()) == (1e-3, 1e-3, 1e-3)  # never "unknown"
+
+
+def test_gnss_fixes_come_at_the_rate_and_arrive_late_by_the_delay(flight: sim.Motion,
+                                                                  flight_gnss: sim.GnssMeasurements) -> None:
+    g, f = flight_gnss, flight_gnss.fixes
+    t_imu = flight.t_usec
+    assert set(np.diff(f.t_usec).tolist()) == {200_000} and np.all(f.t_usec % 1000 == 0)  # whole ms
+    span_s = (t_imu[-1] - t_imu[0]) * 1e-6
+    assert abs(len(g) - 5.0 * span_s) <= 3.0  # the first comes within a period, the last arrives by the end
+    assert t_imu[0] < f.t_usec[0] <= t_imu[0] + 201_000
+    assert t_imu[-1] - 200_000 - 220_000 <= g.arrival_usec[-1] <= t_imu[-1]
+    lag_s = (g.arrival_usec - f.t_usec) * 1e-6
+    assert lag_s.min() >= 0.18 - 1e-6 and lag_s.max() <= 0.22 + 1e-6
+    # Uniform jitter ±20 ms: std 11.5 ms; the mean of ~300 lags is within 4 ms of 0.2 s (6σ), the spread fills it.
+    assert abs(lag_s.mean() - 0.2) < 0.004 and lag_s.max() - lag_s.min() > 0.03
+    assert np.all(np.diff(g.arrival_usec) > 0)
+    # In the stream: after the latest IMU sample at or before the arrival.
+    np.testing.assert_array_equal(f.t_arrival_usec, t_imu[g.after_sample])
+    assert np.all(f.t_arrival_usec <= g.arrival_usec)
+    assert np.all(g.arrival_usec < t_imu[np.minimum(g.after_sample + 1, len(t_imu) - 1)])
+    np.testing.assert_array_equal(f.utc_usec, sim.SIM_DATE_UNIX_S * 1_000_000 + f.t_usec)
+    assert np.all(f.usable()) and np.all(f.fix_type == 3) and np.all(f.receiver == 0)
+
+
+@pytest.mark.parametrize("rate_hz", [1.0, 3.0, 10.0])
+def test_gnss_rate_and_delay_are_parameters(short_flight: sim.Motion, rate_hz: float) -> None:
+    p = sim.GnssReceiverParams(rate_hz=rate_hz, delay_s=0.1, delay_jitter_s=0.0)
+    g = sim.measure_gnss(short_flight, p, seed=1)
+    span_s = (short_flight.t_usec[-1] - short_flight.t_usec[0]) * 1e-6
+    assert abs(len(g) - rate_hz * span_s) <= 1.0 + 0.1 * rate_hz
+    assert np.all(np.abs(np.diff(g.fixes.t_usec) - 1e6 / rate_hz) <= 1000)  # whole ms, no drift
+    np.testing.assert_array_equal(g.arrival_usec - g.fixes.t_usec, 100_000)
+
+
+def test_gnss_track_round_trips_to_the_truth_within_the_error_model(flight: sim.Motion,
+                                                                   flight_gnss: sim.GnssMeasurements) -> None:
+    g, f = flight_gnss, flight_gnss.fixes
+    home = sim.SITL_HOME.as_tuple()
+    reported_ned = gnss.to_local_ned(f.lat_deg, f.lon_deg, f.alt_m, home)
+    # The reported point is exactly truth + the realized errors.
+    np.testing.assert_allclose(reported_ned, g.true_pos_n_m + g.pos_markov_n_m + g.pos_white_n_m, atol=1e-6)
+    np.testing.assert_allclose(f.vel_ned_m_s, g.true_vel_n_m_s + g.vel_error_n_m_s, atol=1e-12)
+    # The truth is the flight's own track where a fix falls on an IMU sample (whole ms on a 5 ms grid).
+    on_grid = np.isin(f.t_usec, flight.t_usec)
+    assert on_grid.sum() >= len(g) // 6
+    k = np.searchsorted(flight.t_usec, f.t_usec[on_grid])
+    np.testing.assert_allclose(g.true_pos_n_m[on_grid], flight.pos_n_m[k], atol=1e-9)
+    np.testing.assert_allclose(g.true_vel_n_m_s[on_grid], flight.vel_n_m_s[k], atol=1e-9)
+    # The errors stay within the model: 6σ (σ per axis 0.61 m horizontal, 1.22 m vertical, 0.07 m/s).
+    err = reported_ned - g.true_pos_n_m
+    assert np.max(np.abs(err[:, :2])) < 6 * DEFAULT_GNSS.h_acc_m()
+    assert np.max(np.abs(err[:, 2])) < 6 * DEFAULT_GNSS.v_acc_m()
+    assert np.max(np.abs(g.vel_error_n_m_s[:, :2])) < 6 * 0.07
+    assert f.alt_m[0] == pytest.approx(sim.SITL_HOME_ALT_M + 10.0, abs=6 * DEFAULT_GNSS.v_acc_m())  # 10 m hover
+    np.testing.assert_array_equal(f.h_acc_m, DEFAULT_GNSS.h_acc_m())
+
+
+def test_ideal_gnss_reports_the_true_track(flight: sim.Motion) -> None:
+    g = sim.measure_gnss(flight, sim.GnssReceiverParams.ideal(), seed=3, home=sim.Place(47.4, 8.5, 400.0))
+    f = g.fixes
+    np.testing.assert_allclose(gnss.to_local_ned(f.lat_deg, f.lon_deg, f.alt_m, (47.4, 8.5, 400.0)),
+                               g.true_pos_n_m, atol=1e-6)
+    np.testing.assert_array_equal(f.vel_ned_m_s, g.true_vel_n_m_s)
+    np.testing.assert_array_equal(g.arrival_usec - f.t_usec, 200_000)
+    # Between IMU samples the truth is interpolated: within a few mm of the nearest sample's track
+    # (|v| < 8 m/s, at most 2.5 ms away).
+    k = np.clip(np.searchsorted(flight.t_usec, f.t_usec), 0, len(flight) - 1)
+    assert np.max(np.abs(g.true_pos_n_m - flight.pos_n_m[k])) < 0.04
+
+
+def test_gnss_at_rest_without_a_track_is_at_home() -> None:
+    m = sim.stationary(10.0, 50.0)
+    bare = dataclasses.replace(m, pos_n_m=None, vel_n_m_s=None)
+    g = sim.measure_gnss(bare, sim.GnssReceiverParams.ideal(), seed=0)
+    assert len(g) >= 45
+    np.testing.assert_allclose(g.fixes.lat_deg, sim.SITL_HOME_LAT_DEG, atol=1e-12)
+    np.testing.assert_allclose(g.fixes.lon_deg, sim.SITL_HOME_LON_DEG, atol=1e-12)
+    np.testing.assert_allclose(g.fixes.alt_m, sim.SITL_HOME_ALT_M, atol=1e-6)
+    np.testing.assert_array_equal(g.fixes.vel_ned_m_s, 0.0)
+
+
+def test_gnss_noise_statistics_match_the_params(long_rest: sim.Motion) -> None:
+    """20 000 fixes with τ = 2 s (so ~1000 independent stretches): stds within 12 % (≈5σ of their
+    estimates), white noise and velocity within 4 % (≈5σ), correlations within 5σ."""
+    p = sim.GnssReceiverParams(markov_time_constant_s=2.0)
+    g = sim.measure_gnss(long_rest, p, seed=11)
+    assert len(g) > 19_900
+    markov, white, vel = g.pos_markov_n_m, g.pos_white_n_m, g.vel_error_n_m_s
+    np.testing.assert_allclose(markov.std(axis=0), [0.6, 0.6, 1.2], rtol=0.12)
+    np.testing.assert_allclose(white.std(axis=0), [0.1, 0.1, 0.2], rtol=0.04)
+    np.testing.assert_allclose(vel.std(axis=0), [0.07, 0.07, 0.1], rtol=0.04)
+    for j in range(3):
+        assert acf(markov[:, j], 1) == pytest.approx(np.exp(-0.2 / 2.0), abs=0.02)  # σ of the estimate ≈ 0.003
+        assert abs(acf(white[:, j], 1)) < 0.04 and abs(acf(vel[:, j], 1)) < 0.04  # σ ≈ 0.007
+    # The reported accuracies describe the total error.
+    err = gnss.to_local_ned(g.fixes.lat_deg, g.fixes.lon_deg, g.fixes.alt_m, sim.SITL_HOME.as_tuple())
+    np.testing.assert_allclose(err.std(axis=0), [p.h_acc_m(), p.h_acc_m(), p.v_acc_m()], rtol=0.12)
+    # Independent axes.
+    assert abs(np.corrcoef(markov[:, 0], markov[:, 1])[0, 1]) < 0.15
+
+
+def test_gnss_default_time_constant_shows_in_the_increments(long_rest: sim.Motion) -> None:
+    """τ = 100 s cannot be estimated from its std on 4000 s, but the increments of a Gauss–Markov
+    process have variance 2σ²(1 − φ) whatever the mean: 20 000 nearly independent ones, within 6 %."""
+    g = sim.measure_gnss(long_rest, DEFAULT_GNSS, seed=12)
+    phi = np.exp(-0.2 / 100.0)
+    inc = np.diff(g.pos_markov_n_m, axis=0)
+    np.testing.assert_allclose(inc.var(axis=0), 2.0 * np.array([0.6, 0.6, 1.2]) ** 2 * (1.0 - phi), rtol=0.06)
+
+
+def test_gnss_is_reproducible_prefix_stable_and_independent_of_the_imu_noise(short_flight: sim.Motion) -> None:
+    a = sim.measure_gnss(short_flight, DEFAULT_GNSS, seed=4)
+    b = sim.measure_gnss(short_flight, DEFAULT_GNSS, seed=4)
+    c = sim.measure_gnss(short_flight, DEFAULT_GNSS, seed=5)
+    for name in ("arrival_usec", "pos_markov_n_m", "pos_white_n_m", "vel_error_n_m_s"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    np.testing.assert_array_equal(a.fixes.lat_deg, b.fixes.lat_deg)
+    assert not np.array_equal(a.pos_white_n_m[:5], c.pos_white_n_m[:5])
+    # A shorter run of the same seed has the same first fixes.
+    head = dataclasses.replace(short_flight, **{name: getattr(short_flight, name)[:1000]
+                                                for name in ("t_usec", "q_nb", "omega_b_rad_s", "accel_b_m_s2",
+                                                             "mag_b_gauss", "vel_n_m_s", "pos_n_m")})
+    h = sim.measure_gnss(head, DEFAULT_GNSS, seed=4)
+    assert 0 < len(h) < len(a)
+    np.testing.assert_array_equal(h.fixes.lat_deg, a.fixes.lat_deg[:len(h)])
+    np.testing.assert_array_equal(h.arrival_usec, a.arrival_usec[:len(h)])
+    # Not the IMU's noise with the same seed (measure's streams are children of the plain seed).
+    imu = sim.measure(short_flight, sim.ImuErrorModel.mpu9250(), seed=4)
+    n = len(a)  # ~90: a correlation of independent series has σ ≈ 0.1
+    for x in (imu.gyro_white_rad_s, imu.accel_white_m_s2, imu.mag_noise_gauss):
+        for j in range(3):
+            assert abs(np.corrcoef(x[:n, j], a.pos_white_n_m[:, j])[0, 1]) < 0.5
+
+
+@pytest.mark.parametrize("bad", [
+    {"rate_hz": 0.0}, {"rate_hz": float("nan")}, {"delay_s": -0.1},
+    {"delay_s": 0.01, "delay_jitter_s": 0.02},  # would arrive before it was measured
+    {"rate_hz": 20.0, "delay_jitter_s": 0.03},  # would overtake the next fix
+    {"horiz_white_std_m": -1.0}, {"markov_time_constant_s": 0.0}, {"fix_type": 2},
+])
+def test_gnss_params_are_validated(bad: dict[str, float]) -> None:
+    with pytest.raises(ValueError):
+        sim.GnssReceiverParams(**bad)
+
+
+def test_gauss_markov_is_stationary_from_the_start() -> None:
+    rng = np.random.default_rng(0)
+    x = sim.gauss_markov(2.0, 10.0, 1.0, 50, rng, n_axes=4000)
+    np.testing.assert_allclose(x[0].std(), 2.0, rtol=0.06)  # 4000 draws: σ of the estimate 1.1 %
+    np.testing.assert_allclose(x[-1].std(), 2.0, rtol=0.06)
+    assert np.mean(x[0] * x[1]) / 4.0 == pytest.approx(np.exp(-0.1), abs=0.05)
