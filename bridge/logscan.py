@@ -1,12 +1,17 @@
 """One pass over a telemetry log: the IMU streams and the reference attitudes in it.
 
 Only the messages mavatt uses are decoded (IMU messages, ATTITUDE, the
-simulator's truth, PARAM_VALUE); everything else is only counted by type.
+simulator's truth, PARAM_VALUE, the GNSS receivers' GPS_RAW_INT/GPS2_RAW with SYSTEM_TIME);
+everything else is only counted by type.
 
 Timing of references. ATTITUDE carries ``time_boot_ms`` and HIL_STATE_QUATERNION
 ``time_usec``. ArduPilot's SIMSTATE and SIM_STATE carry no time: SITL sends them
 in the same 5 ms burst as the IMU messages of that loop, after RAW_IMU, so each
 takes the time of the latest IMU message (any type) of its system.
+
+GNSS fixes (:mod:`bridge.gnss_messages`): GPS_RAW_INT and GPS2_RAW carry their own time (boot
+or UNIX time, placed on the boot clock through SYSTEM_TIME); their arrival time is, as for
+SIM_STATE, the time of the latest IMU message of the system before the record.
 """
 
 from __future__ import annotations
@@ -20,9 +25,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
-from bridge import fastscan, timeline, timeline_batch
+from bridge import fastscan, gnss_messages, timeline, timeline_batch
 from bridge.codec import MavlinkCodec, _make_frame
 from bridge.errors import InputError
+from bridge.gnss_messages import GNSS_MSGIDS, RECEIVER, SYSTEM_TIME  # GNSS_MSGIDS: GPS_RAW_INT, GPS2_RAW, SYSTEM_TIME
 from bridge.imu_messages import BY_MSGID, BY_NAME, FIELDS, RawStream, Samples, choose_stream, sample_row, to_si
 from bridge.prefetch import prefetch
 from bridge.timeline import TimeStats
@@ -30,11 +36,12 @@ from bridge.tlog import TlogReader, TlogStats
 from bridge.tlog import logger as _tlog_logger
 from bridge.units import ARDUPILOT_SCALE, RawScale
 from estimator import quaternion as quat
+from estimator.gnss import GnssFixes
 
 logger = logging.getLogger(__name__)
 
 ATTITUDE, SIMSTATE, SIM_STATE, HIL_STATE_QUATERNION, PARAM_VALUE = 30, 164, 108, 115, 22
-DECODED = set(BY_MSGID) | {ATTITUDE, SIMSTATE, SIM_STATE, HIL_STATE_QUATERNION, PARAM_VALUE}
+DECODED = set(BY_MSGID) | {ATTITUDE, SIMSTATE, SIM_STATE, HIL_STATE_QUATERNION, PARAM_VALUE} | GNSS_MSGIDS
 # Truth, best first: MAVLink (tlog), then onboard logs (ArduPilot SITL's SIM, PX4 SITL's ground truth).
 TRUTH_PRIORITY = ("HIL_STATE_QUATERNION", "SIM_STATE", "SIMSTATE", "SIM", "vehicle_attitude_groundtruth")
 TRUTH_MSGIDS = {"HIL_STATE_QUATERNION": HIL_STATE_QUATERNION, "SIM_STATE": SIM_STATE, "SIMSTATE": SIMSTATE}
@@ -73,6 +80,11 @@ class LogContents:
     streams: dict[tuple[int, str], RawStream]
     references: dict[tuple[int, str], ReferenceTrack]
     params: dict[tuple[int, str], float]
+    # Per system id, the GNSS receivers' fixes in arrival order (both receivers in one GnssFixes,
+    # told apart by ``receiver``); ``gnss_unplaced``: tlog fixes in UNIX time dropped because no
+    # SYSTEM_TIME placed them on the boot clock.
+    gnss: dict[int, GnssFixes] = field(default_factory=dict)
+    gnss_unplaced: int = 0
 
     def systems_with_imu(self) -> list[int]:
         """System ids with IMU data, the one with most samples first."""
@@ -112,6 +124,7 @@ def scan_per_frame(path: str | os.PathLike[str], progress: Callable[[int], None]
     references: dict[tuple[int, str], ReferenceTrack] = {}
     params: dict[tuple[int, str], float] = {}
     last_imu_time: dict[int, int] = defaultdict(int)
+    gnss = _PerFrameGnss()
 
     def track(sysid: int, kind: str) -> ReferenceTrack:
         key = (sysid, kind)
@@ -156,12 +169,53 @@ def scan_per_frame(path: str | os.PathLike[str], progress: Callable[[int], None]
         elif frame.msgid == PARAM_VALUE:
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
             params[(sysid, name.rstrip("\x00"))] = float(msg.param_value)
+        elif frame.msgid == SYSTEM_TIME:
+            gnss.system_time(sysid, int(msg.time_unix_usec), int(msg.time_boot_ms))
+        else:  # GPS_RAW_INT, GPS2_RAW
+            gnss.fix(sysid, msg, RECEIVER[frame.msgid], last_imu_time[sysid])
     if progress is not None:
         progress(reader.stats.bytes_total)
     if reader.stats.records == 0:
         raise InputError(f"{os.fspath(path)}: not a telemetry log (no MAVLink records found)")
     named = Counter({message_name(k): v for k, v in counts.items()})
-    return LogContents(os.fspath(path), reader.stats, codec.stats.decode_errors, named, streams, references, params)
+    fixes, unplaced = gnss.result()
+    return LogContents(os.fspath(path), reader.stats, codec.stats.decode_errors, named, streams, references, params,
+                       fixes, unplaced)
+
+
+class _PerFrameGnss:
+    """The per-frame scan's GNSS records: each fix's fields with the SYSTEM_TIME and IMU time in
+    force when it came, converted at the end by :func:`gnss_messages.fixes` as the bulk scan does."""
+
+    def __init__(self) -> None:
+        self.latest: dict[int, tuple[int, int]] = {}  # sysid → the latest SYSTEM_TIME (unix µs, boot ms)
+        self.latest_known: dict[int, tuple[int, int]] = {}  # … with a nonzero time_unix_usec
+        self.rows: dict[int, list[tuple]] = {}  # sysid → (fields..., receiver, arrival, SYSTEM_TIMEs)
+
+    def system_time(self, sysid: int, unix_usec: int, boot_ms: int) -> None:
+        self.latest[sysid] = (unix_usec, boot_ms)
+        if unix_usec != 0:
+            self.latest_known[sysid] = (unix_usec, boot_ms)
+
+    def fix(self, sysid: int, msg, receiver: int, arrival_usec: int) -> None:
+        st, nz = self.latest.get(sysid), self.latest_known.get(sysid)
+        fields = tuple(int(getattr(msg, name)) for name in gnss_messages.COLUMNS)
+        self.rows.setdefault(sysid, []).append(
+            (*fields, receiver, arrival_usec, *(st or (0, 0)), st is not None, *(nz or (0, 0)), nz is not None))
+
+    def result(self) -> tuple[dict[int, GnssFixes], int]:
+        out, unplaced = {}, 0
+        n = len(gnss_messages.COLUMNS)
+        for sysid, rows in self.rows.items():
+            cols = gnss_messages.columns_from_rows([r[:n] for r in rows])
+            rest = list(zip(*[r[n:] for r in rows], strict=True))
+            kinds = (np.int64, np.int64, np.uint64, np.uint32, bool, np.uint64, np.uint32, bool)
+            receiver, arrival, st_unix, st_boot, st_seen, nz_unix, nz_boot, nz_seen = (
+                np.asarray(v, dtype=k) for v, k in zip(rest, kinds, strict=True))
+            out[sysid], dropped = gnss_messages.fixes(cols, receiver, arrival, st_unix, st_boot, st_seen,
+                                                      nz_unix, nz_boot, nz_seen)
+            unplaced += dropped
+        return out, unplaced
 
 
 _DECODED_IDS = np.array(sorted(DECODED), dtype=np.int64)
@@ -197,11 +251,15 @@ def _groups(ids: np.ndarray, sysids: np.ndarray, counts: Counter) -> list[tuple[
 class DecodedChunk:
     """What one chunk of a log holds for mavatt, decoded: per (sysid, IMU source name) the raw
     samples (t (N,) µs, fields (N, 9) in message units, record index (N,)), and per (sysid,
-    reference kind) the attitudes (record index (M,), t (M,) µs, q_nb (M, 4))."""
+    reference kind) the attitudes (record index (M,), t (M,) µs, q_nb (M, 4)); per sysid the GNSS
+    fixes that arrived in the chunk (:class:`~estimator.gnss.GnssFixes`, arrival order), and how
+    many fixes could not be placed on the boot clock (a tlog's UNIX-time fixes before SYSTEM_TIME)."""
 
     streams: dict[tuple[int, str], tuple[np.ndarray, np.ndarray, np.ndarray]]
     references: dict[tuple[int, str], tuple[np.ndarray, np.ndarray, np.ndarray]]
     bytes_read: int
+    gnss: dict[int, GnssFixes] = field(default_factory=dict)
+    gnss_unplaced: int = 0
 
 
 @dataclass
@@ -220,10 +278,15 @@ class ChunkScan:
     params: dict[tuple[int, str], float] = field(default_factory=dict)
     codec: MavlinkCodec = field(default_factory=MavlinkCodec)
     # msgids decoded in full (None: all of DECODED); of the other IMU messages only the time is
-    # decoded, for the timing of SIM_STATE/SIMSTATE. Set between chunks (a replay sets it once
-    # its choices are made: one IMU stream and its references).
+    # decoded, for the timing of SIM_STATE/SIMSTATE and GNSS fixes. Set between chunks (a replay
+    # sets it once its choices are made: one IMU stream, its references and GNSS_MSGIDS).
+    # SYSTEM_TIME (1 Hz) is decoded whatever it says: the GPS fixes of later chunks need it.
     decode_only: frozenset[int] | None = None
     _last_imu_time: dict[int, int] = field(default_factory=lambda: defaultdict(int))
+    # sysid → the latest SYSTEM_TIME so far (time_unix_usec, time_boot_ms), and the latest with
+    # a nonzero time_unix_usec.
+    _system_time: dict[int, tuple[int, int]] = field(default_factory=dict)
+    _system_time_known: dict[int, tuple[int, int]] = field(default_factory=dict)
 
     def chunks(self) -> Iterator[DecodedChunk]:
         for chunk in fastscan.records(self.path, self.stats, self.chunk_bytes):
@@ -264,8 +327,11 @@ class ChunkScan:
             imu_sorted[sysid] = (rec[order], np.concatenate(imu_t[sysid])[order])
             self._last_imu_time[sysid] = int(imu_sorted[sysid][1][-1])
 
+        self._gnss(chunk, groups, imu_sorted, previous_imu_time, out)
+
         for msgid, sysid, sel in groups:
-            if msgid in BY_MSGID or msgid == PARAM_VALUE or (only is not None and msgid not in only):
+            if (msgid in BY_MSGID or msgid == PARAM_VALUE or msgid in GNSS_MSGIDS
+                    or (only is not None and msgid not in only)):
                 continue
             arr = fastscan.payloads(chunk, sel, msgid)
             rec = chunk.first_record + sel
@@ -292,6 +358,43 @@ class ChunkScan:
             self.params[(int(chunk.sysid[k]), name.rstrip("\x00"))] = float(msg.param_value)
         return out
 
+    def _gnss(self, chunk: fastscan.Chunk, groups: list[tuple[int, int, np.ndarray]],
+              imu_sorted: dict[int, tuple[np.ndarray, np.ndarray]], previous_imu_time: dict[int, int],
+              out: DecodedChunk) -> None:
+        """The chunk's GPS_RAW_INT/GPS2_RAW fixes into ``out`` (per sysid, arrival order); then the
+        SYSTEM_TIME state for the next chunks. A few records a second: numpy over each group."""
+        only = self.decode_only
+        system_times = {sysid: sel for msgid, sysid, sel in groups if msgid == SYSTEM_TIME}
+        st_fields = {sysid: fastscan.payloads(chunk, sel, SYSTEM_TIME) for sysid, sel in system_times.items()}
+        parts: dict[int, list[tuple[np.ndarray, np.ndarray, int]]] = {}
+        for msgid, sysid, sel in groups:
+            if msgid in RECEIVER and (only is None or msgid in only):
+                parts.setdefault(sysid, []).append((sel, fastscan.payloads(chunk, sel, msgid), RECEIVER[msgid]))
+        for sysid, pieces in parts.items():
+            sel = np.concatenate([p[0] for p in pieces])
+            order = np.argsort(sel, kind="stable")
+            sel = sel[order]
+            cols = {name: np.concatenate([gnss_messages.columns_of(p[1])[name] for p in pieces])[order]
+                    for name in gnss_messages.COLUMNS}
+            receiver = np.concatenate([np.full(p[0].size, p[2], np.int64) for p in pieces])[order]
+            arrival = _latest_before(chunk.first_record + sel, imu_sorted.get(sysid), previous_imu_time.get(sysid, 0))
+            st_sel, st = system_times.get(sysid, np.zeros(0, np.int64)), st_fields.get(sysid)
+            unix = st["time_unix_usec"] if st is not None else np.zeros(0, np.uint64)
+            boot = st["time_boot_ms"] if st is not None else np.zeros(0, np.uint32)
+            latest = _system_time_before(sel, st_sel, unix, boot, self._system_time.get(sysid))
+            known = unix != 0
+            latest_known = _system_time_before(sel, st_sel[known], unix[known], boot[known],
+                                               self._system_time_known.get(sysid))
+            fixes, unplaced = gnss_messages.fixes(cols, receiver, arrival, *latest, *latest_known)
+            out.gnss[sysid] = fixes
+            out.gnss_unplaced += unplaced
+        for sysid, st in st_fields.items():
+            unix, boot = st["time_unix_usec"], st["time_boot_ms"]
+            self._system_time[sysid] = (int(unix[-1]), int(boot[-1]))
+            nonzero = np.flatnonzero(unix != 0)
+            if nonzero.size:
+                self._system_time_known[sysid] = (int(unix[nonzero[-1]]), int(boot[nonzero[-1]]))
+
     def finish(self) -> None:
         """After the last chunk: one line about damage, or InputError when no record was found."""
         stats = self.stats
@@ -306,11 +409,14 @@ class ChunkScan:
         """The :class:`LogContents` of ``chunks`` (all or the first of this scan's)."""
         stream_parts: dict[tuple[int, str], list] = defaultdict(list)
         ref_parts: dict[tuple[int, str], list] = defaultdict(list)
+        gnss_parts: dict[int, list[GnssFixes]] = defaultdict(list)
         for c in chunks:
             for key, part in c.streams.items():
                 stream_parts[key].append(part)
             for key, part in c.references.items():
                 ref_parts[key].append(part)
+            for sysid, fixes in c.gnss.items():
+                gnss_parts[sysid].append(fixes)
         streams = {}
         for (sysid, name), parts in stream_parts.items():
             t, values, rec = (np.concatenate(p) for p in zip(*parts, strict=True))
@@ -320,8 +426,9 @@ class ChunkScan:
             rec, t, q = (np.concatenate(p) for p in zip(*parts, strict=True))
             references[(sysid, kind)] = ReferenceTrack(kind, rec.tolist(), t.tolist(), q)
         named = Counter({message_name(k): v for k, v in self.counts.items()})
+        gnss = {sysid: GnssFixes.concatenate(parts) for sysid, parts in gnss_parts.items()}
         return LogContents(self.path, self.stats, self.codec.stats.decode_errors, named, streams, references,
-                           dict(self.params))
+                           dict(self.params), gnss, sum(c.gnss_unplaced for c in chunks))
 
 
 def scan_bulk(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None,
@@ -363,6 +470,22 @@ def _latest_before(rec: np.ndarray, imu: tuple[np.ndarray, np.ndarray] | None, e
         k = np.searchsorted(imu[0], rec) - 1
         before = np.where(k >= 0, imu[1][np.maximum(k, 0)], before)
     return before
+
+
+def _system_time_before(sel: np.ndarray, st_sel: np.ndarray, unix: np.ndarray, boot_ms: np.ndarray,
+                        earlier: tuple[int, int] | None
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The latest SYSTEM_TIME before each record ``sel`` (chunk positions, increasing): among this
+    chunk's (positions ``st_sel`` increasing, ``unix``/``boot_ms`` fields), else ``earlier`` (the
+    latest of the earlier chunks, None when none). (time_unix_usec (N,) uint64, time_boot_ms (N,)
+    uint32, seen (N,) bool)."""
+    k = np.searchsorted(st_sel, sel) - 1
+    here = k >= 0
+    e_unix, e_boot = earlier if earlier is not None else (0, 0)
+    kk = np.maximum(k, 0)
+    st_unix = np.where(here, unix[kk] if unix.size else 0, e_unix).astype(np.uint64)
+    st_boot = np.where(here, boot_ms[kk] if boot_ms.size else 0, e_boot).astype(np.uint32)
+    return st_unix, st_boot, here | (earlier is not None)
 
 
 def _from_euler_each(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
@@ -464,7 +587,7 @@ class StreamedLog:
                 {key: s.arrays() for key, s in onboard.streams.items()},
                 {key: (np.asarray(r.record_index, np.int64), np.asarray(r.t_usec, np.int64),
                        np.asarray(r.q_nb, float).reshape(-1, 4)) for key, r in onboard.references.items()},
-                0)]
+                0, dict(onboard.gnss), onboard.gnss_unplaced)]
             self._rest: Iterator[DecodedChunk] = iter(())
             return
         _not_a_log(self.path, kind)
@@ -502,7 +625,8 @@ class StreamedLog:
 
     def decode_only(self, msgids: set[int]) -> None:
         """From the next chunk the reading thread takes on, decode only ``msgids`` (and
-        PARAM_VALUE) in full — a tlog's; the other logs are decoded as they are."""
+        PARAM_VALUE; SYSTEM_TIME always) in full — a tlog's; the other logs are decoded as they
+        are. GNSS fixes come only when ``msgids`` holds GPS_RAW_INT/GPS2_RAW (:data:`GNSS_MSGIDS`)."""
         if self._scan is not None:
             self._scan.decode_only = frozenset(msgids | {PARAM_VALUE})
 

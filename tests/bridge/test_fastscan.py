@@ -1,7 +1,7 @@
 """The bulk tlog scan (bridge.fastscan + logscan.scan_bulk) against the per-frame scan.
 
 Both must give the same LogContents — streams, values, record indices, references, params,
-message counts in first-seen order, reader stats — on clean logs, on the shared SITL logs, and
+GNSS fixes, message counts in first-seen order, reader stats — on clean logs, on the shared SITL logs, and
 on a seeded corpus of damaged logs (random overwrites, inserted garbage, false frame starts
 whose length runs over the following frames, truncated tails), read with chunk sizes that cut
 records anywhere.
@@ -22,6 +22,8 @@ from pymavlink.generator.mavcrc import x25crc
 from bridge import fastscan, logscan
 from bridge.errors import InputError
 from bridge.tlog import TlogStats
+from estimator.gnss import GnssFixes
+from tests.bridge.test_gnss_tlog import v1_base_frame
 
 REPO = Path(__file__).resolve().parents[2]
 LOGS = sorted((REPO / "logs").glob("*.tlog"))
@@ -45,11 +47,19 @@ def assert_same(a: logscan.LogContents, b: logscan.LogContents) -> None:
         assert list(ra.t_usec) == list(rb.t_usec)
         np.testing.assert_array_equal(np.asarray(ra.q_nb).reshape(-1, 4), np.asarray(rb.q_nb).reshape(-1, 4))
     assert list(a.params.items()) == list(b.params.items())
+    assert list(a.gnss) == list(b.gnss) and a.gnss_unplaced == b.gnss_unplaced
+    for sysid in a.gnss:
+        for name in GnssFixes.__dataclass_fields__:
+            x, y = getattr(a.gnss[sysid], name), getattr(b.gnss[sysid], name)
+            assert x.dtype == y.dtype, name
+            np.testing.assert_array_equal(x, y, err_msg=f"gnss[{sysid}].{name}")
 
 
 def mixed_frames(n: int, seed: int) -> list[bytes]:
     """Frames of every decoded type from two systems, in MAVLink 2, 1 and signed 2, with PARAM_VALUE,
-    an unknown msgid, and payloads that end in zeros (truncated on the wire)."""
+    an unknown msgid, and payloads that end in zeros (truncated on the wire); GNSS fixes in boot
+    and UNIX time, SYSTEM_TIME with and without a UNIX time, unknown speed/course, MAVLink 1
+    frames of the GPS messages' base fields only."""
     rng = np.random.default_rng(seed)
     mavs = {s: v20.MAVLink(None, srcSystem=s, srcComponent=1) for s in (1, 7)}
     v1 = v20.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -62,7 +72,11 @@ def mixed_frames(n: int, seed: int) -> list[bytes]:
         t = 1000 * k
         a = [int(v) for v in rng.integers(-2000, 2000, 9)]
         f = [float(v) for v in rng.normal(0, 1, 9)]
-        kind = k % 12
+        kind = k % 15
+        gps_t = int(t + 3000 if rng.random() < 0.6 else 1_767_225_600_000_000 + t - int(rng.integers(0, 300_000)))
+        vel, cog = (0xFFFF if rng.random() < 0.2 else int(v) for v in rng.integers(0, 3000, 2))
+        position = [int(v) for v in rng.integers(-900_000_000, 900_000_000, 3)]  # lat, lon (degE7), alt (mm)
+        accuracy = [int(v) for v in rng.integers(0, 3, 3)]  # h_acc, v_acc (mm), vel_acc (mm/s); 0 = unknown
         msgs = {
             0: v20.MAVLink_raw_imu_message(t, *a, 0, 0),
             1: v20.MAVLink_raw_imu_message(t, 0, 0, -1000, 0, 0, 0, 0, 0, 0, 0, 0),  # trailing zeros
@@ -78,10 +92,16 @@ def mixed_frames(n: int, seed: int) -> list[bytes]:
                                                f[0], 9, 10, k % 10),
             10: v20.MAVLink_heartbeat_message(2, 3, 81, k, 4, 3),
             11: v20.MAVLink_scaled_imu3_message(t // 1000, *a, 0),
+            12: v20.MAVLink_gps_raw_int_message(gps_t, k % 7, *position, 121, 200, vel, cog, 10, 0, *accuracy, 0, 0),
+            13: v20.MAVLink_gps2_raw_message(gps_t, 3, -353632700, 1491652300, 583_500, 90, 150, vel, cog, 12, 3, 40,
+                                             0, 0, 700, 0, 50, 0),
+            14: v20.MAVLink_system_time_message(0 if rng.random() < 0.3 else 1_767_225_600_000_000 + t, t // 1000),
         }
         msg = msgs[kind]
         r = rng.random()
-        if r < 0.1 and kind in (0, 2, 5, 9, 10):
+        if r < 0.05 and kind in (12, 13):
+            out.append(v1_base_frame(msg, sysid))
+        elif r < 0.1 and kind in (0, 2, 5, 9, 10, 12, 13, 14):
             v1.seq = k & 0xFF
             v1.srcSystem = sysid
             out.append(_v1_pack(msg, v1))
@@ -155,12 +175,18 @@ def test_mixed_clean_log_every_chunk_size(tmp_path: Path) -> None:
     path.write_bytes(tlog_bytes(mixed_frames(600, seed=1)))
     reference = logscan.scan_per_frame(path)
     assert {"RAW_IMU", "SCALED_IMU", "HIGHRES_IMU", "ATTITUDE", "SIM_STATE", "SIMSTATE",
-            "HIL_STATE_QUATERNION", "PARAM_VALUE"} <= set(reference.counts)
+            "HIL_STATE_QUATERNION", "PARAM_VALUE", "GPS_RAW_INT", "GPS2_RAW", "SYSTEM_TIME"} <= set(reference.counts)
     assert reference.stats.unknown_msgid > 0 and len(reference.params) > 3
+    assert set(reference.gnss) == {1, 7} and reference.gnss_unplaced > 0
+    fixes = GnssFixes.concatenate(list(reference.gnss.values()))
+    assert set(fixes.receiver) == {0, 1} and np.isnan(fixes.vel_ned_m_s[:, 0]).any()
+    assert (fixes.utc_usec == 0).any() and (fixes.utc_usec != 0).any()
     chunks = list(fastscan.records(path, TlogStats()))
     v1 = sum(int(np.count_nonzero(c.header_len == 6)) for c in chunks)
     signed = sum(int(np.count_nonzero((c.header_len == 10) & (c.data[c.pos + 2] == 1))) for c in chunks)
     assert v1 > 10 and signed > 10  # MAVLink 1 and signed MAVLink 2 frames are in the mix
+    gps_v1_base = sum(int(np.count_nonzero((c.header_len == 6) & (c.msgid == 24) & (c.length == 38))) for c in chunks)
+    assert gps_v1_base > 0  # and GPS_RAW_INT without its extension fields
     for chunk in (1, 7, 64, 281, 4096, 1 << 20):
         assert_same(logscan.scan_bulk(path, chunk_bytes=chunk), reference)
 
