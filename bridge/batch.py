@@ -41,18 +41,20 @@ TABLE_COLUMNS = (
 class ReplayOptions:
     """What the estimate of every log in a batch depends on (the replay flags; picklable)."""
 
-    mode: str = "fused"
+    mode: str = "auto"
     literal_tuning: str = "dynamic"
     imu: str = "auto"
     no_mag: bool = False
     declination_deg: float | None = None
     calib: str | None = None  # path of the calibration file, read where the log is processed
     verbose: bool = False
+    no_gnss: bool = False
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> ReplayOptions:
         calib = os.path.abspath(args.calib) if args.calib else None
-        return cls(args.mode, args.literal_tuning, args.imu, args.no_mag, args.declination_deg, calib, args.verbose)
+        return cls(args.mode, args.literal_tuning, args.imu, args.no_mag, args.declination_deg, calib, args.verbose,
+                   args.no_gnss)
 
 
 @dataclass(frozen=True)

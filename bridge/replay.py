@@ -31,16 +31,22 @@ import math
 import os
 import sys
 
-from bridge import calibfile, imu_messages, logformat, logscan, outputs, replay_stream, units
+import numpy as np
+
+from bridge import calibfile, gnss_messages, imu_messages, logformat, logscan, outputs, replay_stream, units
 from bridge.errors import ConfigError, InputError, MavattError
 from bridge.replay_chunks import Collected, Collector, Sink, close_all
 from bridge.sink_thread import SinkThread
 from calib.model import Calibration
+from estimator import aided
 from estimator.attitude import MODES, EstimatorParams
 
 logger = logging.getLogger(__name__)
 
 OUTPUT_FORMATS = (".csv", ".tlog", ".mcap")
+CLI_MODES = ("auto", *MODES)
+NO_DECLINATION = "none (0)"
+WMM_AT_FIX = "World Magnetic Model at the first fix"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -57,10 +63,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="plot our attitude against the vehicle's, raw and filtered rates and the bias "
                         "estimate (needs mavatt[plot]); in a batch: png, written per log into --out-dir")
     p.add_argument("--calib", metavar="FILE", help="calibration file (TOML) from `mavatt calib`")
-    p.add_argument("--mode", choices=MODES, default="fused",
-                   help="fused (default): drift-free, corrected by accelerometer and magnetometer; "
+    p.add_argument("--mode", choices=CLI_MODES, default="auto",
+                   help="auto (default): aided when the log has a 3-D GNSS fix, else fused; "
+                        "aided: GNSS-aided error-state filter (the receiver's own fixes: GPS_RAW_INT, "
+                        "DataFlash GPS/GPA, ULog sensor_gps); "
+                        "fused: drift-free, corrected by accelerometer and magnetometer; "
                         "paper: the paper's method (steps 1–5) with a rate-augmented filter; "
                         "paper-literal: the paper's Kalman filter exactly as printed")
+    p.add_argument("--no-gnss", action="store_true",
+                   help="ignore the GNSS receiver: --mode auto and aided run fused")
     p.add_argument("--literal-tuning", choices=("static", "dynamic"), default="dynamic",
                    help="the paper's tuning for --mode paper-literal (default: dynamic)")
     p.add_argument("--imu", choices=imu_messages.IMU_CHOICES, default="auto",
@@ -68,7 +79,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-mag", action="store_true", help="ignore the magnetometer (no absolute heading)")
     p.add_argument("--declination-deg", type=float, metavar="D",
                    help="magnetic declination, east positive (default: the calibration file's, else "
-                        "the log's COMPASS_DEC parameter, else 0)")
+                        "the autopilot's own where its automatic declination is off (ArduPilot COMPASS_DEC "
+                        "with COMPASS_AUTODEC 0, PX4 EKF2_MAG_DECL without the lookup), else the World "
+                        "Magnetic Model at the first GNSS fix, else 0)")
     p.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     g = p.add_argument_group("batches of logs")
@@ -85,18 +98,49 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _declination(args_deg: float | None, cal: Calibration | None, params: dict[tuple[int, str], float],
-                 sysid: int) -> tuple[float, str]:
+                 sysid: int) -> tuple[float, str] | None:
+    """The declination (deg) and where it comes from, in SPEC §5's order up to the autopilot's
+    parameter; None when none of those gives it (the model at the first fix comes next).
+
+    ArduPilot logs COMPASS_DEC but, with its default COMPASS_AUTODEC = 1, never the value it
+    learned (the parameter stays 0): the parameter counts only with COMPASS_AUTODEC = 0 (or
+    when the log has no COMPASS_AUTODEC). PX4's EKF2_MAG_DECL (degrees) likewise, unless bit 0
+    of EKF2_DECL_TYPE asks for the lookup."""
     if args_deg is not None:
         return args_deg, "--declination-deg"
     if cal is not None and cal.declination_deg is not None:
         return cal.declination_deg, "calibration file"
     compass_dec = params.get((sysid, "COMPASS_DEC"))
-    if compass_dec is not None and math.isfinite(compass_dec):
+    autodec = params.get((sysid, "COMPASS_AUTODEC"))
+    if compass_dec is not None and math.isfinite(compass_dec) and (autodec is None or autodec == 0):
         return math.degrees(compass_dec), "log COMPASS_DEC"
-    ekf2_decl = params.get((sysid, "EKF2_MAG_DECL"))  # PX4, degrees
-    if ekf2_decl is not None and math.isfinite(ekf2_decl):
+    ekf2_decl = params.get((sysid, "EKF2_MAG_DECL"))
+    decl_type = params.get((sysid, "EKF2_DECL_TYPE"))
+    if ekf2_decl is not None and math.isfinite(ekf2_decl) and (decl_type is None or not int(decl_type) & 1):
         return ekf2_decl, "log EKF2_MAG_DECL"
-    return 0.0, "none (0)"
+    return None
+
+
+def _first_place(fixes) -> tuple[float, float, float, int] | None:
+    """(lat°, lon°, alt m, UTC µs) of the first usable fix, the first with a date if any has one
+    (the World Magnetic Model needs it), or None."""
+    if fixes is None:
+        return None
+    usable = fixes.usable()
+    dated = np.flatnonzero(usable & (fixes.utc_usec > 0))
+    usable = dated if dated.size else np.flatnonzero(usable)
+    if not usable.size:
+        return None
+    i = int(usable[0])
+    return float(fixes.lat_deg[i]), float(fixes.lon_deg[i]), float(fixes.alt_m[i]), int(fixes.utc_usec[i])
+
+
+def resolve_mode(requested: str, no_gnss: bool, has_fix: bool) -> str:
+    """The estimator mode of a replay: ``auto`` is aided when the log has a 3-D fix, else fused;
+    ``--no-gnss`` turns auto and aided into fused."""
+    if requested in ("auto", "aided"):
+        return "fused" if no_gnss or (requested == "auto" and not has_fix) else "aided"
+    return requested
 
 
 def _raw_scale(cal: Calibration | None) -> units.RawScale:
@@ -123,11 +167,23 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
         log = logscan.StreamedLog(path, progress, decide_bytes, chunk_bytes)
         scale = _raw_scale(cal)
         setup = replay_stream.choose(log, args.imu, args.no_mag, scale)
-        log.decode_only(replay_stream.needed_msgids(setup))
-        declination_deg, declination_source = _declination(args.declination_deg, cal, log.prefix.params,
-                                                            setup.sysid)
-        params = EstimatorParams(mode=args.mode, literal_tuning=args.literal_tuning, use_mag=setup.use_mag,
-                                 declination_rad=math.radians(declination_deg))
+        place = _first_place(log.prefix.gnss.get(setup.sysid))
+        mode = resolve_mode(args.mode, args.no_gnss, place is not None)
+        log.decode_only(replay_stream.needed_msgids(setup) | (set(gnss_messages.GNSS_MSGIDS) if mode == "aided"
+                                                                else set()))
+        given = _declination(args.declination_deg, cal, log.prefix.params, setup.sysid)
+        declination_known = given is not None
+        if given is not None:
+            declination_deg, declination_source = given
+        elif mode == "aided":  # the estimator takes it from the model at the first fix, causally
+            declination_deg, declination_source = 0.0, WMM_AT_FIX
+        else:
+            dec = aided.declination_at(place, None) if place is not None else None
+            declination_deg, declination_source = ((math.degrees(dec), WMM_AT_FIX) if dec is not None
+                                                   else (0.0, NO_DECLINATION))
+            declination_known = True
+        params = EstimatorParams(mode=mode, literal_tuning=args.literal_tuning, use_mag=setup.use_mag,
+                                 declination_rad=math.radians(declination_deg), declination_known=declination_known)
         model = cal.gyro if cal is not None else None
         log.forget_prefix()
         numbers = replay_stream.StreamReplay(log, setup, params, model, cal, scale, sinks).run()
@@ -139,12 +195,21 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
         for sink in sinks:
             sink.close(None)
         raise
-    if "vehicle" in numbers["compare"] and numbers["has_heading"] and declination_source == "none (0)":
-        logger.info("no declination known: the vehicle's ATTITUDE yaw is true heading, ours magnetic")
+    gnss = numbers.get("gnss")
+    if declination_source == WMM_AT_FIX and mode == "aided":
+        if gnss is not None and gnss["declination_deg"] is not None and (gnss["fixes_used"] or
+                                                                         gnss["during_alignment"]):
+            declination_deg = gnss["declination_deg"]
+        else:
+            declination_source = NO_DECLINATION
+    if declination_source == NO_DECLINATION and setup.use_mag:
+        logger.warning("no declination known (no --declination-deg, calibration or parameter, and no GNSS "
+                       "fix): heading is magnetic, the vehicle's own yaw is true heading")
     st = log.stats
     summary = {
         "input": os.fspath(path),
-        "mode": args.mode,
+        "mode": mode,
+        "mode_requested": args.mode,
         "imu": setup.source.name,
         "sysid": setup.sysid,
         "records": st.records,
@@ -152,13 +217,14 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
         "bad_frames": st.bad_frames,
         "truncated_tail": st.truncated_tail,
     }
-    summary.update({k: v for k, v in numbers.items() if k not in ("runs", "compare", "has_heading")})
+    summary.update({k: v for k, v in numbers.items() if k not in ("runs", "compare", "has_heading", "gnss")})
     summary.update({
         "magnetometer": ("rescaled 1e-6 (µG)" if setup.magnetometer_factor != 1.0
                          else ("used" if setup.use_mag else "not used")),
         "declination_deg": round(declination_deg, 4),
         "declination_source": declination_source,
         "calibration": args.calib,
+        "gnss": gnss,
         "runs": numbers["runs"],
         "compare": numbers["compare"],
     })
@@ -185,9 +251,17 @@ def format_summary(s: dict) -> str:
         f"  rejected   {s['rejected_saturated']} saturated, {s['rejected_non_finite']} non-finite; "
         f"{s['duplicates']} duplicates, {s['reordered']} reordered dropped; "
         f"{s['gaps']} gaps (longest {s['longest_gap_s']} s); {s['resets']} resets",
-        f"  mode       {s['mode']}; magnetometer {s['magnetometer']}; declination {s['declination_deg']}° "
-        f"({s['declination_source']})",
+        f"  mode       {s['mode']}{' (auto)' if s.get('mode_requested') == 'auto' else ''}; magnetometer "
+        f"{s['magnetometer']}; declination {s['declination_deg']}° ({s['declination_source']})",
     ]
+    g = s.get("gnss")
+    if g is not None:
+        rate = f"{g['rate_hz']} Hz" if g["rate_hz"] is not None else "no rate"
+        lines.append(f"  GNSS       {g['fixes_read']} fixes read, {g['fixes_3d']} 3-D ({rate}): "
+                     f"{g['fixes_used']} used, {g['fixes_rejected']} rejected by the gate, "
+                     f"{g['fixes_stale']} too late, "
+                     f"{g['during_alignment']} during the alignment; {g['position_resets']} position resets, "
+                     f"{g['gnss_restarts']} (re)starts of aiding")
     for k, run in enumerate(s["runs"]):
         label = f"  run {k + 1}    " if len(s["runs"]) > 1 else "  alignment  "
         if not run["aligned"]:

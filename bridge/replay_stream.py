@@ -32,6 +32,7 @@ from bridge.replay_chunks import EstimateChunk, ReferenceChunk, Sink, StreamInfo
 from bridge.timeline import Verdict
 from calib.model import Calibration
 from estimator.attitude import AttitudeEstimator, EstimatorParams, GyroModel
+from estimator.gnss import GnssFixes
 
 logger = logging.getLogger(__name__)
 
@@ -140,6 +141,11 @@ class StreamReplay:
         self._runs: list[_Run] = []
         self._counts = _Counts()
         self._truth_kind = setup.truth_kind
+        self._aided = params.mode == "aided"
+        self._gnss = GnssFixes.empty()  # the current chunk's fixes, until its samples take them
+        self._gnss_received = 0
+        self._gnss_usable = 0
+        self._gnss_span_usec: list[int] = []  # first and last arrival of a usable fix
 
     def run(self) -> dict:
         s = self.setup
@@ -147,6 +153,8 @@ class StreamReplay:
         for sink in self.sinks:
             sink.start(info)
         for chunk in self.log.chunks():
+            if self._aided:
+                self._take_gnss(chunk.gnss.get(s.sysid))
             part = chunk.streams.get((s.sysid, s.source.name))
             if part is not None:
                 est = self._estimate(*part)
@@ -154,6 +162,38 @@ class StreamReplay:
                     sink.estimates(est)
             self._references(chunk)
         return self._numbers()
+
+    def _take_gnss(self, fixes: GnssFixes | None) -> None:
+        """The chunk's receiver fixes (arrival order), held for its samples (:meth:`_gnss_for`)."""
+        if fixes is None or not len(fixes):
+            return
+        self._gnss_received += len(fixes)
+        usable = fixes.usable()
+        n_usable = int(usable.sum())
+        if n_usable:
+            self._gnss_usable += n_usable
+            arrivals = fixes.t_arrival_usec[usable]
+            if not self._gnss_span_usec:
+                self._gnss_span_usec = [int(arrivals[0]), int(arrivals[-1])]
+            self._gnss_span_usec[1] = int(arrivals[-1])
+        self._gnss = GnssFixes.concatenate([self._gnss, fixes]) if len(self._gnss) else fixes
+
+    def _gnss_for(self, t_first: int, t_last: int, last_piece: bool) -> GnssFixes | None:
+        """The held fixes of one run's piece of samples [t_first, t_last]: those that arrived up to
+        its last sample (all that remain, for the chunk's last piece: later ones wait for the next
+        chunk's samples in the run's queue). A reset inside a chunk splits it into pieces whose
+        times do not overlap, so arrival times tell the runs apart; a fix from before a piece's
+        first sample that no earlier piece took belongs to the run that was cut (dropped)."""
+        held = self._gnss
+        if not self._aided or not len(held):
+            return None
+        if last_piece:
+            self._gnss = GnssFixes.empty()
+            return held
+        n = int(np.searchsorted(held.t_arrival_usec, t_last, side="right"))
+        first = int(np.searchsorted(held.t_arrival_usec[:n], t_first, side="left"))
+        self._gnss = held.take(slice(n, None))
+        return held.take(slice(first, n))
 
     def _estimate(self, t_usec: NDArray[np.int64], values: NDArray[np.float64],
                   record_index: NDArray[np.int64]) -> EstimateChunk:
@@ -184,12 +224,14 @@ class StreamReplay:
         rec = pick(record_index)
         pieces = []
         bounds = np.concatenate([[0], starts, [used.size]]).astype(np.int64)
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        last = max((k for k in range(bounds.size - 1) if bounds[k] < bounds[k + 1]), default=-1)
+        for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
             if a == b:
                 continue
             if a in starts:
                 self._start_run(int(t[a]), int(rec[a]))
-            pieces.append(self._run_piece(t[a:b], gyro[a:b], accel[a:b], mag[a:b]))
+            gnss = self._gnss_for(int(t[a]), int(t[b - 1]), k == last)
+            pieces.append(self._run_piece(t[a:b], gyro[a:b], accel[a:b], mag[a:b], gnss))
         if len(pieces) == 1:
             q, rate, innov, bias, aligned = pieces[0]
         elif pieces:
@@ -205,13 +247,13 @@ class StreamReplay:
         for p in self._pairings.values():
             p.start_run(record)
 
-    def _run_piece(self, t, gyro, accel, mag):
+    def _run_piece(self, t, gyro, accel, mag, gnss: GnssFixes | None = None):
         run = self._runs[-1]
         steps = np.diff(t) if run.samples == 0 else np.diff(np.concatenate([[run.last_time_usec], t]))
         self._counts.add_intervals(steps)
         run.samples += t.size
         run.last_time_usec = int(t[-1])
-        res = run.estimator.update_batch(t, gyro, accel, mag if self.params.use_mag else None)
+        res = run.estimator.update_batch(t, gyro, accel, mag if self.params.use_mag else None, gnss)
         for p in self._pairings.values():
             p.estimates(t, res.q_nb, res.aligned)
         return res.q_nb, res.rate_rad_s, res.innovation_rad_s, res.bias_per_sample_rad_s, res.aligned
@@ -258,7 +300,24 @@ class StreamReplay:
             "runs": runs,
             "compare": comparisons,
             "has_heading": has_heading,
+            "gnss": self._gnss_numbers() if self._aided else None,
         }
+
+    def _gnss_numbers(self) -> dict:
+        """What aided mode made of the receiver's fixes, over every run."""
+        totals: dict[str, int] = {}
+        for r in self._runs:
+            counts = r.estimator.gnss_counts
+            for name, value in vars(counts).items():
+                totals[name] = totals.get(name, 0) + value
+            totals["during_alignment"] = totals.get("during_alignment", 0) + r.estimator.gnss_fixes_during_alignment
+        span = self._gnss_span_usec
+        rate = ((self._gnss_usable - 1) / ((span[1] - span[0]) * 1e-6)
+                if span and self._gnss_usable > 1 and span[1] > span[0] else None)
+        declinations = [r.estimator.current_declination_rad for r in self._runs]
+        return {"fixes_read": self._gnss_received, "fixes_3d": self._gnss_usable,
+                "rate_hz": round(rate, 2) if rate is not None else None, **totals,
+                "declination_deg": round(math.degrees(declinations[-1]), 4) if declinations else None}
 
 
 def _run_summary(run: _Run) -> dict:

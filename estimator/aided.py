@@ -217,6 +217,7 @@ class AidedFilter:
         self.t_usec = t_usec
         self.aided = False
         self.origin: tuple[float, float, float] | None = None
+        self.field_known = False
         self.declination = s.declination_rad
         self.declination_known = s.declination_known
         self.expected_dip: float | None = None
@@ -378,6 +379,8 @@ class AidedFilter:
             return
         lat, lon, alt = float(fixes.lat_deg[k]), float(fixes.lon_deg[k]), float(fixes.alt_m[k])
         if self.origin is None:
+            self.origin = (lat, lon, alt)
+        if not self.field_known and self.datable(int(fixes.utc_usec[k])):
             self.place(lat, lon, alt, int(fixes.utc_usec[k]))
         t_fix = int(fixes.t_usec[k])
         then = self._state_at(t_fix)
@@ -434,11 +437,15 @@ class AidedFilter:
         if pos_ok and vel_ok:
             c.fixes_used += 1
 
+    def datable(self, utc_usec: int) -> bool:
+        """Whether a fix with this UTC (0: unknown) can date the World Magnetic Model."""
+        return utc_usec > 0 or self.fallback_decimal_year is not None
+
     def place(self, lat_deg: float, lon_deg: float, alt_m: float, utc_usec: int) -> None:
-        """The first usable fix: the origin of the local NED position, and the earth field there
-        (World Magnetic Model): the expected dip and, unless given, the declination (the heading
-        turns by the change at once)."""
-        self.origin = (lat_deg, lon_deg, alt_m)
+        """The first usable fix that can be dated: the earth field there (World Magnetic Model)
+        gives the expected dip and, unless given, the declination (the heading turns by the
+        change at once). (The first usable fix of all is the origin of the local position.)"""
+        self.field_known = True
         ef = earth_field_at((lat_deg, lon_deg, alt_m, utc_usec), self.fallback_decimal_year)
         if ef is None:
             return

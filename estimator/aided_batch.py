@@ -34,9 +34,9 @@ HISTORY = aided.HISTORY_MAX
 
 # scalars
 (_S_T, _S_AIDED, _S_EPOCH_DT, _S_DV, _S_LAST_ACCEPT, _S_POS_REJECT, _S_MAG_REJECT, _S_LAST_MAG, _S_DECL,
- _S_DECL_KNOWN, _S_DIP, _S_NORM_REF, _S_HEADING, _S_ORIGIN, _S_PLACE_DIP, _S_PLACE_DECL, _S_G) = (
-    0, 1, 2, 3, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 18, 19, 20)
-_N_SCALARS = 21
+ _S_DECL_KNOWN, _S_DIP, _S_NORM_REF, _S_HEADING, _S_ORIGIN, _S_PLACE_DIP, _S_PLACE_DECL, _S_G, _S_FIELD_KNOWN) = (
+    0, 1, 2, 3, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 18, 19, 20, 21)
+_N_SCALARS = 22
 _PARAMS = tuple(f.name for f in dataclasses.fields(aided.AidedParams))
 _P = {name: i for i, name in enumerate(_PARAMS)}
 _COUNTS = tuple(f.name for f in dataclasses.fields(aided.AidedCounts))
@@ -264,19 +264,28 @@ def _set_declination(nom, sc, declination):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _apply_field(nom, sc):  # pragma: no cover - compiled
+    """The earth field looked up for the placing fix (aided.AidedFilter.place): expected dip and,
+    unless given, the declination."""
+    sc[_S_FIELD_KNOWN] = 1.0
+    if sc[_S_PLACE_DIP] == sc[_S_PLACE_DIP]:
+        sc[_S_DIP] = sc[_S_PLACE_DIP]
+    if sc[_S_DECL_KNOWN] == 0.0 and sc[_S_PLACE_DECL] == sc[_S_PLACE_DECL]:
+        _set_declination(nom, sc, sc[_S_PLACE_DECL])
+
+
+@numba.njit(cache=True, nogil=True)
 def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc, j,
-         R, work, dx, h, ph, kk):  # pragma: no cover - compiled
-    """Receiver fix j (aided.AidedFilter.fix)."""
+         field_at, R, work, dx, h, ph, kk):  # pragma: no cover - compiled
+    """Receiver fix j (aided.AidedFilter.fix); ``field_at`` is the placing fix's index (−1: none here)."""
     if not f_usable[j]:
         counts[C_NO_FIX] += 1
         return
     lat, lon, alt = f_lat[j], f_lon[j], f_alt[j]
-    if sc[_S_ORIGIN] != sc[_S_ORIGIN]:  # first usable fix: the origin, and the earth field there
+    if sc[_S_ORIGIN] != sc[_S_ORIGIN]:  # the first usable fix is the origin of the local position
         sc[_S_ORIGIN], sc[_S_ORIGIN + 1], sc[_S_ORIGIN + 2] = lat, lon, alt
-        if sc[_S_PLACE_DIP] == sc[_S_PLACE_DIP]:
-            sc[_S_DIP] = sc[_S_PLACE_DIP]
-        if sc[_S_DECL_KNOWN] == 0.0 and sc[_S_PLACE_DECL] == sc[_S_PLACE_DECL]:
-            _set_declination(nom, sc, sc[_S_PLACE_DECL])
+    if j == field_at:
+        _apply_field(nom, sc)
     # the state at the fix's own time, from the history
     size = hist.shape[0]
     t_fix = float(f_t[j])
@@ -442,8 +451,8 @@ def _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk):  # pragma
 
 
 @numba.njit(cache=True, nogil=True)
-def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs, f_t, f_arr, f_usable,
-            f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc, q_out, bias_out):  # pragma: no cover - compiled
+def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs, f_t, f_arr, f_usable, f_lat,
+            f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc, field_at, q_out, bias_out):  # pragma: no cover - compiled
     """AidedFilter.update + fix over N samples; returns how many fixes were taken."""
     R = np.empty((3, 3))
     work = np.empty((15, 15))
@@ -513,7 +522,7 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs,
                 _magnetometer(nom, P, sc, counts, prm, mag[k, 0], mag[k, 1], mag[k, 2], hist, hs, dx, h, ph, kk)
         while j < n_fix and f_arr[j] <= t[k]:
             _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc,
-                 j, R, work, dx, h, ph, kk)
+                 j, field_at, R, work, dx, h, ph, kk)
             j += 1
         for i in range(4):
             q_out[k, i] = nom[i]
@@ -530,7 +539,6 @@ class AidedState:
                  decimal_year: float | None, start: aided.Start, t_usec: int) -> None:
         ref = aided.AidedFilter(params, use_mag, gravity_m_s2, decimal_year)
         ref.start(start, t_usec)
-        self._ref = ref  # only for place(): the earth field (Python) at the first fix
         self.use_mag = use_mag
         self.prm = np.array([float(getattr(params, name)) for name in _PARAMS])
         self.nom = np.concatenate([ref.q, ref.v, ref.pos, ref.bg, ref.ba])
@@ -548,12 +556,14 @@ class AidedState:
         sc[_S_NORM_REF] = nan if ref.mag_norm_ref is None else ref.mag_norm_ref
         sc[_S_HEADING] = float(ref.heading_known)
         sc[_S_G] = gravity_m_s2
+        sc[_S_FIELD_KNOWN] = 0.0
         self.sc = sc
         self.counts_array = np.zeros(len(_COUNTS), np.int64)
         self.hist = np.zeros((HISTORY, 7))
         self.hist[0, 0] = float(t_usec)
         self.hs = np.array([0, 1], np.int64)
         self._fixes = GnssFixes.empty()
+        self._field_at = -1  # index in the queue of the fix whose earth field was looked up, −1 none
         self._decimal_year = decimal_year
 
     @property
@@ -568,36 +578,36 @@ class AidedState:
     def q_nb(self) -> NDArray[np.float64]:
         return self.nom[0:4].copy()
 
-    def place(self, lat_deg: float, lon_deg: float, alt_m: float, utc_usec: int) -> None:
-        """The origin and earth field now (as :meth:`aided.AidedFilter.place`)."""
-        self.sc[_S_ORIGIN:_S_ORIGIN + 3] = lat_deg, lon_deg, alt_m
-        self._set_place_field((lat_deg, lon_deg, alt_m, utc_usec))
-        sc = self.sc
-        if sc[_S_PLACE_DIP] == sc[_S_PLACE_DIP]:
-            sc[_S_DIP] = sc[_S_PLACE_DIP]
-        if sc[_S_DECL_KNOWN] == 0.0 and sc[_S_PLACE_DECL] == sc[_S_PLACE_DECL]:
-            _set_declination(self.nom, sc, sc[_S_PLACE_DECL])
+    @property
+    def declination_rad(self) -> float:
+        return float(self.sc[_S_DECL])
 
-    def _set_place_field(self, place: tuple[float, float, float, int]) -> None:
+    def place(self, lat_deg: float, lon_deg: float, alt_m: float, utc_usec: int) -> None:
+        """The earth field now (as :meth:`aided.AidedFilter.place`)."""
+        self._look_up_field((lat_deg, lon_deg, alt_m, utc_usec))
+        _apply_field(self.nom, self.sc)
+
+    def _look_up_field(self, place: tuple[float, float, float, int]) -> None:
         ef = aided.earth_field_at(place, self._decimal_year)
         if ef is not None:
             self.sc[_S_PLACE_DIP] = math.radians(ef.inclination_deg)
             self.sc[_S_PLACE_DECL] = math.radians(ef.declination_deg)
 
     def receive(self, gnss: GnssFixes) -> None:
-        """Queue fixes (arrival order); the first usable one, while the origin is unset, has its
-        earth field looked up now (Python), for the kernel to apply when it takes that fix."""
+        """Queue fixes (arrival order). While the earth field is unknown, the first usable fix that
+        can be dated has it looked up now (Python), for the kernel to apply when it takes that fix."""
         if not len(gnss):
             return
-        sc = self.sc
-        if sc[_S_ORIGIN] != sc[_S_ORIGIN] and sc[_S_PLACE_DIP] != sc[_S_PLACE_DIP]:
-            pending_usable = np.flatnonzero(GnssFixes.concatenate([self._fixes, gnss]).usable())
-            if pending_usable.size:
-                both = GnssFixes.concatenate([self._fixes, gnss])
-                i = int(pending_usable[0])
-                self._set_place_field((float(both.lat_deg[i]), float(both.lon_deg[i]), float(both.alt_m[i]),
-                                       int(both.utc_usec[i])))
-        self._fixes = GnssFixes.concatenate([self._fixes, gnss]) if len(self._fixes) else gnss
+        start = len(self._fixes)
+        self._fixes = GnssFixes.concatenate([self._fixes, gnss]) if start else gnss
+        if self.sc[_S_FIELD_KNOWN] == 0.0 and self._field_at < 0:
+            datable = gnss.usable() & ((gnss.utc_usec > 0) | (self._decimal_year is not None))
+            first = np.flatnonzero(datable)
+            if first.size:
+                i = int(first[0])
+                self._look_up_field((float(gnss.lat_deg[i]), float(gnss.lon_deg[i]), float(gnss.alt_m[i]),
+                                     int(gnss.utc_usec[i])))
+                self._field_at = start + i
 
     def run_into(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
                  mag: NDArray[np.float64], dt: NDArray[np.float64], q_out: NDArray[np.float64],
@@ -609,6 +619,7 @@ class AidedState:
                         self.hist, self.hs, f.t_usec.astype(np.int64), f.t_arrival_usec.astype(np.int64), f.usable(),
                         f.lat_deg.astype(np.float64), f.lon_deg.astype(np.float64), f.alt_m.astype(np.float64), vel,
                         f.h_acc_m.astype(np.float64), f.v_acc_m.astype(np.float64),
-                        f.speed_acc_m_s.astype(np.float64), q_out, bias_out)
+                        f.speed_acc_m_s.astype(np.float64), self._field_at, q_out, bias_out)
         if taken:
             self._fixes = f.take(slice(taken, None))
+            self._field_at = self._field_at - taken if self._field_at >= taken else -1

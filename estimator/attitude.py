@@ -244,8 +244,9 @@ class AttitudeEstimator:
         self._window_prm = np.array([p.align_window_s * 1e6, p.rest_gyro_rad_s, p.rest_sigmas, p.rest_gyro_floor_rad_s,
                                      p.min_rest_samples, p.gravity_m_s2, p.rest_accel_m_s2], dtype=np.float64)
         self.summary: AlignmentSummary | None = None
-        # Aided mode: receiver fixes not yet applied (arrival order), the first usable fix's place
-        # (lat°, lon°, alt m, UTC µs), and the declination in use (from the first fix when not given).
+        # Aided mode: receiver fixes not yet applied (arrival order), the place (lat°, lon°, alt m,
+        # UTC µs) of the first usable fix that can be dated, and the declination in use (from the
+        # World Magnetic Model there when not given).
         self._pending = GnssFixes.empty()
         self._place: tuple[float, float, float, int] | None = None
         self.declination_rad = p.declination_rad
@@ -264,6 +265,13 @@ class AttitudeEstimator:
         if self._phase2 is not None:
             return self._phase2.bias_rad_s.copy()
         return self._sums[_SUM_GYRO] / self._n if self._n else self.model.bias_rad_s
+
+    @property
+    def current_declination_rad(self) -> float:
+        """The declination in use now (aided mode takes it from the first fix when not given)."""
+        if self.params.mode == "aided" and self._phase2 is not None:
+            return self._phase2.declination_rad
+        return self.declination_rad
 
     @property
     def gnss_counts(self) -> aided.AidedCounts | None:
@@ -357,7 +365,8 @@ class AttitudeEstimator:
             return None
         changed = None
         if self._place is None:
-            usable = np.flatnonzero(pend.usable()[:n])
+            datable = pend.usable()[:n] & ((pend.utc_usec[:n] > 0) | (self.params.decimal_year is not None))
+            usable = np.flatnonzero(datable)
             if usable.size:
                 i = int(usable[0])
                 self._place = (float(pend.lat_deg[i]), float(pend.lon_deg[i]), float(pend.alt_m[i]),
@@ -535,6 +544,10 @@ class _CompiledAided:
     def counts(self) -> aided.AidedCounts:
         return self._state.counts
 
+    @property
+    def declination_rad(self) -> float:
+        return self._state.declination_rad
+
     def receive(self, gnss: GnssFixes) -> None:
         self._state.receive(gnss)
 
@@ -566,6 +579,10 @@ class _ReferenceAided:
     @property
     def counts(self) -> aided.AidedCounts:
         return self._filter.counts
+
+    @property
+    def declination_rad(self) -> float:
+        return self._filter.declination
 
     def receive(self, gnss: GnssFixes) -> None:
         if len(gnss):

@@ -130,15 +130,18 @@ def test_stationary_alignment_roll_pitch_match_the_truth_within_the_acceleromete
 
 
 def test_stationary_alignment_yaw_is_the_true_heading(stationary: Replayed, compass_dec_deg: float) -> None:
-    """Bound 0.1°: the field is noise-free (SIM_MAG_RND 0, offsets cancel); a 0.012° tilt error turns
-    into at most tan(65.8° inclination) × 0.012° = 0.026° of heading; COMPASS_DEC (12.797°) makes it true."""
+    """The field is noise-free (SIM_MAG_RND 0, offsets cancel); a 0.012° tilt error turns into at most
+    tan(65.8° inclination) × 0.012° = 0.026° of heading. The log's COMPASS_DEC (12.797°, what SITL's
+    tables give) is the learned value of COMPASS_AUTODEC = 1, which a real log never holds, so it is not
+    used: the World Magnetic Model at the first fix makes the heading true, to the models' difference
+    (WMM2025 12.69° there): bound 0.2°."""
     s = stationary.summary
-    assert s["declination_source"] == "log COMPASS_DEC"
+    assert s["declination_source"] == "World Magnetic Model at the first fix"
     assert compass_dec_deg == pytest.approx(12.797, abs=1e-3)
-    assert s["declination_deg"] == pytest.approx(compass_dec_deg, abs=1e-4)
+    assert s["declination_deg"] == pytest.approx(compass_dec_deg, abs=0.15)
     truth_yaw = truth_rpy_deg(stationary)[0, 2]
     assert truth_yaw == pytest.approx(TRUE_YAW_DEG, abs=1e-3)
-    assert abs(s["runs"][0]["yaw_deg"] - truth_yaw) < 0.1
+    assert abs(s["runs"][0]["yaw_deg"] - truth_yaw) < 0.2
 
 
 def test_stationary_summary(stationary: Replayed) -> None:
