@@ -1,0 +1,215 @@
+"""Aided mode (estimator.aided, estimator.aided_batch): the compiled engine against the numpy
+reference, the physics it must get right on simulated flights, and bad receiver data."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import cache
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from bridge import simulation as simu
+from estimator import aided, aided_batch
+from estimator import quaternion as quat
+from estimator.attitude import AttitudeEstimator, EstimatorParams
+from estimator.gnss import GnssFixes
+
+RATE_HZ = 100.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Flight:
+    motion: simu.Motion
+    meas: simu.ImuMeasurements
+    fixes: GnssFixes
+    declination_rad: float
+
+
+@cache
+def flight(duration_s: float = 90.0, seed: int = 3, circle_s: float = 25.0) -> Flight:
+    """A simulated multicopter flight with a sustained turn, its IMU and its receiver, in the WMM field at home."""
+    field = simu.earth_field_at()
+    motion = simu.flight(duration_s=duration_s, rate_hz=RATE_HZ, seed=seed, circle_s=circle_s,
+                         field_ned_gauss=field.ned_gauss)
+    meas = simu.measure(motion, simu.ImuErrorModel.mpu9250(), seed=seed)
+    fixes = simu.measure_gnss(motion, simu.GnssReceiverParams(), seed=seed).fixes
+    return Flight(motion, meas, fixes, math.radians(field.declination_deg))
+
+
+def params(f: Flight, **kw) -> EstimatorParams:
+    return EstimatorParams(mode=kw.pop("mode", "aided"), declination_rad=kw.pop("declination_rad", f.declination_rad),
+                           **kw)
+
+
+def run(f: Flight, p: EstimatorParams, fixes: GnssFixes | None = None, engine: str = "compiled"):
+    est = AttitudeEstimator(p, engine=engine)
+    m = f.meas
+    res = est.update_batch(m.t_usec, m.gyro_rad_s, m.accel_m_s2, m.mag_gauss, f.fixes if fixes is None else fixes)
+    return est, res
+
+
+def inclination_heading_rms_deg(f: Flight, q: np.ndarray, after_s: float = 15.0) -> tuple[float, float]:
+    keep = f.meas.t_usec >= f.meas.t_usec[0] + after_s * 1e6
+    e = quat.multiply(q[keep], quat.conjugate(f.motion.q_nb[keep]))
+    w, z = e[:, 0], e[:, 3]
+    heading = 2.0 * np.arctan2(np.abs(z), np.abs(w))
+    inclination = 2.0 * np.arccos(np.clip(np.hypot(w, z), 0.0, 1.0))
+    return (float(np.degrees(np.sqrt(np.mean(inclination**2)))), float(np.degrees(np.sqrt(np.mean(heading**2)))))
+
+
+# --------------------------------------------------------------------------- two engines, one filter
+def test_compiled_engine_matches_the_reference() -> None:
+    f = flight(40.0, seed=1, circle_s=10.0)
+    p = params(f)
+    est_c, res_c = run(f, p)
+    est_r, res_r = run(f, p, engine="reference")
+    np.testing.assert_allclose(res_c.q_nb, res_r.q_nb, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(res_c.bias_per_sample_rad_s, res_r.bias_per_sample_rad_s, rtol=0, atol=1e-11)
+    assert est_c.gnss_counts == est_r.gnss_counts
+    assert est_c.gnss_counts.fixes_used > 100
+
+
+@settings(max_examples=8, deadline=None)
+@given(st.lists(st.integers(1, 900), min_size=1, max_size=12))
+def test_any_split_gives_the_same_bits(cuts: list[int]) -> None:
+    """Chunks (with the fixes that arrived by each chunk's end) and single samples give what the
+    whole run gives, bit for bit."""
+    f = flight(40.0, seed=1, circle_s=10.0)
+    p = params(f)
+    _, whole = run(f, p)
+    m, fixes = f.meas, f.fixes
+    est = AttitudeEstimator(p)
+    bounds = np.unique(np.clip(np.cumsum(cuts), 0, len(m)))
+    bounds = np.concatenate([[0], bounds, [len(m)]])
+    q = []
+    taken = 0
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        if a == b:
+            continue
+        n = int(np.searchsorted(fixes.t_arrival_usec, m.t_usec[b - 1], side="right"))
+        part = fixes.take(slice(taken, n))
+        taken = n
+        if b - a == 1:
+            q.append(est.update(int(m.t_usec[a]), m.gyro_rad_s[a], m.accel_m_s2[a], m.mag_gauss[a], part).q_nb[None])
+        else:
+            q.append(est.update_batch(m.t_usec[a:b], m.gyro_rad_s[a:b], m.accel_m_s2[a:b], m.mag_gauss[a:b],
+                                      part).q_nb)
+    np.testing.assert_array_equal(np.concatenate(q), whole.q_nb)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.booleans(), st.floats(1e-3, 0.2))
+def test_structured_covariance_prediction_is_phi_p_phi_t(seed: int, is_aided: bool, T: float) -> None:
+    """The compiled Φ·(Φ·P)ᵀ on the sparse blocks equals the dense Φ·P·Φᵀ of the reference."""
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(15, 15))
+    P = a @ a.T
+    q = quat.normalize(rng.normal(size=4))
+    dv = rng.normal(size=3)
+    R = quat.to_dcm(q)
+    F = np.eye(15)
+    F[0:3, 9:12] = -R * T
+    if is_aided:
+        F[3:6, 0:3] = -aided.skew(dv)
+        F[3:6, 12:15] = -R * T
+        F[6:9, 3:6] = np.eye(3) * T
+    M = P.copy()
+    aided_batch._phi_left(M, R, dv, T, is_aided)
+    W = np.ascontiguousarray(M.T)
+    aided_batch._phi_left(W, R, dv, T, is_aided)
+    np.testing.assert_allclose(W, F @ P @ F.T, rtol=1e-12, atol=1e-12)
+
+
+def test_covariance_stays_symmetric_and_positive() -> None:
+    f = flight()
+    est, _ = run(f, params(f))
+    P = est._phase2._state.P
+    np.testing.assert_array_equal(P, P.T)
+    assert np.linalg.eigvalsh(P).min() > 0.0
+
+
+# --------------------------------------------------------------------------- physics
+def test_aided_holds_the_vertical_through_a_sustained_turn_where_fused_cannot() -> None:
+    f = flight()
+    _, aided_res = run(f, params(f))
+    _, fused_res = run(f, params(f, mode="fused"))
+    incl_aided, head_aided = inclination_heading_rms_deg(f, aided_res.q_nb)
+    incl_fused, _ = inclination_heading_rms_deg(f, fused_res.q_nb)
+    assert incl_aided < 0.3
+    assert head_aided < 1.0
+    assert incl_aided < incl_fused / 3
+
+
+def test_a_late_fix_is_applied_at_its_own_time() -> None:
+    """The receiver's data is 0.2 s old on arrival: taken as current, every acceleration reads as tilt."""
+    f = flight()
+    as_current = dataclasses.replace(f.fixes, t_usec=f.fixes.t_arrival_usec.copy())
+    _, right = run(f, params(f))
+    _, wrong = run(f, params(f), as_current)
+    assert inclination_heading_rms_deg(f, wrong.q_nb)[0] > 1.5 * inclination_heading_rms_deg(f, right.q_nb)[0]
+
+
+def test_declination_comes_from_the_world_magnetic_model_at_the_first_fix() -> None:
+    f = flight()
+    est, res = run(f, params(f, declination_rad=0.0, declination_known=False))
+    assert est.current_declination_rad == pytest.approx(f.declination_rad, abs=1e-5)  # the fix vs home, its date
+    assert inclination_heading_rms_deg(f, res.q_nb)[1] < 1.0
+
+
+# --------------------------------------------------------------------------- bad receiver data
+def with_fixes(f: Flight, **changes) -> GnssFixes:
+    return dataclasses.replace(f.fixes, **{k: v.copy() for k, v in changes.items()})
+
+
+def test_a_position_jump_is_gated_and_counted() -> None:
+    f = flight()
+    lat = f.fixes.lat_deg.copy()
+    t = (f.fixes.t_usec - f.fixes.t_usec[0]) * 1e-6
+    jump = (t > 40.0) & (t < 42.0)
+    lat[jump] += 50.0 / 111_000.0  # 50 m north
+    est, res = run(f, params(f), with_fixes(f, lat_deg=lat))
+    _, clean = run(f, params(f))
+    assert est.gnss_counts.fixes_rejected >= jump.sum() - 1
+    assert inclination_heading_rms_deg(f, res.q_nb)[0] < 1.2 * inclination_heading_rms_deg(f, clean.q_nb)[0] + 0.02
+
+
+def test_zero_nan_and_absurd_fixes_do_not_hurt() -> None:
+    f = flight()
+    n = len(f.fixes)
+    lat, lon, vel = f.fixes.lat_deg.copy(), f.fixes.lon_deg.copy(), f.fixes.vel_ned_m_s.copy()
+    lat[10::7] = 0.0
+    lon[10::7] = 0.0  # "no fix" reported as a fix at 0, 0
+    lat[11::7] = np.nan
+    vel[12::7] = 1e6  # absurd speed
+    est, res = run(f, params(f), with_fixes(f, lat_deg=lat, lon_deg=lon, vel_ned_m_s=vel))
+    c = est.gnss_counts
+    before = est.gnss_fixes_during_alignment  # counted apart: the filter was not running yet
+    assert c.fixes_no_fix >= 2 * (n // 7) - before - 2
+    assert c.fixes_rejected >= n // 7 - before - 2
+    assert np.isfinite(res.q_nb).all()
+    _, clean = run(f, params(f))
+    assert inclination_heading_rms_deg(f, res.q_nb)[0] < 1.3 * inclination_heading_rms_deg(f, clean.q_nb)[0] + 0.02
+
+
+def test_an_outage_goes_unaided_and_aiding_restarts() -> None:
+    f = flight()
+    t = (f.fixes.t_arrival_usec - f.fixes.t_arrival_usec[0]) * 1e-6
+    kept = f.fixes.take(~((t > 30.0) & (t < 50.0)))
+    est, res = run(f, params(f), kept)
+    assert est.gnss_counts.gnss_restarts == 2
+    _, fused = run(f, params(f, mode="fused"))
+    # never worse than unaided over the flight
+    assert inclination_heading_rms_deg(f, res.q_nb)[0] < inclination_heading_rms_deg(f, fused.q_nb)[0]
+
+
+def test_fixes_from_the_past_are_stale() -> None:
+    f = flight(40.0, seed=1, circle_s=10.0)
+    t = f.fixes.t_usec.copy()
+    t[50:60] -= 5_000_000  # a receiver whose clock went back 5 s
+    est, res = run(f, params(f), with_fixes(f, t_usec=t))
+    assert est.gnss_counts.fixes_stale >= 10
+    assert np.isfinite(res.q_nb).all()
