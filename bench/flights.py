@@ -1,20 +1,29 @@
-"""Flights against truth: mavatt's modes, VQF and the autopilot's own estimate.
+"""Flights against truth: mavatt's modes beside VQF and the autopilot's own estimate, airborne.
 
-* ArduPilot SITL (../shared/data/sitl/sitl_copter_flight.tlog, when present): the
-  simulator's true attitude (SIM_STATE) against `fused`, `paper`, VQF 9-D on the
-  same HIGHRES_IMU samples, and the autopilot's EKF3 (ATTITUDE) — which also uses GPS.
-* Simulated multicopter flights (`mavatt sim --scenario flight`) with a large
-  turn-on gyro bias and a sustained coordinated turn, several seeds.
+Every row replays a log as a user would (``mavatt replay LOG --mode M``, through the same
+pipeline and readers) and scores the attitude on the airborne samples (GNSS altitude more
+than 1 m above the first fix; simulated flights: all of them after the alignment) with
+BROAD's metric: the error quaternion q_est ⊗ q_ref*, its tilt (inclination) and its turn
+about the vertical (heading), RMS in degrees.
 
-RMS of the total attitude error in degrees, after the start-up window.
+* ArduPilot SITL (../shared/data/sitl, when present): the telemetry log (200 Hz HIGHRES_IMU,
+  5 Hz GPS_RAW_INT) and the onboard log (400 Hz IMU, GPS/GPA) against the simulator's truth
+  (SIM_STATE / SIM); the autopilot's EKF3 (ATTITUDE / ATT) on the same samples.
+* Real PX4 flights (../shared/data/px4): against PX4's own EKF2 (vehicle_attitude), the only
+  reference a real log has.
+* Simulated multicopter flights (``mavatt sim``'s flight with its receiver), several seeds:
+  a sustained circle, a large turn-on gyro bias, far from zero declination.
 
-Usage:  python bench/flights.py [--seeds 3] [--bias-deg-s 1.5]
+VQF 9-D runs on the same samples with the declination mavatt used (its heading is magnetic).
+
+Usage:  python bench/flights.py [--seeds 3] [--bias-deg-s 1.5] [--modes aided,fused]
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 import tempfile
 from pathlib import Path
@@ -24,16 +33,31 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bridge import compare, imu_messages, logscan, sim  # noqa: E402
+from bridge import compare, logscan, replay, sim  # noqa: E402
 from bridge import simulation as simu  # noqa: E402
 from estimator import quaternion as quat  # noqa: E402
-from estimator.attitude import EstimatorParams, estimate_batch  # noqa: E402
+from estimator.gnss import to_local_ned  # noqa: E402
 
-SITL_FLIGHT = ROOT.parent / "shared" / "data" / "sitl" / "sitl_copter_flight.tlog"
-SITL_DECLINATION_DEG = 12.797  # COMPASS_DEC learned by the SITL run (its stationary log)
+DATA = ROOT.parent / "shared" / "data"
+REAL_LOGS = (
+    ("SITL telemetry .tlog (200 Hz)", DATA / "sitl" / "sitl_copter_flight.tlog"),
+    ("SITL onboard .bin (400 Hz)", DATA / "sitl" / "sitl_copter_flight.bin"),
+    ("PX4 CubeOrange hover .ulg", DATA / "px4" / "px4_cubeorange_takeoff_hover.ulg"),
+    ("PX4 AUAV X2.1 2016 .ulg", DATA / "px4" / "px4_auav_x21_flight.ulg"),
+)
 FRD_TO_FLU = np.array([1.0, -1.0, -1.0])
 Q_NED_ENU = np.array([0.0, np.sqrt(0.5), np.sqrt(0.5), 0.0])
 Q_FLU_FRD = np.array([0.0, 1.0, 0.0, 0.0])
+
+
+def inclination_heading_deg(q_est: np.ndarray, q_ref: np.ndarray) -> tuple[float, float]:
+    """RMS inclination and heading error (deg) of q_est against q_ref (N, 4), BROAD's metric."""
+    e = quat.multiply(quat.normalize(q_est), quat.conjugate(quat.normalize(q_ref)))
+    w, z = e[:, 0], e[:, 3]
+    heading = 2.0 * np.arctan2(np.abs(z), np.abs(w))
+    inclination = 2.0 * np.arccos(np.clip(np.hypot(w, z), 0.0, 1.0))
+    rms = lambda a: float(np.degrees(np.sqrt(np.mean(a**2))))  # noqa: E731
+    return rms(inclination), rms(heading)
 
 
 def vqf_9d(t_usec, gyro, accel, mag, declination_rad: float) -> np.ndarray:
@@ -47,54 +71,85 @@ def vqf_9d(t_usec, gyro, accel, mag, declination_rad: float) -> np.ndarray:
     return quat.multiply(quat.exp(np.array([0.0, 0.0, declination_rad])), q)
 
 
-def errors(path: Path, declination_deg: float, window_s: float = 10.0) -> dict[str, float]:
-    log = logscan.scan(path)
-    stream = imu_messages.choose_stream(log.streams, "auto", 1)
-    s = imu_messages.to_si(stream)
-    truth = log.truth(1)
-    t_ref, q_ref = np.asarray(truth.t_usec), np.asarray(truth.q_nb)
-    i_est, i_ref = compare.pair_by_time(s.t_usec, t_ref, 3000)
-    keep = s.t_usec[i_est] >= s.t_usec[0] + window_s * 1e6
+def replay_run(path: Path, mode: str):
+    parser = argparse.ArgumentParser()
+    replay.add_arguments(parser)
+    return replay.replay_file(str(path), parser.parse_args([str(path), "--mode", mode, "--no-progress"]), None)
+
+
+def airborne_mask(path: Path, t_usec: np.ndarray, sysid: int, everything: bool) -> np.ndarray:
+    """Samples with the receiver's altitude > 1 m above its first fix (all, for ``everything``)."""
+    if everything:
+        return np.ones(t_usec.size, bool)
+    fixes = logscan.scan_any(path).gnss.get(sysid)
+    if fixes is None or not len(fixes):
+        return np.ones(t_usec.size, bool)
+    fixes = fixes.take(fixes.usable())
+    first = (float(fixes.lat_deg[0]), float(fixes.lon_deg[0]), float(fixes.alt_m[0]))
+    up = -to_local_ned(fixes.lat_deg, fixes.lon_deg, fixes.alt_m, first)[:, 2]
+    return np.interp(t_usec, fixes.t_usec, up, left=0.0, right=0.0) > 1.0
+
+
+def score_log(path: Path, modes: list[str], everything_airborne: bool = False) -> dict[str, tuple[float, float]]:
+    """{estimate: (inclination, heading) RMS deg} against the truth (else the vehicle's own)."""
+    out: dict[str, tuple[float, float]] = {}
+    runs = {mode: replay_run(path, mode) for mode in modes}
+    first = runs[modes[0]]
+    ref = first.truth if first.truth is not None and len(first.truth.t_usec) else first.vehicle
+    has_truth = ref is first.truth
+    t_ref, q_ref = np.asarray(ref.t_usec), np.asarray(ref.q_nb)
+    i_est, i_ref = compare.pair_by_time(first.t_usec, t_ref, 3000)
+    keep = first.aligned[i_est] & airborne_mask(path, first.t_usec[i_est], first.sysid, everything_airborne)
     i_est, i_ref = i_est[keep], i_ref[keep]
-    dec = np.deg2rad(declination_deg)
-    out = {}
-    for mode in ("fused", "paper"):
-        res = estimate_batch(s.t_usec, s.gyro_rad_s, s.accel_m_s2, s.mag_gauss,
-                             EstimatorParams(mode=mode, declination_rad=dec))
-        out[mode] = float(np.degrees(np.sqrt(np.mean(quat.angle_between(res.q_nb[i_est], q_ref[i_ref]) ** 2))))
-    q_vqf = vqf_9d(s.t_usec, s.gyro_rad_s, s.accel_m_s2, s.mag_gauss, dec)
-    out["VQF 9-D"] = float(np.degrees(np.sqrt(np.mean(quat.angle_between(q_vqf[i_est], q_ref[i_ref]) ** 2))))
-    vehicle = log.references.get((1, "ATTITUDE"))
-    if vehicle is not None and vehicle.t_usec:
-        i_v, i_r = compare.pair_by_time(np.asarray(vehicle.t_usec), t_ref, 3000)
-        err = quat.angle_between(np.asarray(vehicle.q_nb)[i_v], q_ref[i_r])
-        out["autopilot (EKF3 + GPS)"] = float(np.degrees(np.sqrt(np.mean(err**2))))
+    for mode, res in runs.items():
+        out[f"mavatt {mode}"] = inclination_heading_deg(res.q_nb[i_est], q_ref[i_ref])
+    dec = math.radians(runs[modes[0]].summary["declination_deg"])
+    q_vqf = vqf_9d(first.t_usec, first.gyro_rad_s, first.accel_m_s2, first.mag_gauss, dec)
+    out["VQF 9-D"] = inclination_heading_deg(q_vqf[i_est], q_ref[i_ref])
+    vehicle = first.vehicle
+    if has_truth and vehicle is not None and len(vehicle.t_usec):
+        i_v, i_r = compare.pair_by_time(np.asarray(vehicle.t_usec), t_ref[i_ref], 3000)
+        out["autopilot EKF"] = inclination_heading_deg(np.asarray(vehicle.q_nb)[i_v], q_ref[i_ref][i_r])
+    out["_reference"] = ("truth" if has_truth else "autopilot", keep.sum())
     return out
+
+
+def sim_flight_log(tmp: Path, seed: int, bias_deg_s: float) -> Path:
+    model = simu.ImuErrorModel.mpu9250()
+    b = np.deg2rad(bias_deg_s)
+    model = dataclasses.replace(model, gyro=dataclasses.replace(model.gyro, bias_rad_s=(b, -b, b)))
+    field = simu.earth_field_at()
+    motion = simu.flight(duration_s=120.0, rate_hz=200.0, seed=seed, field_ned_gauss=field.ned_gauss)
+    gnss = simu.measure_gnss(motion, simu.GnssReceiverParams(), seed=seed)
+    path = tmp / f"flight_{seed}.tlog"
+    sim.write_tlog(path, motion, simu.measure(motion, model, seed=seed), imu="raw_imu", gnss=gnss)
+    return path
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--bias-deg-s", type=float, default=1.5, help="simulated turn-on gyro bias per axis")
+    ap.add_argument("--modes", default="aided,fused", help="mavatt modes to score (comma-separated)")
     args = ap.parse_args()
+    modes = args.modes.split(",")
     rows = []
-    if SITL_FLIGHT.exists():
-        rows.append(("ArduPilot SITL flight, 128 s", errors(SITL_FLIGHT, SITL_DECLINATION_DEG)))
-    model = simu.ImuErrorModel.mpu9250()
-    b = np.deg2rad(args.bias_deg_s)
-    model = dataclasses.replace(model, gyro=dataclasses.replace(model.gyro, bias_rad_s=(b, -b, b)))
+    for label, path in REAL_LOGS:
+        if path.exists():
+            rows.append((label, score_log(path, modes)))
     with tempfile.TemporaryDirectory() as tmp:
         for seed in range(args.seeds):
-            motion = simu.flight(duration_s=120.0, rate_hz=200.0, seed=seed)
-            path = Path(tmp) / f"flight_{seed}.tlog"
-            sim.write_tlog(path, motion, simu.measure(motion, model, seed=seed), imu="raw_imu")
-            decl = float(np.degrees(np.arctan2(simu.SITL_HOME_FIELD_NED_GAUSS[1], simu.SITL_HOME_FIELD_NED_GAUSS[0])))
-            rows.append((f"sim flight 120 s, seed {seed}, bias ±{args.bias_deg_s:g} °/s", errors(path, decl)))
-    names = list(dict.fromkeys(k for _, r in rows for k in r))
-    print("| flight | " + " | ".join(names) + " |")
-    print("|---|" + "---|" * len(names))
+            path = sim_flight_log(Path(tmp), seed, args.bias_deg_s)
+            rows.append((f"sim flight 120 s + GNSS, seed {seed}, bias ±{args.bias_deg_s:g} °/s",
+                         score_log(path, modes, everything_airborne=True)))
+    names = list(dict.fromkeys(k for _, r in rows for k in r if not k.startswith("_")))
+    print("Inclination / heading RMS (deg), airborne.\n")
+    print("| flight | against | samples | " + " | ".join(names) + " |")
+    print("|---|---|---|" + "---|" * len(names))
     for label, r in rows:
-        print(f"| {label} | " + " | ".join(f"{r[n]:.2f}°" if n in r else "—" for n in names) + " |")
+        ref, n = r["_reference"]
+        cells = [f"{r[k][0]:.2f} / {r[k][1]:.2f}" if k in r else "—" for k in names]
+        print(f"| {label} | {ref} | {n} | " + " | ".join(cells) + " |")
     return 0
 
 

@@ -122,7 +122,7 @@ class AidedParams:
     gnss_timeout_s: float = 2.5
     max_fix_age_s: float = 0.6
     mag_rate_hz: float = 10.0
-    mag_heading_sigma_deg: float = 5.0
+    mag_heading_sigma_deg: float = 10.0
     mag_norm_th: float = 0.15
     mag_dip_th_deg: float = 8.0
     mag_gate_sigmas: float = 5.0
