@@ -68,7 +68,9 @@ logger = logging.getLogger(__name__)
 
 
 DEFAULT_GCS = "udpout:127.0.0.1:14550"
-DEFAULT_MODE = EstimatorParams().mode  # the estimator's default, as replay's
+DEFAULT_MODE = EstimatorParams().mode  # the estimator's default
+# GNSS aiding is replay's for now: the live path does not yet request and feed GPS_RAW_INT.
+SERVE_MODES = tuple(m for m in MODES if m != "aided")
 HEARTBEAT_PERIOD_S = 1.0
 TICK_S = 0.05
 MAV_TYPE_IMU = getattr(mav, "MAV_TYPE_IMU", 40)
@@ -81,8 +83,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gcs", action="append", default=[], metavar="CONN",
                    help=f"a ground station (may repeat; default {DEFAULT_GCS}, QGroundControl's port)")
     p.add_argument("--calib", metavar="FILE", help="calibration file (TOML) from `mavatt calib`")
-    p.add_argument("--mode", choices=MODES, default=DEFAULT_MODE,
-                   help=f"estimator mode, as for replay (default: {DEFAULT_MODE})")
+    p.add_argument("--mode", choices=SERVE_MODES, default=DEFAULT_MODE,
+                   help=f"estimator mode, as for replay except aided (default: {DEFAULT_MODE})")
     p.add_argument("--literal-tuning", choices=("static", "dynamic"), default="dynamic",
                    help="the paper's tuning for --mode paper-literal (default: dynamic)")
     p.add_argument("--imu", choices=("auto", *imu_messages.BY_NAME), default="auto",
