@@ -1,4 +1,4 @@
-"""Simulate a vehicle with an MPU-9250-like IMU and write what it sends to a .tlog.
+"""Simulate a vehicle with an MPU-9250-like IMU and a GNSS receiver and write what it sends to a .tlog.
 
 Scenarios (bridge.simulation):
   stationary  at rest in --attitude-deg for --duration (default 60 s)
@@ -8,19 +8,31 @@ Scenarios (bridge.simulation):
   flight      a multicopter flight (default 120 s): hover, manoeuvres with tilts
               up to --max-tilt-deg, yaw turns, a circle with sustained acceleration
 
+The vehicle is at --lat/--lon/--alt (default ArduPilot SITL's home, CMAC: -35.363261,
+149.165230, 584 m) on 2026-01-01; its magnetometer senses the World Magnetic Model's field
+there (WMM2025: declination +12.67 deg). The GNSS receiver (bridge.simulation.measure_gnss)
+makes --gnss-rate-hz fixes a second (default 5) whose messages arrive --gnss-delay-s
+(default 0.2) +- 0.02 s after they were measured; it is on by default except for the
+turntable (a lab rig indoors, as in the paper: no sky, no fix); --no-gnss / --gnss override.
+
 The log holds, from --sysid/--compid, in time order: HEARTBEAT at 1 Hz (quadrotor,
 ArduPilot; armed in flight), one PARAM_VALUE COMPASS_DEC (the simulated field's
-declination, rad) after the first HEARTBEAT, then per sample the IMU message
-(--imu: RAW_IMU filled as ArduPilot does, mG / mrad/s / mG; HIGHRES_IMU in SI with
-mag in gauss; SCALED_IMU) followed by HIL_STATE_QUATERNION with the true attitude,
-rates, velocity and specific force. Record times are a fixed epoch (2026-01-01
-UTC) plus vehicle time, so a given command always writes the same bytes.
+declination, rad) after the first HEARTBEAT, with a receiver SYSTEM_TIME after every
+HEARTBEAT (time_unix_usec 0 until the first fix has arrived, as ArduPilot before its clock
+is set), then per sample the IMU message (--imu: RAW_IMU filled as ArduPilot does, mG /
+mrad/s / mG; HIGHRES_IMU in SI with mag in gauss; SCALED_IMU) followed by
+HIL_STATE_QUATERNION with the true attitude, rates, position, velocity and specific force;
+each GPS_RAW_INT after the last IMU sample before its arrival, stamped (time_usec) with its
+sample time on the boot clock, as ArduPilot sends it, so it is late by the delay. Record
+times are a fixed epoch (2026-01-01 UTC) plus vehicle time (a fix: its arrival time), so a
+given command always writes the same bytes.
 
 With --out CONN instead of -o the vehicle runs live, in real time, on a link (for example
 `mavatt sim --out tcpin:127.0.0.1:5760`, then `mavatt serve --fc tcp:127.0.0.1:5760`):
 it sends the same messages plus its own ATTITUDE at 10 Hz (the truth, standing in for the
-autopilot's estimate), its IMU at --stream-hz until asked for another rate, and answers
-SET_MESSAGE_INTERVAL, REQUEST_DATA_STREAM and requests for COMPASS_DEC (bridge.sim_live).
+autopilot's estimate), its IMU at --stream-hz until asked for another rate, every fix until
+asked for another GPS_RAW_INT rate, and answers SET_MESSAGE_INTERVAL, REQUEST_DATA_STREAM
+and requests for COMPASS_DEC (bridge.sim_live).
 """
 
 from __future__ import annotations
@@ -35,19 +47,21 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 from bridge import simulation
 from bridge.codec import MavlinkCodec
 from bridge.errors import ConfigError
-from bridge.simulation import ImuErrorModel, ImuMeasurements, Motion
+from bridge.simulation import GnssMeasurements, GnssReceiverParams, ImuErrorModel, ImuMeasurements, Motion, Place
 from bridge.tlog import TlogWriter
 from bridge.units import GRAVITY_M_S2, si_to_scaled
 from estimator import quaternion as quat
+from estimator.gnss import from_local_ned
 
 SCENARIOS = ("stationary", "turntable", "flight")
 IMU_MESSAGES = ("raw_imu", "highres_imu", "scaled_imu")
 DEFAULT_DURATION_S = {"stationary": 60.0, "flight": 120.0}
 
-EPOCH_USEC = 1_767_225_600 * 1_000_000  # 2026-01-01T00:00:00Z: host time of vehicle time 0
+EPOCH_USEC = simulation.SIM_DATE_UNIX_S * 1_000_000  # 2026-01-01T00:00:00Z: host time of vehicle time 0
 HEARTBEAT_PERIOD_USEC = 1_000_000
 HIGHRES_FIELDS_ACCEL_GYRO_MAG = 0x1FF
-EARTH_RADIUS_M = 6_378_137.0
+GNSS_DEFAULT = {"stationary": True, "turntable": False, "flight": True}
+UINT16_MAX = 0xFFFF
 _BASE_MODE = (mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
               | mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED)
 
@@ -71,7 +85,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate-hz", type=float, default=200.0, metavar="HZ",
                         help="IMU sample rate (default: 200)")
     parser.add_argument("--seed", type=int, default=0, metavar="N",
-                        help="seed of the flight's manoeuvres and the sensor noise (default: 0)")
+                        help="seed of the flight's manoeuvres, the sensor noise and the receiver's "
+                        "errors (default: 0)")
     parser.add_argument("--imu", choices=IMU_MESSAGES, default="raw_imu",
                         help="IMU message to send (default: raw_imu)")
     parser.add_argument("--attitude-deg", type=float, nargs=3, default=(0.0, 0.0, 0.0),
@@ -89,15 +104,71 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="flight: centripetal acceleration while circling, m/s^2 "
                         "(default: 2.5)")
     parser.add_argument("--ideal", action="store_true",
-                        help="perfect sensors: no bias, scale error, noise or quantization")
+                        help="perfect sensors: no bias, scale error, noise or quantization; a "
+                        "receiver without position or velocity errors or delay jitter")
     parser.add_argument("--no-mag", action="store_true",
                         help="send zeros as the magnetometer (a vehicle without compass)")
+    parser.add_argument("--gnss", action=argparse.BooleanOptionalAction, default=None,
+                        help="a GNSS receiver sending GPS_RAW_INT and SYSTEM_TIME (default: on, except "
+                        "for the turntable, a lab rig indoors); --no-gnss: none")
+    parser.add_argument("--lat", type=float, default=simulation.SITL_HOME_LAT_DEG, metavar="DEG",
+                        help="home latitude, deg north (default: %(default)s, ArduPilot SITL's CMAC)")
+    parser.add_argument("--lon", type=float, default=simulation.SITL_HOME_LON_DEG, metavar="DEG",
+                        help="home longitude, deg east (default: %(default)s)")
+    parser.add_argument("--alt", type=float, default=simulation.SITL_HOME_ALT_M, metavar="M",
+                        help="home altitude, m above mean sea level (default: %(default)s); the "
+                        "magnetic field is the WMM's at home on 2026-01-01")
+    parser.add_argument("--gnss-rate-hz", type=float, default=5.0, metavar="HZ",
+                        help="GNSS fixes per second (default: 5)")
+    parser.add_argument("--gnss-delay-s", type=float, default=0.2, metavar="S",
+                        help="how long after its sample time a fix's message arrives "
+                        "(default: 0.2; +- 0.02 s jitter, less if the delay is smaller)")
     parser.add_argument("--sysid", type=int, default=1, help="system id (default: 1)")
     parser.add_argument("--compid", type=int, default=1, help="component id (default: 1)")
 
 
+def place_for(args: argparse.Namespace) -> Place:
+    """Home (--lat, --lon, --alt; raises :class:`ConfigError` for bad values)."""
+    try:
+        return Place(getattr(args, "lat", simulation.SITL_HOME_LAT_DEG),
+                     getattr(args, "lon", simulation.SITL_HOME_LON_DEG),
+                     getattr(args, "alt", simulation.SITL_HOME_ALT_M))
+    except ValueError as exc:
+        raise ConfigError(f"home: {exc}") from exc
+
+
+def gnss_params_for(args: argparse.Namespace) -> GnssReceiverParams | None:
+    """The receiver the arguments describe, or None for none (--no-gnss; the turntable's default)."""
+    on = getattr(args, "gnss", None)
+    if on is None:
+        on = GNSS_DEFAULT[args.scenario]
+    if not on:
+        return None
+    rate_hz = getattr(args, "gnss_rate_hz", 5.0)
+    delay_s = getattr(args, "gnss_delay_s", 0.2)
+    if not (np.isfinite(rate_hz) and 0.0 < rate_hz <= 50.0):
+        raise ConfigError(f"--gnss-rate-hz must be in (0, 50], got {rate_hz:g}")
+    if not (np.isfinite(delay_s) and 0.0 <= delay_s <= 2.0):
+        raise ConfigError(f"--gnss-delay-s must be in 0..2 s, got {delay_s:g}")
+    if getattr(args, "ideal", False):  # no errors, no jitter: the fixed delay only
+        return GnssReceiverParams.ideal(rate_hz, delay_s)
+    jitter_s = min(GnssReceiverParams.delay_jitter_s, delay_s, 0.2 / rate_hz)
+    return GnssReceiverParams(rate_hz=rate_hz, delay_s=delay_s, delay_jitter_s=jitter_s)
+
+
+def gnss_for(args: argparse.Namespace, motion: Motion) -> GnssMeasurements | None:
+    """The receiver's fixes on ``motion`` (None without a receiver); noise from --seed."""
+    params = gnss_params_for(args)
+    if params is None:
+        return None
+    return simulation.measure_gnss(motion, params, args.seed, home=place_for(args),
+                                   date_unix_s=EPOCH_USEC / 1e6)
+
+
 def motion_for(args: argparse.Namespace) -> Motion:
-    """The true motion the arguments describe (raises :class:`ConfigError` for bad values)."""
+    """The true motion the arguments describe (raises :class:`ConfigError` for bad values);
+    the magnetic field is the WMM's at home (--lat, --lon, --alt) on the simulated date."""
+    field_ned = simulation.earth_field_at(place_for(args), EPOCH_USEC / 1e6).ned_gauss
     duration = args.duration
     if duration is not None and not (np.isfinite(duration) and duration > 0.0):
         raise ConfigError(f"--duration must be > 0 s, got {duration:g}")
@@ -107,7 +178,8 @@ def motion_for(args: argparse.Namespace) -> Motion:
     try:
         if args.scenario == "stationary":
             return simulation.stationary(
-                duration or DEFAULT_DURATION_S["stationary"], args.rate_hz, rpy_rad)
+                duration or DEFAULT_DURATION_S["stationary"], args.rate_hz, rpy_rad,
+                field_ned_gauss=field_ned)
         if args.scenario == "turntable":
             rest_after_s = 5.0
             if duration is not None:
@@ -118,14 +190,15 @@ def motion_for(args: argparse.Namespace) -> Motion:
                         f"--duration {duration:g} s is shorter than the turntable experiment")
             return simulation.turntable(args.turntable_rate_dps, args.turntable_angle_deg,
                                         rest_after_s=rest_after_s, rate_hz=args.rate_hz,
-                                        attitude_rpy_rad=rpy_rad)
+                                        attitude_rpy_rad=rpy_rad, field_ned_gauss=field_ned)
         if args.scenario == "flight":
             if rpy_rad[0] != 0.0 or rpy_rad[1] != 0.0:
                 raise ConfigError("flight starts level: --attitude-deg takes only a yaw (0 0 YAW)")
             return simulation.flight(
                 duration or DEFAULT_DURATION_S["flight"], args.rate_hz, args.seed,
                 max_tilt_deg=args.max_tilt_deg, circle_s=args.circle_s,
-                circle_accel_m_s2=args.circle_accel, initial_yaw_deg=args.attitude_deg[2])
+                circle_accel_m_s2=args.circle_accel, initial_yaw_deg=args.attitude_deg[2],
+                field_ned_gauss=field_ned)
     except ValueError as exc:
         raise ConfigError(f"{args.scenario}: {exc}") from exc
     raise ConfigError(f"unknown scenario {args.scenario!r}")
@@ -159,18 +232,18 @@ def _imu_messages(meas: ImuMeasurements, imu: str) -> list[mav.MAVLink_message]:
     raise ConfigError(f"unknown IMU message {imu!r}")
 
 
-def _truth_messages(motion: Motion) -> list[mav.MAVLink_message]:
-    """HIL_STATE_QUATERNION with the true state for every sample (position from SITL's home)."""
+def _truth_messages(motion: Motion, home: Place = simulation.SITL_HOME) -> list[mav.MAVLink_message]:
+    """HIL_STATE_QUATERNION with the true state for every sample: attitude, body rates, position
+    (WGS-84, exact, from the NED position around ``home``; None: at home), NED velocity, speed
+    (as both airspeeds: no wind) and specific force."""
     n = len(motion.t_usec)
     zeros = np.zeros((n, 3))
     pos = zeros if motion.pos_n_m is None else motion.pos_n_m
     vel = zeros if motion.vel_n_m_s is None else motion.vel_n_m_s
-    lat_deg = simulation.SITL_HOME_LAT_DEG + np.degrees(pos[:, 0] / EARTH_RADIUS_M)
-    lon_deg = simulation.SITL_HOME_LON_DEG + np.degrees(
-        pos[:, 1] / (EARTH_RADIUS_M * np.cos(np.radians(simulation.SITL_HOME_LAT_DEG))))
+    lat_deg, lon_deg, alt_m = from_local_ned(pos, home.as_tuple())
     lat = np.round(lat_deg * 1e7).astype(np.int64).tolist()
     lon = np.round(lon_deg * 1e7).astype(np.int64).tolist()
-    alt_mm = np.round((simulation.SITL_HOME_ALT_M - pos[:, 2]) * 1000.0).astype(np.int64).tolist()
+    alt_mm = np.round(alt_m * 1000.0).astype(np.int64).tolist()
     vel_cm_s = np.clip(np.round(vel * 100.0), -32768, 32767).astype(np.int64).tolist()
     speed_cm_s = np.clip(np.round(np.linalg.norm(vel, axis=1) * 100.0), 0, 65535)
     speed = speed_cm_s.astype(np.int64).tolist()
@@ -192,6 +265,40 @@ def _declination_rad(mag_b_gauss: np.ndarray, q_nb: np.ndarray) -> float:
     return float(np.arctan2(field_n[1], field_n[0]))
 
 
+def gnss_messages(gnss: GnssMeasurements) -> list[mav.MAVLink_message]:
+    """GPS_RAW_INT of every fix, filled as ArduPilot's AP_GPS::send_mavlink_gps_raw does:
+    ``time_usec`` the fix's sample time on the boot clock (whole ms), lat/lon degE7, alt mm MSL
+    (and the same as ``alt_ellipsoid``: the simulated world has no geoid), eph/epv HDOP/VDOP
+    ×100, ground speed cm/s, course over ground cdeg in 0..35999 (from the velocity, however
+    slow), satellites, h_acc/v_acc mm and vel_acc mm/s (1σ), no heading accuracy or GPS yaw."""
+    f = gnss.fixes
+    lat = np.round(f.lat_deg * 1e7).astype(np.int64).tolist()
+    lon = np.round(f.lon_deg * 1e7).astype(np.int64).tolist()
+    alt_mm = np.round(f.alt_m * 1000.0).astype(np.int64).tolist()
+    vn, ve = f.vel_ned_m_s[:, 0], f.vel_ned_m_s[:, 1]
+    speed = np.clip(np.round(np.hypot(vn, ve) * 100.0), 0, UINT16_MAX - 1).astype(np.int64).tolist()
+    cog = (np.round(np.degrees(np.arctan2(ve, vn)) % 360.0 * 100.0).astype(np.int64) % 36000).tolist()
+    eph = np.clip(np.round(gnss.hdop * 100.0), 0, UINT16_MAX - 1).astype(np.int64).tolist()
+    epv = np.clip(np.round(gnss.vdop * 100.0), 0, UINT16_MAX - 1).astype(np.int64).tolist()
+    h_acc, v_acc, vel_acc = (np.round(a * 1000.0).astype(np.int64).tolist()
+                             for a in (f.h_acc_m, f.v_acc_m, f.speed_acc_m_s))
+    return [
+        mav.MAVLink_gps_raw_int_message(
+            t, fix, lat[i], lon[i], alt_mm[i], eph[i], epv[i], speed[i], cog[i], sats,
+            alt_mm[i], h_acc[i], v_acc[i], vel_acc[i], 0, 0)
+        for i, (t, fix, sats) in enumerate(zip(f.t_usec.tolist(), f.fix_type.tolist(),
+                                               gnss.satellites.tolist(), strict=True))
+    ]
+
+
+def system_time_message(gnss: GnssMeasurements, t_usec: int) -> mav.MAVLink_message:
+    """SYSTEM_TIME at boot time ``t_usec``: UTC (the simulated date + boot time) once the first
+    fix has arrived — ArduPilot's clock is set from the receiver — and 0 before, as ArduPilot
+    sends it while its clock is unset."""
+    known = len(gnss) > 0 and t_usec >= int(gnss.arrival_usec[0])
+    return mav.MAVLink_system_time_message(gnss.date_usec + t_usec if known else 0, t_usec // 1000)
+
+
 def write_tlog(
     path: str | os.PathLike[str],
     motion: Motion,
@@ -202,13 +309,27 @@ def write_tlog(
     compid: int = 1,
     armed: bool = False,
     epoch_usec: int = EPOCH_USEC,
+    gnss: GnssMeasurements | None = None,
+    home: Place | None = None,
 ) -> int:
     """Write ``motion`` and ``meas`` as a tlog (see the module docstring); return the number
-    of records. Record time = ``epoch_usec`` + vehicle time."""
+    of records. Record time = ``epoch_usec`` + vehicle time.
+
+    ``gnss`` (from :func:`bridge.simulation.measure_gnss` on ``motion``): the receiver's
+    GPS_RAW_INT, each after the IMU sample it arrives after (record time = its arrival), and a
+    SYSTEM_TIME after every HEARTBEAT; None: neither. ``home``: the origin of the truth's
+    position (default: the receiver's home, else ArduPilot SITL's)."""
     if len(meas.t_usec) != len(motion.t_usec) or np.any(meas.t_usec != motion.t_usec):
         raise ValueError("measurements and motion have different sample times")
+    if gnss is not None:
+        if home is not None and home != gnss.home:
+            raise ValueError(f"home {home} is not the receiver's {gnss.home}")
+        if len(gnss) and (gnss.after_sample[-1] >= len(motion.t_usec)
+                          or np.any(motion.t_usec[gnss.after_sample] != gnss.fixes.t_arrival_usec)):
+            raise ValueError("the GNSS fixes were not simulated on this motion")
+        home = gnss.home
     imu_msgs = _imu_messages(meas, imu)
-    truth_msgs = _truth_messages(motion)
+    truth_msgs = _truth_messages(motion, home or simulation.SITL_HOME)
     heartbeat = mav.MAVLink_heartbeat_message(
         mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
         _BASE_MODE | (mav.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0), 0,
@@ -221,6 +342,10 @@ def write_tlog(
     def pack(msg: mav.MAVLink_message) -> bytes:
         return codec.pack(msg, sysid=sysid, compid=compid)
 
+    fix_msgs = [] if gnss is None else gnss_messages(gnss)
+    fix_after = [] if gnss is None else gnss.after_sample.tolist()
+    fix_arrival = [] if gnss is None else gnss.arrival_usec.tolist()
+    next_fix = 0
     records = 0
     t_all = motion.t_usec.tolist()
     next_heartbeat = t_all[0]
@@ -233,10 +358,17 @@ def write_tlog(
                 if k == 0:
                     out.write(host, pack(declination))
                     records += 1
+                if gnss is not None:
+                    out.write(host, pack(system_time_message(gnss, t)))
+                    records += 1
                 next_heartbeat += HEARTBEAT_PERIOD_USEC
             out.write(host, pack(imu_msgs[k]))
             out.write(host, pack(truth_msgs[k]))
             records += 2
+            while next_fix < len(fix_msgs) and fix_after[next_fix] == k:
+                out.write(epoch_usec + fix_arrival[next_fix], pack(fix_msgs[next_fix]))
+                records += 1
+                next_fix += 1
     return records
 
 
@@ -257,23 +389,28 @@ def run(args: argparse.Namespace) -> int:
     meas = simulation.measure(motion, model, args.seed)
     if args.no_mag:
         meas = dataclasses.replace(meas, mag_gauss=np.zeros_like(meas.mag_gauss))
+    gnss = gnss_for(args, motion)
     if live:
-        return _run_live(args, motion, meas)
+        return _run_live(args, motion, meas, gnss)
     records = write_tlog(args.output, motion, meas, imu=args.imu, sysid=args.sysid,
-                         compid=args.compid, armed=args.scenario == "flight")
+                         compid=args.compid, armed=args.scenario == "flight", gnss=gnss,
+                         home=place_for(args))
     n = len(motion.t_usec)
     span_s = (motion.t_usec[-1] - motion.t_usec[0]) * 1e-6 + 1.0 / args.rate_hz
     size_kb = os.path.getsize(args.output) / 1024.0
+    fixes = "" if gnss is None else f" + {len(gnss)} GPS_RAW_INT"
     print(f"mavatt sim: wrote {args.output}: {args.scenario}, {span_s:.1f} s at "
-          f"{args.rate_hz:g} Hz, {n} {args.imu.upper()} + {n} HIL_STATE_QUATERNION, "
+          f"{args.rate_hz:g} Hz, {n} {args.imu.upper()} + {n} HIL_STATE_QUATERNION{fixes}, "
           f"{records} records, {size_kb:.0f} KiB (seed {args.seed}"
           f"{', ideal sensors' if args.ideal else ''}{', no mag' if args.no_mag else ''})")
     return 0
 
 
 
-def live_vehicle(args: argparse.Namespace, motion: Motion, meas: ImuMeasurements):
-    """The :class:`bridge.sim_live.LiveVehicle` sending these messages (``--out``)."""
+def live_vehicle(args: argparse.Namespace, motion: Motion, meas: ImuMeasurements,
+                 gnss: GnssMeasurements | None = None):
+    """The :class:`bridge.sim_live.LiveVehicle` sending these messages (``--out``), with the
+    receiver's fixes if ``gnss``."""
     from bridge import sim_live
 
     armed = args.scenario == "flight"
@@ -281,13 +418,22 @@ def live_vehicle(args: argparse.Namespace, motion: Motion, meas: ImuMeasurements
         mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
         _BASE_MODE | (mav.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0), 0,
         mav.MAV_STATE_ACTIVE if armed else mav.MAV_STATE_STANDBY, 3)
+    stream = None
+    if gnss is not None:
+        fix_msgs = gnss_messages(gnss)
+        stream = sim_live.GnssStream(
+            first_sample=np.searchsorted(motion.t_usec, gnss.arrival_usec, side="left").tolist(),
+            t_usec=gnss.fixes.t_usec.tolist(), message=fix_msgs.__getitem__,
+            system_time=lambda t: system_time_message(gnss, t), period_us=1e6 / gnss.params.rate_hz)
     return sim_live.LiveVehicle(
-        _live_messages(motion, meas, args.imu), motion.t_usec.tolist(), imu=args.imu,
+        _live_messages(motion, meas, args.imu, place_for(args)), motion.t_usec.tolist(), imu=args.imu,
         heartbeat=heartbeat, declination_rad=_declination_rad(motion.mag_b_gauss, motion.q_nb),
-        sysid=args.sysid, compid=args.compid, stream_hz=min(args.stream_hz, args.rate_hz))
+        sysid=args.sysid, compid=args.compid, stream_hz=min(args.stream_hz, args.rate_hz),
+        gnss=stream)
 
 
-def _live_messages(motion: Motion, meas: ImuMeasurements, imu: str, chunk: int = 1000):
+def _live_messages(motion: Motion, meas: ImuMeasurements, imu: str, home: Place = simulation.SITL_HOME,
+                   chunk: int = 1000):
     """``messages(k)`` → (IMU message, HIL_STATE_QUATERNION, ATTITUDE) of sample k, built a chunk at a time."""
     n = len(motion.t_usec)
     cache: dict[int, tuple[list, list, list]] = {}
@@ -307,26 +453,28 @@ def _live_messages(motion: Motion, meas: ImuMeasurements, imu: str, chunk: int =
             attitude = [mav.MAVLink_attitude_message(t // 1000, r, p, y, *w)
                         for t, r, p, y, w in zip(m.t_usec.tolist(), roll, pitch, yaw, rates, strict=True)]
             cache.clear()
-            lists = cache[c] = (_imu_messages(sliced(meas, sl), imu), _truth_messages(m), attitude)
+            lists = cache[c] = (_imu_messages(sliced(meas, sl), imu), _truth_messages(m, home), attitude)
         i = k - c * chunk
         return lists[0][i], lists[1][i], lists[2][i]
 
     return messages
 
 
-def _run_live(args: argparse.Namespace, motion: Motion, meas: ImuMeasurements) -> int:
+def _run_live(args: argparse.Namespace, motion: Motion, meas: ImuMeasurements,
+              gnss: GnssMeasurements | None = None) -> int:
     """``mavatt sim --out CONN``: the vehicle in real time (bridge.sim_live)."""
     import asyncio
 
     from bridge import sim_live
 
-    vehicle = live_vehicle(args, motion, meas)
+    vehicle = live_vehicle(args, motion, meas, gnss)
     n = len(motion.t_usec)
     span_s = (motion.t_usec[-1] - motion.t_usec[0]) * 1e-6 + 1.0 / args.rate_hz
     print(f"mavatt sim: {args.scenario} live on {args.out} for {span_s:.1f} s: {args.imu.upper()} from a "
           f"{args.rate_hz:g} Hz sensor, {min(args.stream_hz, args.rate_hz):g} Hz until asked (seed {args.seed})",
           flush=True)
     stats = asyncio.run(sim_live.run_live(args.out, vehicle))
-    print(f"mavatt sim: sent {stats.imu_sent} of {n} samples, {stats.heartbeats} heartbeats; "
+    fixes = "" if gnss is None else f", {stats.fixes_sent} of {len(gnss)} GNSS fixes"
+    print(f"mavatt sim: sent {stats.imu_sent} of {n} samples, {stats.heartbeats} heartbeats{fixes}; "
           f"{stats.requests} stream requests answered")
     return 0

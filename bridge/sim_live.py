@@ -6,13 +6,17 @@ stream rate: ``--stream-hz`` until asked otherwise, at most the sensor rate ``--
 (a lower rate sends every n-th sensor sample, as an autopilot's telemetry does). Live, it
 also sends ATTITUDE at 10 Hz, as an autopilot reports its own estimate (here: the true
 attitude), so that a ground station has a horizon and ``serve --replace-attitude`` has
-frames to stand in for. Like ArduPilot it answers
+frames to stand in for. With a GNSS receiver (:class:`GnssStream`) it sends each fix's
+GPS_RAW_INT with the first sensor sample at or after the fix's arrival (every fix until asked
+for a lower rate; a higher one cannot make more fixes) and SYSTEM_TIME at 1 Hz. Like
+ArduPilot it answers
 
-* MAV_CMD_SET_MESSAGE_INTERVAL for its IMU message, HIL_STATE_QUATERNION or ATTITUDE
-  (interval µs, −1 off, 0 the default) with COMMAND_ACK ACCEPTED, and FAILED for messages it
-  does not send;
-* REQUEST_DATA_STREAM for MAV_DATA_STREAM_ALL or RAW_SENSORS, which sets RAW_IMU's and
-  SCALED_IMU's rate (HIGHRES_IMU is in no stream), as ArduPilot does;
+* MAV_CMD_SET_MESSAGE_INTERVAL for its IMU message, HIL_STATE_QUATERNION, ATTITUDE and, with
+  a receiver, GPS_RAW_INT and SYSTEM_TIME (interval µs, −1 off, 0 the default) with
+  COMMAND_ACK ACCEPTED, and FAILED for messages it does not send;
+* REQUEST_DATA_STREAM: MAV_DATA_STREAM_RAW_SENSORS sets RAW_IMU's and SCALED_IMU's rate
+  (HIGHRES_IMU is in no stream), EXTENDED_STATUS GPS_RAW_INT's, EXTRA3 SYSTEM_TIME's, ALL
+  every one of them, as ArduPilot does;
 * PARAM_REQUEST_READ / PARAM_REQUEST_LIST with its one parameter, COMPASS_DEC;
 * any other COMMAND_LONG / COMMAND_INT addressed to it with MAV_RESULT_UNSUPPORTED.
 
@@ -45,6 +49,9 @@ __all__ = ["LiveVehicle", "run_live"]
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 ATTITUDE = 30
 HIL_STATE_QUATERNION = 115
+GPS_RAW_INT = 24
+SYSTEM_TIME = 2
+SYSTEM_TIME_HZ = 1.0
 IMU_MSGID = {"raw_imu": 27, "scaled_imu": 26, "highres_imu": 105}
 IN_STREAM = {"raw_imu": True, "scaled_imu": True, "highres_imu": False}
 ATTITUDE_HZ = 10.0
@@ -55,17 +62,33 @@ class LiveStats:
     imu_sent: int = 0
     heartbeats: int = 0
     requests: int = 0
+    fixes_sent: int = 0
+
+
+@dataclass(frozen=True)
+class GnssStream:
+    """A receiver's output for :class:`LiveVehicle`: fix ``i`` (sample time ``t_usec[i]``, µs on
+    the boot clock) arrives with sensor sample ``first_sample[i]`` (the first at or after its
+    arrival; non-decreasing); ``message(i)`` is its GPS_RAW_INT; ``system_time(t)`` the
+    SYSTEM_TIME at boot time ``t`` µs; ``period_us`` the receiver's fix interval."""
+
+    first_sample: list[int]
+    t_usec: list[int]
+    message: Callable[[int], object]
+    system_time: Callable[[int], object]
+    period_us: float
 
 
 class LiveVehicle:
     """The simulated autopilot's MAVLink behaviour (see the module docstring), without I/O.
 
     ``messages(k)``: (IMU message, HIL_STATE_QUATERNION, ATTITUDE) of sensor sample ``k``;
-    ``t_usec``: the samples' times (µs).
+    ``t_usec``: the samples' times (µs); ``gnss``: the receiver, or None for none.
     """
 
     def __init__(self, messages: Callable[[int], tuple], t_usec: list[int], *, imu: str, heartbeat,
-                 declination_rad: float, sysid: int, compid: int, stream_hz: float) -> None:
+                 declination_rad: float, sysid: int, compid: int, stream_hz: float,
+                 gnss: GnssStream | None = None) -> None:
         self.messages = messages
         self.t_usec = t_usec
         self.imu = imu
@@ -82,6 +105,14 @@ class LiveVehicle:
         self._imu_due: float | None = None
         self._truth_due: float | None = None
         self._attitude_due: float | None = None
+        self.gnss = gnss
+        # GPS_RAW_INT: every fix by default (an interval up to the receiver's sends them all).
+        self.gnss_default_interval_us: float | None = None if gnss is None else gnss.period_us
+        self.gnss_interval_us = self.gnss_default_interval_us
+        self.system_time_interval_us: float | None = None if gnss is None else 1e6 / SYSTEM_TIME_HZ
+        self._gnss_due: float | None = None
+        self._system_time_due: float | None = None
+        self._next_fix = 0
         self.stats = LiveStats()
 
     def _for_me(self, target_system: int, target_component: int) -> bool:
@@ -99,13 +130,8 @@ class LiveVehicle:
             return [mav.MAVLink_command_ack_message(msg.command, result, 0, 0, msg.get_srcSystem(),
                                                     msg.get_srcComponent())]
         if t == mav.MAVLINK_MSG_ID_REQUEST_DATA_STREAM:
-            if self._for_me(msg.target_system, msg.target_component) and msg.req_stream_id in (
-                    mav.MAV_DATA_STREAM_ALL, mav.MAV_DATA_STREAM_RAW_SENSORS) and IN_STREAM[self.imu]:
-                self.stats.requests += 1
-                rate = msg.req_message_rate
-                self.imu_interval_us = 1e6 / rate if msg.start_stop and rate > 0 else None
-                self._imu_due = None
-                logger.info("IMU stream: %s by REQUEST_DATA_STREAM", self._rate_text())
+            if self._for_me(msg.target_system, msg.target_component):
+                self._request_stream(msg.req_stream_id, msg.req_message_rate, msg.start_stop)
             return []
         if t == mav.MAVLINK_MSG_ID_PARAM_REQUEST_READ:
             name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id
@@ -117,8 +143,29 @@ class LiveVehicle:
             return [self.declination] if self._for_me(msg.target_system, msg.target_component) else []
         return []
 
+    def _request_stream(self, stream_id: int, rate_hz: int, start_stop: int) -> None:
+        """REQUEST_DATA_STREAM: the rate of the messages of the stream (see the module docstring)."""
+        interval = 1e6 / rate_hz if start_stop and rate_hz > 0 else None
+        every = stream_id == mav.MAV_DATA_STREAM_ALL
+        counted = False
+        if (every or stream_id == mav.MAV_DATA_STREAM_RAW_SENSORS) and IN_STREAM[self.imu]:
+            self.imu_interval_us = interval
+            self._imu_due = None
+            counted = True
+            logger.info("IMU stream: %s by REQUEST_DATA_STREAM", self._rate_text())
+        if self.gnss is not None and (every or stream_id == mav.MAV_DATA_STREAM_EXTENDED_STATUS):
+            self.gnss_interval_us = interval
+            self._gnss_due = None
+            counted = True
+        if self.gnss is not None and (every or stream_id == mav.MAV_DATA_STREAM_EXTRA3):
+            self.system_time_interval_us = interval
+            self._system_time_due = None
+            counted = True
+        self.stats.requests += int(counted)
+
     def _set_interval(self, msgid: int, interval_us: float) -> int:
-        if msgid not in (self.imu_msgid, HIL_STATE_QUATERNION, ATTITUDE):
+        gnss_msgids = () if self.gnss is None else (GPS_RAW_INT, SYSTEM_TIME)
+        if msgid not in (self.imu_msgid, HIL_STATE_QUATERNION, ATTITUDE, *gnss_msgids):
             return mav.MAV_RESULT_FAILED
         self.stats.requests += 1
         if interval_us == -1:
@@ -136,6 +183,12 @@ class LiveVehicle:
         elif msgid == ATTITUDE:
             self.attitude_interval_us = value if interval_us != 0 else 1e6 / ATTITUDE_HZ
             self._attitude_due = None
+        elif msgid == GPS_RAW_INT:
+            self.gnss_interval_us = value if interval_us != 0 else self.gnss_default_interval_us
+            self._gnss_due = None
+        elif msgid == SYSTEM_TIME:
+            self.system_time_interval_us = value if interval_us != 0 else 1e6 / SYSTEM_TIME_HZ
+            self._system_time_due = None
         else:
             self.truth_interval_us = value
             self._truth_due = None
@@ -159,22 +212,44 @@ class LiveVehicle:
         return False, due
 
     def sample(self, k: int) -> list:
-        """The messages to send for sensor sample ``k`` (its IMU message, truth and ATTITUDE, if due)."""
+        """The messages to send for sensor sample ``k``: its IMU message, truth and ATTITUDE if due,
+        then the fixes that have arrived by then (if due) and SYSTEM_TIME (if due)."""
         t = self.t_usec[k]
         send_imu, self._imu_due = self._due(t, self._imu_due, self.imu_interval_us)
         send_truth, self._truth_due = self._due(t, self._truth_due, self.truth_interval_us)
         send_att, self._attitude_due = self._due(t, self._attitude_due, self.attitude_interval_us)
-        if not (send_imu or send_truth or send_att):
-            return []
-        imu, truth, attitude = self.messages(k)
         out = []
-        if send_imu:
-            out.append(imu)
-            self.stats.imu_sent += 1
-        if send_truth:
-            out.append(truth)
-        if send_att:
-            out.append(attitude)
+        if send_imu or send_truth or send_att:
+            imu, truth, attitude = self.messages(k)
+            if send_imu:
+                out.append(imu)
+                self.stats.imu_sent += 1
+            if send_truth:
+                out.append(truth)
+            if send_att:
+                out.append(attitude)
+        if self.gnss is not None:
+            out.extend(self._gnss_messages(k, t))
+        return out
+
+    def _gnss_messages(self, k: int, t: int) -> list:
+        gnss = self.gnss
+        assert gnss is not None
+        out = []
+        while self._next_fix < len(gnss.first_sample) and gnss.first_sample[self._next_fix] <= k:
+            i = self._next_fix
+            self._next_fix += 1
+            interval = self.gnss_interval_us
+            if interval is not None and interval <= gnss.period_us * 1.001:
+                send = True  # at or above the receiver's rate: every fix, once
+            else:  # a lower rate: the fixes due by their own sample times
+                send, self._gnss_due = self._due(gnss.t_usec[i], self._gnss_due, interval)
+            if send:
+                out.append(gnss.message(i))
+                self.stats.fixes_sent += 1
+        send_time, self._system_time_due = self._due(t, self._system_time_due, self.system_time_interval_us)
+        if send_time:
+            out.append(gnss.system_time(t))
         return out
 
 

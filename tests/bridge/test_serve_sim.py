@@ -26,11 +26,12 @@ def sim_args(*argv: str) -> argparse.Namespace:
     return parser.parse_args(list(argv))
 
 
-def live_sim(*argv: str) -> sim_live.LiveVehicle:
+def live_sim(*argv: str, gnss: bool = False) -> sim_live.LiveVehicle:
+    """The live vehicle of ``mavatt sim --out ... ARGV``; with its receiver (as ``run`` makes it) if ``gnss``."""
     args = sim_args("--out", "udpout:127.0.0.1:9", *argv)
     motion = sim.motion_for(args)
     meas = simulation.measure(motion, simulation.ImuErrorModel.mpu9250(), args.seed)
-    return sim.live_vehicle(args, motion, meas)
+    return sim.live_vehicle(args, motion, meas, sim.gnss_for(args, motion) if gnss else None)
 
 
 def test_sim_out_and_o_are_exclusive_and_the_tlog_mode_is_unchanged() -> None:
@@ -58,15 +59,74 @@ def test_live_vehicle_answers_stream_requests_like_ardupilot() -> None:
     rds = mav.MAVLink_request_data_stream_message(1, 1, mav.MAV_DATA_STREAM_RAW_SENSORS, 50, 1)
     assert v.handle(rds) == [] and v.imu_interval_us == pytest.approx(20_000)
     param = v.handle(mav.MAVLink_param_request_read_message(1, 1, b"COMPASS_DEC", -1))
-    assert param[0].param_id == "COMPASS_DEC" and param[0].param_value == pytest.approx(math.radians(12.797), abs=1e-4)
+    assert param[0].param_id == "COMPASS_DEC"
+    assert param[0].param_value == pytest.approx(math.radians(simulation.earth_field_at().declination_deg), abs=1e-6)
     other = mav.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
     assert v.handle(other)[0].result == mav.MAV_RESULT_UNSUPPORTED
     assert v.handle(mav.MAVLink_command_long_message(5, 1, 511, 0, 27, 1, 0, 0, 0, 0, 0)) == []  # not for it
 
 
+def sent_types(v: sim_live.LiveVehicle, samples: range) -> list[object]:
+    return [m for k in samples for m in v.sample(k)]
+
+
+def test_live_vehicle_sends_each_fix_when_it_arrives_and_system_time() -> None:
+    v = live_sim("--scenario", "flight", "--duration", "30", "--circle-s", "0", "--rate-hz", "100", gnss=True)
+    assert v.gnss is not None
+    out, sent_at = [], []
+    for k in range(len(v.t_usec)):
+        for m in v.sample(k):
+            out.append(m)
+            if m.get_type() == "GPS_RAW_INT":
+                sent_at.append(v.t_usec[k])
+    gps = [m for m in out if m.get_type() == "GPS_RAW_INT"]
+    assert abs(len(gps) - 150) <= 3 and v.stats.fixes_sent == len(gps) == len(v.gnss.t_usec)
+    assert set(np.diff([m.time_usec for m in gps]).tolist()) == {200_000}
+    lag_s = (np.array(sent_at) - [m.time_usec for m in gps]) * 1e-6
+    assert lag_s.min() >= 0.18 and lag_s.max() <= 0.22 + 0.01  # with the first sensor sample after it arrived
+    sys_time = [m for m in out if m.get_type() == "SYSTEM_TIME"]
+    assert len(sys_time) == 30 and sys_time[0].time_unix_usec == 0  # before the first fix: no clock yet
+    assert all(m.time_unix_usec == sim.EPOCH_USEC + m.time_boot_ms * 1000 for m in sys_time[1:])
+
+
+def test_live_vehicle_honours_gps_raw_int_and_system_time_rate_requests() -> None:
+    argv = ("--scenario", "stationary", "--duration", "10", "--rate-hz", "50")
+    smi = mav.MAVLink_command_long_message
+
+    def count(v: sim_live.LiveVehicle, kind: str) -> int:
+        return sum(m.get_type() == kind for m in sent_types(v, range(len(v.t_usec))))
+
+    v = live_sim(*argv, gnss=True)
+    assert v.handle(smi(1, 1, 511, 0, 24, 1_000_000, 0, 0, 0, 0, 0))[0].result == mav.MAV_RESULT_ACCEPTED
+    assert 9 <= count(v, "GPS_RAW_INT") <= 10  # 1 Hz of a 5 Hz receiver
+    v = live_sim(*argv, gnss=True)
+    v.handle(smi(1, 1, 511, 0, 24, 20_000, 0, 0, 0, 0, 0))  # 50 Hz: more than it has, every fix once
+    assert count(v, "GPS_RAW_INT") == len(v.gnss.t_usec)
+    v = live_sim(*argv, gnss=True)
+    v.handle(smi(1, 1, 511, 0, 24, -1, 0, 0, 0, 0, 0))
+    v.handle(smi(1, 1, 511, 0, 2, 500_000, 0, 0, 0, 0, 0))  # SYSTEM_TIME at 2 Hz
+    kinds = [m.get_type() for m in sent_types(v, range(len(v.t_usec)))]
+    assert kinds.count("GPS_RAW_INT") == 0 and 19 <= kinds.count("SYSTEM_TIME") <= 20
+    v.handle(smi(1, 1, 511, 0, 24, 0, 0, 0, 0, 0, 0))  # back to the default
+    assert v.gnss_interval_us == pytest.approx(200_000)
+    # REQUEST_DATA_STREAM: EXTENDED_STATUS carries GPS_RAW_INT, EXTRA3 SYSTEM_TIME, ALL both and the IMU.
+    v = live_sim(*argv, gnss=True)
+    v.handle(mav.MAVLink_request_data_stream_message(1, 1, mav.MAV_DATA_STREAM_EXTENDED_STATUS, 2, 1))
+    assert v.gnss_interval_us == pytest.approx(500_000) and v.imu_interval_us == pytest.approx(250_000)
+    assert 19 <= count(v, "GPS_RAW_INT") <= 20
+    v.handle(mav.MAVLink_request_data_stream_message(1, 1, mav.MAV_DATA_STREAM_EXTRA3, 0, 0))
+    assert v.system_time_interval_us is None
+    v.handle(mav.MAVLink_request_data_stream_message(1, 1, mav.MAV_DATA_STREAM_ALL, 10, 1))
+    assert v.gnss_interval_us == v.system_time_interval_us == v.imu_interval_us == pytest.approx(100_000)
+    # Without a receiver it has no GPS_RAW_INT to set.
+    plain = live_sim(*argv)
+    assert plain.handle(smi(1, 1, 511, 0, 24, 1_000_000, 0, 0, 0, 0, 0))[0].result == mav.MAV_RESULT_FAILED
+    assert count(plain, "GPS_RAW_INT") == count(plain, "SYSTEM_TIME") == 0
+
+
 def test_sim_live_through_serve_raises_the_imu_rate_and_estimates_the_attitude() -> None:
     vehicle = live_sim("--scenario", "stationary", "--duration", "6", "--rate-hz", "200", "--stream-hz", "4",
-                       "--attitude-deg", "10", "-5", "30")
+                       "--attitude-deg", "10", "-5", "30", gnss=True)
 
     async def main() -> None:
         service, _, gcs = await start_service()
@@ -74,6 +134,8 @@ def test_sim_live_through_serve_raises_the_imu_rate_and_estimates_the_attitude()
         task = asyncio.create_task(sim_live.run_live(f"udpout:127.0.0.1:{port}", vehicle))
         aq = await gcs.wait_for(lambda m: m.get_type() == "ATTITUDE_QUATERNION" and m.get_srcComponent() == 200,
                                 count=250, timeout=8)
+        gps = await gcs.wait_for(lambda m: m.get_type() == "GPS_RAW_INT", count=3, timeout=3)
+        assert gps[-1].fix_type >= 3 and gps[-1].get_srcComponent() == 1  # the receiver's fixes, forwarded
         planner = service.vehicles[1].planner
         assert planner.source.name == "raw_imu" and planner.measured_hz > 80  # raised from 4 Hz to 100
         gcs.remote = service.gcs[0].local_address  # a QGroundControl-like request for raw sensors at 2 Hz
