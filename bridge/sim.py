@@ -17,7 +17,8 @@ turntable (a lab rig indoors, as in the paper: no sky, no fix); --no-gnss / --gn
 
 The log holds, from --sysid/--compid, in time order: HEARTBEAT at 1 Hz (quadrotor,
 ArduPilot; armed in flight), one PARAM_VALUE COMPASS_DEC (the simulated field's
-declination, rad) after the first HEARTBEAT, with a receiver SYSTEM_TIME after every
+declination, rad; with --compass-autodec 0, and COMPASS_AUTODEC 1, as ArduPilot's defaults
+log it) after the first HEARTBEAT, with a receiver SYSTEM_TIME after every
 HEARTBEAT (time_unix_usec 0 until the first fix has arrived, as ArduPilot before its clock
 is set), then per sample the IMU message (--imu: RAW_IMU filled as ArduPilot does, mG /
 mrad/s / mG; HIGHRES_IMU in SI with mag in gauss; SCALED_IMU) followed by
@@ -123,6 +124,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gnss-delay-s", type=float, default=0.2, metavar="S",
                         help="how long after its sample time a fix's message arrives "
                         "(default: 0.2; +- 0.02 s jitter, less if the delay is smaller)")
+    parser.add_argument("--compass-autodec", action="store_true",
+                        help="play an ArduPilot with its default COMPASS_AUTODEC 1: it logs COMPASS_DEC 0, "
+                        "never the declination it learned, so a reader must take it from the WMM at the fix")
     parser.add_argument("--sysid", type=int, default=1, help="system id (default: 1)")
     parser.add_argument("--compid", type=int, default=1, help="component id (default: 1)")
 
@@ -259,6 +263,14 @@ def _truth_messages(motion: Motion, home: Place = simulation.SITL_HOME) -> list[
     ]
 
 
+def _compass_params(declination_rad: float, compass_autodec: bool) -> list[mav.MAVLink_message]:
+    """PARAM_VALUE COMPASS_DEC (rad) alone, or COMPASS_DEC 0 and COMPASS_AUTODEC 1 (ArduPilot's default)."""
+    if not compass_autodec:
+        return [mav.MAVLink_param_value_message(b"COMPASS_DEC", declination_rad, mav.MAV_PARAM_TYPE_REAL32, 1, 0)]
+    return [mav.MAVLink_param_value_message(b"COMPASS_DEC", 0.0, mav.MAV_PARAM_TYPE_REAL32, 2, 0),
+            mav.MAVLink_param_value_message(b"COMPASS_AUTODEC", 1.0, mav.MAV_PARAM_TYPE_INT8, 2, 1)]
+
+
 def _declination_rad(mag_b_gauss: np.ndarray, q_nb: np.ndarray) -> float:
     """Declination of the simulated field (east of true north), from the first sample."""
     field_n = quat.rotate(q_nb[0], mag_b_gauss[0])
@@ -311,6 +323,7 @@ def write_tlog(
     epoch_usec: int = EPOCH_USEC,
     gnss: GnssMeasurements | None = None,
     home: Place | None = None,
+    compass_autodec: bool = False,
 ) -> int:
     """Write ``motion`` and ``meas`` as a tlog (see the module docstring); return the number
     of records. Record time = ``epoch_usec`` + vehicle time.
@@ -318,7 +331,9 @@ def write_tlog(
     ``gnss`` (from :func:`bridge.simulation.measure_gnss` on ``motion``): the receiver's
     GPS_RAW_INT, each after the IMU sample it arrives after (record time = its arrival), and a
     SYSTEM_TIME after every HEARTBEAT; None: neither. ``home``: the origin of the truth's
-    position (default: the receiver's home, else ArduPilot SITL's)."""
+    position (default: the receiver's home, else ArduPilot SITL's). ``compass_autodec``: the
+    parameters of an ArduPilot that learns its declination, COMPASS_DEC 0 and COMPASS_AUTODEC 1,
+    instead of COMPASS_DEC = the field's declination alone."""
     if len(meas.t_usec) != len(motion.t_usec) or np.any(meas.t_usec != motion.t_usec):
         raise ValueError("measurements and motion have different sample times")
     if gnss is not None:
@@ -334,9 +349,7 @@ def write_tlog(
         mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
         _BASE_MODE | (mav.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0), 0,
         mav.MAV_STATE_ACTIVE if armed else mav.MAV_STATE_STANDBY, 3)
-    declination = mav.MAVLink_param_value_message(
-        b"COMPASS_DEC", _declination_rad(motion.mag_b_gauss, motion.q_nb),
-        mav.MAV_PARAM_TYPE_REAL32, 1, 0)
+    params = _compass_params(_declination_rad(motion.mag_b_gauss, motion.q_nb), compass_autodec)
     codec = MavlinkCodec()
 
     def pack(msg: mav.MAVLink_message) -> bytes:
@@ -356,8 +369,9 @@ def write_tlog(
                 out.write(host, pack(heartbeat))
                 records += 1
                 if k == 0:
-                    out.write(host, pack(declination))
-                    records += 1
+                    for param in params:
+                        out.write(host, pack(param))
+                    records += len(params)
                 if gnss is not None:
                     out.write(host, pack(system_time_message(gnss, t)))
                     records += 1
@@ -394,7 +408,7 @@ def run(args: argparse.Namespace) -> int:
         return _run_live(args, motion, meas, gnss)
     records = write_tlog(args.output, motion, meas, imu=args.imu, sysid=args.sysid,
                          compid=args.compid, armed=args.scenario == "flight", gnss=gnss,
-                         home=place_for(args))
+                         home=place_for(args), compass_autodec=getattr(args, "compass_autodec", False))
     n = len(motion.t_usec)
     span_s = (motion.t_usec[-1] - motion.t_usec[0]) * 1e-6 + 1.0 / args.rate_hz
     size_kb = os.path.getsize(args.output) / 1024.0
@@ -418,6 +432,7 @@ def live_vehicle(args: argparse.Namespace, motion: Motion, meas: ImuMeasurements
         mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
         _BASE_MODE | (mav.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0), 0,
         mav.MAV_STATE_ACTIVE if armed else mav.MAV_STATE_STANDBY, 3)
+    autodec = getattr(args, "compass_autodec", False)
     stream = None
     if gnss is not None:
         fix_msgs = gnss_messages(gnss)
@@ -427,9 +442,9 @@ def live_vehicle(args: argparse.Namespace, motion: Motion, meas: ImuMeasurements
             system_time=lambda t: system_time_message(gnss, t), period_us=1e6 / gnss.params.rate_hz)
     return sim_live.LiveVehicle(
         _live_messages(motion, meas, args.imu, place_for(args)), motion.t_usec.tolist(), imu=args.imu,
-        heartbeat=heartbeat, declination_rad=_declination_rad(motion.mag_b_gauss, motion.q_nb),
+        heartbeat=heartbeat, declination_rad=0.0 if autodec else _declination_rad(motion.mag_b_gauss, motion.q_nb),
         sysid=args.sysid, compid=args.compid, stream_hz=min(args.stream_hz, args.rate_hz),
-        gnss=stream)
+        gnss=stream, compass_autodec=True if autodec else None)
 
 
 def _live_messages(motion: Motion, meas: ImuMeasurements, imu: str, home: Place = simulation.SITL_HOME,

@@ -17,7 +17,8 @@ ArduPilot it answers
 * REQUEST_DATA_STREAM: MAV_DATA_STREAM_RAW_SENSORS sets RAW_IMU's and SCALED_IMU's rate
   (HIGHRES_IMU is in no stream), EXTENDED_STATUS GPS_RAW_INT's, EXTRA3 SYSTEM_TIME's, ALL
   every one of them, as ArduPilot does;
-* PARAM_REQUEST_READ / PARAM_REQUEST_LIST with its one parameter, COMPASS_DEC;
+* PARAM_REQUEST_READ / PARAM_REQUEST_LIST with its parameters: COMPASS_DEC, and
+  COMPASS_AUTODEC when it plays an autopilot that learns its declination (``--compass-autodec``);
 * any other COMMAND_LONG / COMMAND_INT addressed to it with MAV_RESULT_UNSUPPORTED.
 
 :class:`LiveVehicle` holds that behaviour without I/O (messages in, messages out);
@@ -88,14 +89,19 @@ class LiveVehicle:
 
     def __init__(self, messages: Callable[[int], tuple], t_usec: list[int], *, imu: str, heartbeat,
                  declination_rad: float, sysid: int, compid: int, stream_hz: float,
-                 gnss: GnssStream | None = None) -> None:
+                 gnss: GnssStream | None = None, compass_autodec: bool | None = None) -> None:
         self.messages = messages
         self.t_usec = t_usec
         self.imu = imu
         self.imu_msgid = IMU_MSGID[imu]
         self.heartbeat = heartbeat
+        n_params = 1 if compass_autodec is None else 2
         self.declination = mav.MAVLink_param_value_message(b"COMPASS_DEC", declination_rad,
-                                                           mav.MAV_PARAM_TYPE_REAL32, 1, 0)
+                                                           mav.MAV_PARAM_TYPE_REAL32, n_params, 0)
+        self.params = [self.declination]  # by index; sent once at the start
+        if compass_autodec is not None:
+            self.params.append(mav.MAVLink_param_value_message(
+                b"COMPASS_AUTODEC", float(compass_autodec), mav.MAV_PARAM_TYPE_INT8, n_params, 1))
         self.sysid = sysid
         self.compid = compid
         self.default_interval_us = None if stream_hz <= 0 else 1e6 / stream_hz
@@ -134,13 +140,15 @@ class LiveVehicle:
                 self._request_stream(msg.req_stream_id, msg.req_message_rate, msg.start_stop)
             return []
         if t == mav.MAVLINK_MSG_ID_PARAM_REQUEST_READ:
-            name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id
-            if self._for_me(msg.target_system, msg.target_component) and (name == "COMPASS_DEC"
-                                                                          or msg.param_index == 0):
-                return [self.declination]
+            if not self._for_me(msg.target_system, msg.target_component):
+                return []
+            name = _text(msg.param_id)
+            for i, param in enumerate(self.params):
+                if msg.param_index == i or (msg.param_index < 0 and name == _text(param.param_id)):
+                    return [param]
             return []
         if t == mav.MAVLINK_MSG_ID_PARAM_REQUEST_LIST:
-            return [self.declination] if self._for_me(msg.target_system, msg.target_component) else []
+            return list(self.params) if self._for_me(msg.target_system, msg.target_component) else []
         return []
 
     def _request_stream(self, stream_id: int, rate_hz: int, start_stop: int) -> None:
@@ -253,6 +261,11 @@ class LiveVehicle:
         return out
 
 
+def _text(param_id: str | bytes) -> str:
+    """A parameter name as pymavlink gives it (str, or bytes from a hand-built message), without NULs."""
+    return (param_id.decode("ascii", "replace") if isinstance(param_id, bytes) else param_id).rstrip("\x00")
+
+
 async def run_live(out: str, vehicle: LiveVehicle) -> LiveStats:
     """Send the scenario over ``out`` in real time, answering requests; until its end or a signal."""
     endpoint = parse_connection(out)
@@ -298,7 +311,7 @@ async def run_live(out: str, vehicle: LiveVehicle) -> LiveStats:
                 send(link, [vehicle.heartbeat])
                 vehicle.stats.heartbeats += 1
                 if first:
-                    send(link, [vehicle.declination])
+                    send(link, vehicle.params)
                     first = False
                 next_hb += 1_000_000
             send(link, vehicle.sample(k))

@@ -89,6 +89,19 @@ def test_live_vehicle_sends_each_fix_when_it_arrives_and_system_time() -> None:
     assert all(m.time_unix_usec == sim.EPOCH_USEC + m.time_boot_ms * 1000 for m in sys_time[1:])
 
 
+def test_live_vehicle_with_compass_autodec_has_two_parameters() -> None:
+    v = live_sim("--scenario", "stationary", "--duration", "1", "--compass-autodec", gnss=True)
+    listed = v.handle(mav.MAVLink_param_request_list_message(1, 1))
+    assert [(m.param_id, m.param_value, m.param_index, m.param_count) for m in listed] == [
+        ("COMPASS_DEC", 0.0, 0, 2), ("COMPASS_AUTODEC", 1.0, 1, 2)]
+    by_name = v.handle(mav.MAVLink_param_request_read_message(1, 1, b"COMPASS_AUTODEC", -1))
+    by_index = v.handle(mav.MAVLink_param_request_read_message(1, 1, b"", 1))
+    assert by_name == by_index == [listed[1]]
+    assert v.handle(mav.MAVLink_param_request_read_message(1, 1, b"NOPE", -1)) == []
+    assert v.handle(mav.MAVLink_param_request_read_message(1, 1, b"", 2)) == []
+    assert len(live_sim("--scenario", "stationary", "--duration", "1").params) == 1  # the default: COMPASS_DEC
+
+
 def test_live_vehicle_honours_gps_raw_int_and_system_time_rate_requests() -> None:
     argv = ("--scenario", "stationary", "--duration", "10", "--rate-hz", "50")
     smi = mav.MAVLink_command_long_message

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import subprocess
 import sys
 from collections import Counter
@@ -427,3 +428,44 @@ def test_help_documents_the_gnss_flags() -> None:
     text = parser.format_help()
     for flag in ("--no-gnss", "--lat", "--lon", "--alt", "--gnss-rate-hz", "--gnss-delay-s"):
         assert flag in text
+
+
+def test_the_log_readers_see_the_simulated_fixes(flight_log: tuple[Path, argparse.Namespace]) -> None:
+    """bridge.logscan reads back the receiver's fixes (GnssFixes) up to MAVLink's rounding: the
+    same sample and arrival times, degE7, mm, cm/s; dated through SYSTEM_TIME once it is."""
+    from bridge import logscan
+
+    path, args = flight_log
+    want = sim.gnss_for(args, sim.motion_for(args)).fixes
+    got = logscan.scan(path).gnss[1]
+    assert len(got) == len(want)
+    np.testing.assert_array_equal(got.t_usec, want.t_usec)
+    np.testing.assert_array_equal(got.t_arrival_usec, want.t_arrival_usec)
+    np.testing.assert_array_equal(got.fix_type, want.fix_type)
+    np.testing.assert_allclose(got.lat_deg, want.lat_deg, atol=0.6e-7)
+    np.testing.assert_allclose(got.lon_deg, want.lon_deg, atol=0.6e-7)
+    np.testing.assert_allclose(got.alt_m, want.alt_m, atol=0.6e-3)
+    np.testing.assert_allclose(got.vel_ned_m_s[:, :2], want.vel_ned_m_s[:, :2], atol=0.02)
+    np.testing.assert_allclose(got.h_acc_m, want.h_acc_m, atol=0.6e-3)
+    dated = got.utc_usec != 0
+    assert dated.sum() >= len(got) - 5  # the first fixes come before the first dated SYSTEM_TIME
+    np.testing.assert_array_equal(got.utc_usec[dated], want.utc_usec[dated])
+
+
+def test_compass_autodec_leaves_the_declination_to_the_wmm_at_the_fix(tmp_path: Path,
+                                                                       cli_main: Callable[[list[str]], int],
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """ArduPilot's defaults log COMPASS_DEC 0 with COMPASS_AUTODEC 1; replay then takes the WMM's
+    declination at the first dated fix — the simulated field's, without any external data."""
+    path, _ = write(tmp_path, "--scenario", "stationary", "--duration", "12", "--rate-hz", "50",
+                    "--compass-autodec")
+    params = {m.param_id: m for _, m in read(path) if m.get_type() == "PARAM_VALUE"}
+    assert set(params) == {"COMPASS_DEC", "COMPASS_AUTODEC"}
+    assert params["COMPASS_DEC"].param_value == 0.0 and params["COMPASS_AUTODEC"].param_value == 1.0
+    assert {(m.param_count, m.param_index) for m in params.values()} == {(2, 0), (2, 1)}
+    summary = tmp_path / "s.json"
+    capsys.readouterr()
+    assert cli_main(["replay", str(path), "--summary-json", str(summary), "--no-progress"]) == 0
+    s = json.loads(summary.read_text())
+    assert "World Magnetic Model" in s["declination_source"]
+    assert s["declination_deg"] == pytest.approx(simulation.earth_field_at().declination_deg, abs=0.01)
