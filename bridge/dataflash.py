@@ -27,6 +27,13 @@ Messages mavatt uses (units as logged, converted in :mod:`bridge.units`):
   also the vehicle reference when the log has no ATT.
 * ``SIM`` (SITL's true attitude Q1..Q4, w first, and Roll/Pitch/Yaw) → truth (kind ``SIM``).
   ``SIM2`` holds only position and velocity and is not used.
+* ``GPS`` (TimeUS, I = instance, Status = fix type, GMS/GWk = GPS time of week (ms) and week,
+  Lat/Lng degrees, Alt m MSL, Spd m/s ground speed, GCrs degrees course, VZ m/s down) with the
+  ``GPA`` of the same instance written right after it (HAcc/VAcc m, SAcc m/s, VV = vertical
+  velocity valid, SMS = ms since boot when the receiver's data came in) → GNSS fixes
+  (:func:`gnss_fixes`), receiver 0 (I = 0) and 1 (I = 1; older logs name it ``GPS2``/``GPA2``).
+  ``I`` 2 is ArduPilot's blend of the two (GPS_AUTO_SWITCH 2), not a receiver: not used.
+  Never ``POS``/``XKF*``, the autopilot's fused navigation output.
 * ``PARM`` (Name, Value) → params, e.g. COMPASS_DEC (radians); the last value of each name.
   With COMPASS_AUTODEC on, a logged COMPASS_DEC of exactly 0 is the value before the autopilot
   learned it from its position (it does not log the learned one): it is dropped, so replay says
@@ -47,10 +54,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge import units
+from bridge import gnss_messages, units
 from bridge.errors import InputError
 from bridge.imu_messages import ONBOARD_BY_NAME, RawStream
 from bridge.tlog import TlogStats
+from estimator.gnss import GnssFixes
 
 logger = logging.getLogger(__name__)
 
@@ -65,13 +73,20 @@ FORMAT_CHARS: dict[str, tuple[str, float | None]] = {
     "E": ("<u4", 0.01), "L": ("<i4", 1e-7), "d": ("<f8", None), "M": ("i1", None), "q": ("<i8", None),
     "Q": ("<u8", None),
 }
-WANTED = ("IMU", "IMU2", "IMU3", "MAG", "ATT", "XKQ", "SIM", "PARM")
+WANTED = ("IMU", "IMU2", "IMU3", "MAG", "ATT", "XKQ", "SIM", "PARM", "GPS", "GPA", "GPS2", "GPA2")
 # The columns mavatt reads of each wanted type, numbers (or, for PARM's Name, text); a FMT that
 # describes a wanted type without them (a corrupted FMT message) is not used.
 _IMU_COLUMNS = ("TimeUS", "GyrX", "GyrY", "GyrZ", "AccX", "AccY", "AccZ")
 NEEDED = {"IMU": _IMU_COLUMNS, "IMU2": _IMU_COLUMNS, "IMU3": _IMU_COLUMNS, "MAG": ("TimeUS", "MagX", "MagY", "MagZ"),
           "ATT": ("TimeUS", "Roll", "Pitch", "Yaw"), "XKQ": ("TimeUS", "Q1", "Q2", "Q3", "Q4"),
           "SIM": ("TimeUS",), "PARM": ("Value",)}
+_GPS_COLUMNS = ("TimeUS", "Status", "Lat", "Lng", "Alt")
+NEEDED.update({"GPS": _GPS_COLUMNS, "GPS2": _GPS_COLUMNS, "GPA": ("TimeUS",), "GPA2": ("TimeUS",)})
+# Columns read when there, which must then be numbers.
+_OPTIONAL = ("I", "C", "Q1", "Q2", "Q3", "Q4")
+_GPS_OPTIONAL = ("I", "GMS", "GWk", "Spd", "GCrs", "VZ")
+_GPA_OPTIONAL = ("I", "HAcc", "VAcc", "SAcc", "SMS", "VV")
+OPTIONAL = {"GPS": _GPS_OPTIONAL, "GPS2": _GPS_OPTIONAL, "GPA": _GPA_OPTIONAL, "GPA2": _GPA_OPTIONAL}
 _TEXT = set("nNZa")
 
 
@@ -88,7 +103,7 @@ class MessageFormat:
         optional ones it reads (instance ``I``, core ``C``, SIM's quaternion) are numbers too."""
         kinds = dict(zip(self.columns, self.format, strict=False))
         needed = NEEDED.get(self.name, ())
-        optional = ("I", "C", "Q1", "Q2", "Q3", "Q4")
+        optional = OPTIONAL.get(self.name, _OPTIONAL)
         if any(kinds.get(c) in _TEXT or c not in kinds for c in needed):
             return False
         if any(kinds.get(c) in _TEXT for c in optional):
@@ -299,12 +314,16 @@ class DataFlashReader:
         return np.asarray(window.ordinals[mf.type_id], dtype=np.int64), recs
 
     def column(self, name: str, recs: np.ndarray, col: str) -> NDArray:
-        """One column of ``recs`` as DFReader gives it (multiplier applied, e.g. ``c`` → ×0.01)."""
+        """One column of ``recs`` as DFReader gives it, bit for bit: multiplier applied as DFReader
+        applies it — a multiplier below 1 as a division by its inverse (``L`` → ÷1e7, ``c`` → ÷100:
+        the float nearest the decimal value), others as a product."""
         mf = self.by_name[name]
         ch = mf.format[mf.columns.index(col)]
         mult = FORMAT_CHARS[ch][1]
         values = recs[col]
-        return values * mult if mult is not None else values
+        if mult is None:
+            return values
+        return values / (1 / mult) if 0.0 < mult < 1.0 else values * mult
 
     def close(self) -> None:
         if isinstance(self._buf, mmap.mmap):
@@ -430,6 +449,114 @@ def _decode(reader: DataFlashReader, window: Window, choices: Choices, mag_t: ND
     return streams, references
 
 
+# ArduPilot writes a GPS message's GPA right after it (AP_GPS::Write_GPS); it is looked for among
+# this many messages after the GPS (a streamed read's stretches hold at least as many).
+GPA_WITHIN = 8
+
+
+def gnss_fixes(reader: DataFlashReader, window: Window, lookahead: Window | None = None) -> GnssFixes:
+    """The GNSS receiver fixes of ``window``'s GPS messages (instances 0 and 1), in log order.
+
+    Times (µs, the boot clock of TimeUS): the sample time is the GPA's SMS (ms, when the
+    receiver's data came in) when there is a GPA with a nonzero SMS, else the GPS's TimeUS; the
+    arrival time is the GPS's TimeUS (when it was logged). ``utc_usec`` from GWk/GMS (0 while
+    GWk is 0). Accuracies from the GPA (0 → NaN); without one, NaN. Velocity north/east from
+    Spd and GCrs, down from VZ (NaN when the GPA's VV says it is not valid). Each GPS's GPA is
+    the first one of the same instance and TimeUS among the :data:`GPA_WITHIN` messages after it,
+    in ``window`` or ``lookahead`` (the next stretch of a streamed read).
+    """
+    with np.errstate(invalid="ignore", over="ignore"):  # a damaged message's garbage converts quietly
+        parts = [p for gps, gpa, instance in (("GPS", "GPA", None), ("GPS2", "GPA2", 1))
+                 if (p := _gnss_part(reader, window, lookahead, gps, gpa, instance)) is not None]
+    if not parts:
+        return GnssFixes.empty()
+    if len(parts) == 1:
+        return parts[0][1]
+    ordinal = np.concatenate([o for o, _ in parts])
+    return GnssFixes.concatenate([f for _, f in parts]).take(np.argsort(ordinal, kind="stable"))
+
+
+def _gnss_part(reader: DataFlashReader, window: Window, lookahead: Window | None, gps_name: str, gpa_name: str,
+               instance: int | None) -> tuple[NDArray[np.int64], GnssFixes] | None:
+    """(ordinals (N,), fixes) of one GPS message type; ``instance``: the receiver of a type with no
+    ``I`` column (GPS2), None for ``GPS`` (its ``I``, else 0)."""
+    ordinal, gps = reader.messages(gps_name, window)
+    if not gps.size:
+        return None
+    inst = _instance(gps, instance)
+    ours = inst <= 1  # I = 2 is ArduPilot's blended solution, not a receiver
+    ordinal, gps, inst = ordinal[ours], gps[ours], inst[ours]
+    if not gps.size:
+        return None
+    logged_us = gps["TimeUS"].astype(np.int64)
+
+    def col(recs: np.ndarray, name: str, column: str) -> NDArray[np.float64] | None:
+        return reader.column(name, recs, column).astype(np.float64) if column in recs.dtype.names else None
+
+    gpa_parts = [part for w in (window, lookahead) if w is not None
+                 and (part := reader.messages(gpa_name, w))[0].size]
+    gpa_ord = np.concatenate([o for o, _ in gpa_parts]) if gpa_parts else np.zeros(0, np.int64)
+    gpa = np.concatenate([r for _, r in gpa_parts]) if gpa_parts else None
+    n = gps.size
+    h_acc, v_acc, s_acc = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
+    vz_valid, sample_us = np.ones(n, bool), logged_us
+    if gpa is not None:
+        k = _following(ordinal, inst, gps["TimeUS"], gpa_ord, _instance(gpa, instance), gpa["TimeUS"], GPA_WITHIN)
+        have = k >= 0
+        kk = np.maximum(k, 0)
+
+        def matched(column: str) -> NDArray[np.float64]:
+            v = col(gpa, gpa_name, column)
+            return np.full(n, np.nan) if v is None else np.where(have & (v[kk] != 0), v[kk], np.nan)
+
+        h_acc, v_acc, s_acc = matched("HAcc"), matched("VAcc"), matched("SAcc")
+        if "VV" in gpa.dtype.names:
+            vz_valid = ~have | (gpa["VV"][kk] != 0)
+        if "SMS" in gpa.dtype.names:
+            sms = gpa["SMS"][kk].astype(np.int64)
+            sample_us = np.where(have & (sms != 0), sms * 1000, logged_us)
+
+    speed, course, vz = col(gps, gps_name, "Spd"), col(gps, gps_name, "GCrs"), col(gps, gps_name, "VZ")
+    vel = np.full((n, 3), np.nan)
+    if speed is not None and course is not None:
+        vel[:, 0] = speed * np.cos(np.radians(course))
+        vel[:, 1] = speed * np.sin(np.radians(course))
+    if vz is not None:
+        vel[:, 2] = np.where(vz_valid, vz, np.nan)
+    names = gps.dtype.names
+    utc = (gnss_messages.gps_week_to_utc_usec(gps["GWk"], gps["GMS"]) if "GWk" in names and "GMS" in names
+           else np.zeros(n, np.int64))
+    fixes = GnssFixes(t_usec=sample_us, t_arrival_usec=logged_us, fix_type=gps["Status"].astype(np.int64),
+                      lat_deg=col(gps, gps_name, "Lat"), lon_deg=col(gps, gps_name, "Lng"),
+                      alt_m=col(gps, gps_name, "Alt"), vel_ned_m_s=vel, h_acc_m=h_acc, v_acc_m=v_acc,
+                      speed_acc_m_s=s_acc, receiver=inst, utc_usec=utc)
+    return ordinal, fixes
+
+
+def _instance(recs: np.ndarray, instance: int | None) -> NDArray[np.int64]:
+    if instance is None and "I" in recs.dtype.names:
+        return recs["I"].astype(np.int64)
+    return np.full(recs.size, instance or 0, np.int64)
+
+
+def _following(ordinal: NDArray[np.int64], inst: NDArray[np.int64], time_us: np.ndarray, c_ord: NDArray[np.int64],
+               c_inst: NDArray[np.int64], c_time_us: np.ndarray, within: int) -> NDArray[np.int64]:
+    """For each record, the index of the first candidate (ordinals ``c_ord`` increasing) at most
+    ``within`` messages after it with the same instance and time; −1 when none. A loop over the
+    ``within`` steps, not over the records."""
+    match = np.full(ordinal.size, -1, np.int64)
+    if not c_ord.size:
+        return match
+    first = np.searchsorted(c_ord, ordinal, side="right")
+    last = c_ord.size - 1
+    for step in range(within):
+        j = np.minimum(first + step, last)
+        ok = ((match < 0) & (first + step <= last) & (c_ord[j] - ordinal <= within) & (c_inst[j] == inst)
+              & (c_time_us[j] == time_us))
+        match = np.where(ok, j, match)
+    return match
+
+
 def tlog_stats(st: ScanStats, into: TlogStats | None = None) -> TlogStats:
     """The reader's counts in the fields a tlog's stats has (filling ``into`` when given)."""
     into = into if into is not None else TlogStats()
@@ -445,8 +572,9 @@ def warn_damage(reader: DataFlashReader) -> None:
                        st.resyncs, "; the last message cut off" if st.truncated_tail else "")
 
 
-def contents(reader: DataFlashReader, window: Window, choices: Choices, streams: dict, references: dict):
-    """A :class:`~bridge.logscan.LogContents` of decoded arrays (:func:`decode`)."""
+def contents(reader: DataFlashReader, window: Window, choices: Choices, streams: dict, references: dict,
+             gnss: GnssFixes | None = None):
+    """A :class:`~bridge.logscan.LogContents` of decoded arrays (:func:`decode`, :func:`gnss_fixes`)."""
     from bridge.logscan import LogContents, ReferenceTrack
 
     raw = {key: RawStream(key[0], ONBOARD_BY_NAME[key[1]], *arrays) for key, arrays in streams.items()}
@@ -458,7 +586,8 @@ def contents(reader: DataFlashReader, window: Window, choices: Choices, streams:
     if (choices.sysid, "ATTITUDE") in references:
         tracks[(choices.sysid, "ATTITUDE")] = tracks[(choices.sysid, choices.vehicle_kind)]
     return LogContents(reader.path, tlog_stats(reader.stats), 0, reader.stats.counts, raw, tracks,
-                       {(choices.sysid, k): v for k, v in choices.params.items()})
+                       {(choices.sysid, k): v for k, v in choices.params.items()},
+                       {choices.sysid: gnss} if gnss is not None and len(gnss) else {})
 
 
 def scan(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None):
@@ -471,7 +600,7 @@ def scan(path: str | os.PathLike[str], progress: Callable[[int], None] | None = 
         choices = choose(reader, window)
         streams, references = decode(reader, window, choices, *mag_samples(reader, window))
         warn_damage(reader)
-        return contents(reader, window, choices, streams, references)
+        return contents(reader, window, choices, streams, references, gnss_fixes(reader, window))
     finally:
         reader.close()
 

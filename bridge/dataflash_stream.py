@@ -15,6 +15,11 @@ before its time — among the MAG samples of the earlier stretches (only their l
 while time goes forward), of its own stretch and of the next one, so a MAG message logged a
 little after IMU messages of later time is still found. On a log whose time only goes
 forward that is exactly ``scan``'s answer (a test holds it to it for many stretch sizes).
+
+GNSS fixes (:func:`bridge.dataflash.gnss_fixes`): each GPS message's GPA follows it within
+:data:`~bridge.dataflash.GPA_WITHIN` messages, so it is looked for in the GPS's stretch and the
+next one, and every stretch but the last holds at least that many messages (a stretch shorter
+than ``chunk_bytes`` would otherwise be too few messages). The fixes are then ``scan``'s.
 """
 
 from __future__ import annotations
@@ -56,8 +61,8 @@ class DataFlashStream:
             first = r.take()
             self.choices: Choices = dataflash.choose(r, first)
             self._pending = self._next_window()
-            self.first_chunk, streams, references = self._decode(first, self._pending, log_ignored=True)
-            self.prefix = dataflash.contents(r, first, self.choices, streams, references)
+            self.first_chunk, streams, references, fixes = self._decode(first, self._pending, log_ignored=True)
+            self.prefix = dataflash.contents(r, first, self.choices, streams, references, fixes)
         except BaseException:
             r.close()
             raise
@@ -70,7 +75,7 @@ class DataFlashStream:
             while self._pending is not None:
                 window = self._pending
                 self._pending = self._next_window()
-                chunk, _, _ = self._decode(window, self._pending)
+                chunk, _, _, _ = self._decode(window, self._pending)
                 self.reader.release(self._pending.start if self._pending is not None else window.start)
                 yield chunk
         finally:
@@ -80,7 +85,10 @@ class DataFlashStream:
         r = self.reader
         if r.done:
             return None
+        start = r.stats.messages
         r.index_to(r.pos + self._chunk_bytes)
+        while not r.done and r.stats.messages - start < dataflash.GPA_WITHIN:
+            r.index_to(r.pos + self._chunk_bytes)
         dataflash.tlog_stats(r.stats, self.stats)
         return r.take()
 
@@ -103,8 +111,10 @@ class DataFlashStream:
         if held_t.size:
             k = held_t.size - 1 - int(np.argmax(held_t[::-1]))
             self._mag_before = (held_t[k:k + 1], held_g[k:k + 1])
+        fixes = dataflash.gnss_fixes(r, window, lookahead)
+        gnss = {self.choices.sysid: fixes} if len(fixes) else {}
         dataflash.tlog_stats(r.stats, self.stats)
-        return self._chunk(streams, references, r.pos), streams, references
+        return self._chunk(streams, references, r.pos, gnss), streams, references, fixes
 
     def _finish(self) -> None:
         """Close the reader (once): after the last chunk, with the stats complete and the damage

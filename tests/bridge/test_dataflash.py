@@ -238,7 +238,10 @@ def test_real_log_replay_against_sim_truth_and_att(replay_11mb):
     assert s["truncated_tail"] and s["samples_used"] == s["samples_read"] > 35_000
     truth, vehicle = s["compare"]["truth"], s["compare"]["vehicle"]
     assert truth["reference"] == "SIM" and vehicle["reference"] == "ATT"
-    assert s["declination_source"] == "none (0)"  # COMPASS_AUTODEC: the learned value is not in the log
+    # COMPASS_AUTODEC: the learned value is not in the log; the GPS fixes give the WMM's (the sim's
+    # field is ArduPilot's own IGRF table, 12.797°).
+    assert s["declination_source"] == "World Magnetic Model at the first fix"
+    assert s["declination_deg"] == pytest.approx(12.797, abs=0.2)
     assert truth["samples"] > 300 and vehicle["samples"] > 300
     # Roll and pitch: measured 0.6-1.1° RMS on this part of the flight (takeoff and yaw turns).
     assert truth["roll_rms_deg"] < 2.0 and truth["pitch_rms_deg"] < 2.0

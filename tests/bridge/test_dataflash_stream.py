@@ -1,7 +1,8 @@
 """DataFlash logs read stretch by stretch (bridge.dataflash_stream) against the whole-log read
-(dataflash.scan): the same samples, held magnetometer, references and stats for any stretch size,
-on hand-made logs (MAG logged before or after later IMU messages, damaged, cut off, old IMU2
-types) and the shared SITL log; and a replay that streams gives the whole log's numbers."""
+(dataflash.scan): the same samples, held magnetometer, references, GNSS fixes and stats for any
+stretch size, on hand-made logs (MAG logged before or after later IMU messages, GPS + GPA of two
+receivers, damaged, cut off, old IMU2 types) and the shared SITL log; and a replay that streams
+gives the whole log's numbers."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from hypothesis import strategies as st
 from bridge import dataflash, replay
 from bridge.dataflash_stream import DataFlashStream
 from bridge.errors import InputError
+from estimator.gnss import GnssFixes
 from tests.bridge.damage import OPS, mangle
 from tests.bridge.onboard_logs import TYPES, fmt_message, hand_made_bin, message, message_length, old_imu_types_bin
 
@@ -48,11 +50,27 @@ def damaged_bin() -> bytes:
     return bytes(data[:log.imu_offsets[-1] + 17])  # cut inside the last IMU message
 
 
+def damaged_gps_bin() -> bytes:
+    """GPS + GPA of two receivers; a GPA's type byte corrupted (its GPS has no GPA then), a GPS
+    overwritten, a block of noise over a GPS/GPA pair, cut inside a GPA."""
+    data = bytearray(hand_made_bin(n_imu=3000, seed=5, gps=True).data)
+    gps, gpa = bytes([0xA3, 0x95, TYPES["GPS"][0]]), bytes([0xA3, 0x95, TYPES["GPA"][0]])
+    starts = [i for i in range(len(data)) if data.startswith(gpa, i)]
+    data[starts[3] + 2] = TYPES["ATT"][0]
+    at = data.find(gps, starts[10])
+    data[at + 3:at + 30] = np.random.default_rng(3).integers(0, 0xA3, 27, dtype=np.uint8).tobytes()
+    at = data.find(gps, starts[20])
+    data[at:at + 60] = np.random.default_rng(4).integers(0, 0xA3, 60, dtype=np.uint8).tobytes()
+    return bytes(data[:starts[-2] + 20])
+
+
 LOGS = {
     "hand made": lambda: hand_made_bin(n_imu=1500).data,
     "late MAG": late_mag_bin,
     "old IMU2 types": lambda: old_imu_types_bin(300),
     "damaged and cut": damaged_bin,
+    "GPS two receivers": lambda: hand_made_bin(n_imu=2400, gps=True).data,
+    "GPS damaged": damaged_gps_bin,
 }
 
 
@@ -61,13 +79,18 @@ def streamed(path: Path, decide: int, chunk: int) -> tuple[DataFlashStream, dict
     stream = DataFlashStream(path, None, decide, chunk)
     streams: dict = {}
     refs: dict = {}
+    gnss: dict = {}
     for c in [stream.first_chunk, *stream.chunks()]:
         for key, arrays in c.streams.items():
             streams.setdefault(key, []).append(arrays)
         for key, arrays in c.references.items():
             refs.setdefault(key, []).append(arrays)
+        for sysid, fixes in c.gnss.items():
+            assert len(fixes)  # a chunk without fixes has no entry
+            gnss.setdefault(sysid, []).append(fixes)
     join = {key: [np.concatenate(p) for p in zip(*parts, strict=True)] for key, parts in streams.items()}
     join_refs = {key: [np.concatenate(p) for p in zip(*parts, strict=True)] for key, parts in refs.items()}
+    stream.gnss = {sysid: GnssFixes.concatenate(parts) for sysid, parts in gnss.items()}
     return stream, join, join_refs
 
 
@@ -92,6 +115,10 @@ def assert_streamed_equals_scan(path: Path, decide: int, chunk: int,
         np.testing.assert_array_equal(ordinal, track.record_index)
         np.testing.assert_array_equal(t, track.t_usec)
         np.testing.assert_array_equal(q, np.asarray(track.q_nb).reshape(-1, 4))
+    assert list(stream.gnss) == list(whole.gnss)
+    for sysid, fixes in stream.gnss.items():
+        for name in GnssFixes.__dataclass_fields__:
+            np.testing.assert_array_equal(getattr(fixes, name), getattr(whole.gnss[sysid], name), err_msg=name)
     assert stream.stats == whole.stats
     if params is None:
         assert stream.prefix.params == whole.params  # every PARM of these logs comes first
@@ -143,7 +170,7 @@ def test_shared_sitl_log_streamed(shared_data, tmp_path) -> None:
 def test_replay_of_a_streamed_bin_equals_the_whole_read(tmp_path) -> None:
     path = tmp_path / "flight.bin"
     path.write_bytes(hand_made_bin(n_imu=6000).data)
-    args = argparse.Namespace(imu="auto", no_mag=False, mode="fused", literal_tuning="dynamic",
+    args = argparse.Namespace(imu="auto", no_mag=False, mode="fused", no_gnss=False, literal_tuning="dynamic",
                               declination_deg=None, calib=None)
     whole = replay.replay_file(str(path), args, None)
     parts = replay.replay_file(str(path), args, None, chunk_bytes=3000, decide_bytes=20_000)
@@ -154,7 +181,7 @@ def test_replay_of_a_streamed_bin_equals_the_whole_read(tmp_path) -> None:
         np.testing.assert_array_equal(parts.references[key].q_nb, whole.references[key].q_nb)
 
 
-_BASE = hand_made_bin(n_imu=3000, seed=9).data
+_BASE = hand_made_bin(n_imu=3000, seed=9, gps=True).data  # with GPS + GPA: the fuzz reaches the GNSS path
 
 
 @settings(max_examples=40, deadline=None)
