@@ -9,6 +9,14 @@ Read with pyulog (PX4's own parser); topics used (all timestamps µs since boot)
   its time (zeros before the first), never a later one.
 * ``vehicle_attitude`` (q, w first, body FRD → NED) → the vehicle reference (kind
   ``vehicle_attitude``); ``vehicle_attitude_groundtruth`` (PX4 SITL) → truth.
+* GNSS receiver fixes (:func:`gnss_fixes`): ``sensor_gps`` or ``vehicle_gps_position``, instance 0
+  — whichever the log holds more messages of (``sensor_gps`` on a tie). ``sensor_gps`` is the
+  receiver driver's output; ``vehicle_gps_position`` is PX4's copy of the selected receiver's
+  (or, with several receivers and blending on, their blend; in logs before v1.14 the driver's
+  own topic) — receiver data either way, never the EKF's ``vehicle_global_position`` /
+  ``vehicle_local_position``. PX4's default logger profile writes ``sensor_gps`` at 1 Hz and
+  ``vehicle_gps_position`` at 5 Hz: in the shared v1.15 logs the latter holds every sample of
+  the former, bit for bit, and five times as many.
 * parameters (initial values, then changes): ``EKF2_MAG_DECL`` (degrees in PX4 v1.15), ``MAV_SYS_ID``.
 
 A sample's record index is its timestamp (ULog data are written in time order); it orders
@@ -38,6 +46,7 @@ from bridge.dataflash import hold_latest
 from bridge.errors import InputError
 from bridge.imu_messages import ONBOARD_BY_NAME, RawStream
 from bridge.tlog import TlogStats
+from estimator.gnss import GnssFixes
 
 logger = logging.getLogger(__name__)
 
@@ -46,8 +55,9 @@ HEADER_LEN = 16
 SYNC = b"\x2f\x73\x13\x20\x25\x0c\xbb\x12"
 MESSAGE_TYPES = frozenset(b"BFIMPQARDLCSO")
 MAX_MESSAGE_SIZE = 10000  # pyulog's bound
+GNSS_TOPICS = ("sensor_gps", "vehicle_gps_position")
 TOPICS = ["sensor_combined", "vehicle_magnetometer", "sensor_mag", "vehicle_attitude",
-          "vehicle_attitude_groundtruth"]
+          "vehicle_attitude_groundtruth", *GNSS_TOPICS]
 
 
 def is_ulog(head: bytes) -> bool:
@@ -213,7 +223,60 @@ def scan(path: str | os.PathLike[str], progress: Callable[[int], None] | None = 
         logger.info("%s: the logger dropped data %d times (%d ms in all)", path, len(ulog.dropouts),
                     sum(d.duration for d in ulog.dropouts))
     numeric = {(sysid, k): float(v) for k, v in params.items() if isinstance(v, int | float)}
-    return LogContents(path, stats, 0, counts, streams, references, numeric)
+    fixes = gnss_fixes(topics)
+    gnss = {sysid: fixes} if fixes is not None and len(fixes) else {}
+    return LogContents(path, stats, 0, counts, streams, references, numeric, gnss)
+
+
+def gnss_fixes(topics: dict) -> GnssFixes | None:
+    """The receiver's fixes from ``sensor_gps`` or ``vehicle_gps_position`` (instance 0; the one
+    with more messages), in log order; None when the log has neither.
+
+    Fields (PX4 ``msg/SensorGps.msg``): position as ``latitude_deg``/``longitude_deg`` (float64
+    deg)/``altitude_msl_m`` (float64 m) in logs from v1.14 on, ``lat``/``lon`` (int 1e-7 deg) and
+    ``alt`` (int mm) before; ``vel_n_m_s``/``vel_e_m_s``/``vel_d_m_s`` (NaN where ``vel_ned_valid``
+    is false); ``eph``/``epv`` (m, 1σ-like accuracies) → h_acc/v_acc; ``s_variance_m_s`` (the
+    speed accuracy in m/s, despite its name) → speed_acc; an accuracy of 0 is NaN. Times (µs
+    since boot): arrival = ``timestamp`` (when published), sample = ``timestamp_sample`` where the
+    topic has it and it is nonzero (the shared logs log 0), else ``timestamp``; ``time_utc_usec``
+    → utc_usec (0 = unknown).
+    """
+    candidates = [(len(d["timestamp"]), -k, d) for k, name in enumerate(GNSS_TOPICS)
+                  if (d := topics.get((name, 0))) is not None and len(d["timestamp"])]
+    if not candidates:
+        return None
+    d = max(candidates, key=lambda c: c[:2])[2]
+    n = len(d["timestamp"])
+
+    def floats(name: str, per_unit: float = 1.0) -> NDArray[np.float64] | None:
+        return np.asarray(d[name]).astype(np.float64) / per_unit if name in d else None
+
+    def nonzero(name: str) -> NDArray[np.float64]:
+        v = floats(name)
+        return np.full(n, np.nan) if v is None else np.where(v != 0, v, np.nan)
+
+    lat = _first(n, floats("latitude_deg"), floats("lat", 1e7))
+    lon = _first(n, floats("longitude_deg"), floats("lon", 1e7))
+    alt = _first(n, floats("altitude_msl_m"), floats("alt", 1e3))
+    vel = np.column_stack([_first(n, floats(f"vel_{c}_m_s")) for c in "ned"])
+    if "vel_ned_valid" in d:
+        vel[np.asarray(d["vel_ned_valid"]) == 0] = np.nan
+    arrival = np.asarray(d["timestamp"]).astype(np.int64)
+    sample = np.asarray(d["timestamp_sample"]).astype(np.int64) if "timestamp_sample" in d else arrival
+    utc = np.asarray(d["time_utc_usec"]).astype(np.int64) if "time_utc_usec" in d else np.zeros(n, np.int64)
+    fix_type = np.asarray(d["fix_type"]).astype(np.int64) if "fix_type" in d else np.zeros(n, np.int64)
+    return GnssFixes(t_usec=np.where(sample != 0, sample, arrival), t_arrival_usec=arrival, fix_type=fix_type,
+                     lat_deg=lat, lon_deg=lon, alt_m=alt, vel_ned_m_s=vel, h_acc_m=nonzero("eph"),
+                     v_acc_m=nonzero("epv"), speed_acc_m_s=nonzero("s_variance_m_s"),
+                     receiver=np.zeros(n, np.int64), utc_usec=utc)
+
+
+def _first(n: int, *arrays: NDArray[np.float64] | None) -> NDArray[np.float64]:
+    """The first of ``arrays`` that is there, else (n,) NaN."""
+    for a in arrays:
+        if a is not None:
+            return a
+    return np.full(n, np.nan)
 
 
 def _held_mag(topics: dict, t_query: NDArray[np.int64]) -> NDArray[np.float64]:

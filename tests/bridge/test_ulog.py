@@ -97,7 +97,10 @@ def test_replay_px4_sitl_declination_from_ekf2_mag_decl(sitl, tmp_path):
                            "--no-progress")
     assert rc == 0, err
     s = json.loads((tmp_path / "s.json").read_text())
-    assert s["declination_source"] == "log EKF2_MAG_DECL" and s["declination_deg"] == pytest.approx(3.3231)
+    # EKF2_DECL_TYPE 7 asks for the lookup, and the log has GNSS fixes (vehicle_gps_position): the WMM
+    # at the first fix (3.43°) comes before the logged EKF2_MAG_DECL (3.3231°, what PX4 looked up).
+    assert s["declination_source"] == "World Magnetic Model at the first fix"
+    assert s["declination_deg"] == pytest.approx(3.3231, abs=0.2)
     assert s["compare"]["vehicle"]["total_rms_deg"] < 1.0  # measured 0.43°
     rc, out2, _ = run_cli("replay", tmp_path / "o.tlog", "--no-progress")
     assert rc == 0 and "HIGHRES_IMU" in out2 and "7783 of 7783" in out2
@@ -169,6 +172,11 @@ def test_mangled_ulogs_read_or_fail_in_one_line(tmp_path, sitl_head, seed, ops, 
     for s in log.streams.values():
         t, values, _ = s.arrays()
         assert t.shape[0] == values.shape[0] and values.shape[1] == 9
+    for fixes in log.gnss.values():  # the head holds ~110 GNSS fixes (vehicle_gps_position)
+        n = len(fixes)
+        assert n and fixes.vel_ned_m_s.shape == (n, 3)
+        assert all(getattr(fixes, name).shape[0] == n for name in type(fixes).__dataclass_fields__)
+        assert fixes.t_usec.dtype == fixes.utc_usec.dtype == np.int64
 
 
 def test_a_corrupted_header_running_past_the_end_in_the_definitions_is_an_error_not_a_hang(sitl, tmp_path):
