@@ -25,7 +25,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from bridge import calibfile, cli, replay, units
+from bridge import calibfile, cli, replay, simulation, units
 from bridge.tlog import TlogReader
 from calib.model import Calibration
 from estimator.ar_model import GyroAxisModel
@@ -33,8 +33,9 @@ from estimator.attitude import GyroModel
 
 REPO = Path(__file__).resolve().parents[2]
 CSV_HEADER = "time_usec,qw,qx,qy,qz,roll_deg,pitch_deg,yaw_deg,p_rad_s,q_rad_s,r_rad_s"
-SIM_DECLINATION_DEG = 12.797  # the simulated field's declination (ArduPilot SITL's home, CMAC)
-FLIGHT_ARGS = ("--scenario", "flight", "--duration", "25", "--circle-s", "0", "--rate-hz", "100")
+SIM_DECLINATION_DEG = simulation.earth_field_at().declination_deg  # the simulated field's (WMM at CMAC)
+# (no receiver: these tests are about the IMU path; aided replays have tests of their own)
+FLIGHT_ARGS = ("--scenario", "flight", "--duration", "25", "--circle-s", "0", "--rate-hz", "100", "--no-gnss")
 STATIONARY_ARGS = ("--scenario", "stationary", "--duration", "3", "--rate-hz", "100")
 
 
@@ -513,8 +514,8 @@ def test_declination_shifts_yaw_only(turntable_log: Path, tmp_path: Path) -> Non
     assert (s0["declination_source"], s10["declination_deg"]) == ("--declination-deg", 10.0)
     np.testing.assert_allclose(wrap_deg(ten[:, 7] - zero[:, 7]), 10.0, atol=2e-6)
     np.testing.assert_allclose(ten[:, 5:7], zero[:, 5:7], atol=2e-6)
-    # the log's COMPASS_DEC (the simulated field's) makes the heading true: 12.8° better than 0
-    assert s0["compare"]["truth"]["yaw_rms_deg"] > 12.0
+    # the log's COMPASS_DEC (the simulated field's) makes the heading true: 12.7° better than 0
+    assert s0["compare"]["truth"]["yaw_rms_deg"] > 11.5
     _, s_log = replay_csv(turntable_log, tmp_path, "dlog")
     assert s_log["declination_source"] == "log COMPASS_DEC" and s_log["compare"]["truth"]["yaw_rms_deg"] < 1.5
 
