@@ -36,7 +36,8 @@ Measurements, each as sequential scalar updates (diagonal R), Joseph form:
   ``mag_rate_hz``, when the field's norm and dip match the reference (norm learned at the
   start, dip from the World Magnetic Model once a fix has placed the vehicle) and the
   innovation passes its gate.
-* **Unaided** (before the first fix, and after ``gnss_timeout_s`` without an accepted one):
+* **Unaided** (after ``gnss_timeout_s`` without an accepted fix; the estimator runs the
+  ``fused`` filter before the first fix and starts this one from it):
   velocity and position are frozen and decoupled, and once per epoch the mean specific force
   measures the tilt as an attitude-and-heading filter would: z = (−g_n − f̄_n)_xy =
   (−[f̄_n]×·δθ − R_nb·δb_a)_xy. When a fix returns, velocity and position restart from it.
@@ -180,9 +181,10 @@ class Start:
     gyro_bias_rad_s: NDArray[np.float64]
     has_heading: bool
     bias_from_rest: bool
-    mag_ref_b: NDArray[np.float64] | None  # the rest window's mean field (body), any unit
+    mag_norm_dip: tuple[float, float] | None  # the reference field's norm (any unit) and dip (rad)
     declination_rad: float
     declination_known: bool  # False: take it from the World Magnetic Model at the first fix
+    bias_cov: NDArray[np.float64] | None = None  # (3, 3) (rad/s)² of the bias, when known (else from the params)
 
 
 class AidedFilter:
@@ -211,7 +213,7 @@ class AidedFilter:
         P = np.zeros((N_STATES, N_STATES))
         P[0, 0] = P[1, 1] = (p.tilt_sigma_init_deg * DEG) ** 2
         P[2, 2] = yaw_sigma**2
-        P[BG, BG] = np.eye(3) * bias_sigma**2
+        P[BG, BG] = np.eye(3) * bias_sigma**2 if s.bias_cov is None else s.bias_cov
         P[BA, BA] = np.eye(3) * p.accel_bias_sigma_m_s2**2
         self.P = P
         self.t_usec = t_usec
@@ -222,9 +224,8 @@ class AidedFilter:
         self.declination_known = s.declination_known
         self.expected_dip: float | None = None
         self.mag_norm_ref: float | None = None
-        if s.mag_ref_b is not None and np.any(s.mag_ref_b):
-            self.mag_norm_ref, dip = field_norm_dip(quat.rotate(self.q, s.mag_ref_b))
-            self.expected_dip = dip
+        if s.mag_norm_dip is not None:
+            self.mag_norm_ref, self.expected_dip = s.mag_norm_dip
         self.heading_known = s.has_heading
         self.last_accept_usec = t_usec
         self.pos_reject_since: int | None = None
@@ -384,6 +385,8 @@ class AidedFilter:
             self.place(lat, lon, alt, int(fixes.utc_usec[k]))
         t_fix = int(fixes.t_usec[k])
         then = self._state_at(t_fix)
+        if then is None and not self.aided:  # unaided, velocity and position stand still: any time will do
+            then = self.history[0][1].copy(), self.history[0][2].copy()
         if then is None:
             c.fixes_stale += 1
             return

@@ -293,8 +293,10 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_lat, f_lon, f_alt, 
     if t_fix >= hist[newest, 0]:
         row_a, row_b, a = newest, newest, 0.0
     elif t_fix < hist[hs[0], 0]:
-        counts[C_STALE] += 1
-        return
+        if sc[_S_AIDED] != 0.0:
+            counts[C_STALE] += 1
+            return
+        row_a, row_b, a = hs[0], hs[0], 0.0  # unaided, velocity and position stand still: any time will do
     else:
         m = hs[1] - 1
         while m > 0 and hist[(hs[0] + m - 1) % size, 0] > t_fix:

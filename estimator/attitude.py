@@ -435,10 +435,8 @@ class AttitudeEstimator:
         al = alignment.align(sums[_SUM_ACCEL] / n, mag_mean, self.declination_rad)
         self.summary = AlignmentSummary(al, n, ended_by_motion, bias.copy(), from_rest)
         if p.mode == "aided":
-            start = aided.Start(al.q_nb, bias.copy(), al.has_heading, from_rest, mag_mean, self.declination_rad,
-                                p.declination_known or self._place is not None)
-            phase2 = _CompiledAided if self.engine == "compiled" else _ReferenceAided
-            self._phase2 = phase2(p, self.model, start, self._t_prev, self._place)
+            self._phase2 = _AidedPhase2(p, self.model, self.summary, mag_mean, self.declination_rad,
+                                        p.declination_known or self._place is not None, self._place, self.engine)
             self._phase2.receive(self._pending)
             self._pending = GnssFixes.empty()
             return
@@ -525,91 +523,154 @@ class _ReferencePhase2:
             bias[k] = self.bias_rad_s
 
 
-class _CompiledAided:
-    """Aided phase 2 on the compiled engine (:class:`aided_batch.AidedState`); the output rates
-    through the per-axis rate filters, as in fused mode."""
+class _AidedPhase2:
+    """Aided phase 2: the fused filter until the first usable fix has arrived, then the GNSS-aided
+    filter (:mod:`estimator.aided`), started from the fused state — its attitude, gyro bias and
+    the bias covariance — after the first sample stamped at or after that fix's arrival; the
+    fixes received so far go to it then. Without a fix the output is fused mode's, bit for bit.
+    The output rates go through the per-axis rate filters, as in fused mode.
 
-    def __init__(self, p: EstimatorParams, model: GyroModel, start: aided.Start, t_usec: int,
-                 place: tuple[float, float, float, int] | None) -> None:
-        self._kalman = kalman.BatchFilter(p.designs(model))
-        self._state = aided_batch.AidedState(p.aided, p.use_mag, p.gravity_m_s2, p.decimal_year, start, t_usec)
-        if place is not None:
-            self._state.place(*place)
+    engine "compiled": :class:`fusion_batch.FusionState`, :class:`aided_batch.AidedState`, the
+    batch rate filter; "reference": :class:`fusion.FusionFilter`, :class:`aided.AidedFilter`,
+    filterpy per axis, sample by sample.
+    """
+
+    def __init__(self, p: EstimatorParams, model: GyroModel, summary: AlignmentSummary,
+                 mag_mean: NDArray[np.float64] | None, declination_rad: float, declination_known: bool,
+                 place: tuple[float, float, float, int] | None, engine: str) -> None:
+        self._p = p
+        self._compiled = engine == "compiled"
+        f = _start_fusion(p, summary, mag_mean, declination_rad)
+        self._fusion: fusion.FusionFilter | fusion_batch.FusionState = (fusion_batch.FusionState(f) if self._compiled
+                                                                         else f)
+        if self._compiled:
+            self._kalman = kalman.BatchFilter(p.designs(model))
+        else:
+            self._filters = [kalman.AxisFilter(d) for d in p.designs(model)]
+        self._declination = declination_rad
+        self._declination_known = declination_known
+        self._place = place
+        self._bias_from_rest = summary.bias_from_rest
+        al = summary.alignment
+        self._mag_norm_dip = (aided.field_norm_dip(quat.rotate(al.q_nb, mag_mean))
+                              if mag_mean is not None and np.any(mag_mean) else None)
+        self._aided: aided.AidedFilter | aided_batch.AidedState | None = None
+        self._pending: list[GnssFixes] = []  # fixes received while fused
+        self._bias = summary.bias_rad_s.copy()
 
     @property
     def bias_rad_s(self) -> NDArray[np.float64]:
-        return self._state.bias_rad_s
+        if self._aided is not None:
+            return self._aided.bias_rad_s if self._compiled else self._aided.bg.copy()
+        return np.array(self._fusion.bias, dtype=np.float64)
 
     @property
     def counts(self) -> aided.AidedCounts:
-        return self._state.counts
+        if self._aided is None:
+            return aided.AidedCounts()
+        return self._aided.counts
 
     @property
     def declination_rad(self) -> float:
-        return self._state.declination_rad
+        if self._aided is None:
+            return self._declination
+        return self._aided.declination_rad if self._compiled else self._aided.declination
 
     def receive(self, gnss: GnssFixes) -> None:
-        self._state.receive(gnss)
+        if not len(gnss):
+            return
+        if self._aided is None:
+            self._pending.append(gnss)
+        elif self._compiled:
+            self._aided.receive(gnss)
+        else:
+            self._pending.append(gnss)
 
     def run_into(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
                  mag: NDArray[np.float64], dt: NDArray[np.float64], q: NDArray[np.float64], rate: NDArray[np.float64],
                  innov: NDArray[np.float64], bias: NDArray[np.float64]) -> None:
-        self._state.run_into(t, gyro, accel, mag, dt, q, bias)
-        self._kalman.run_into(gyro - bias, dt, rate, innov)
+        n = t.size
+        k = 0
+        if self._aided is None:
+            cut = self._handover_row(t)
+            k = min(cut + 1, n)
+            self._run_fused(gyro[:k], accel[:k], mag[:k], dt[:k], q[:k], bias[:k])
+            if cut < n:
+                self._hand_over(int(t[cut]), q[cut], bias[cut])
+        if k < n:
+            self._run_aided(t[k:], gyro[k:], accel[k:], mag[k:], dt[k:], q[k:], bias[k:])
+        if self._compiled:
+            self._kalman.run_into(gyro - bias, dt, rate, innov)
+        else:
+            for i in range(n):
+                rate[i] = [a.step(z, float(dt[i])) for a, z in zip(self._filters, gyro[i] - bias[i], strict=True)]
+                innov[i] = [a.innovation for a in self._filters]
 
+    def _handover_row(self, t: NDArray[np.int64]) -> int:
+        """The first row stamped at or after the arrival of the first usable fix received (t.size: none)."""
+        for part in self._pending:
+            usable = np.flatnonzero(part.usable())
+            if usable.size:
+                return int(np.searchsorted(t, part.t_arrival_usec[usable[0]], side="left"))
+        return t.size
 
-class _ReferenceAided:
-    """Aided phase 2 sample by sample on :class:`aided.AidedFilter`; the output rates through
-    filterpy's per-axis filters, as in fused mode."""
+    def _run_fused(self, gyro, accel, mag, dt, q, bias) -> None:
+        if not dt.size:
+            return
+        f = self._fusion
+        if self._compiled:
+            f.run_into(gyro, accel, mag, dt, q, bias)
+            return
+        use_mag = self._p.use_mag
+        for i in range(dt.size):
+            f.update(gyro[i], accel[i], mag[i] if use_mag else None, float(dt[i]))
+            q[i] = f.q_nb
+            bias[i] = f.bias
 
-    def __init__(self, p: EstimatorParams, model: GyroModel, start: aided.Start, t_usec: int,
-                 place: tuple[float, float, float, int] | None) -> None:
-        self._filters = [kalman.AxisFilter(d) for d in p.designs(model)]
-        self._filter = f = aided.AidedFilter(p.aided, p.use_mag, p.gravity_m_s2, p.decimal_year)
-        f.start(start, t_usec)
-        if place is not None:
-            f.place(*place)
-        self._fixes: list[GnssFixes] = []
-        self._use_mag = p.use_mag
+    def _hand_over(self, t_usec: int, q_nb: NDArray[np.float64], bias_rad_s: NDArray[np.float64]) -> None:
+        """Start the aided filter from the fused state after the sample stamped ``t_usec``."""
+        p = self._p
+        f = self._fusion
+        bias_cov = np.array(f.p if self._compiled else f.bias_p, dtype=np.float64)
+        heading_known = bool(f.scal[2]) if self._compiled else f.heading_known
+        start = aided.Start(q_nb.copy(), bias_rad_s.copy(), heading_known, self._bias_from_rest, self._mag_norm_dip,
+                            self._declination, self._declination_known, bias_cov)
+        if self._compiled:
+            self._aided = aided_batch.AidedState(p.aided, p.use_mag, p.gravity_m_s2, p.decimal_year, start, t_usec)
+        else:
+            self._aided = aided.AidedFilter(p.aided, p.use_mag, p.gravity_m_s2, p.decimal_year)
+            self._aided.start(start, t_usec)
+        if self._place is not None:
+            self._aided.place(*self._place)
+        if self._compiled:
+            for part in self._pending:
+                self._aided.receive(part)
+            self._pending = []
 
-    @property
-    def bias_rad_s(self) -> NDArray[np.float64]:
-        return self._filter.bg.copy()
-
-    @property
-    def counts(self) -> aided.AidedCounts:
-        return self._filter.counts
-
-    @property
-    def declination_rad(self) -> float:
-        return self._filter.declination
-
-    def receive(self, gnss: GnssFixes) -> None:
-        if len(gnss):
-            self._fixes.append(gnss)
-
-    def run_into(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
-                 mag: NDArray[np.float64], dt: NDArray[np.float64], q: NDArray[np.float64], rate: NDArray[np.float64],
-                 innov: NDArray[np.float64], bias: NDArray[np.float64]) -> None:
-        f = self._filter
-        fixes = GnssFixes.concatenate(self._fixes)
+    def _run_aided(self, t, gyro, accel, mag, dt, q, bias) -> None:
+        if self._compiled:
+            self._aided.run_into(t, gyro, accel, mag, dt, q, bias)
+            return
+        f = self._aided
+        fixes = GnssFixes.concatenate(self._pending)
         j = 0
-        for k in range(dt.size):
-            f.update(int(t[k]), gyro[k], accel[k], mag[k] if self._use_mag else None, float(dt[k]))
-            while j < len(fixes) and fixes.t_arrival_usec[j] <= t[k]:
+        use_mag = self._p.use_mag
+        for i in range(dt.size):
+            f.update(int(t[i]), gyro[i], accel[i], mag[i] if use_mag else None, float(dt[i]))
+            while j < len(fixes) and fixes.t_arrival_usec[j] <= t[i]:
                 f.fix(fixes, j)
                 j += 1
-            q[k] = f.q
-            bias[k] = f.bg
-            rate[k] = [a.step(z, float(dt[k])) for a, z in zip(self._filters, gyro[k] - f.bg, strict=True)]
-            innov[k] = [a.innovation for a in self._filters]
-        self._fixes = [fixes.take(slice(j, None))] if j < len(fixes) else []
+            q[i] = f.q
+            bias[i] = f.bg
+        self._pending = [fixes.take(slice(j, None))] if j < len(fixes) else []
 
 
-def _start_fusion(p: EstimatorParams, summary: AlignmentSummary, mag_mean: NDArray[np.float64] | None
-                  ) -> fusion.FusionFilter:
-    """The fused filter, started from the window's alignment, bias and field."""
-    f = fusion.FusionFilter(p.fusion, declination_rad=p.declination_rad, use_mag=p.use_mag)
+def _start_fusion(p: EstimatorParams, summary: AlignmentSummary, mag_mean: NDArray[np.float64] | None,
+                  declination_rad: float | None = None) -> fusion.FusionFilter:
+    """The fused filter, started from the window's alignment, bias and field (declination: the
+    parameter's unless given)."""
+    f = fusion.FusionFilter(p.fusion, declination_rad=p.declination_rad if declination_rad is None else declination_rad,
+                            use_mag=p.use_mag)
     sigma = p.fusion.bias_sigma_rest_deg_s if summary.bias_from_rest else p.fusion.bias_sigma_init_deg_s
     f.start(summary.alignment.q_nb, summary.bias_rad_s, summary.alignment.has_heading,
             bias_sigma_rad_s=np.deg2rad(sigma), mag_ref_gauss=mag_mean)

@@ -127,7 +127,7 @@ def test_structured_covariance_prediction_is_phi_p_phi_t(seed: int, is_aided: bo
 def test_covariance_stays_symmetric_and_positive() -> None:
     f = flight()
     est, _ = run(f, params(f))
-    P = est._phase2._state.P
+    P = est._phase2._aided.P
     np.testing.assert_array_equal(P, P.T)
     assert np.linalg.eigvalsh(P).min() > 0.0
 
@@ -193,6 +193,18 @@ def test_zero_nan_and_absurd_fixes_do_not_hurt() -> None:
     assert np.isfinite(res.q_nb).all()
     _, clean = run(f, params(f))
     assert inclination_heading_rms_deg(f, res.q_nb)[0] < 1.3 * inclination_heading_rms_deg(f, clean.q_nb)[0] + 0.02
+
+
+def test_without_a_fix_aided_is_fused_bit_for_bit() -> None:
+    f = flight(40.0, seed=1, circle_s=10.0)
+    _, no_fix = run(f, params(f), GnssFixes.empty())
+    _, fused = run(f, params(f, mode="fused"))
+    np.testing.assert_array_equal(no_fix.q_nb, fused.q_nb)
+    late = f.fixes.take(f.fixes.t_arrival_usec > f.meas.t_usec[0] + 25e6)  # the receiver comes up at 25 s
+    _, res = run(f, params(f), late)
+    first = int(np.searchsorted(f.meas.t_usec, late.t_arrival_usec[0]))
+    np.testing.assert_array_equal(res.q_nb[: first + 1], fused.q_nb[: first + 1])
+    assert not np.array_equal(res.q_nb[first + 1 :], fused.q_nb[first + 1 :])
 
 
 def test_an_outage_goes_unaided_and_aiding_restarts() -> None:
