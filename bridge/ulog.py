@@ -223,12 +223,12 @@ def scan(path: str | os.PathLike[str], progress: Callable[[int], None] | None = 
         logger.info("%s: the logger dropped data %d times (%d ms in all)", path, len(ulog.dropouts),
                     sum(d.duration for d in ulog.dropouts))
     numeric = {(sysid, k): float(v) for k, v in params.items() if isinstance(v, int | float)}
-    fixes = gnss_fixes(topics)
+    fixes = gnss_fixes(topics, params.get("EKF2_GPS_DELAY"))
     gnss = {sysid: fixes} if fixes is not None and len(fixes) else {}
     return LogContents(path, stats, 0, counts, streams, references, numeric, gnss)
 
 
-def gnss_fixes(topics: dict) -> GnssFixes | None:
+def gnss_fixes(topics: dict, receiver_delay_ms: float | None = None) -> GnssFixes | None:
     """The receiver's fixes from ``sensor_gps`` or ``vehicle_gps_position`` (instance 0; the one
     with more messages), in log order; None when the log has neither.
 
@@ -238,8 +238,10 @@ def gnss_fixes(topics: dict) -> GnssFixes | None:
     is false); ``eph``/``epv`` (m, 1σ-like accuracies) → h_acc/v_acc; ``s_variance_m_s`` (the
     speed accuracy in m/s, despite its name) → speed_acc; an accuracy of 0 is NaN. Times (µs
     since boot): arrival = ``timestamp`` (when published), sample = ``timestamp_sample`` where the
-    topic has it and it is nonzero (the shared logs log 0), else ``timestamp``; ``time_utc_usec``
-    → utc_usec (0 = unknown).
+    topic has it and it is nonzero (the shared logs log 0), else ``timestamp`` less the
+    receiver's delay the autopilot was configured with (``receiver_delay_ms``: EKF2_GPS_DELAY,
+    PX4's default 110 ms, the time from the receiver's measurement to its publication);
+    ``time_utc_usec`` → utc_usec (0 = unknown).
     """
     candidates = [(len(d["timestamp"]), -k, d) for k, name in enumerate(GNSS_TOPICS)
                   if (d := topics.get((name, 0))) is not None and len(d["timestamp"])]
@@ -265,7 +267,10 @@ def gnss_fixes(topics: dict) -> GnssFixes | None:
     sample = np.asarray(d["timestamp_sample"]).astype(np.int64) if "timestamp_sample" in d else arrival
     utc = np.asarray(d["time_utc_usec"]).astype(np.int64) if "time_utc_usec" in d else np.zeros(n, np.int64)
     fix_type = np.asarray(d["fix_type"]).astype(np.int64) if "fix_type" in d else np.zeros(n, np.int64)
-    return GnssFixes(t_usec=np.where(sample != 0, sample, arrival), t_arrival_usec=arrival, fix_type=fix_type,
+    delay_usec = (int(round(receiver_delay_ms * 1000.0)) if receiver_delay_ms is not None
+                  and np.isfinite(receiver_delay_ms) and 0.0 <= receiver_delay_ms <= 1000.0 else 0)
+    return GnssFixes(t_usec=np.where(sample != 0, sample, arrival - delay_usec), t_arrival_usec=arrival,
+                     fix_type=fix_type,
                      lat_deg=lat, lon_deg=lon, alt_m=alt, vel_ned_m_s=vel, h_acc_m=nonzero("eph"),
                      v_acc_m=nonzero("epv"), speed_acc_m_s=nonzero("s_variance_m_s"),
                      receiver=np.zeros(n, np.int64), utc_usec=utc)

@@ -69,6 +69,10 @@ def test_old_field_names() -> None:
     np.testing.assert_array_equal(f.alt_m, d["alt"] / 1e3)
     assert f.lat_deg[0] == 33.6416535 and f.alt_m[0] == 47.81
     np.testing.assert_array_equal(f.t_usec, f.t_arrival_usec)  # no timestamp_sample: the publish time
+    delayed = ulog.gnss_fixes({("vehicle_gps_position", 0): d}, receiver_delay_ms=110.0)  # EKF2_GPS_DELAY
+    np.testing.assert_array_equal(delayed.t_usec, f.t_arrival_usec - 110_000)
+    for absurd in (float("nan"), -5.0, 1e9):  # a corrupted parameter is no delay
+        np.testing.assert_array_equal(ulog.gnss_fixes({("vehicle_gps_position", 0): d}, absurd).t_usec, f.t_usec)
 
 
 def test_unknowns_zeros_and_invalid_velocity() -> None:
@@ -118,7 +122,9 @@ def test_cubeorange_flight_fixes(shared_data) -> None:
     assert (f.fix_type == 4).all() and f.usable().all()
     assert abs(f.lat_deg[0] - 33.64165) < 1e-4 and abs(f.lon_deg[0] + 117.8255) < 1e-4  # Irvine, California
     assert 40 < f.alt_m.min() and f.alt_m.max() < 70  # ~48 m MSL, a 10 m hop
-    np.testing.assert_array_equal(f.t_usec, f.t_arrival_usec)  # timestamp_sample logged as 0
+    # timestamp_sample logged as 0: the publish time less the receiver delay the autopilot assumes
+    assert log.params[(1, "EKF2_GPS_DELAY")] == 110.0
+    np.testing.assert_array_equal(f.t_usec, f.t_arrival_usec - 110_000)
     assert 0.5 < np.nanmin(f.h_acc_m) and np.nanmax(f.h_acc_m) < 2.0 and (f.v_acc_m > f.h_acc_m).all()
     assert np.nanmax(f.speed_acc_m_s) < 0.5
     assert np.nanmin(f.vel_ned_m_s[:, 2]) < -1.0  # the climb: down negative
