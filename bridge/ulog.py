@@ -264,7 +264,7 @@ def gnss_fixes(topics: dict, receiver_delay_ms: float | None = None) -> GnssFixe
     if "vel_ned_valid" in d:
         vel[np.asarray(d["vel_ned_valid"]) == 0] = np.nan
     arrival = np.asarray(d["timestamp"]).astype(np.int64)
-    sample = np.asarray(d["timestamp_sample"]).astype(np.int64) if "timestamp_sample" in d else arrival
+    sample = np.asarray(d["timestamp_sample"]).astype(np.int64) if "timestamp_sample" in d else np.zeros(n, np.int64)
     utc = np.asarray(d["time_utc_usec"]).astype(np.int64) if "time_utc_usec" in d else np.zeros(n, np.int64)
     fix_type = np.asarray(d["fix_type"]).astype(np.int64) if "fix_type" in d else np.zeros(n, np.int64)
     delay_usec = (int(round(receiver_delay_ms * 1000.0)) if receiver_delay_ms is not None

@@ -154,7 +154,7 @@ def test_px4_sitl_fixes(shared_data) -> None:
     assert usable.sum() == 423
     k = int(np.argmax(usable))
     assert abs(f.lat_deg[k] - 47.39774) < 1e-4 and abs(f.lon_deg[k] - 8.54559) < 1e-4  # PX4 SITL's Zurich home
-    assert (f.utc_usec == f.t_usec).all()  # SITL's boot clock is the wall clock
+    assert (f.utc_usec == f.t_arrival_usec).all()  # SITL's boot clock is the wall clock
 
 
 def test_2016_log_has_no_gps(shared_data) -> None:
