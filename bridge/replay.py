@@ -31,9 +31,8 @@ import math
 import os
 import sys
 
-import numpy as np
-
 from bridge import calibfile, gnss_messages, imu_messages, logformat, logscan, outputs, replay_stream, units
+from bridge.declination import NO_DECLINATION, WMM_AT_FIX, first_place, given_declination, resolve_mode
 from bridge.errors import ConfigError, InputError, MavattError
 from bridge.replay_chunks import Collected, Collector, Sink, close_all
 from bridge.sink_thread import SinkThread
@@ -45,8 +44,6 @@ logger = logging.getLogger(__name__)
 
 OUTPUT_FORMATS = (".csv", ".tlog", ".mcap")
 CLI_MODES = ("auto", *MODES)
-NO_DECLINATION = "none (0)"
-WMM_AT_FIX = "World Magnetic Model at the first fix"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -97,52 +94,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
-def _declination(args_deg: float | None, cal: Calibration | None, params: dict[tuple[int, str], float],
-                 sysid: int) -> tuple[float, str] | None:
-    """The declination (deg) and where it comes from, in SPEC §5's order up to the autopilot's
-    parameter; None when none of those gives it (the model at the first fix comes next).
-
-    ArduPilot logs COMPASS_DEC but, with its default COMPASS_AUTODEC = 1, never the value it
-    learned (the parameter stays 0): the parameter counts only with COMPASS_AUTODEC = 0 (or
-    when the log has no COMPASS_AUTODEC). PX4's EKF2_MAG_DECL (degrees) likewise, unless bit 0
-    of EKF2_DECL_TYPE asks for the lookup."""
-    if args_deg is not None:
-        return args_deg, "--declination-deg"
-    if cal is not None and cal.declination_deg is not None:
-        return cal.declination_deg, "calibration file"
-    compass_dec = params.get((sysid, "COMPASS_DEC"))
-    autodec = params.get((sysid, "COMPASS_AUTODEC"))
-    if compass_dec is not None and math.isfinite(compass_dec) and (autodec is None or autodec == 0):
-        return math.degrees(compass_dec), "log COMPASS_DEC"
-    ekf2_decl = params.get((sysid, "EKF2_MAG_DECL"))
-    decl_type = params.get((sysid, "EKF2_DECL_TYPE"))
-    if ekf2_decl is not None and math.isfinite(ekf2_decl) and (decl_type is None or not int(decl_type) & 1):
-        return ekf2_decl, "log EKF2_MAG_DECL"
-    return None
-
-
-def _first_place(fixes) -> tuple[float, float, float, int] | None:
-    """(lat°, lon°, alt m, UTC µs) of the first usable fix, the first with a date if any has one
-    (the World Magnetic Model needs it), or None."""
-    if fixes is None:
-        return None
-    usable = fixes.usable()
-    dated = np.flatnonzero(usable & (fixes.utc_usec > 0))
-    usable = dated if dated.size else np.flatnonzero(usable)
-    if not usable.size:
-        return None
-    i = int(usable[0])
-    return float(fixes.lat_deg[i]), float(fixes.lon_deg[i]), float(fixes.alt_m[i]), int(fixes.utc_usec[i])
-
-
-def resolve_mode(requested: str, no_gnss: bool, has_fix: bool) -> str:
-    """The estimator mode of a replay: ``auto`` is aided when the log has a 3-D fix, else fused;
-    ``--no-gnss`` turns auto and aided into fused."""
-    if requested in ("auto", "aided"):
-        return "fused" if no_gnss or (requested == "auto" and not has_fix) else "aided"
-    return requested
-
-
 def _raw_scale(cal: Calibration | None) -> units.RawScale:
     if cal is None or not cal.units.given:
         return units.ARDUPILOT_SCALE
@@ -167,11 +118,11 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
         log = logscan.StreamedLog(path, progress, decide_bytes, chunk_bytes)
         scale = _raw_scale(cal)
         setup = replay_stream.choose(log, args.imu, args.no_mag, scale)
-        place = _first_place(log.prefix.gnss.get(setup.sysid))
+        place = first_place(log.prefix.gnss.get(setup.sysid))
         mode = resolve_mode(args.mode, args.no_gnss, place is not None)
         log.decode_only(replay_stream.needed_msgids(setup) | (set(gnss_messages.GNSS_MSGIDS) if mode == "aided"
                                                                 else set()))
-        given = _declination(args.declination_deg, cal, log.prefix.params, setup.sysid)
+        given = given_declination(args.declination_deg, cal, log.prefix.params, setup.sysid)
         declination_known = given is not None
         if given is not None:
             declination_deg, declination_source = given

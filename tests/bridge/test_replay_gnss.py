@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from bridge import replay, simulation
+from bridge import declination, simulation
 
 FLIGHT = ("--scenario", "flight", "--duration", "60", "--rate-hz", "100", "--seed", "2", "--compass-autodec")
 
@@ -32,7 +32,7 @@ def test_auto_is_aided_with_a_fix_and_beats_fused(sim_log, run_mavatt, tmp_path:
     assert g["fixes_used"] + g["during_alignment"] + g["fixes_stale"] >= g["fixes_read"] - 2
     assert g["fixes_rejected"] == 0 and g["gnss_restarts"] == 1
     # true heading without flags: COMPASS_AUTODEC 1 (as ArduPilot's default) leaves the model at the fix
-    assert aided["declination_source"] == replay.WMM_AT_FIX
+    assert aided["declination_source"] == declination.WMM_AT_FIX
     assert aided["declination_deg"] == pytest.approx(simulation.earth_field_at().declination_deg, abs=0.01)
     t_a, t_f = aided["compare"]["truth"], fused["compare"]["truth"]
     tilt = lambda t: math.hypot(t["roll_rms_deg"], t["pitch_rms_deg"])  # noqa: E731
@@ -46,7 +46,7 @@ def test_a_log_without_fix_runs_fused(sim_log, run_mavatt, tmp_path: Path) -> No
     assert s["mode"] == "fused" and s["gnss"] is None
     forced = summary(run_mavatt, log, tmp_path, "aided", "--mode", "aided")
     assert forced["mode"] == "aided" and forced["gnss"]["fixes_read"] == 0
-    assert forced["declination_source"] in ("log COMPASS_DEC", replay.NO_DECLINATION)
+    assert forced["declination_source"] in ("log COMPASS_DEC", declination.NO_DECLINATION)
 
 
 def test_stdout_has_the_gnss_line(sim_log, run_mavatt) -> None:
@@ -66,8 +66,12 @@ def test_stdout_has_the_gnss_line(sim_log, run_mavatt) -> None:
     ({}, None),
 ])
 def test_declination_precedence_among_the_parameters(params: dict, expected) -> None:
-    assert replay._declination(None, None, {(1, k): v for k, v in params.items()}, 1) == expected
-    assert replay._declination(5.0, None, {(1, k): v for k, v in params.items()}, 1) == (5.0, "--declination-deg")
+    by_system = {(1, k): v for k, v in params.items()}
+    assert declination.given_declination(None, None, by_system, 1) == expected
+    assert declination.given_declination(5.0, None, by_system, 1) == (5.0, "--declination-deg")
+    if expected is not None:  # a live autopilot's parameters name their origin so
+        assert declination.given_declination(None, None, by_system, 1, "autopilot") == (
+            expected[0], expected[1].replace("log", "autopilot"))
 
 
 @pytest.mark.parametrize(("requested", "no_gnss", "has_fix", "mode"), [
@@ -75,4 +79,4 @@ def test_declination_precedence_among_the_parameters(params: dict, expected) -> 
     ("aided", False, False, "aided"), ("aided", True, True, "fused"), ("paper", False, True, "paper"),
 ])
 def test_resolve_mode(requested: str, no_gnss: bool, has_fix: bool, mode: str) -> None:
-    assert replay.resolve_mode(requested, no_gnss, has_fix) == mode
+    assert declination.resolve_mode(requested, no_gnss, has_fix) == mode
