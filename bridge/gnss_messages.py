@@ -19,7 +19,9 @@ mapped through the latest SYSTEM_TIME with a nonzero ``time_unix_usec``, else 0.
 
 The readers gather the fields of each record and the SYSTEM_TIME in force before it, then
 call :func:`fixes` once over the arrays: the per-frame reference scan and the bulk chunk scan
-compute the same numbers with the same operations, bit for bit.
+compute the same numbers with the same operations, bit for bit. :class:`PerMessageGnss` does
+the per-message bookkeeping (the per-frame scan, and ``serve``, which converts each fix as it
+arrives).
 
 Also here: :func:`gps_week_to_utc_usec` (GPS week and time of week → UTC), for DataFlash.
 """
@@ -95,6 +97,65 @@ def fixes(cols: dict[str, np.ndarray], receiver: NDArray[np.int64], arrival_usec
         receiver=np.asarray(receiver, np.int64), utc_usec=utc_usec)
     dropped = int(np.count_nonzero(~placed))
     return (out.take(placed) if dropped else out), dropped
+
+
+class PerMessageGnss:
+    """GPS_RAW_INT/GPS2_RAW/SYSTEM_TIME handled one decoded message at a time (a per-frame log scan,
+    a live link), with the numbers of the bulk scan: each fix's fields with the SYSTEM_TIME in force
+    when it came go through :func:`fixes`, the same operations on the same arrays.
+
+    Per system id it keeps the latest SYSTEM_TIME and the latest with a nonzero ``time_unix_usec``
+    (:meth:`system_time`). A fix is either gathered (:meth:`fix`, converted together by
+    :meth:`result` at the end of a scan) or converted at once (:meth:`one`, for a live link).
+    ``msg`` is a decoded pymavlink GPS_RAW_INT or GPS2_RAW (any object with the :data:`COLUMNS`
+    attributes).
+    """
+
+    def __init__(self) -> None:
+        self.latest: dict[int, tuple[int, int]] = {}  # sysid → the latest SYSTEM_TIME (unix µs, boot ms)
+        self.latest_known: dict[int, tuple[int, int]] = {}  # … with a nonzero time_unix_usec
+        self.rows: dict[int, list[tuple]] = {}  # sysid → (fields..., receiver, arrival, SYSTEM_TIMEs)
+
+    def system_time(self, sysid: int, unix_usec: int, boot_ms: int) -> None:
+        self.latest[sysid] = (unix_usec, boot_ms)
+        if unix_usec != 0:
+            self.latest_known[sysid] = (unix_usec, boot_ms)
+
+    def _row(self, sysid: int, msg, receiver: int, arrival_usec: int) -> tuple:
+        st, nz = self.latest.get(sysid), self.latest_known.get(sysid)
+        fields = tuple(int(getattr(msg, name)) for name in COLUMNS)
+        return (*fields, receiver, arrival_usec, *(st or (0, 0)), st is not None, *(nz or (0, 0)), nz is not None)
+
+    def fix(self, sysid: int, msg, receiver: int, arrival_usec: int) -> None:
+        """Gather one fix of system ``sysid`` (``receiver`` 0 or 1) that arrived at boot time
+        ``arrival_usec`` (µs) for :meth:`result`."""
+        self.rows.setdefault(sysid, []).append(self._row(sysid, msg, receiver, arrival_usec))
+
+    def one(self, sysid: int, msg, receiver: int, arrival_usec: int) -> GnssFixes | None:
+        """One fix as a one-fix :class:`GnssFixes` now (as :meth:`fix` then :meth:`result` would
+        give it), or None when it cannot be placed on the boot clock (a UNIX time with no
+        SYSTEM_TIME yet, or one with ``time_unix_usec`` 0)."""
+        out, dropped = _convert([self._row(sysid, msg, receiver, arrival_usec)])
+        return None if dropped else out
+
+    def result(self) -> tuple[dict[int, GnssFixes], int]:
+        """The gathered fixes per system id, and how many could not be placed."""
+        out, unplaced = {}, 0
+        for sysid, rows in self.rows.items():
+            out[sysid], dropped = _convert(rows)
+            unplaced += dropped
+        return out, unplaced
+
+
+def _convert(rows: list[tuple]) -> tuple[GnssFixes, int]:
+    """Rows of :meth:`PerMessageGnss._row` → :func:`fixes`."""
+    n = len(COLUMNS)
+    cols = columns_from_rows([r[:n] for r in rows])
+    rest = list(zip(*[r[n:] for r in rows], strict=True))
+    kinds = (np.int64, np.int64, np.uint64, np.uint32, bool, np.uint64, np.uint32, bool)
+    receiver, arrival, st_unix, st_boot, st_seen, nz_unix, nz_boot, nz_seen = (
+        np.asarray(v, dtype=k) for v, k in zip(rest, kinds, strict=True))
+    return fixes(cols, receiver, arrival, st_unix, st_boot, st_seen, nz_unix, nz_boot, nz_seen)
 
 
 def _nonzero(raw: np.ndarray, per_unit: float) -> NDArray[np.float64]:

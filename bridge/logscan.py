@@ -124,7 +124,7 @@ def scan_per_frame(path: str | os.PathLike[str], progress: Callable[[int], None]
     references: dict[tuple[int, str], ReferenceTrack] = {}
     params: dict[tuple[int, str], float] = {}
     last_imu_time: dict[int, int] = defaultdict(int)
-    gnss = _PerFrameGnss()
+    gnss = gnss_messages.PerMessageGnss()
 
     def track(sysid: int, kind: str) -> ReferenceTrack:
         key = (sysid, kind)
@@ -181,41 +181,6 @@ def scan_per_frame(path: str | os.PathLike[str], progress: Callable[[int], None]
     fixes, unplaced = gnss.result()
     return LogContents(os.fspath(path), reader.stats, codec.stats.decode_errors, named, streams, references, params,
                        fixes, unplaced)
-
-
-class _PerFrameGnss:
-    """The per-frame scan's GNSS records: each fix's fields with the SYSTEM_TIME and IMU time in
-    force when it came, converted at the end by :func:`gnss_messages.fixes` as the bulk scan does."""
-
-    def __init__(self) -> None:
-        self.latest: dict[int, tuple[int, int]] = {}  # sysid → the latest SYSTEM_TIME (unix µs, boot ms)
-        self.latest_known: dict[int, tuple[int, int]] = {}  # … with a nonzero time_unix_usec
-        self.rows: dict[int, list[tuple]] = {}  # sysid → (fields..., receiver, arrival, SYSTEM_TIMEs)
-
-    def system_time(self, sysid: int, unix_usec: int, boot_ms: int) -> None:
-        self.latest[sysid] = (unix_usec, boot_ms)
-        if unix_usec != 0:
-            self.latest_known[sysid] = (unix_usec, boot_ms)
-
-    def fix(self, sysid: int, msg, receiver: int, arrival_usec: int) -> None:
-        st, nz = self.latest.get(sysid), self.latest_known.get(sysid)
-        fields = tuple(int(getattr(msg, name)) for name in gnss_messages.COLUMNS)
-        self.rows.setdefault(sysid, []).append(
-            (*fields, receiver, arrival_usec, *(st or (0, 0)), st is not None, *(nz or (0, 0)), nz is not None))
-
-    def result(self) -> tuple[dict[int, GnssFixes], int]:
-        out, unplaced = {}, 0
-        n = len(gnss_messages.COLUMNS)
-        for sysid, rows in self.rows.items():
-            cols = gnss_messages.columns_from_rows([r[:n] for r in rows])
-            rest = list(zip(*[r[n:] for r in rows], strict=True))
-            kinds = (np.int64, np.int64, np.uint64, np.uint32, bool, np.uint64, np.uint32, bool)
-            receiver, arrival, st_unix, st_boot, st_seen, nz_unix, nz_boot, nz_seen = (
-                np.asarray(v, dtype=k) for v, k in zip(rest, kinds, strict=True))
-            out[sysid], dropped = gnss_messages.fixes(cols, receiver, arrival, st_unix, st_boot, st_seen,
-                                                      nz_unix, nz_boot, nz_seen)
-            unplaced += dropped
-        return out, unplaced
 
 
 _DECODED_IDS = np.array(sorted(DECODED), dtype=np.int64)
