@@ -51,6 +51,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from enum import IntEnum
 
 import numpy as np
 from numpy.typing import NDArray
@@ -145,6 +146,61 @@ class AidedCounts:
     mag_used: int = 0
     mag_disturbed: int = 0
     mag_rejected: int = 0
+
+
+class FixVerdict(IntEnum):
+    """What became of one receiver fix (a :class:`GnssEvents` row)."""
+
+    USED = 0  # position and velocity updated the state
+    PARTIAL = 1  # one of position and velocity passed its gate, the other not
+    GATED = 2  # both gated out
+    NO_FIX = 3  # not a usable 3-D fix
+    STALE = 4  # older than the state history
+    RESTART = 5  # started (or restarted) aiding: velocity and position taken from it
+    BEFORE_START = 6  # arrived before the filter started (the alignment window, or while fused)
+
+
+FIX_RECORD = 7  # verdict, position innovation (3, m), velocity innovation (3, m/s): one fix's row
+
+
+@dataclass(frozen=True)
+class GnssEvents:
+    """The fixes an update took, one row each: sample and arrival time (µs), verdict
+    (:class:`FixVerdict`), innovations against the state at the fix's time — position (K, 3) m
+    and velocity (K, 3) m/s, NED, NaN where not formed."""
+
+    t_usec: NDArray[np.int64]
+    t_arrival_usec: NDArray[np.int64]
+    verdict: NDArray[np.int64]
+    pos_innovation_m: NDArray[np.float64]
+    vel_innovation_m_s: NDArray[np.float64]
+
+    def __len__(self) -> int:
+        return int(self.t_usec.size)
+
+    @staticmethod
+    def of(fixes: gnss_mod.GnssFixes, records: NDArray[np.float64]) -> GnssEvents:
+        """From the fixes taken and their records (K, FIX_RECORD)."""
+        return GnssEvents(fixes.t_usec.astype(np.int64), fixes.t_arrival_usec.astype(np.int64),
+                          records[:, 0].astype(np.int64), records[:, 1:4].copy(), records[:, 4:7].copy())
+
+    @staticmethod
+    def concatenate(parts: list[GnssEvents]) -> GnssEvents:
+        if not parts:
+            i, f = np.zeros(0, np.int64), np.zeros((0, 3))
+            return GnssEvents(i, i, i, f, f)
+        return GnssEvents(*(np.concatenate([getattr(p, n) for p in parts]) for n in
+                            ("t_usec", "t_arrival_usec", "verdict", "pos_innovation_m", "vel_innovation_m_s")))
+
+
+def fix_record(verdict: FixVerdict, y_pos=None, y_vel=None) -> NDArray[np.float64]:
+    rec = np.full(FIX_RECORD, np.nan)
+    rec[0] = verdict
+    if y_pos is not None:
+        rec[1:4] = y_pos
+    if y_vel is not None:
+        rec[4:7] = y_vel
+    return rec
 
 
 @dataclass
@@ -371,13 +427,14 @@ class AidedFilter:
                 return p0 + a * (p1 - p0), v0 + a * (v1 - v0)
         return None
 
-    def fix(self, fixes: gnss_mod.GnssFixes, k: int) -> None:
-        """Receiver fix ``k`` of ``fixes``, which has arrived (its arrival ≤ the last sample's time)."""
+    def fix(self, fixes: gnss_mod.GnssFixes, k: int) -> NDArray[np.float64]:
+        """Receiver fix ``k`` of ``fixes``, which has arrived (its arrival ≤ the last sample's time).
+        Returns its record (:data:`FIX_RECORD`)."""
         p = self.params
         c = self.counts
         if not fixes.usable()[k]:
             c.fixes_no_fix += 1
-            return
+            return fix_record(FixVerdict.NO_FIX)
         lat, lon, alt = float(fixes.lat_deg[k]), float(fixes.lon_deg[k]), float(fixes.alt_m[k])
         if self.origin is None:
             self.origin = (lat, lon, alt)
@@ -389,7 +446,7 @@ class AidedFilter:
             then = self.history[0][1].copy(), self.history[0][2].copy()
         if then is None:
             c.fixes_stale += 1
-            return
+            return fix_record(FixVerdict.STALE)
         pos_then, vel_then = then
         z_pos = gnss_mod.to_local_ned(lat, lon, alt, self.origin)
         vel = np.asarray(fixes.vel_ned_m_s[k], dtype=float)
@@ -403,7 +460,7 @@ class AidedFilter:
                           np.isfinite(vel), (sig_h, sig_h, sig_v), sig_vel)
             self.last_accept_usec = now
             c.fixes_used += 1
-            return
+            return fix_record(FixVerdict.RESTART, z_pos - pos_then, vel - vel_then)
         # Innovations against the state at the fix's own time, gated on P before this fix.
         y_pos = z_pos - pos_then
         r_pos = np.array([sig_h, sig_h, sig_v]) ** 2
@@ -420,6 +477,7 @@ class AidedFilter:
             self.pos_reject_since = None
         elif self.pos_reject_since is None:
             self.pos_reject_since = now
+        record = fix_record(FixVerdict.USED, y_pos, y_vel)
         if not pos_ok and now - self.pos_reject_since >= p.gnss_reset_s * 1e6:
             self._reset_position(y_pos, (sig_h, sig_h, sig_v))
             self.pos_reject_since = None
@@ -428,8 +486,9 @@ class AidedFilter:
             y_pos = np.zeros(3)
         if not (pos_ok and vel_ok):
             c.fixes_rejected += 1
+            record[0] = FixVerdict.PARTIAL if (pos_ok or vel_ok) else FixVerdict.GATED
             if not vel_ok and not pos_ok:
-                return
+                return record
         rows = []
         if vel_ok:
             rows += [(3 + i, float(y_vel[i]), float(r_vel[i])) for i in vel_rows]
@@ -439,6 +498,7 @@ class AidedFilter:
         self.last_accept_usec = now
         if pos_ok and vel_ok:
             c.fixes_used += 1
+        return record
 
     def datable(self, utc_usec: int) -> bool:
         """Whether a fix with this UTC (0: unknown) can date the World Magnetic Model."""

@@ -57,6 +57,9 @@ P_MAG_RATE, P_MAG_SIGMA, P_MAG_NORM, P_MAG_DIP, P_MAG_GATE, P_MAG_RESET = (
     _P["mag_rate_hz"], _P["mag_heading_sigma_deg"], _P["mag_norm_th"], _P["mag_dip_th_deg"], _P["mag_gate_sigmas"],
     _P["mag_reset_s"])
 P_TILT_SIGMA, P_TILT_CORR = _P["tilt_accel_sigma_m_s2"], _P["tilt_corr_s"]
+V_USED, V_PARTIAL, V_GATED, V_NO_FIX, V_STALE, V_RESTART = (
+    int(aided.FixVerdict.USED), int(aided.FixVerdict.PARTIAL), int(aided.FixVerdict.GATED),
+    int(aided.FixVerdict.NO_FIX), int(aided.FixVerdict.STALE), int(aided.FixVerdict.RESTART))
 C_USED, C_REJECTED, C_NO_FIX, C_STALE, C_RESETS, C_RESTARTS, C_MAG_USED, C_MAG_DISTURBED, C_MAG_REJECTED = (
     _C["fixes_used"], _C["fixes_rejected"], _C["fixes_no_fix"], _C["fixes_stale"], _C["position_resets"],
     _C["gnss_restarts"], _C["mag_used"], _C["mag_disturbed"], _C["mag_rejected"])
@@ -276,10 +279,12 @@ def _apply_field(nom, sc):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc, j,
-         field_at, R, work, dx, h, ph, kk):  # pragma: no cover - compiled
-    """Receiver fix j (aided.AidedFilter.fix); ``field_at`` is the placing fix's index (−1: none here)."""
+         field_at, rec, R, work, dx, h, ph, kk):  # pragma: no cover - compiled
+    """Receiver fix j (aided.AidedFilter.fix); ``field_at`` is the placing fix's index (−1: none here);
+    its record (aided.FIX_RECORD, NaN-filled) goes to ``rec``."""
     if not f_usable[j]:
         counts[C_NO_FIX] += 1
+        rec[0] = V_NO_FIX
         return
     lat, lon, alt = f_lat[j], f_lon[j], f_alt[j]
     if sc[_S_ORIGIN] != sc[_S_ORIGIN]:  # the first usable fix is the origin of the local position
@@ -295,6 +300,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_lat, f_lon, f_alt, 
     elif t_fix < hist[hs[0], 0]:
         if sc[_S_AIDED] != 0.0:
             counts[C_STALE] += 1
+            rec[0] = V_STALE
             return
         row_a, row_b, a = hs[0], hs[0], 0.0  # unaided, velocity and position stand still: any time will do
     else:
@@ -318,7 +324,10 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_lat, f_lon, f_alt, 
     _predict(nom, P, sc, prm, R, work)
     r_pos = np.array([sig_h * sig_h, sig_h * sig_h, sig_v * sig_v])
     if sc[_S_AIDED] == 0.0:  # restart: velocity and position from the fix
+        rec[0] = V_RESTART
         for i in range(3):
+            rec[1 + i] = y_pos[i]
+            rec[4 + i] = f_vel[j, i] - vel_then[i]
             dvel = f_vel[j, i] - vel_then[i] if math.isfinite(f_vel[j, i]) else 0.0
             nom[7 + i] += y_pos[i]
             nom[4 + i] += dvel
@@ -353,6 +362,10 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_lat, f_lon, f_alt, 
         r_vel[i] = sig_vel * sig_vel + (prm[P_VEL_D_EXTRA] ** 2 if i == 2 else 0.0)
         if math.isfinite(y_vel[i]) and not y_vel[i] ** 2 <= gate2 * (P[3 + i, 3 + i] + r_vel[i]):
             vel_ok = False
+    rec[0] = V_USED
+    for i in range(3):
+        rec[1 + i] = y_pos[i]
+        rec[4 + i] = y_vel[i]
     if pos_ok:
         sc[_S_POS_REJECT] = np.nan
     elif sc[_S_POS_REJECT] != sc[_S_POS_REJECT]:
@@ -373,6 +386,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_lat, f_lon, f_alt, 
         pos_ok = True
     if not (pos_ok and vel_ok):
         counts[C_REJECTED] += 1
+        rec[0] = V_PARTIAL if (pos_ok or vel_ok) else V_GATED
         if not vel_ok and not pos_ok:
             return
     dx[:] = 0.0
@@ -454,8 +468,10 @@ def _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk):  # pragma
 
 @numba.njit(cache=True, nogil=True)
 def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs, f_t, f_arr, f_usable, f_lat,
-            f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc, field_at, q_out, bias_out):  # pragma: no cover - compiled
-    """AidedFilter.update + fix over N samples; returns how many fixes were taken."""
+            f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc, field_at, q_out, bias_out, vel_out, ba_out,
+            rec_out):  # pragma: no cover - compiled
+    """AidedFilter.update + fix over N samples; returns how many fixes were taken (their records
+    in ``rec_out``'s first rows); q_nb, gyro bias, velocity and accelerometer bias after each sample."""
     R = np.empty((3, 3))
     work = np.empty((15, 15))
     dx = np.empty(15)
@@ -524,12 +540,14 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs,
                 _magnetometer(nom, P, sc, counts, prm, mag[k, 0], mag[k, 1], mag[k, 2], hist, hs, dx, h, ph, kk)
         while j < n_fix and f_arr[j] <= t[k]:
             _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc,
-                 j, field_at, R, work, dx, h, ph, kk)
+                 j, field_at, rec_out[j], R, work, dx, h, ph, kk)
             j += 1
         for i in range(4):
             q_out[k, i] = nom[i]
         for i in range(3):
             bias_out[k, i] = nom[10 + i]
+            vel_out[k, i] = nom[4 + i]
+            ba_out[k, i] = nom[13 + i]
     return j
 
 
@@ -613,15 +631,21 @@ class AidedState:
 
     def run_into(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
                  mag: NDArray[np.float64], dt: NDArray[np.float64], q_out: NDArray[np.float64],
-                 bias_out: NDArray[np.float64]) -> None:
-        """M samples (C-contiguous rows) → q_nb (M, 4) and the gyro bias (M, 3), in place."""
+                 bias_out: NDArray[np.float64], vel_out: NDArray[np.float64],
+                 accel_bias_out: NDArray[np.float64]) -> aided.GnssEvents:
+        """M samples (C-contiguous rows) → q_nb (M, 4), the gyro bias, velocity and accelerometer
+        bias (M, 3), in place; returns what became of the fixes taken."""
         f = self._fixes
         vel = np.ascontiguousarray(f.vel_ned_m_s, dtype=np.float64).reshape(-1, 3)
+        records = np.full((len(f), aided.FIX_RECORD), np.nan)
         taken = _kernel(t, gyro, accel, mag, self.use_mag, dt, self.prm, self.nom, self.P, self.sc, self.counts_array,
                         self.hist, self.hs, f.t_usec.astype(np.int64), f.t_arrival_usec.astype(np.int64), f.usable(),
                         f.lat_deg.astype(np.float64), f.lon_deg.astype(np.float64), f.alt_m.astype(np.float64), vel,
                         f.h_acc_m.astype(np.float64), f.v_acc_m.astype(np.float64),
-                        f.speed_acc_m_s.astype(np.float64), self._field_at, q_out, bias_out)
+                        f.speed_acc_m_s.astype(np.float64), self._field_at, q_out, bias_out, vel_out,
+                        accel_bias_out, records)
+        events = aided.GnssEvents.of(f.take(slice(0, taken)), records[:taken])
         if taken:
             self._fixes = f.take(slice(taken, None))
             self._field_at = self._field_at - taken if self._field_at >= taken else -1
+        return events

@@ -332,7 +332,16 @@ class AttitudeEstimator:
         innov = np.empty((n, 3))
         bias = np.empty((n, 3))
         k = self._run(t, gyro, accel, mag, q, rate, innov, bias)
-        return BatchResult(q, rate, innov, np.arange(n) >= k, self.bias_rad_s, self.summary, bias)
+        result = BatchResult(q, rate, innov, np.arange(n) >= k, self.bias_rad_s, self.summary, bias)
+        if self.params.mode == "aided":
+            result.vel_n_m_s = np.full((n, 3), np.nan)
+            result.accel_bias_m_s2 = np.full((n, 3), np.nan)
+            result.gnss_events = aided.GnssEvents.concatenate([])
+            if k < n:
+                result.vel_n_m_s[k:] = self._phase2.vel_n_m_s
+                result.accel_bias_m_s2[k:] = self._phase2.accel_bias_m_s2
+                result.gnss_events = self._phase2.events
+        return result
 
     def _run(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
              mag: NDArray[np.float64], q: NDArray[np.float64], rate: NDArray[np.float64],
@@ -556,7 +565,10 @@ class _AidedPhase2:
                               if mag_mean is not None and np.any(mag_mean) else None)
         self._aided: aided.AidedFilter | aided_batch.AidedState | None = None
         self._pending: list[GnssFixes] = []  # fixes received while fused
-        self._bias = summary.bias_rad_s.copy()
+        # The last run_into's extra outputs: velocity, accelerometer bias (M, 3; NaN while fused), fix events.
+        self.vel_n_m_s = np.zeros((0, 3))
+        self.accel_bias_m_s2 = np.zeros((0, 3))
+        self.events = aided.GnssEvents.concatenate([])
 
     @property
     def bias_rad_s(self) -> NDArray[np.float64]:
@@ -591,6 +603,9 @@ class _AidedPhase2:
                  innov: NDArray[np.float64], bias: NDArray[np.float64]) -> None:
         n = t.size
         k = 0
+        self.vel_n_m_s = vel = np.full((n, 3), np.nan)
+        self.accel_bias_m_s2 = ba = np.full((n, 3), np.nan)
+        events = []
         if self._aided is None:
             cut = self._handover_row(t)
             k = min(cut + 1, n)
@@ -598,7 +613,9 @@ class _AidedPhase2:
             if cut < n:
                 self._hand_over(int(t[cut]), q[cut], bias[cut])
         if k < n:
-            self._run_aided(t[k:], gyro[k:], accel[k:], mag[k:], dt[k:], q[k:], bias[k:])
+            events.append(self._run_aided(t[k:], gyro[k:], accel[k:], mag[k:], dt[k:], q[k:], bias[k:], vel[k:],
+                                          ba[k:]))
+        self.events = aided.GnssEvents.concatenate(events)
         if self._compiled:
             self._kalman.run_into(gyro - bias, dt, rate, innov)
         else:
@@ -647,22 +664,21 @@ class _AidedPhase2:
                 self._aided.receive(part)
             self._pending = []
 
-    def _run_aided(self, t, gyro, accel, mag, dt, q, bias) -> None:
+    def _run_aided(self, t, gyro, accel, mag, dt, q, bias, vel, ba) -> aided.GnssEvents:
         if self._compiled:
-            self._aided.run_into(t, gyro, accel, mag, dt, q, bias)
-            return
+            return self._aided.run_into(t, gyro, accel, mag, dt, q, bias, vel, ba)
         f = self._aided
         fixes = GnssFixes.concatenate(self._pending)
-        j = 0
+        records = []
         use_mag = self._p.use_mag
         for i in range(dt.size):
             f.update(int(t[i]), gyro[i], accel[i], mag[i] if use_mag else None, float(dt[i]))
-            while j < len(fixes) and fixes.t_arrival_usec[j] <= t[i]:
-                f.fix(fixes, j)
-                j += 1
-            q[i] = f.q
-            bias[i] = f.bg
+            while len(records) < len(fixes) and fixes.t_arrival_usec[len(records)] <= t[i]:
+                records.append(f.fix(fixes, len(records)))
+            q[i], bias[i], vel[i], ba[i] = f.q, f.bg, f.v, f.ba
+        j = len(records)
         self._pending = [fixes.take(slice(j, None))] if j < len(fixes) else []
+        return aided.GnssEvents.of(fixes.take(slice(0, j)), np.array(records).reshape(-1, aided.FIX_RECORD))
 
 
 def _start_fusion(p: EstimatorParams, summary: AlignmentSummary, mag_mean: NDArray[np.float64] | None,
@@ -711,6 +727,11 @@ class BatchResult:
     bias_rad_s: NDArray[np.float64]
     summary: AlignmentSummary | None
     bias_per_sample_rad_s: NDArray[np.float64] | None = None  # (N, 3): the bias removed at each sample
+    # Aided mode (None in the others): velocity NED (m/s) and accelerometer bias (m/s²) after each
+    # sample (N, 3; NaN while the fused filter runs, before the first fix), and the fixes the update took.
+    vel_n_m_s: NDArray[np.float64] | None = None
+    accel_bias_m_s2: NDArray[np.float64] | None = None
+    gnss_events: aided.GnssEvents | None = None
 
 
 def estimate_batch(

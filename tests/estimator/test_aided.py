@@ -69,6 +69,12 @@ def test_compiled_engine_matches_the_reference() -> None:
     est_r, res_r = run(f, p, engine="reference")
     np.testing.assert_allclose(res_c.q_nb, res_r.q_nb, rtol=0, atol=1e-9)
     np.testing.assert_allclose(res_c.bias_per_sample_rad_s, res_r.bias_per_sample_rad_s, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(res_c.vel_n_m_s, res_r.vel_n_m_s, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(res_c.accel_bias_m_s2, res_r.accel_bias_m_s2, rtol=0, atol=1e-9)
+    ev_c, ev_r = res_c.gnss_events, res_r.gnss_events
+    np.testing.assert_array_equal(ev_c.verdict, ev_r.verdict)
+    np.testing.assert_allclose(ev_c.pos_innovation_m, ev_r.pos_innovation_m, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(ev_c.vel_innovation_m_s, ev_r.vel_innovation_m_s, rtol=0, atol=1e-7)
     assert est_c.gnss_counts == est_r.gnss_counts
     assert est_c.gnss_counts.fixes_used > 100
 
@@ -133,6 +139,24 @@ def test_covariance_stays_symmetric_and_positive() -> None:
 
 
 # --------------------------------------------------------------------------- physics
+def test_velocity_accel_bias_and_innovations_are_reported() -> None:
+    """The aided outputs beside the attitude: velocity tracks the truth, innovations stay near
+    the receiver's noise, every fix the filter took has a verdict."""
+    f = flight()
+    est, res = run(f, params(f))
+    ok = np.isfinite(res.vel_n_m_s[:, 0])
+    assert ok[-1] and not ok[0]  # NaN until aiding starts
+    err = res.vel_n_m_s[ok] - f.motion.vel_n_m_s[ok]
+    assert np.sqrt(np.mean(err[:, :2] ** 2)) < 0.1
+    ev = res.gnss_events
+    c = est.gnss_counts
+    assert len(ev) == c.fixes_used + c.fixes_rejected + c.fixes_no_fix + c.fixes_stale
+    used = ev.verdict == aided.FixVerdict.USED
+    assert used.sum() == c.fixes_used - 1 and (ev.verdict == aided.FixVerdict.RESTART).sum() == 1
+    assert np.sqrt(np.nanmean(ev.pos_innovation_m[used, :2] ** 2)) < 1.0
+    assert np.sqrt(np.nanmean(ev.vel_innovation_m_s[used, :2] ** 2)) < 0.3
+
+
 def test_aided_holds_the_vertical_through_a_sustained_turn_where_fused_cannot() -> None:
     f = flight()
     _, aided_res = run(f, params(f))
