@@ -1,7 +1,8 @@
 """Replay speed (SPEC §7): ``mavatt replay`` end to end against pymavlink's message loop.
 
 Generates two simulated flights with ``bridge.simulation`` + ``bridge.sim.write_tlog``
-(RAW_IMU at 1 kHz, HIL_STATE_QUATERNION per sample, HEARTBEAT at 1 Hz, one PARAM_VALUE):
+(RAW_IMU at 1 kHz, HIL_STATE_QUATERNION per sample, GPS_RAW_INT at 5 Hz, HEARTBEAT and
+SYSTEM_TIME at 1 Hz, one PARAM_VALUE):
 a long one (default 1000 s ≈ 1 M IMU samples, 2 M records, 130 MB) and one 4× shorter, in a
 temporary directory. Then, each in its own child process, timed from start to exit (Python
 start-up and imports included), with its peak RSS from ``os.wait4``:
@@ -10,7 +11,8 @@ start-up and imports included), with its peak RSS from ``os.wait4``:
   until None — the bare loop that reads the IMU, nothing else;
 * ``scan``: ``bridge.logscan.scan`` only (read, frame, CRC-check, decode, all of it kept in
   memory as calib uses it; replay streams instead);
-* ``paper`` / ``fused``: ``python -m bridge replay LOG -o out.csv --mode MODE --no-progress``.
+* ``paper`` / ``fused`` / ``aided``: ``python -m bridge replay LOG -o out.csv --mode MODE --no-progress``
+  (aided: the GNSS-aided filter on the receiver's fixes; fused and paper do not read them).
 
 A first ``fused`` run on the short log with an empty numba cache (``NUMBA_CACHE_DIR``) gives
 the one-time compile cost. From the two lengths, each command's time is split into a fixed
@@ -55,7 +57,8 @@ from bridge.sim import write_tlog
 duration_s, seed = float(sys.argv[2]), 7
 motion = simulation.flight(duration_s, 1000.0, seed)
 meas = simulation.measure(motion, simulation.ImuErrorModel.mpu9250(), seed)
-print(write_tlog(sys.argv[1], motion, meas, imu="raw_imu", armed=True))
+gnss = simulation.measure_gnss(motion, simulation.GnssReceiverParams(), seed)
+print(write_tlog(sys.argv[1], motion, meas, imu="raw_imu", armed=True, gnss=gnss))
 """
 
 
@@ -143,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
             rows.append((label, samples, size_mb, "pymavlink recv_match loop", base, base_rss, 1.0))
             t, rss = run_child([py, "-c", SCAN_ONLY, str(path)])
             rows.append((label, samples, size_mb, "logscan.scan (whole log in memory)", t, rss, base / t))
-            for mode in ("paper", "fused"):
+            for mode in ("paper", "fused", "aided"):
                 t, rss = run_child(replay + [str(path), "-o", out_csv, "--mode", mode, "--no-progress"])
                 rows.append((label, samples, size_mb, f"mavatt replay -o csv --mode {mode}", t, rss, base / t))
     print(f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs; every row a child process, wall time "
