@@ -7,9 +7,16 @@ For each IMU sample it sends ATTITUDE_QUATERNION and ATTITUDE from the vehicle's
 and component --compid (default 200, MAV_COMP_ID_IMU), with its own HEARTBEAT at 1 Hz;
 the estimate is the same as `mavatt replay` computes from a log of the session.
 
-It asks the vehicle for the IMU at --imu-rate (SET_MESSAGE_INTERVAL, falling back to
-REQUEST_DATA_STREAM), asks again while the rate stays low, and restores it after a ground
-station's stream request would lower it. When the vehicle's HEARTBEAT is missing for 3 s
+It asks the vehicle for the IMU at --imu-rate and, unless --no-gnss, for the receiver's
+GPS_RAW_INT at 5 Hz with SYSTEM_TIME at 1 Hz (SET_MESSAGE_INTERVAL, falling back to
+REQUEST_DATA_STREAM), asks again while a rate stays low, and restores it after a ground
+station's stream request would lower it. --mode auto (the default) and aided run the
+GNSS-aided filter on a live link (fused until the first usable fix); --no-gnss makes them
+fused. A .tlog as --fc decides as replay does (aided when the log has a 3-D fix). The
+declination: --declination-deg, else the calibration file's, else the autopilot's own where
+its automatic declination is off (COMPASS_DEC with COMPASS_AUTODEC 0, EKF2_MAG_DECL without
+the lookup), else the World Magnetic Model at the first fix, else 0 (with a warning); the
+status line says which. When the vehicle's HEARTBEAT is missing for 3 s
 it sends nothing under its system id until the HEARTBEAT returns. A status line goes to
 stderr every few seconds. Ctrl-C or SIGTERM stop it and close the recordings.
 
@@ -43,8 +50,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from bridge import calibfile, imu_messages, outputs, router, spinloop, stream_rates, units
+from bridge import calibfile, declination, gnss_messages, imu_messages, outputs, router, spinloop, stream_rates, units
 from bridge.codec import Frame, MavlinkCodec
+from bridge.declination import NO_DECLINATION, WMM_AT_FIX
 from bridge.errors import ConfigError, InputError, MavattError
 from bridge.mcap_writer import McapRecorder
 from bridge.replay import _raw_scale
@@ -61,16 +69,19 @@ from bridge.transports import (
     parse_connection,
 )
 from calib.model import Calibration
+from estimator import aided
 from estimator import quaternion as quat
 from estimator.attitude import MODES, AttitudeEstimator, Estimate, EstimatorParams
+from estimator.gnss import GnssFixes
 
 logger = logging.getLogger(__name__)
 
 
 DEFAULT_GCS = "udpout:127.0.0.1:14550"
-DEFAULT_MODE = EstimatorParams().mode  # the estimator's default
-# GNSS aiding is replay's for now: the live path does not yet request and feed GPS_RAW_INT.
-SERVE_MODES = tuple(m for m in MODES if m != "aided")
+DEFAULT_MODE = "auto"  # aided, unless --no-gnss (a played tlog: aided when it has a 3-D fix), as replay
+SERVE_MODES = ("auto", *MODES)
+MAX_HELD_FIXES = 64  # fixes waiting for the next IMU sample (the IMU stream not chosen yet, or stopped)
+_GNSS_MSGIDS = gnss_messages.GNSS_MSGIDS  # GPS_RAW_INT, GPS2_RAW, SYSTEM_TIME
 HEARTBEAT_PERIOD_S = 1.0
 TICK_S = 0.05
 MAV_TYPE_IMU = getattr(mav, "MAV_TYPE_IMU", 40)
@@ -84,7 +95,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"a ground station (may repeat; default {DEFAULT_GCS}, QGroundControl's port)")
     p.add_argument("--calib", metavar="FILE", help="calibration file (TOML) from `mavatt calib`")
     p.add_argument("--mode", choices=SERVE_MODES, default=DEFAULT_MODE,
-                   help=f"estimator mode, as for replay except aided (default: {DEFAULT_MODE})")
+                   help="auto (default): aided, unless --no-gnss (a .tlog as --fc: aided when it has a 3-D "
+                        "fix, as replay); aided: GNSS-aided filter on the receiver's GPS_RAW_INT/GPS2_RAW, fused "
+                        "until the first usable fix; fused: corrected by accelerometer and magnetometer; paper, "
+                        "paper-literal: the paper's method (see replay)")
+    p.add_argument("--no-gnss", action="store_true",
+                   help="do not ask the vehicle for GPS_RAW_INT and do not aid with it: --mode auto and aided run "
+                        "fused")
     p.add_argument("--literal-tuning", choices=("static", "dynamic"), default="dynamic",
                    help="the paper's tuning for --mode paper-literal (default: dynamic)")
     p.add_argument("--imu", choices=("auto", *imu_messages.BY_NAME), default="auto",
@@ -100,7 +117,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-mag", action="store_true", help="ignore the magnetometer (no absolute heading)")
     p.add_argument("--declination-deg", type=float, metavar="D",
                    help="magnetic declination, east positive (default: the calibration file's, else the "
-                        "autopilot's COMPASS_DEC, else 0)")
+                        "autopilot's own where its automatic declination is off (ArduPilot COMPASS_DEC with "
+                        "COMPASS_AUTODEC 0, PX4 EKF2_MAG_DECL without the lookup), else the World Magnetic Model "
+                        "at the first GNSS fix, else 0)")
     p.add_argument("--record", metavar="FILE.mcap", help="record the session as MCAP (SPEC channels)")
     p.add_argument("--tlog", metavar="FILE.tlog",
                    help="record the session as a tlog: the vehicle's frames, the uplink, and ours")
@@ -128,7 +147,8 @@ class ServeConfig:
     fc: Endpoint
     gcs: tuple[Endpoint, ...]
     calibration: Calibration | None = None
-    mode: str = DEFAULT_MODE
+    mode: str = DEFAULT_MODE  # auto, or one of estimator.attitude.MODES
+    gnss: bool = True  # False: --no-gnss
     literal_tuning: str = "dynamic"
     imu: str = "auto"
     imu_rate_hz: float = 100.0
@@ -148,6 +168,10 @@ class ServeConfig:
     backoff_max_s: float = 5.0
     select_wait_s: float = 2.0
     max_write_buffer: int = 256 * 1024  # per link: bytes queued for a peer that does not read, then drops
+
+    def __post_init__(self) -> None:
+        if self.mode not in SERVE_MODES:
+            raise ConfigError(f"mode must be one of {', '.join(SERVE_MODES)}, not {self.mode!r}")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> ServeConfig:
@@ -179,7 +203,8 @@ class ServeConfig:
             raise ConfigError("--declination-deg must be a finite number")
         return cls(
             fc=fc, gcs=gcs, calibration=calibfile.load(args.calib) if args.calib else None, mode=args.mode,
-            literal_tuning=args.literal_tuning, imu=args.imu, imu_rate_hz=args.imu_rate, compid=args.compid,
+            gnss=not args.no_gnss, literal_tuning=args.literal_tuning, imu=args.imu, imu_rate_hz=args.imu_rate,
+            compid=args.compid,
             replace_attitude=args.replace_attitude, use_mag=not args.no_mag, declination_deg=args.declination_deg,
             record=args.record, tlog=args.tlog, uplink=not args.no_uplink, speed=args.speed,
             out_rate_hz=args.out_rate, status_interval_s=args.status_interval, spin_s=args.spin_ms / 1000.0)
@@ -190,27 +215,56 @@ _IMU_HEAD = {27: struct.Struct("<Q9h"), 105: struct.Struct("<Q9f"), 26: struct.S
              116: struct.Struct("<I9h"), 129: struct.Struct("<I9h")}
 
 
-def tlog_imu_choice(path: str, imu: str) -> dict[int, tuple[str, bool, float | None]]:
-    """For a .tlog as --fc: per system id, the IMU message ``replay`` chooses
-    (:func:`bridge.imu_messages.choose_stream` on the whole log, as replay calls it), whether
-    its magnetometer carries data anywhere (replay's ``use_mag``), and the log's COMPASS_DEC
-    (rad, the first one; None if absent), as replay reads them.
+@dataclass(frozen=True)
+class TlogLook:
+    """What a played tlog tells about one system before it plays (see :func:`tlog_lookahead`)."""
+
+    imu: str  # the IMU message replay chooses
+    has_mag: bool  # its magnetometer carries data somewhere (replay's use_mag)
+    params: dict[tuple[int, str], float]  # the log's PARAM_VALUEs of the system (the last of each)
+    place: tuple[float, float, float, int] | None  # the first usable fix, as replay's first_place
+
+
+def tlog_lookahead(path: str, imu: str) -> dict[int, TlogLook]:
+    """For a .tlog as --fc: per system id, what replay decides from the log before it runs —
+    the IMU message (:func:`bridge.imu_messages.choose_stream` on the whole log, as replay calls
+    it), whether its magnetometer carries data anywhere, the parameters (for the declination's
+    precedence) and the first usable receiver fix (for ``--mode auto`` and the World Magnetic
+    Model's declination).
 
     A live link cannot see ahead; a file can. Reads only the head of each IMU payload
     (time, nine fields) and keeps the first and last 2000 samples' fields, which is all that
-    the choice looks at.
+    the choice looks at; decodes receiver messages only until a dated usable fix is found.
     """
     streams: dict[tuple[int, str], imu_messages.RawStream] = {}
     tails: dict[tuple[int, str], deque] = {}
     mags: dict[tuple[int, str], bool] = {}
-    compass_dec: dict[int, float] = {}
+    params: dict[tuple[int, str], float] = {}
+    places: dict[int, tuple[float, float, float, int]] = {}  # sysid → first usable fix (dated when one is)
+    gnss = gnss_messages.PerMessageGnss()
     codec = MavlinkCodec()
     for record in TlogReader(path, chunk_size=1 << 16):
         f = record.frame
-        if f.msgid == router.PARAM_VALUE and f.sysid not in compass_dec:
+        if f.msgid == router.PARAM_VALUE:
             msg = codec.decode(f)
-            if msg is not None and msg.param_id == "COMPASS_DEC" and math.isfinite(msg.param_value):
-                compass_dec[f.sysid] = msg.param_value
+            if msg is not None:
+                name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
+                params[(f.sysid, name.rstrip("\x00"))] = float(msg.param_value)
+            continue
+        if f.msgid in gnss_messages.GNSS_MSGIDS:
+            place = places.get(f.sysid)
+            if place is not None and place[3] > 0:
+                continue  # a dated fix is what replay's first_place prefers: nothing better to find
+            msg = codec.decode(f)
+            if msg is None:
+                continue
+            if f.msgid == gnss_messages.SYSTEM_TIME:
+                gnss.system_time(f.sysid, int(msg.time_unix_usec), int(msg.time_boot_ms))
+                continue
+            one = gnss.one(f.sysid, msg, gnss_messages.RECEIVER[f.msgid], 0)
+            found = declination.first_place(one) if one is not None else None
+            if found is not None and (place is None or found[3] > 0):  # the first; the first dated beats it
+                places[f.sysid] = found
             continue
         head = _IMU_HEAD.get(f.msgid)
         if head is None or f.msgid not in imu_messages.BY_MSGID:
@@ -234,14 +288,15 @@ def tlog_imu_choice(path: str, imu: str) -> dict[int, tuple[str, bool, float | N
             mags[key] = True
     for key, tail in tails.items():
         streams[key].values.extend(tail)
-    out: dict[int, tuple[str, bool, float | None]] = {}
+    out: dict[int, TlogLook] = {}
     for sysid in sorted({k[0] for k in streams}):
         try:
             chosen = imu_messages.choose_stream(streams, imu, sysid)
         except InputError as exc:
             logger.warning("%s: %s", path, exc)
             continue
-        out[sysid] = (chosen.source.name, mags[(sysid, chosen.source.name)], compass_dec.get(sysid))
+        out[sysid] = TlogLook(chosen.source.name, mags[(sysid, chosen.source.name)],
+                              {k: v for k, v in params.items() if k[0] == sysid}, places.get(sysid))
     return out
 
 
@@ -258,44 +313,167 @@ class VehicleStats:
     emitted: int = 0  # ATTITUDE_QUATERNION sent
     suppressed: int = 0  # estimates not sent: vehicle not live
     replaced: int = 0
+    fixes_received: int = 0  # GPS_RAW_INT / GPS2_RAW from the vehicle
+    fixes_repeated: int = 0  # the receiver's latest fix sent again (same time): not fed twice
+    fixes_unplaced: int = 0  # in UNIX time with no SYSTEM_TIME to put it on the boot clock
+    fixes_no_fix: int = 0  # not a usable 3-D fix: not fed
+    fixes_fed: int = 0  # passed to the estimator (aided mode)
+    fixes_dropped: int = 0  # held across a flight-controller reset, or more than MAX_HELD_FIXES held
+
+
+_COUNT_FIELDS = tuple(f.name for f in dataclasses.fields(aided.AidedCounts))
 
 
 @dataclass
 class Vehicle:
-    """One vehicle (system id): its IMU stream, estimator, declination and counters."""
+    """One vehicle (system id): its IMU stream, receiver fixes, estimator, declination and counters.
+
+    Declination (:mod:`bridge.declination`): ``given`` is what --declination-deg, the calibration
+    file or the autopilot's parameters say (None: none of them); else the World Magnetic Model at
+    the first fix — looked up by the aided estimator itself when it was built without a given
+    declination, else by us at the first usable dated fix (``wmm_deg``) —, else 0. A declination
+    learned after the estimator was built turns our output about down (``q_out``).
+    """
 
     sysid: int
     planner: stream_rates.ImuStreamPlanner
     params: EstimatorParams
     config: ServeConfig
+    gnss_planner: stream_rates.GnssStreamPlanner | None = None
+    acks: stream_rates.AckMatcher = field(default_factory=stream_rates.AckMatcher)
     clock: SampleClock = field(default_factory=SampleClock)
     estimator: AttitudeEstimator | None = None
     last: Estimate | None = None
     stats: VehicleStats = field(default_factory=VehicleStats)
-    declination_used_deg: float = 0.0  # what the estimator was built with
-    declination_deg: float = 0.0  # what we know now
-    declination_source: str = "none (0)"
+    given: tuple[float, str] | None = None  # (deg, source) from the flag, the calibration or the parameters
+    from_log: bool = False  # a played tlog: parameters and place decided from the whole log before it plays
+    autopilot_params: dict[tuple[int, str], float] = field(default_factory=dict)  # declination parameters seen
+    place: tuple[float, float, float, int] | None = None  # first usable dated fix (lat°, lon°, alt m, UTC µs)
+    wmm_deg: float | None = None  # the World Magnetic Model's declination there
     mag_factor: float | None = None  # HIGHRES_IMU magnetometer scale, decided once
     alignment_said: bool = False
     last_emit_t: int | None = None
     last_input: tuple = ()  # (t_usec, gyro, accel, mag) of the last accepted sample, SI as fed to the estimator
     scale: units.RawScale = units.ARDUPILOT_SCALE  # RAW_IMU counts → SI, as replay's
-    _yaw_fix: np.ndarray | None = None  # Rz(declination known now − declination used)
+    imu_t_usec: int = 0  # the latest accepted IMU sample's time: the arrival time of a fix that comes now
+    _held: list[GnssFixes] = field(default_factory=list)  # fixes for the next IMU sample
+    _last_fix_time: dict[int, int] = field(default_factory=dict)  # receiver → time_usec of its latest fix
+    _follows_wmm: bool = False  # the estimator takes the declination from the model at the first fix itself
+    _yaw_fix: np.ndarray | None = None  # Rz(declination wanted − the estimator's)
+    _gnss_done: dict[str, int] = field(default_factory=dict)  # the counts of the estimators before a reset
+    _no_declination_said: bool = False
 
-    def set_declination(self, deg: float, source: str) -> None:
-        self.declination_deg = deg
-        self.declination_source = source
-        if self.estimator is None:
-            self.declination_used_deg = deg
+    # ------------------------------------------------------------------ declination
+    def declination_now(self) -> tuple[float, str]:
+        """(deg, source) of the declination in our output now."""
+        if self.given is not None:
+            return self.given
+        if self._follows_wmm or (self.estimator is None and self.params.mode == "aided"):
+            if self.place is None:
+                return 0.0, f"{WMM_AT_FIX}: none yet"
+            est = self.estimator
+            return (math.degrees(est.current_declination_rad) if est is not None else self.wmm_deg or 0.0), WMM_AT_FIX
+        if self.wmm_deg is not None:
+            return self.wmm_deg, WMM_AT_FIX
+        return 0.0, NO_DECLINATION
+
+    def set_param(self, name: str, value: float) -> None:
+        """A declination parameter from the autopilot (PARAM_VALUE): the precedence again."""
+        self.autopilot_params[(self.sysid, name)] = value
+        cfg = self.config
+        given = declination.given_declination(cfg.declination_deg, cfg.calibration, self.autopilot_params,
+                                              self.sysid, "autopilot")
+        if given != self.given:
+            self.given = given
+            deg, source = self.declination_now()
+            logger.info("system %d: declination %.3f° (%s)", self.sysid, deg, source)
+            self._refresh_yaw_fix()
+
+    def _learn_place(self, fixes: GnssFixes) -> None:
+        """The first usable dated fix: the World Magnetic Model's declination there."""
+        if self.place is not None or not (fixes.usable()[0] and fixes.utc_usec[0] > 0):
+            return
+        self.place = (float(fixes.lat_deg[0]), float(fixes.lon_deg[0]), float(fixes.alt_m[0]),
+                      int(fixes.utc_usec[0]))
+        dec = aided.declination_at(self.place, None)
+        self.wmm_deg = math.degrees(dec) if dec is not None else None
+        if self.given is None and self.wmm_deg is not None:
+            logger.info("system %d: declination %.3f° from the World Magnetic Model at the first fix (%.6f°, "
+                        "%.6f°)", self.sysid, self.wmm_deg, self.place[0], self.place[1])
+            self._refresh_yaw_fix()
+
+    def _wanted_declination_rad(self) -> float | None:
+        """The declination our output should have, None when it is the estimator's own (the model at the fix)."""
+        if self.given is not None:
+            return math.radians(self.given[0])
+        if self._follows_wmm:
+            return None
+        return math.radians(self.wmm_deg) if self.wmm_deg is not None else 0.0
+
+    def _refresh_yaw_fix(self) -> None:
+        est = self.estimator
+        wanted = self._wanted_declination_rad()
+        if est is None or wanted is None:
             self._yaw_fix = None
-        else:
-            self._yaw_fix = quat.from_euler(0.0, 0.0, math.radians(deg - self.declination_used_deg))
+            return
+        turn = wanted - est.current_declination_rad
+        self._yaw_fix = None if turn == 0.0 else quat.from_euler(0.0, 0.0, turn)
 
     def q_out(self, q_nb: np.ndarray) -> np.ndarray:
         """The estimate's q_nb with a declination learned after the alignment applied (rotation about down)."""
         fix = self._yaw_fix
         return q_nb if fix is None else quat.multiply(fix, q_nb)
 
+    # ------------------------------------------------------------------ receiver fixes
+    def take_fix(self, msg, receiver: int, gnss: gnss_messages.PerMessageGnss) -> None:
+        """A GPS_RAW_INT (``receiver`` 0) or GPS2_RAW (1) from the vehicle: a one-fix :class:`GnssFixes`
+        arriving at the latest IMU sample's time, held for the next sample (aided mode); the first
+        usable dated one places the vehicle for the World Magnetic Model."""
+        st = self.stats
+        st.fixes_received += 1
+        aided_mode = self.params.mode == "aided"
+        if not aided_mode and self.place is not None:
+            return  # the other modes need only the first place
+        t = int(msg.time_usec)
+        if self._last_fix_time.get(receiver) == t:
+            st.fixes_repeated += 1  # a stream faster than the receiver repeats its latest fix
+            return
+        self._last_fix_time[receiver] = t
+        one = gnss.one(self.sysid, msg, receiver, self.imu_t_usec)
+        if one is None:
+            st.fixes_unplaced += 1
+            return
+        self._learn_place(one)
+        if not aided_mode:
+            return
+        if not one.usable()[0]:
+            # Not fed: the aided estimator queues every fix until the first usable one, and a receiver
+            # without a lock sends them for as long as it has none.
+            st.fixes_no_fix += 1
+            return
+        held = self._held
+        if len(held) >= MAX_HELD_FIXES:
+            del held[0]
+            st.fixes_dropped += 1
+        held.append(one)
+
+    def gnss_counts(self) -> dict[str, int] | None:
+        """What aided mode did with the fixes, over every estimator of the session (None in other modes)."""
+        if self.params.mode != "aided":
+            return None
+        out = dict.fromkeys(_COUNT_FIELDS, 0)
+        out["during_alignment"] = 0
+        for k, n in self._gnss_done.items():
+            out[k] += n
+        est = self.estimator
+        if est is not None:
+            counts = est.gnss_counts
+            for k in _COUNT_FIELDS:
+                out[k] += getattr(counts, k)
+            out["during_alignment"] += est.gnss_fixes_during_alignment
+        return out
+
+    # ------------------------------------------------------------------ IMU samples
     def process(self, msg, now: float) -> Estimate | None:
         """One IMU message of the chosen type → the estimate for it (None if rejected)."""
         src = self.planner.source
@@ -316,13 +494,25 @@ class Vehicle:
         if verdict == Verdict.REORDERED:
             st.reordered += 1
             return None
+        held = self._held
         if verdict == Verdict.RESET or self.estimator is None:
             if verdict == Verdict.RESET:
                 st.resets += 1
                 logger.warning("system %d: IMU time jumped back (flight controller reboot?): estimator restarted",
                                self.sysid)
+                # Fixes that came between the last sample before the reboot and this one are stamped on the
+                # old clock: dropped. The receiver's next fixes go to the new estimator.
+                st.fixes_dropped += len(held)
+                held = self._held = []
+                self._last_fix_time.clear()
             self._new_estimator()
             self.last_emit_t = None
+        self.imu_t_usec = s.t_usec
+        gnss = None
+        if held:  # only when a fix came since the last sample: nothing is built for the others
+            gnss = held[0] if len(held) == 1 else GnssFixes.concatenate(held)
+            self._held = []
+            st.fixes_fed += len(gnss)
         mag = s.mag_gauss
         if src.floats:
             if self.mag_factor is None and np.any(mag != 0.0):
@@ -337,7 +527,9 @@ class Vehicle:
             accel = accel - np.asarray(cal.accel_bias_m_s2)
             if np.any(mag != 0.0):
                 mag = mag - np.asarray(cal.mag_offset_gauss)
-        est = self.estimator.update(s.t_usec, s.gyro_rad_s, accel, mag if self.params.use_mag else None)
+        est = self.estimator.update(s.t_usec, s.gyro_rad_s, accel, mag if self.params.use_mag else None, gnss)
+        if gnss is not None and self._follows_wmm and self.given is not None:
+            self._refresh_yaw_fix()  # the estimator may have taken the model's declination at this fix
         self.last_input = (s.t_usec, s.gyro_rad_s, accel, mag)
         st.used += 1
         self.last = est
@@ -346,12 +538,25 @@ class Vehicle:
         return est
 
     def _new_estimator(self) -> None:
+        old = self.estimator
+        if old is not None and old.gnss_counts is not None:
+            counts = old.gnss_counts
+            for k in _COUNT_FIELDS:
+                self._gnss_done[k] = self._gnss_done.get(k, 0) + getattr(counts, k)
+            self._gnss_done["during_alignment"] = (self._gnss_done.get("during_alignment", 0)
+                                                   + old.gnss_fixes_during_alignment)
         p = self.params
-        self.declination_used_deg = self.declination_deg
-        self._yaw_fix = None
-        params = dataclasses.replace(p, declination_rad=math.radians(self.declination_deg))
+        if self.given is not None:
+            dec, known = math.radians(self.given[0]), True
+        elif p.mode == "aided":  # the estimator takes the model's declination at the first fix, as replay's
+            dec, known = 0.0, False
+        else:
+            dec, known = math.radians(self.wmm_deg) if self.wmm_deg is not None else 0.0, True
+        self._follows_wmm = not known
+        params = dataclasses.replace(p, declination_rad=dec, declination_known=known)
         model = self.config.calibration.gyro if self.config.calibration is not None else None
         self.estimator = AttitudeEstimator(params, model)
+        self._refresh_yaw_fix()
         self.alignment_said = False
 
     def _say_alignment(self) -> None:
@@ -359,10 +564,16 @@ class Vehicle:
         s = self.estimator.summary
         al = s.alignment
         how = "ended by motion" if s.ended_by_motion else "full window at rest"
-        logger.info("system %d: aligned over %d samples (%s): roll %.2f° pitch %.2f° yaw %.2f°%s; declination "
-                    "%.3f° (%s)", self.sysid, s.samples, how, math.degrees(al.roll_rad), math.degrees(al.pitch_rad),
-                    math.degrees(al.yaw_rad), "" if al.has_heading else " (no heading: no magnetometer data)",
-                    self.declination_deg, self.declination_source)
+        deg, source = self.declination_now()
+        logger.info("system %d: aligned over %d samples (%s): roll %.2f° pitch %.2f° yaw %.2f°%s; mode %s; "
+                    "declination %.3f° (%s)", self.sysid, s.samples, how, math.degrees(al.roll_rad),
+                    math.degrees(al.pitch_rad), math.degrees(al.yaw_rad),
+                    "" if al.has_heading else " (no heading: no magnetometer data)", self.params.mode, deg, source)
+        if source == NO_DECLINATION and self.params.use_mag and not self._no_declination_said:
+            self._no_declination_said = True
+            logger.warning("system %d: no declination known (no --declination-deg, calibration or autopilot "
+                           "parameter, and no GNSS fix yet): heading is magnetic until a fix comes; the vehicle's "
+                           "own yaw is true heading", self.sysid)
 
     def alignment_state(self) -> str:
         if self.estimator is None:
@@ -370,6 +581,23 @@ class Vehicle:
         if self.estimator.aligned:
             return "aligned"
         return "aligning"
+
+    def gnss_state(self) -> str:
+        """For the status line: the receiver stream, the fixes and what the estimator made of them."""
+        st = self.stats
+        parts = []
+        if self.gnss_planner is not None and self.gnss_planner.started:
+            parts.append(self.gnss_planner.describe())
+        text = f"fixes {st.fixes_received} in"
+        counts = self.gnss_counts()
+        if counts is not None:
+            text += (f", {counts['fixes_used']} used, {counts['fixes_rejected']} rejected, {counts['fixes_stale']} "
+                     f"late, {counts['during_alignment']} in the alignment, {st.fixes_no_fix} without 3-D fix")
+        if st.fixes_repeated or st.fixes_unplaced or st.fixes_dropped:
+            text += (f" ({st.fixes_repeated} repeated, {st.fixes_unplaced} without SYSTEM_TIME, "
+                     f"{st.fixes_dropped} dropped)")
+        parts.append(text)
+        return "GNSS " + "; ".join(parts)
 
 
 # --------------------------------------------------------------------------- the service
@@ -389,7 +617,8 @@ class Service:
         self.tlog: TlogWriter | None = None
         self.stop_event = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
-        self._imu_choice: dict[int, str] = {}
+        self._look: dict[int, TlogLook] = {}  # a played tlog: what replay decides from it, per system
+        self.gnss = gnss_messages.PerMessageGnss()  # SYSTEM_TIME per system: the boot ↔ UNIX clock
         self._fc_writable = True
         self._signed_said = False
         self._status_prev: tuple[float, dict] | None = None
@@ -407,7 +636,7 @@ class Service:
         if isinstance(cfg.fc, TlogFile):
             if not os.path.isfile(cfg.fc.path):
                 raise ConfigError(f"--fc {cfg.fc.path}: no such file")
-            self._imu_choice = tlog_imu_choice(cfg.fc.path, cfg.imu)
+            self._look = tlog_lookahead(cfg.fc.path, cfg.imu)
             self._fc_writable = False
         try:
             if cfg.record:
@@ -439,6 +668,8 @@ class Service:
                     "" if cfg.uplink else " (no uplink)", ", replacing the autopilot's attitude"
                     if cfg.replace_attitude else "")
         self._tasks.append(asyncio.create_task(self._ticker(), name="serve-tick"))
+        # The World Magnetic Model's coefficients load at the first lookup (~10 ms): not at the first fix.
+        aided.declination_at((0.0, 0.0, 0.0, 1_767_225_600_000_000), None)
         # Everything allocated so far (modules, dialect tables) lives as long as the process: keep the
         # collector's full passes off it, so a pass costs microseconds instead of ~50 ms at 1 kHz.
         gc.freeze()
@@ -504,27 +735,37 @@ class Service:
         v = self.vehicles.get(sysid)
         if v is None:
             cfg = self.config
-            imu, use_mag, log_dec = cfg.imu, cfg.use_mag, None
-            if sysid in self._imu_choice:  # a played tlog: decided from the whole log, as replay does
-                imu, has_mag, log_dec = self._imu_choice[sysid]
-                use_mag = use_mag and has_mag
-            planner = stream_rates.ImuStreamPlanner(imu, cfg.imu_rate_hz, label=f"system {sysid}",
-                                                    select_wait_s=cfg.select_wait_s)
-            params = EstimatorParams(mode=cfg.mode, literal_tuning=cfg.literal_tuning, use_mag=use_mag)
+            imu, use_mag = cfg.imu, cfg.use_mag
+            look = self._look.get(sysid)
+            if look is not None:  # a played tlog: decided from the whole log, as replay does
+                imu = look.imu
+                use_mag = use_mag and look.has_mag
+            # A live link may get a fix at any time: auto is aided there (fused until the first usable fix).
+            mode = declination.resolve_mode(cfg.mode, not cfg.gnss, look.place is not None if look else True)
+            label = f"system {sysid}"
+            planner = stream_rates.ImuStreamPlanner(imu, cfg.imu_rate_hz, label=label, select_wait_s=cfg.select_wait_s)
             planner.sending = self._fc_writable
-            v = Vehicle(sysid, planner, params, cfg, scale=_raw_scale(cfg.calibration))
-            if cfg.declination_deg is not None:
-                v.set_declination(cfg.declination_deg, "--declination-deg")
-            elif cfg.calibration is not None and cfg.calibration.declination_deg is not None:
-                v.set_declination(cfg.calibration.declination_deg, "calibration file")
-            elif log_dec is not None:
-                v.set_declination(math.degrees(log_dec), "log COMPASS_DEC")
+            gnss_planner = None
+            if cfg.gnss:
+                gnss_planner = stream_rates.GnssStreamPlanner(label=label)
+                gnss_planner.sending = self._fc_writable
+            params = EstimatorParams(mode=mode, literal_tuning=cfg.literal_tuning, use_mag=use_mag)
+            v = Vehicle(sysid, planner, params, cfg, gnss_planner=gnss_planner, scale=_raw_scale(cfg.calibration),
+                        from_log=look is not None)
+            if look is not None:
+                v.given = declination.given_declination(cfg.declination_deg, cfg.calibration, look.params, sysid)
+                if look.place is not None and mode != "aided":  # replay's: the model at the log's first fix
+                    dec = aided.declination_at(look.place, None)
+                    v.wmm_deg = math.degrees(dec) if dec is not None else None
+            else:
+                v.given = declination.given_declination(cfg.declination_deg, cfg.calibration, {}, sysid)
             self.vehicles[sysid] = v
         return v
 
     def _send_requests(self, v: Vehicle, requests: list) -> None:
         if not requests or not self._fc_writable or not self.router.live(v.sysid):
             return
+        v.acks.sent(requests, self._now())
         target_comp = self.router.vehicle(v.sysid).autopilot_compid or 1
         for req in requests:
             if isinstance(req, stream_rates.SetMessageInterval):
@@ -554,6 +795,8 @@ class Service:
                 self._record(frame.buf)
             if route.inspect:
                 self._inspect_vehicle(frame, now)
+            elif frame.msgid in _GNSS_MSGIDS:
+                self._on_gnss(frame, now)
             if action is router.Action.REPLACE:
                 self._replace(frame)
             if frame.signed and not self._signed_said:
@@ -589,17 +832,22 @@ class Service:
         if msgid == router.COMMAND_ACK:
             v = self.vehicles.get(frame.sysid)
             if v is not None and msg.target_component == self.config.compid:
+                if msg.command == stream_rates.MAV_CMD_SET_MESSAGE_INTERVAL:
+                    # An ACK names no message: ours are answered in order (stream_rates.AckMatcher).
+                    owner = v.acks.answered(msg.result, now)
+                    gp = v.gnss_planner
+                    if owner is not None and gp is not None and owner in gp.msgids:
+                        self._send_requests(v, gp.on_ack(owner, msg.result, now))
+                        return
                 self._send_requests(v, v.planner.on_ack(msg.command, msg.result, now))
             return
         if msgid == router.PARAM_VALUE:
-            name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id
-            if name == "COMPASS_DEC" and math.isfinite(msg.param_value):
+            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
+            name = name.rstrip("\x00")
+            if name in declination.DECLINATION_PARAMS and math.isfinite(msg.param_value):
                 v = self._vehicle(frame.sysid)
-                if v.declination_source in ("none (0)", "autopilot COMPASS_DEC"):
-                    deg = math.degrees(msg.param_value)
-                    if v.declination_source != "autopilot COMPASS_DEC" or abs(deg - v.declination_deg) > 1e-9:
-                        logger.info("system %d: declination %.3f° from the autopilot's COMPASS_DEC", frame.sysid, deg)
-                    v.set_declination(deg, "autopilot COMPASS_DEC")
+                if not v.from_log:  # a played tlog's parameters were read before it played, as replay reads them
+                    v.set_param(name, float(msg.param_value))
             return
         if msgid in router.ATTITUDE_MSGIDS and self.mcap is not None:
             if msgid == router.ATTITUDE:
@@ -607,6 +855,20 @@ class Service:
             else:
                 q = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
             self.mcap.vehicle_attitude(frame.sysid, int(msg.time_boot_ms) * 1000, q)
+
+    def _on_gnss(self, frame: Frame, now: float) -> None:
+        """GPS_RAW_INT, GPS2_RAW or SYSTEM_TIME from the vehicle (forwarded already)."""
+        msg = self.codec.decode(frame)
+        if msg is None:
+            return
+        msgid = frame.msgid
+        v = self._vehicle(frame.sysid)
+        if v.gnss_planner is not None:
+            v.gnss_planner.on_message(msgid, now)
+        if msgid == gnss_messages.SYSTEM_TIME:
+            self.gnss.system_time(frame.sysid, int(msg.time_unix_usec), int(msg.time_boot_ms))
+        else:
+            v.take_fix(msg, gnss_messages.RECEIVER[msgid], self.gnss)
 
     def _emit(self, v: Vehicle, est: Estimate) -> None:
         """Our ATTITUDE_QUATERNION and ATTITUDE for one estimate (if the vehicle is live)."""
@@ -679,10 +941,14 @@ class Service:
                     logger.info("system %d: vehicle seen (autopilot component %d)", change.sysid,
                                 self.router.vehicle(change.sysid).autopilot_compid)
                     self._send_requests(v, v.planner.start(now))
-                    if v.declination_source == "none (0)" and self._fc_writable:
+                    if v.gnss_planner is not None:
+                        self._send_requests(v, v.gnss_planner.start(now))
+                    if v.given is None and self._fc_writable:
+                        # The switches before the values they govern: each value is judged with its switch known.
                         ve = self.router.vehicle(change.sysid)
-                        self._send_up(mav.MAVLink_param_request_read_message(
-                            change.sysid, ve.autopilot_compid or 1, b"COMPASS_DEC", -1), change.sysid)
+                        for name in declination.DECLINATION_PARAMS:
+                            self._send_up(mav.MAVLink_param_request_read_message(
+                                change.sysid, ve.autopilot_compid or 1, name.encode(), -1), change.sysid)
             else:
                 logger.warning("system %d: no HEARTBEAT for %.1f s: silent under its system id until it returns",
                                change.sysid, change.silent_s)
@@ -711,6 +977,8 @@ class Service:
         now = self._now()
         for v in self.vehicles.values():
             self._send_requests(v, v.planner.gcs_request(msg, v.sysid, now))
+            if v.gnss_planner is not None:
+                self._send_requests(v, v.gnss_planner.gcs_request(msg, v.sysid, now))
 
     def _answer(self, link: Link, frame: Frame) -> None:
         """A command addressed to our component: we carry out none, so MAV_RESULT_UNSUPPORTED."""
@@ -738,9 +1006,13 @@ class Service:
                 if connects:
                     for v in self.vehicles.values():
                         self._send_requests(v, v.planner.link_restarted(now))
+                        if v.gnss_planner is not None:
+                            self._send_requests(v, v.gnss_planner.link_restarted(now))
                 connects = self.fc.stats.connects
             for v in self.vehicles.values():
                 self._send_requests(v, v.planner.tick(now))
+                if v.gnss_planner is not None:
+                    self._send_requests(v, v.gnss_planner.tick(now))
             wall = loop.time()
             if wall >= next_hb:
                 next_hb = max(next_hb + HEARTBEAT_PERIOD_S, wall - HEARTBEAT_PERIOD_S)
@@ -789,19 +1061,24 @@ class Service:
                  f"{c['gcs_bytes_skipped']} B gcs"]
         for sysid, v in self.vehicles.items():
             live = "live" if self.router.live(sysid) else "SILENT (no heartbeat)"
+            deg, source = v.declination_now()
             parts.append(f"sys {sysid} {live} {v.planner.describe()} {v.alignment_state()} "
-                         f"sent {v.stats.emitted}")
+                         f"sent {v.stats.emitted}; mode {v.params.mode}; {v.gnss_state()}; "
+                         f"declination {deg:.2f}° ({source})")
         return "status: " + "; ".join(parts)
 
     def summary(self) -> str:
         lines = []
         for sysid, v in self.vehicles.items():
             s = v.stats
+            deg, source = v.declination_now()
+            requested = " (auto)" if self.config.mode == "auto" else ""
             lines.append(f"system {sysid}: {s.used} of {s.samples} samples used ({s.saturated} saturated, "
                          f"{s.non_finite} non-finite, {s.duplicates} duplicates, {s.reordered} reordered, "
                          f"{s.resets} resets), {s.emitted} attitudes sent, {s.replaced} replaced, "
-                         f"{s.suppressed} held back while silent; declination {v.declination_deg:.3f}° "
-                         f"({v.declination_source})")
+                         f"{s.suppressed} held back while silent; mode {v.params.mode}{requested}; "
+                         f"declination {deg:.3f}° ({source})")
+            lines.append(f"system {sysid}: {v.gnss_state()}")
         c = self.counters()
         lines.append(f"frames: {c['fc_rx_frames']} from the vehicle, {c['gcs_rx_frames']} from ground stations; "
                      f"{c['out_frames']} sent to ground stations ({c['out_dropped']} dropped), {c['up_frames']} up")

@@ -269,11 +269,17 @@ def test_a_ground_stations_low_stream_request_is_followed_by_ours() -> None:
         service, vehicle, gcs = await start_service(imu="raw_imu")
         ap = Autopilot(vehicle)
         ap.heartbeat()
-        await vehicle.wait_for(lambda m: m.get_type() == "COMMAND_LONG" and m.command == 511)
+
+        def imu_smi(m: mav.MAVLink_message) -> bool:
+            return m.get_type() == "COMMAND_LONG" and m.command == 511 and m.param1 == 27
+
+        await vehicle.wait_for(imu_smi)
+        # the rest of the first burst: the receiver's streams, the declination parameters
+        await vehicle.wait_for(lambda m: m.get_type() == "PARAM_REQUEST_READ", count=4)
         gcs.remote = service.gcs[0].local_address
         n_before = len(vehicle.received)
         gcs.send(mav.MAVLink_request_data_stream_message(1, 1, 1, 2, 1))  # QGroundControl: raw sensors at 2 Hz
-        await vehicle.wait_for(lambda m: m.get_type() == "COMMAND_LONG" and m.command == 511, count=2)
+        await vehicle.wait_for(imu_smi, count=2)
         tail = [(m.get_type(), m.get_srcSystem(), m.get_srcComponent()) for m in vehicle.received[n_before:]]
         assert tail[:2] == [("REQUEST_DATA_STREAM", 255, 190), ("COMMAND_LONG", 1, 200)]
         smi = vehicle.received[n_before + 1]
@@ -281,7 +287,7 @@ def test_a_ground_stations_low_stream_request_is_followed_by_ours() -> None:
         gcs.send(mav.MAVLink_request_data_stream_message(1, 1, 1, 200, 1))  # raising it: left alone
         await vehicle.wait_for(lambda m: m.get_type() == "REQUEST_DATA_STREAM" and m.req_message_rate == 200)
         await asyncio.sleep(0.1)
-        assert len([m for m in vehicle.of("COMMAND_LONG", 1, 200) if m.command == 511]) == 2
+        assert len([m for m in vehicle.of("COMMAND_LONG", 1, 200) if imu_smi(m)]) == 2
         await service.close()
 
     run(main())
@@ -298,12 +304,17 @@ def test_refused_requests_fall_back(imu: str, refused: int, expect: str) -> None
         ap.heartbeat()
         if expect == "REQUEST_DATA_STREAM":
             rds = await vehicle.wait_for(lambda m: m.get_type() == "REQUEST_DATA_STREAM" and m.get_srcComponent()
-                                         == 200)
+                                         == 200 and m.req_stream_id == 1)
             assert (rds[0].req_stream_id, rds[0].req_message_rate, rds[0].start_stop) == (1, 100, 1)
         else:
-            smi = await vehicle.wait_for(lambda m: m.get_type() == "COMMAND_LONG" and m.command == 511, count=2)
+            smi = await vehicle.wait_for(lambda m: m.get_type() == "COMMAND_LONG" and m.command == 511
+                                         and m.param1 in (105, 27), count=2)
             assert [m.param1 for m in smi] == [105, 27]  # HIGHRES_IMU refused, then RAW_IMU, at once
             assert service.vehicles[1].planner.source.name == "raw_imu"
+        # The receiver's requests were refused as well, each ACK taken for its own request: their streams.
+        gnss = await vehicle.wait_for(lambda m: m.get_type() == "REQUEST_DATA_STREAM" and m.get_srcComponent() == 200
+                                      and m.req_stream_id in (2, 12), count=2)
+        assert sorted((m.req_stream_id, m.req_message_rate) for m in gnss) == [(2, 5), (12, 1)]
         await service.close()
 
     run(main())
