@@ -3,7 +3,8 @@ of :class:`bridge.mcap_writer.McapRecorder` (the channels ``serve --record`` wri
 
 Per accepted sample, in the CSV's order and with its values: ``/imu``, ``/attitude``,
 ``/attitude/euler``, ``/attitude/enu`` and ``/diagnostics``; per vehicle ATTITUDE record,
-``/vehicle/attitude``, placed among the samples by its record in the log. Log time = the
+``/vehicle/attitude``, placed among the samples by its record in the log; in aided mode, per
+receiver fix the filter took, ``/gnss`` after the messages of the sample that took it. Log time = the
 sample's own time (boot time, ns).
 
 :class:`McapSink` streams: it holds one chunk of the replay (it places that chunk's vehicle
@@ -19,19 +20,19 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import fields
 
 import numpy as np
 from numpy.typing import NDArray
 
 from bridge.mcap_bulk import BulkMcapWriter
-from bridge.mcap_writer import SCHEMAS, TOPIC_SCHEMAS
+from bridge.mcap_writer import SCHEMAS, TOPIC_SCHEMAS, VERDICTS
 from bridge.outputs import OutputFile, finish_output
 from bridge.replay_chunks import EstimateChunk, ReferenceChunk, StreamInfo, concat_references
 from estimator import quaternion as quat
 
 SAMPLE_TOPICS = ("/imu", "/attitude", "/attitude/euler", "/attitude/enu", "/diagnostics")
 VEHICLE_TOPIC = "/vehicle/attitude"
+GNSS_TOPIC = "/gnss"
 FORMAT_BLOCK = 8192  # samples formatted at a time (~2.5 MB of JSON)
 _S = 0.5 ** 0.5
 _STAMP = '{"timestamp": {"sec": %d, "nsec": %d}, '
@@ -68,6 +69,23 @@ def _columns(*arrays: NDArray[np.float64]) -> list[list[str]]:
     return [strings[j::width] for j in range(width)]
 
 
+def _triples(a: NDArray[np.float64], whole: bool) -> list[str]:
+    """Each row (N, 3) as :func:`bridge.mcap_writer.json_triple` gives it to ``json.dumps``."""
+    strings = _json_numbers(a)
+    nan = np.isnan(a)
+    out = []
+    for k, row_nan in enumerate(nan.tolist()):
+        x, y, z = strings[3 * k: 3 * k + 3]
+        if not any(row_nan):
+            out.append(f"[{x}, {y}, {z}]")
+        elif whole or all(row_nan):
+            out.append("null")
+        else:
+            x, y, z = ("null" if n else v for n, v in zip(row_nan, (x, y, z), strict=True))
+            out.append(f"[{x}, {y}, {z}]")
+    return out
+
+
 def _stamps(t_usec: NDArray[np.int64]) -> tuple[list[int], list[int], list[int]]:
     """Seconds, nanoseconds of the timestamp fields, and the log time (ns, ≥ 0) of each time (µs)."""
     t = np.asarray(t_usec, np.int64)
@@ -97,6 +115,19 @@ class SampleMessages:
         self.enu = _transform_template("enu", "body_flu")
         self.diagnostics = (head + f'"aligned": %s, "bias_rad_s": {triple}, "innovation_rad_s": {triple}, '
                             f'"rate_rad_s": {triple}}}')
+        self.diagnostics_aided = self.diagnostics[:-1] + ', "vel_n_m_s": %s, "accel_bias_m_s2": %s}'
+        self.gnss = head + '"verdict": "%s", "pos_innovation_m": %s, "vel_innovation_m_s": %s}'
+
+    def gnss_fixes(self, c: EstimateChunk) -> tuple[NDArray[np.int64], list[int], list[bytes]]:
+        """(index of the sample that took each fix, log times in ns, data) of ``/gnss``."""
+        if not c.aided:
+            return np.zeros(0, np.int64), [], []
+        at = np.flatnonzero(c.gnss_verdict >= 0)
+        sec, nsec, t_ns = _stamps(c.t_usec[at])
+        verdicts = [VERDICTS[v] for v in c.gnss_verdict[at].tolist()]
+        innov = c.gnss_innovation[at]
+        return at, t_ns, _fill(self.gnss, sec, nsec, verdicts, _triples(innov[:, :3], False),
+                               _triples(innov[:, 3:], False))
 
     def format(self, c: EstimateChunk) -> tuple[list[int], list[list[bytes]]]:
         """(log times in ns, the data of each topic of :data:`SAMPLE_TOPICS`), N each."""
@@ -109,12 +140,17 @@ class SampleMessages:
         qe = _columns(enu[:, 1:], enu[:, :1])
         aligned = ["true" if a else "false" for a in c.aligned.tolist()]
         d = _columns(c.bias_rad_s, c.innovation_rad_s, c.rate_rad_s)
+        if c.aided:
+            diagnostics = _fill(self.diagnostics_aided, sec, nsec, aligned, *d, _triples(c.vel_n_m_s, True),
+                                _triples(c.accel_bias_m_s2, True))
+        else:
+            diagnostics = _fill(self.diagnostics, sec, nsec, aligned, *d)
         return t_ns, [
             _fill(self.imu, sec, nsec, *g),
             _fill(self.attitude, sec, nsec, *q),
             _fill(self.euler, sec, nsec, *e),
             _fill(self.enu, sec, nsec, *qe),
-            _fill(self.diagnostics, sec, nsec, aligned, *d),
+            diagnostics,
         ]
 
 
@@ -142,6 +178,7 @@ class McapSink:
         self._pending_refs: list[ReferenceChunk] = []
         self._samples = 0  # sequence number of the next sample's messages
         self._vehicle = 0  # and of the next vehicle attitude
+        self._gnss = 0  # and of the next receiver fix
 
     def start(self, info: StreamInfo) -> None:
         self._file = OutputFile(self.path)  # every OS error a one-line MavattError
@@ -152,6 +189,7 @@ class McapSink:
         self._channel = lambda topic: w.register_channel(topic, "json", schema[TOPIC_SCHEMAS[topic]])
         self._sample_channels = np.array([self._channel(topic) for topic in SAMPLE_TOPICS], np.uint16)
         self._vehicle_channel: int | None = None
+        self._gnss_channel: int | None = None
         self._format = SampleMessages(info.sysid, info.imu)
 
     def estimates(self, chunk: EstimateChunk) -> None:
@@ -210,17 +248,26 @@ class McapSink:
             payload = [d for row in zip(*data, strict=True) for d in row]
         else:
             times, payload = np.zeros(0, np.uint64), []
-        if v_t:
-            at = 5 * before  # the vehicle's go in before these sample messages
-            channel = np.insert(channel, at, self._vehicle_channel)
-            seq = np.insert(seq, at, self._vehicle + np.arange(len(v_t)))
-            times = np.insert(times, at, np.asarray(v_t, np.uint64))
+        g_at, g_t, g_data = self._format.gnss_fixes(rows) if k else (np.zeros(0, np.int64), [], [])
+        if len(g_t) and self._gnss_channel is None:
+            self._gnss_channel = self._channel(GNSS_TOPIC)
+        if v_t or g_t:
+            # after the messages of the sample that took it, a fix; before the sample messages whose
+            # record follows it, a vehicle attitude (a fix first where both fall)
+            at = np.concatenate([5 * (g_at + 1), 5 * before]).astype(np.int64)
+            extra_channel = np.concatenate([np.full(len(g_t), self._gnss_channel or 0), np.full(len(v_t),
+                                            self._vehicle_channel or 0)]).astype(channel.dtype)
+            extra_seq = np.concatenate([self._gnss + np.arange(len(g_t)), self._vehicle + np.arange(len(v_t))])
+            channel = np.insert(channel, at, extra_channel)
+            seq = np.insert(seq, at, extra_seq)
+            times = np.insert(times, at, np.asarray([*g_t, *v_t], np.uint64))
             objects = np.empty(len(payload), object)
             objects[:] = payload
-            vehicle = np.empty(len(v_data), object)
-            vehicle[:] = v_data
-            payload = np.insert(objects, at, vehicle).tolist()
+            extra = np.empty(len(g_t) + len(v_t), object)
+            extra[:] = [*g_data, *v_data]
+            payload = np.insert(objects, at, extra).tolist()
             self._vehicle += len(v_t)
+            self._gnss += len(g_t)
         self._writer.add_messages(channel, times, times, seq, payload)
         self._samples += k
         self.messages += len(payload)
@@ -228,4 +275,4 @@ class McapSink:
 
 def _rows(chunk: EstimateChunk, s: slice) -> EstimateChunk:
     """Rows ``s`` of every field of ``chunk``."""
-    return EstimateChunk(**{f.name: getattr(chunk, f.name)[s] for f in fields(EstimateChunk)})
+    return chunk.rows(s)

@@ -19,7 +19,13 @@ topic                  schema                   content
                                                 ``roll_deg``, ``pitch_deg``, ``yaw_deg``
 ``/attitude/enu``      ``foxglove.FrameTransform``  ours for z-up viewers (Foxglove's 3D panel):
                                                 parent ``enu``, child ``body_flu``
+``/gnss``              ``mavatt.GnssFix``       aided mode: each receiver fix the filter took,
+                                                at the sample that took it: its verdict and
+                                                position/velocity innovations (NED)
 =====================  =======================  ==============================================
+
+In aided mode ``/diagnostics`` also carries the velocity ``vel_n_m_s`` (NED) and the
+accelerometer bias ``accel_bias_m_s2`` (null before aiding starts).
 
 The first vehicle (system id) recorded gets these topics; any other vehicle gets them under
 ``/sysN`` (``/sys2/imu``, ...) with child frames ``body_frd_sysN`` and
@@ -87,6 +93,24 @@ DIAGNOSTICS = {
         "bias_rad_s": _TRIPLE,
         "innovation_rad_s": _TRIPLE,
         "rate_rad_s": _TRIPLE,
+        "vel_n_m_s": {"type": ["array", "null"], "items": {"type": "number"},
+                      "description": "aided mode: velocity north, east, down (m/s); null before aiding starts"},
+        "accel_bias_m_s2": {"type": ["array", "null"], "items": {"type": "number"},
+                            "description": "aided mode: accelerometer bias, body FRD (m/s²)"},
+    },
+}
+_NULLABLE_TRIPLE = {"type": ["array", "null"], "items": {"type": ["number", "null"]}, "minItems": 3, "maxItems": 3}
+GNSS_FIX = {
+    "title": "mavatt.GnssFix",
+    "description": "A receiver fix the aided filter took: what it did with it, and the innovations against "
+                   "its state at the fix's own time (NED; null where not formed)",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "sysid": {"type": "integer"},
+        "verdict": {"type": "string", "enum": ["used", "partial", "gated", "no_fix", "stale", "restart"]},
+        "pos_innovation_m": _NULLABLE_TRIPLE,
+        "vel_innovation_m_s": _NULLABLE_TRIPLE,
     },
 }
 EULER = {
@@ -97,10 +121,23 @@ EULER = {
                    **{k: {"type": "number"} for k in ("roll_deg", "pitch_deg", "yaw_deg")}},
 }
 SCHEMAS = {"foxglove.FrameTransform": FRAME_TRANSFORM, "mavatt.Imu": IMU, "mavatt.Diagnostics": DIAGNOSTICS,
-           "mavatt.Euler": EULER}
+           "mavatt.Euler": EULER, "mavatt.GnssFix": GNSS_FIX}
 TOPIC_SCHEMAS = {"/imu": "mavatt.Imu", "/attitude": "foxglove.FrameTransform",
            "/vehicle/attitude": "foxglove.FrameTransform", "/diagnostics": "mavatt.Diagnostics",
-           "/attitude/euler": "mavatt.Euler", "/attitude/enu": "foxglove.FrameTransform"}
+           "/attitude/euler": "mavatt.Euler", "/attitude/enu": "foxglove.FrameTransform", "/gnss": "mavatt.GnssFix"}
+VERDICTS = ("used", "partial", "gated", "no_fix", "stale", "restart")  # by estimator.aided.FixVerdict
+
+
+def json_triple(v: Sequence[float] | None, whole: bool = True) -> list | None:
+    """A 3-vector for JSON (which has no NaN): None for none, or when all elements are NaN (or,
+    ``whole``, any); else its floats, NaN elements as None."""
+    if v is None:
+        return None
+    f = _floats(v)
+    nan = [x != x for x in f]
+    if any(nan):
+        return None if whole or all(nan) else [None if x != x else x for x in f]
+    return f
 _ZERO = {"x": 0.0, "y": 0.0, "z": 0.0}
 _S = 0.5 ** 0.5
 
@@ -210,12 +247,25 @@ class McapRecorder:
         self._transform(sysid, "/vehicle/attitude", "vehicle_body_frd", t_usec, q_nb)
 
     def diagnostics(self, sysid: int, t_usec: int, aligned: bool, bias_rad_s: Sequence[float],
-                    innovation_rad_s: Sequence[float], rate_rad_s: Sequence[float]) -> None:
-        """The estimator's state after the sample stamped ``t_usec``."""
-        self._add(sysid, "/diagnostics", t_usec, {
-            "timestamp": _stamp(t_usec), "sysid": sysid, "aligned": bool(aligned),
-            "bias_rad_s": _floats(bias_rad_s), "innovation_rad_s": _floats(innovation_rad_s),
-            "rate_rad_s": _floats(rate_rad_s)})
+                    innovation_rad_s: Sequence[float], rate_rad_s: Sequence[float],
+                    navigation: tuple[Sequence[float], Sequence[float]] | None = None) -> None:
+        """The estimator's state after the sample stamped ``t_usec``; ``navigation`` (aided mode):
+        velocity NED (m/s) and accelerometer bias (m/s²), NaN before aiding starts."""
+        doc = {"timestamp": _stamp(t_usec), "sysid": sysid, "aligned": bool(aligned),
+               "bias_rad_s": _floats(bias_rad_s), "innovation_rad_s": _floats(innovation_rad_s),
+               "rate_rad_s": _floats(rate_rad_s)}
+        if navigation is not None:
+            doc["vel_n_m_s"], doc["accel_bias_m_s2"] = (json_triple(v) for v in navigation)
+        self._add(sysid, "/diagnostics", t_usec, doc)
+
+    def gnss_fix(self, sysid: int, t_usec: int, verdict: int, pos_innovation_m: Sequence[float],
+                 vel_innovation_m_s: Sequence[float]) -> None:
+        """A receiver fix the aided filter took at the sample stamped ``t_usec``
+        (verdict: estimator.aided.FixVerdict)."""
+        self._add(sysid, "/gnss", t_usec, {
+            "timestamp": _stamp(t_usec), "sysid": sysid, "verdict": VERDICTS[int(verdict)],
+            "pos_innovation_m": json_triple(pos_innovation_m, whole=False),
+            "vel_innovation_m_s": json_triple(vel_innovation_m_s, whole=False)})
 
     def close(self) -> None:
         """Write the summary and close the file (idempotent)."""

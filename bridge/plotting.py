@@ -1,5 +1,6 @@
 """``replay --plot FILE.png``: our attitude against the vehicle's, raw against filtered gyro
-rates, and the gyro bias estimate, over log time (:class:`PlotSink`, from a decimated copy of the
+rates, and the gyro bias estimate, over log time — in aided mode also the velocity, the
+accelerometer bias and the receiver's innovations (:class:`PlotSink`, from a decimated copy of the
 streamed series). matplotlib (the ``plot`` extra) is imported only here, lazily, with the
 non-interactive Agg backend: nothing is shown."""
 
@@ -82,6 +83,8 @@ class PlotSink:
         self.dpi = dpi
         _matplotlib()
         self._samples = _Decimated()
+        self._nav = _Decimated()  # aided mode: t, velocity, accelerometer bias
+        self._fixes = _Decimated()  # aided mode: t, verdict, innovations of each fix taken
         self._refs: dict[str, _Decimated] = {}
 
     def start(self, info: StreamInfo) -> None:
@@ -90,6 +93,11 @@ class PlotSink:
     def estimates(self, chunk: EstimateChunk) -> None:
         if len(chunk):
             self._samples.add(chunk.t_usec, chunk.q_nb, chunk.gyro_rad_s, chunk.rate_rad_s, chunk.bias_rad_s)
+            if chunk.aided:
+                self._nav.add(chunk.t_usec, chunk.vel_n_m_s, chunk.accel_bias_m_s2)
+                taken = chunk.gnss_verdict >= 0
+                if taken.any():
+                    self._fixes.add(chunk.t_usec[taken], chunk.gnss_verdict[taken], chunk.gnss_innovation[taken])
 
     def references(self, name: str, chunk: ReferenceChunk) -> None:
         if len(chunk.t_usec):
@@ -100,13 +108,16 @@ class PlotSink:
             return
         samples = self._samples.columns()
         refs = {name: self._refs[name].columns() if name in self._refs else None for name in ("vehicle", "truth")}
-        draw(self.path, samples, refs, summary, dpi=self.dpi)
+        draw(self.path, samples, refs, summary, dpi=self.dpi, nav=self._nav.columns(), fixes=self._fixes.columns())
 
 
 def draw(path: str, samples: tuple[np.ndarray, ...] | None, refs: dict[str, tuple[np.ndarray, ...] | None],
-         summary: dict, *, dpi: int = 80) -> None:
+         summary: dict, *, dpi: int = 80, nav: tuple[np.ndarray, ...] | None = None,
+         fixes: tuple[np.ndarray, ...] | None = None) -> None:
     """Draw and save the figure. ``samples``: (t µs, q_nb, gyro, rate, bias rad/s) rows or None;
-    ``refs``: "vehicle" and "truth" (t µs, q_nb) rows or None."""
+    ``refs``: "vehicle" and "truth" (t µs, q_nb) rows or None; aided mode: ``nav`` (t µs, velocity
+    NED m/s, accelerometer bias m/s²) and ``fixes`` (t µs, verdict, innovations (6,)) rows: a
+    fourth row of panels."""
     plt = _matplotlib()
     if samples is None:
         samples = (np.zeros(0, np.int64), np.zeros((0, 4)), *(np.zeros((0, 3)),) * 3)
@@ -114,7 +125,8 @@ def draw(path: str, samples: tuple[np.ndarray, ...] | None, refs: dict[str, tupl
     t0 = int(t[0]) if t.size else 0
     t_s = (t - t0) * 1e-6
     ours = np.rad2deg(np.column_stack(quat.to_euler(q))) if t.size else np.zeros((0, 3))
-    fig, ax = plt.subplots(3, 3, figsize=(12, 7.5), sharex=True, layout="constrained")
+    rows = 4 if nav is not None else 3
+    fig, ax = plt.subplots(rows, 3, figsize=(12, 2.5 * rows), sharex=True, layout="constrained")
     tracks = [("vehicle ATTITUDE", refs.get("vehicle"), "C1"), ("truth", refs.get("truth"), "C2")]
     for j, name in enumerate(AXES):
         a = ax[0, j]
@@ -139,6 +151,8 @@ def draw(path: str, samples: tuple[np.ndarray, ...] | None, refs: dict[str, tupl
         b.set_xlabel("time (s)")
         b.grid(alpha=0.3)
     ax[1, 0].legend(loc="best", fontsize="small")
+    if nav is not None:
+        _draw_navigation(ax[3], nav, fixes, t0)
     s = summary
     fig.suptitle(f"{os.path.basename(str(s.get('input', '')))}: {s.get('mode')} mode, "
                  f"{str(s.get('imu', '')).upper()} {s.get('rate_hz')} Hz", fontsize="medium")
@@ -151,3 +165,27 @@ def draw(path: str, samples: tuple[np.ndarray, ...] | None, refs: dict[str, tupl
         raise MavattError(f"cannot write {os.fspath(path)}: {exc.strerror or exc}") from exc
     finally:
         plt.close(fig)
+
+
+def _draw_navigation(ax, nav: tuple[np.ndarray, ...], fixes: tuple[np.ndarray, ...] | None, t0: int) -> None:
+    """Aided mode's panels: velocity NED, accelerometer bias, and each fix's position innovation
+    (used fixes as dots, gated ones as crosses)."""
+    t, vel, ba = nav
+    t_s = (t - t0) * 1e-6
+    for k, (axis, color) in enumerate(zip("NED", ("C0", "C1", "C2"), strict=True)):
+        ax[0].plot(t_s, vel[:, k], lw=0.8, color=color, label=f"v {axis}")
+        ax[1].plot(t_s, ba[:, k], lw=0.8, color=color, label="xyz"[k])
+    ax[0].set_title("velocity (m/s, NED)")
+    ax[1].set_title("accelerometer bias (m/s²)")
+    ax[2].set_title("GNSS position innovation (m, NED)")
+    if fixes is not None:
+        ft, verdict, innov = fixes
+        f_s = (ft - t0) * 1e-6
+        gated = (verdict == 1) | (verdict == 2)
+        for k, (axis, color) in enumerate(zip("NED", ("C0", "C1", "C2"), strict=True)):
+            ax[2].plot(f_s[~gated], innov[~gated, k], ".", ms=2, color=color, label=axis)
+            ax[2].plot(f_s[gated], innov[gated, k], "x", ms=4, color=color)
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.set_xlabel("time (s)")
+        a.legend(loc="best", fontsize="small")

@@ -48,9 +48,25 @@ class EstimateChunk:
     bias_rad_s: NDArray[np.float64]
     innovation_rad_s: NDArray[np.float64]
     aligned: NDArray[np.bool_]
+    # Aided mode only (None otherwise): velocity NED (m/s) and accelerometer bias (m/s²) after each
+    # sample, NaN before aiding starts; the fix taken at each sample, if any: its verdict
+    # (estimator.aided.FixVerdict, −1: none) and innovations (position m, velocity m/s; NED, (N, 6)).
+    vel_n_m_s: NDArray[np.float64] | None = None
+    accel_bias_m_s2: NDArray[np.float64] | None = None
+    gnss_verdict: NDArray[np.int64] | None = None
+    gnss_innovation: NDArray[np.float64] | None = None
 
     def __len__(self) -> int:
         return int(self.t_usec.size)
+
+    def rows(self, s: slice | NDArray) -> EstimateChunk:
+        """Rows ``s`` of every field (an index array, mask or slice)."""
+        return EstimateChunk(**{f.name: None if (v := getattr(self, f.name)) is None else v[s]
+                                for f in fields(EstimateChunk)})
+
+    @property
+    def aided(self) -> bool:
+        return self.vel_n_m_s is not None
 
 
 @dataclass(frozen=True)
@@ -107,6 +123,10 @@ class Collected:
     bias_rad_s: NDArray[np.float64]
     innovation_rad_s: NDArray[np.float64]
     aligned: NDArray[np.bool_]
+    vel_n_m_s: NDArray[np.float64] | None = None  # aided mode only, as in EstimateChunk
+    accel_bias_m_s2: NDArray[np.float64] | None = None
+    gnss_verdict: NDArray[np.int64] | None = None
+    gnss_innovation: NDArray[np.float64] | None = None
 
     @property
     def sysid(self) -> int:
@@ -123,7 +143,8 @@ class Collected:
 
 _ESTIMATE_FIELDS = tuple(f.name for f in fields(EstimateChunk))
 _EMPTY_SHAPES = {"t_usec": ((0,), np.int64), "record_index": ((0,), np.int64), "q_nb": ((0, 4), np.float64),
-                 "aligned": ((0,), np.bool_)}
+                 "aligned": ((0,), np.bool_), "gnss_verdict": ((0,), np.int64), "gnss_innovation": ((0, 6), np.float64)}
+_AIDED_FIELDS = ("vel_n_m_s", "accel_bias_m_s2", "gnss_verdict", "gnss_innovation")
 
 
 @dataclass
@@ -151,6 +172,9 @@ class Collector:
             return
         arrays = {}
         for name, parts in self._parts.items():
+            if name in _AIDED_FIELDS and any(p is None for p in parts):
+                arrays[name] = None
+                continue
             shape, dtype = _EMPTY_SHAPES.get(name, ((0, 3), np.float64))
             arrays[name] = np.concatenate(parts) if parts else np.zeros(shape, dtype)
         refs = {name: concat_references(parts) for name, parts in self._refs.items()}

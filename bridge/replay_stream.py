@@ -233,12 +233,13 @@ class StreamReplay:
             gnss = self._gnss_for(int(t[a]), int(t[b - 1]), k == last)
             pieces.append(self._run_piece(t[a:b], gyro[a:b], accel[a:b], mag[a:b], gnss))
         if len(pieces) == 1:
-            q, rate, innov, bias, aligned = pieces[0]
+            q, rate, innov, bias, aligned, *nav = pieces[0]
         elif pieces:
-            q, rate, innov, bias, aligned = (np.concatenate(p) for p in zip(*pieces, strict=True))
+            q, rate, innov, bias, aligned, *nav = (np.concatenate(p) for p in zip(*pieces, strict=True))
         else:
             q, rate, innov, bias, aligned = np.zeros((0, 4)), *(np.zeros((0, 3)),) * 3, np.zeros(0, bool)
-        return EstimateChunk(t, rec, q, rate, gyro, accel, mag, bias, innov, aligned)
+            nav = [np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 6))] if self._aided else []
+        return EstimateChunk(t, rec, q, rate, gyro, accel, mag, bias, innov, aligned, *nav)
 
     def _start_run(self, t_usec: int, record: int) -> None:
         if self._runs:
@@ -256,7 +257,18 @@ class StreamReplay:
         res = run.estimator.update_batch(t, gyro, accel, mag if self.params.use_mag else None, gnss)
         for p in self._pairings.values():
             p.estimates(t, res.q_nb, res.aligned)
-        return res.q_nb, res.rate_rad_s, res.innovation_rad_s, res.bias_per_sample_rad_s, res.aligned
+        out = res.q_nb, res.rate_rad_s, res.innovation_rad_s, res.bias_per_sample_rad_s, res.aligned
+        if not self._aided:
+            return out
+        # each fix taken at the first sample stamped at or after its arrival (the last one, if several)
+        verdict = np.full(t.size, -1, np.int64)
+        innovation = np.full((t.size, 6), np.nan)
+        ev = res.gnss_events
+        if len(ev):
+            at = np.minimum(np.searchsorted(t, ev.t_arrival_usec, side="left"), t.size - 1)
+            verdict[at] = ev.verdict
+            innovation[at] = np.column_stack([ev.pos_innovation_m, ev.vel_innovation_m_s])
+        return *out, res.vel_n_m_s, res.accel_bias_m_s2, verdict, innovation
 
     def _references(self, chunk: logscan.DecodedChunk) -> None:
         sysid = self.setup.sysid

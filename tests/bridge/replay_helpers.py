@@ -59,6 +59,10 @@ def with_vehicle_attitude(src: Path, dst: Path, every: int = 2) -> list[tuple[in
     return added
 
 
+def _not_json(name: str):
+    raise ValueError(f"{name} is not JSON")
+
+
 def read_mcap(path: Path) -> dict[str, list[tuple[int, dict, str]]]:
     """topic → [(log time ns, decoded JSON, schema name)] in file order, via the mcap package."""
     topics: dict[str, list[tuple[int, dict, str]]] = {}
@@ -68,7 +72,8 @@ def read_mcap(path: Path) -> dict[str, list[tuple[int, dict, str]]]:
             assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
             assert message.publish_time == message.log_time
             json.loads(schema.data)
-            topics.setdefault(channel.topic, []).append((message.log_time, json.loads(message.data), schema.name))
+            doc = json.loads(message.data, parse_constant=_not_json)  # strict JSON: no NaN/Infinity
+            topics.setdefault(channel.topic, []).append((message.log_time, doc, schema.name))
     return topics
 
 

@@ -29,7 +29,28 @@ def test_channels_and_schemas(replayed) -> None:
     assert {t: m[0][2] for t, m in topics.items()} == {
         "/imu": "mavatt.Imu", "/attitude": "foxglove.FrameTransform", "/attitude/euler": "mavatt.Euler",
         "/attitude/enu": "foxglove.FrameTransform", "/diagnostics": "mavatt.Diagnostics",
-        "/vehicle/attitude": "foxglove.FrameTransform"}
+        "/vehicle/attitude": "foxglove.FrameTransform", "/gnss": "mavatt.GnssFix"}
+
+
+def test_aided_diagnostics_and_receiver_fixes(replayed) -> None:
+    """The simulated flight has a receiver, so replay ran aided: /diagnostics carries the velocity and the
+    accelerometer bias (null until aiding starts), /gnss one message per fix the filter took, all strict
+    JSON (read_mcap refuses NaN)."""
+    _, _, data, topics, out = replayed
+    diag = [m[1] for m in topics["/diagnostics"]]
+    assert len(diag) == len(data)
+    vel = [d["vel_n_m_s"] for d in diag]
+    assert vel[0] is None and vel[-1] is not None and len(vel[-1]) == 3
+    assert all((v is None) == (b is None) for v, b in zip(vel, (d["accel_bias_m_s2"] for d in diag), strict=True))
+    fixes = topics["/gnss"]
+    assert {m[1]["verdict"] for m in fixes} <= {"used", "restart", "partial", "gated", "no_fix", "stale"}
+    assert sum(m[1]["verdict"] == "restart" for m in fixes) == 1
+    used = [m[1] for m in fixes if m[1]["verdict"] == "used"]
+    assert len(used) > 5
+    assert all(len(u["pos_innovation_m"]) == 3 and u["vel_innovation_m_s"][2] is None for u in used)  # no VD
+    assert max(abs(u["pos_innovation_m"][0]) for u in used) < 5.0
+    t_fix = [m[0] for m in fixes]
+    assert t_fix == sorted(t_fix)
 
 
 def test_attitude_is_the_csv_row_by_row(replayed) -> None:

@@ -4,6 +4,7 @@ whole-array writers they replace (kept here as reference implementations)."""
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
@@ -74,7 +75,7 @@ def cut(est: EstimateChunk, refs: dict[str, ReferenceChunk], bounds: list[int]):
     pieces = []
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
         sel = (est.record_index >= lo) & (est.record_index < hi)
-        piece = EstimateChunk(**{f: getattr(est, f)[sel] for f in est.__dataclass_fields__})
+        piece = est.rows(sel)
         ref_pieces = {}
         for name, r in refs.items():
             s = (r.record_index >= lo) & (r.record_index < hi)
@@ -194,8 +195,11 @@ def old_mcap(path, est: EstimateChunk, vehicle: ReferenceChunk | None, sysid: in
             rec.attitude(sysid, t, q[k])
             rec.attitude_euler(sysid, t, *euler[k])
             rec.attitude_enu(sysid, t, q[k])
+            nav = (est.vel_n_m_s[k], est.accel_bias_m_s2[k]) if est.aided else None
             rec.diagnostics(sysid, t, bool(est.aligned[k]), est.bias_rad_s[k], est.innovation_rad_s[k],
-                            est.rate_rad_s[k])
+                            est.rate_rad_s[k], nav)
+            if est.aided and est.gnss_verdict[k] >= 0:
+                rec.gnss_fix(sysid, t, int(est.gnss_verdict[k]), est.gnss_innovation[k, :3], est.gnss_innovation[k, 3:])
         if vehicle is not None:
             for t, qv in zip(vehicle.t_usec.tolist(), vehicle.q_nb, strict=True):
                 rec.vehicle_attitude(sysid, t, qv)
@@ -263,7 +267,7 @@ def test_annotated_tlog_several_samples_of_one_record(tmp_path: Path, flight) ->
         for piece, _ in cut(est3, {}, bounds):
             half = len(piece) // 2 + 1  # a record's samples in two chunks
             for s in (slice(0, half), slice(half, None)):
-                pieces.append((EstimateChunk(**{f: getattr(piece, f)[s] for f in piece.__dataclass_fields__}), {}))
+                pieces.append((piece.rows(s), {}))
         out = tmp_path / "out.tlog"
         feed(outputs.AnnotatedTlogSink(out), info, pieces)
         assert out.read_bytes() == ref.read_bytes()
@@ -271,7 +275,7 @@ def test_annotated_tlog_several_samples_of_one_record(tmp_path: Path, flight) ->
 
 def test_annotated_tlog_rejects_samples_beyond_the_input(tmp_path: Path, flight) -> None:
     info, est, _ = flight
-    late = EstimateChunk(**{f: getattr(est, f)[-3:] for f in est.__dataclass_fields__})
+    late = est.rows(slice(-3, None))
     late = EstimateChunk(**{**late.__dict__, "record_index": late.record_index + 10_000})
     sink = outputs.AnnotatedTlogSink(tmp_path / "out.tlog")
     sink.start(info)
@@ -375,11 +379,53 @@ def test_mcap_is_the_recorders_messages_however_cut(tmp_path: Path, flight, monk
     assert np.all(np.diff(times) >= -20_000_000)
 
 
+def with_aided_fields(est: EstimateChunk, seed: int = 5) -> EstimateChunk:
+    """``est`` as aided mode gives it: velocity and accelerometer bias (NaN before aiding starts), a
+    fix taken now and then with its verdict and innovations (NaN where not formed: no vertical
+    velocity, a stale or no-fix verdict)."""
+    rng = np.random.default_rng(seed)
+    n = len(est)
+    vel, ba = rng.normal(0, 3, (n, 3)), rng.normal(0, 0.05, (n, 3))
+    vel[: n // 3] = ba[: n // 3] = np.nan
+    verdict = np.where(rng.random(n) < 0.02, rng.integers(0, 6, n), -1)
+    innov = rng.normal(0, 0.5, (n, 6))
+    innov[:, 5] = np.nan
+    innov[verdict < 0] = np.nan
+    innov[(verdict == 3) | (verdict == 4)] = np.nan
+    return dataclasses.replace(est, vel_n_m_s=vel, accel_bias_m_s2=ba, gnss_verdict=verdict.astype(np.int64),
+                               gnss_innovation=innov)
+
+
+def test_aided_mcap_is_the_recorders_messages_however_cut(tmp_path: Path, flight, monkeypatch) -> None:
+    from bridge import mcap_out
+    from bridge.mcap_out import McapSink
+
+    info, est, refs = flight
+    est = with_aided_fields(est)
+    ref = tmp_path / "ref.mcap"
+    old_mcap(ref, est, refs["vehicle"], info.sysid, info.imu)
+    expected = mcap_messages(ref)
+    n_fix = int((est.gnss_verdict >= 0).sum())
+    assert len(expected["/gnss"]) == n_fix > 50
+    first = None
+    for k, bounds in enumerate(splits(6061)[:3]):
+        monkeypatch.setattr(mcap_out, "FORMAT_BLOCK", [8192, 257, 40][k])
+        out = tmp_path / f"{k}.mcap"
+        sink = McapSink(out)
+        feed(sink, info, cut(est, refs, bounds))
+        assert mcap_messages(out) == expected
+        assert sink.messages == 5 * len(est) + 1500 + n_fix
+        first = first or out.read_bytes()
+        assert out.read_bytes() == first
+    doc = json.loads(expected["/diagnostics"][0][3])
+    assert doc["vel_n_m_s"] is None and doc["accel_bias_m_s2"] is None
+
+
 def test_mcap_json_special_values(tmp_path: Path, flight) -> None:
     from bridge.mcap_out import McapSink
 
     info, est, refs = flight
-    small = EstimateChunk(**{f: getattr(est, f)[:20].copy() for f in est.__dataclass_fields__})
+    small = est.rows(slice(0, 20))
     small.gyro_rad_s[1] = [np.nan, np.inf, -np.inf]
     small.q_nb[2] = [np.nan, 0.0, -0.0, 1.0]
     small.t_usec[3] = -1234
@@ -406,6 +452,29 @@ def test_plot_sink_writes_a_png(tmp_path: Path, flight, monkeypatch) -> None:
     assert sink._samples.step > 1 and sink._samples.columns()[0].size <= 300
     data = png.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+
+
+def test_plot_sink_draws_the_aided_panels(tmp_path: Path, flight, monkeypatch) -> None:
+    pytest.importorskip("matplotlib")
+    from bridge import plotting
+
+    info, est, refs = flight
+    est = with_aided_fields(est)
+    drawn = {}
+    real_draw = plotting.draw
+
+    def spy(path, samples, refs, summary, **kw):
+        drawn.update(kw)
+        real_draw(path, samples, refs, summary, **kw)
+
+    monkeypatch.setattr(plotting, "draw", spy)
+    png = tmp_path / "aided.png"
+    feed(plotting.PlotSink(png), info, cut(est, refs, splits(6061)[1]))
+    t_nav, vel, ba = drawn["nav"]
+    assert t_nav.size == len(est) and np.isnan(vel[0]).all() and np.isfinite(vel[-1]).all()
+    t_fix, verdict, innov = drawn["fixes"]
+    np.testing.assert_array_equal(t_fix, est.t_usec[est.gnss_verdict >= 0])
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_decimation_keeps_every_step_th_sample_however_cut(monkeypatch) -> None:
