@@ -190,7 +190,7 @@ class StreamReplay:
         if last_piece:
             self._gnss = GnssFixes.empty()
             return held
-        n = int(np.searchsorted(held.t_arrival_usec, t_last, side="right"))
+        n = int(np.searchsorted(held.t_arrival_usec, t_last, side="left"))
         first = int(np.searchsorted(held.t_arrival_usec[:n], t_first, side="left"))
         self._gnss = held.take(slice(n, None))
         return held.take(slice(first, n))
@@ -260,12 +260,12 @@ class StreamReplay:
         out = res.q_nb, res.rate_rad_s, res.innovation_rad_s, res.bias_per_sample_rad_s, res.aligned
         if not self._aided:
             return out
-        # each fix taken at the first sample stamped at or after its arrival (the last one, if several)
+        # each fix taken at the first sample stamped after its arrival (the last one, if several)
         verdict = np.full(t.size, -1, np.int64)
         innovation = np.full((t.size, 6), np.nan)
         ev = res.gnss_events
         if len(ev):
-            at = np.minimum(np.searchsorted(t, ev.t_arrival_usec, side="left"), t.size - 1)
+            at = np.minimum(np.searchsorted(t, ev.t_arrival_usec, side="right"), t.size - 1)
             verdict[at] = ev.verdict
             innovation[at] = np.column_stack([ev.pos_innovation_m, ev.vel_innovation_m_s])
         return *out, res.vel_n_m_s, res.accel_bias_m_s2, verdict, innovation

@@ -428,7 +428,7 @@ class AidedFilter:
         return None
 
     def fix(self, fixes: gnss_mod.GnssFixes, k: int) -> NDArray[np.float64]:
-        """Receiver fix ``k`` of ``fixes``, which has arrived (its arrival ≤ the last sample's time).
+        """Receiver fix ``k`` of ``fixes``, which has arrived (its arrival before the last sample's time).
         Returns its record (:data:`FIX_RECORD`)."""
         p = self.params
         c = self.counts

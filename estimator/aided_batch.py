@@ -538,7 +538,7 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs,
                 _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk)
             if use_mag:
                 _magnetometer(nom, P, sc, counts, prm, mag[k, 0], mag[k, 1], mag[k, 2], hist, hs, dx, h, ph, kk)
-        while j < n_fix and f_arr[j] <= t[k]:
+        while j < n_fix and f_arr[j] < t[k]:
             _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc,
                  j, field_at, rec_out[j], R, work, dx, h, ph, kk)
             j += 1

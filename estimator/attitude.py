@@ -318,7 +318,8 @@ class AttitudeEstimator:
 
         ``gnss``: receiver fixes in arrival order (aided mode; ignored otherwise), those that
         arrived up to this chunk's last sample (later ones wait for the samples of their time).
-        Each is applied after the first sample stamped at or after its arrival."""
+        Each is applied after the first sample stamped after its arrival: a fix that arrived
+        after the sample stamped t (its arrival time is t) is news for the next one, as on a live link."""
         self._receive(gnss)
         t = np.asarray(t_usec, dtype=np.int64).reshape(-1)
         n = t.size
@@ -369,7 +370,7 @@ class AttitudeEstimator:
         vehicle (the declination from the World Magnetic Model there, unless given); the rest are
         counted. Returns the arrival time of a fix that changed the declination, else None."""
         pend = self._pending
-        n = int(np.searchsorted(pend.t_arrival_usec, t_last, side="right")) if len(pend) else 0
+        n = int(np.searchsorted(pend.t_arrival_usec, t_last, side="left")) if len(pend) else 0
         if not n:
             return None
         changed = None
@@ -419,7 +420,7 @@ class AttitudeEstimator:
             # Aided mode: the declination may come from a fix that arrived in the window, for the rows from it on.
             old_declination = self.declination_rad
             placed_at = self._window_fixes(int(t[end - 1])) if p.mode == "aided" else None
-            cut = end if placed_at is None else int(np.searchsorted(t[:end], placed_at, side="left"))
+            cut = end if placed_at is None else int(np.searchsorted(t[:end], placed_at, side="right"))
             accel_mean, has = after[:, _SUM_ACCEL] / cnt, n_mag > 0
             q[:cut] = _running_alignment(accel_mean[:cut], mag_mean[:cut], has[:cut], old_declination)
             if cut < end:
@@ -535,7 +536,7 @@ class _ReferencePhase2:
 class _AidedPhase2:
     """Aided phase 2: the fused filter until the first usable fix has arrived, then the GNSS-aided
     filter (:mod:`estimator.aided`), started from the fused state — its attitude, gyro bias and
-    the bias covariance — after the first sample stamped at or after that fix's arrival; the
+    the bias covariance — after the first sample stamped after that fix's arrival; the
     fixes received so far go to it then. Without a fix the output is fused mode's, bit for bit.
     The output rates go through the per-axis rate filters, as in fused mode.
 
@@ -624,11 +625,11 @@ class _AidedPhase2:
                 innov[i] = [a.innovation for a in self._filters]
 
     def _handover_row(self, t: NDArray[np.int64]) -> int:
-        """The first row stamped at or after the arrival of the first usable fix received (t.size: none)."""
+        """The first row stamped after the arrival of the first usable fix received (t.size: none)."""
         for part in self._pending:
             usable = np.flatnonzero(part.usable())
             if usable.size:
-                return int(np.searchsorted(t, part.t_arrival_usec[usable[0]], side="left"))
+                return int(np.searchsorted(t, part.t_arrival_usec[usable[0]], side="right"))
         return t.size
 
     def _run_fused(self, gyro, accel, mag, dt, q, bias) -> None:
@@ -673,7 +674,7 @@ class _AidedPhase2:
         use_mag = self._p.use_mag
         for i in range(dt.size):
             f.update(int(t[i]), gyro[i], accel[i], mag[i] if use_mag else None, float(dt[i]))
-            while len(records) < len(fixes) and fixes.t_arrival_usec[len(records)] <= t[i]:
+            while len(records) < len(fixes) and fixes.t_arrival_usec[len(records)] < t[i]:
                 records.append(f.fix(fixes, len(records)))
             q[i], bias[i], vel[i], ba[i] = f.q, f.bg, f.v, f.ba
         j = len(records)

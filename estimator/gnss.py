@@ -6,7 +6,8 @@ boot clock (the IMU samples' clock):
 
 * ``t_usec``: when the receiver measured it (its sample time);
 * ``t_arrival_usec``: when it reached the log or the link, i.e. the time of the latest IMU
-  sample before it. A causal estimate stamped t uses only fixes with ``t_arrival_usec ≤ t``,
+  sample before it. A causal estimate stamped t uses only fixes with ``t_arrival_usec < t``
+  (one that arrived after the sample stamped t is news for the next sample, as on a live link),
   and applies each to its state at ``t_usec`` (a receiver's data is 0.1–0.3 s old on arrival).
 
 Readers (``bridge``) fill :class:`GnssFixes` from GPS_RAW_INT / GPS2_RAW, DataFlash GPS + GPA

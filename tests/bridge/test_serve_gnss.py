@@ -370,9 +370,8 @@ def test_sim_flight_through_serve_aided_tracks_the_truth_better_than_no_gnss() -
 
 # --------------------------------------------------------------------------- a played log, as replay
 def test_a_played_tlog_with_a_receiver_runs_as_replay_decides(tmp_path) -> None:
-    """A tlog as --fc: auto → aided because the log has a 3-D fix, the model's declination, the
-    same estimate as replay until the first fix arrives. (After it, serve applies each fix with
-    the IMU sample after its arrival, replay with the sample before: they differ a little.)"""
+    """A tlog as --fc: auto → aided because the log has a 3-D fix, the model's declination, and the
+    same estimate as replay, sample for sample."""
     log, csv = tmp_path / "flight.tlog", tmp_path / "flight.csv"
     assert cli.main(["sim", "-o", str(log), *FLIGHT]) == 0
     assert cli.main(["replay", str(log), "-o", str(csv), "--no-progress"]) == 0
@@ -396,11 +395,7 @@ def test_a_played_tlog_with_a_receiver_runs_as_replay_decides(tmp_path) -> None:
     assert np.array_equal(t_ms, rows[:, 0].astype(np.int64) // 1000)
     args = sim_args("-o", str(log), *FLIGHT)
     first_fix_ms = int(sim.gnss_for(args, sim.motion_for(args)).arrival_usec[0]) // 1000
-    differs = np.abs(q - rows[:, 1:5]).max(axis=1) > 1e-6
-    assert not differs[t_ms < first_fix_ms].any()
-    # In the alignment window (10 s of hover) only the sample where the model's declination comes in: it
-    # is the first fix's in replay and the one after in serve.
-    window = t_ms < 10_500
-    assert differs[window].sum() == 1 and t_ms[differs & window][0] >= first_fix_ms
-    angle = np.degrees([float(quat.angle_between(a, b)) for a, b in zip(q, rows[:, 1:5], strict=True)])
-    assert np.percentile(angle[t_ms > 15_000], 99) < 0.5  # after the handover to the aided filter
+    # SPEC §3: serve (sample by sample) and replay (batch) agree to 1e-6 in every component, in aided mode
+    # too: both apply a fix after the first IMU sample that follows it (on the link, in the log).
+    np.testing.assert_allclose(q, rows[:, 1:5], rtol=0, atol=1e-6)
+    assert first_fix_ms < 2_000 < t_ms[-1]  # the receiver was on all along

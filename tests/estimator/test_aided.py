@@ -226,7 +226,7 @@ def test_without_a_fix_aided_is_fused_bit_for_bit() -> None:
     np.testing.assert_array_equal(no_fix.q_nb, fused.q_nb)
     late = f.fixes.take(f.fixes.t_arrival_usec > f.meas.t_usec[0] + 25e6)  # the receiver comes up at 25 s
     _, res = run(f, params(f), late)
-    first = int(np.searchsorted(f.meas.t_usec, late.t_arrival_usec[0]))
+    first = int(np.searchsorted(f.meas.t_usec, late.t_arrival_usec[0], side="right"))
     np.testing.assert_array_equal(res.q_nb[: first + 1], fused.q_nb[: first + 1])
     assert not np.array_equal(res.q_nb[first + 1 :], fused.q_nb[first + 1 :])
 
