@@ -108,7 +108,8 @@ GNSS_FIX = {
     "properties": {
         "timestamp": _TIME,
         "sysid": {"type": "integer"},
-        "verdict": {"type": "string", "enum": ["used", "partial", "gated", "no_fix", "stale", "restart"]},
+        "verdict": {"type": "string", "enum": ["used", "partial", "gated", "no_fix", "stale", "restart", "before_start",
+                                                    "repeated"]},
         "pos_innovation_m": _NULLABLE_TRIPLE,
         "vel_innovation_m_s": _NULLABLE_TRIPLE,
     },
@@ -125,7 +126,7 @@ SCHEMAS = {"foxglove.FrameTransform": FRAME_TRANSFORM, "mavatt.Imu": IMU, "mavat
 TOPIC_SCHEMAS = {"/imu": "mavatt.Imu", "/attitude": "foxglove.FrameTransform",
            "/vehicle/attitude": "foxglove.FrameTransform", "/diagnostics": "mavatt.Diagnostics",
            "/attitude/euler": "mavatt.Euler", "/attitude/enu": "foxglove.FrameTransform", "/gnss": "mavatt.GnssFix"}
-VERDICTS = ("used", "partial", "gated", "no_fix", "stale", "restart")  # by estimator.aided.FixVerdict
+VERDICTS = ("used", "partial", "gated", "no_fix", "stale", "restart", "before_start", "repeated")  # by FixVerdict
 
 
 def json_triple(v: Sequence[float] | None, whole: bool = True) -> list | None:

@@ -141,6 +141,7 @@ class AidedCounts:
     fixes_rejected: int = 0  # gated out (position or velocity)
     fixes_no_fix: int = 0  # not a usable 3-D fix
     fixes_stale: int = 0  # older than the state history
+    fixes_repeated: int = 0  # the same receiver's previous fix again (a stream faster than the receiver)
     position_resets: int = 0
     gnss_restarts: int = 0  # unaided → aided (the first fix included)
     mag_used: int = 0
@@ -158,6 +159,7 @@ class FixVerdict(IntEnum):
     STALE = 4  # older than the state history
     RESTART = 5  # started (or restarted) aiding: velocity and position taken from it
     BEFORE_START = 6  # arrived before the filter started (the alignment window, or while fused)
+    REPEATED = 7  # the same receiver's previous fix again
 
 
 FIX_RECORD = 7  # verdict, position innovation (3, m), velocity innovation (3, m/s): one fix's row
@@ -275,6 +277,7 @@ class AidedFilter:
         self.t_usec = t_usec
         self.aided = False
         self.origin: tuple[float, float, float] | None = None
+        self.last_fix_usec = [-1, -1]  # sample time of each receiver's last fix (receivers 0 and 1+)
         self.field_known = False
         self.declination = s.declination_rad
         self.declination_known = s.declination_known
@@ -435,6 +438,11 @@ class AidedFilter:
         if not fixes.usable()[k]:
             c.fixes_no_fix += 1
             return fix_record(FixVerdict.NO_FIX)
+        receiver = min(int(fixes.receiver[k]), 1)
+        if int(fixes.t_usec[k]) == self.last_fix_usec[receiver]:
+            c.fixes_repeated += 1
+            return fix_record(FixVerdict.REPEATED)
+        self.last_fix_usec[receiver] = int(fixes.t_usec[k])
         lat, lon, alt = float(fixes.lat_deg[k]), float(fixes.lon_deg[k]), float(fixes.alt_m[k])
         if self.origin is None:
             self.origin = (lat, lon, alt)

@@ -34,9 +34,9 @@ HISTORY = aided.HISTORY_MAX
 
 # scalars
 (_S_T, _S_AIDED, _S_EPOCH_DT, _S_DV, _S_LAST_ACCEPT, _S_POS_REJECT, _S_MAG_REJECT, _S_LAST_MAG, _S_DECL,
- _S_DECL_KNOWN, _S_DIP, _S_NORM_REF, _S_HEADING, _S_ORIGIN, _S_PLACE_DIP, _S_PLACE_DECL, _S_G, _S_FIELD_KNOWN) = (
-    0, 1, 2, 3, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 18, 19, 20, 21)
-_N_SCALARS = 22
+ _S_DECL_KNOWN, _S_DIP, _S_NORM_REF, _S_HEADING, _S_ORIGIN, _S_PLACE_DIP, _S_PLACE_DECL, _S_G, _S_FIELD_KNOWN,
+ _S_LAST_FIX) = (0, 1, 2, 3, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 18, 19, 20, 21, 22)
+_N_SCALARS = 24  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
 _PARAMS = tuple(f.name for f in dataclasses.fields(aided.AidedParams))
 _P = {name: i for i, name in enumerate(_PARAMS)}
 _COUNTS = tuple(f.name for f in dataclasses.fields(aided.AidedCounts))
@@ -57,12 +57,14 @@ P_MAG_RATE, P_MAG_SIGMA, P_MAG_NORM, P_MAG_DIP, P_MAG_GATE, P_MAG_RESET = (
     _P["mag_rate_hz"], _P["mag_heading_sigma_deg"], _P["mag_norm_th"], _P["mag_dip_th_deg"], _P["mag_gate_sigmas"],
     _P["mag_reset_s"])
 P_TILT_SIGMA, P_TILT_CORR = _P["tilt_accel_sigma_m_s2"], _P["tilt_corr_s"]
-V_USED, V_PARTIAL, V_GATED, V_NO_FIX, V_STALE, V_RESTART = (
+V_USED, V_PARTIAL, V_GATED, V_NO_FIX, V_STALE, V_RESTART, V_REPEATED = (
     int(aided.FixVerdict.USED), int(aided.FixVerdict.PARTIAL), int(aided.FixVerdict.GATED),
-    int(aided.FixVerdict.NO_FIX), int(aided.FixVerdict.STALE), int(aided.FixVerdict.RESTART))
+    int(aided.FixVerdict.NO_FIX), int(aided.FixVerdict.STALE), int(aided.FixVerdict.RESTART),
+    int(aided.FixVerdict.REPEATED))
 C_USED, C_REJECTED, C_NO_FIX, C_STALE, C_RESETS, C_RESTARTS, C_MAG_USED, C_MAG_DISTURBED, C_MAG_REJECTED = (
     _C["fixes_used"], _C["fixes_rejected"], _C["fixes_no_fix"], _C["fixes_stale"], _C["position_resets"],
     _C["gnss_restarts"], _C["mag_used"], _C["mag_disturbed"], _C["mag_rejected"])
+C_REPEATED = _C["fixes_repeated"]
 DEG = aided.DEG
 
 
@@ -278,14 +280,20 @@ def _apply_field(nom, sc):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc, j,
-         field_at, rec, R, work, dx, h, ph, kk):  # pragma: no cover - compiled
+def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc,
+         j, field_at, rec, R, work, dx, h, ph, kk):  # pragma: no cover - compiled
     """Receiver fix j (aided.AidedFilter.fix); ``field_at`` is the placing fix's index (−1: none here);
     its record (aided.FIX_RECORD, NaN-filled) goes to ``rec``."""
     if not f_usable[j]:
         counts[C_NO_FIX] += 1
         rec[0] = V_NO_FIX
         return
+    slot = _S_LAST_FIX + min(f_rcv[j], 1)
+    if float(f_t[j]) == sc[slot]:
+        counts[C_REPEATED] += 1
+        rec[0] = V_REPEATED
+        return
+    sc[slot] = float(f_t[j])
     lat, lon, alt = f_lat[j], f_lon[j], f_alt[j]
     if sc[_S_ORIGIN] != sc[_S_ORIGIN]:  # the first usable fix is the origin of the local position
         sc[_S_ORIGIN], sc[_S_ORIGIN + 1], sc[_S_ORIGIN + 2] = lat, lon, alt
@@ -467,8 +475,8 @@ def _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk):  # pragma
 
 
 @numba.njit(cache=True, nogil=True)
-def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs, f_t, f_arr, f_usable, f_lat,
-            f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc, field_at, q_out, bias_out, vel_out, ba_out,
+def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs, f_t, f_arr, f_usable, f_rcv,
+            f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc, field_at, q_out, bias_out, vel_out, ba_out,
             rec_out):  # pragma: no cover - compiled
     """AidedFilter.update + fix over N samples; returns how many fixes were taken (their records
     in ``rec_out``'s first rows); q_nb, gyro bias, velocity and accelerometer bias after each sample."""
@@ -539,8 +547,8 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs,
             if use_mag:
                 _magnetometer(nom, P, sc, counts, prm, mag[k, 0], mag[k, 1], mag[k, 2], hist, hs, dx, h, ph, kk)
         while j < n_fix and f_arr[j] < t[k]:
-            _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc,
-                 j, field_at, rec_out[j], R, work, dx, h, ph, kk)
+            _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc,
+                 f_sacc, j, field_at, rec_out[j], R, work, dx, h, ph, kk)
             j += 1
         for i in range(4):
             q_out[k, i] = nom[i]
@@ -577,12 +585,14 @@ class AidedState:
         sc[_S_HEADING] = float(ref.heading_known)
         sc[_S_G] = gravity_m_s2
         sc[_S_FIELD_KNOWN] = 0.0
+        sc[_S_LAST_FIX:_S_LAST_FIX + 2] = -1.0
         self.sc = sc
         self.counts_array = np.zeros(len(_COUNTS), np.int64)
         self.hist = np.zeros((HISTORY, 7))
         self.hist[0, 0] = float(t_usec)
         self.hs = np.array([0, 1], np.int64)
-        self._fixes = GnssFixes.empty()
+        self._queue = _EMPTY_QUEUE  # the fixes not yet taken, as the kernel's arrays, and as received
+        self._queued = GnssFixes.empty()
         self._field_at = -1  # index in the queue of the fix whose earth field was looked up, −1 none
         self._decimal_year = decimal_year
 
@@ -614,20 +624,24 @@ class AidedState:
             self.sc[_S_PLACE_DECL] = math.radians(ef.declination_deg)
 
     def receive(self, gnss: GnssFixes) -> None:
-        """Queue fixes (arrival order). While the earth field is unknown, the first usable fix that
-        can be dated has it looked up now (Python), for the kernel to apply when it takes that fix."""
+        """Queue fixes (arrival order), as the kernel's arrays (made once here, not per call). While
+        the earth field is unknown, the first usable fix that can be dated has it looked up now
+        (Python), for the kernel to apply when it takes that fix."""
         if not len(gnss):
             return
-        start = len(self._fixes)
-        self._fixes = GnssFixes.concatenate([self._fixes, gnss]) if start else gnss
+        start = len(self._queue[0])
+        usable = gnss.usable()
         if self.sc[_S_FIELD_KNOWN] == 0.0 and self._field_at < 0:
-            datable = gnss.usable() & ((gnss.utc_usec > 0) | (self._decimal_year is not None))
-            first = np.flatnonzero(datable)
+            first = np.flatnonzero(usable & ((gnss.utc_usec > 0) | (self._decimal_year is not None)))
             if first.size:
                 i = int(first[0])
                 self._look_up_field((float(gnss.lat_deg[i]), float(gnss.lon_deg[i]), float(gnss.alt_m[i]),
                                      int(gnss.utc_usec[i])))
                 self._field_at = start + i
+        new = _kernel_arrays(gnss, usable)
+        self._queue = new if not start else tuple(np.concatenate([a, b]) for a, b in zip(self._queue, new,
+                                                                                        strict=True))
+        self._queued = gnss if not start else GnssFixes.concatenate([self._queued, gnss])
 
     def run_into(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
                  mag: NDArray[np.float64], dt: NDArray[np.float64], q_out: NDArray[np.float64],
@@ -635,17 +649,30 @@ class AidedState:
                  accel_bias_out: NDArray[np.float64]) -> aided.GnssEvents:
         """M samples (C-contiguous rows) → q_nb (M, 4), the gyro bias, velocity and accelerometer
         bias (M, 3), in place; returns what became of the fixes taken."""
-        f = self._fixes
-        vel = np.ascontiguousarray(f.vel_ned_m_s, dtype=np.float64).reshape(-1, 3)
-        records = np.full((len(f), aided.FIX_RECORD), np.nan)
+        queue = self._queue
+        n = len(queue[0])
+        records = np.full((n, aided.FIX_RECORD), np.nan) if n else _NO_RECORDS
         taken = _kernel(t, gyro, accel, mag, self.use_mag, dt, self.prm, self.nom, self.P, self.sc, self.counts_array,
-                        self.hist, self.hs, f.t_usec.astype(np.int64), f.t_arrival_usec.astype(np.int64), f.usable(),
-                        f.lat_deg.astype(np.float64), f.lon_deg.astype(np.float64), f.alt_m.astype(np.float64), vel,
-                        f.h_acc_m.astype(np.float64), f.v_acc_m.astype(np.float64),
-                        f.speed_acc_m_s.astype(np.float64), self._field_at, q_out, bias_out, vel_out,
-                        accel_bias_out, records)
-        events = aided.GnssEvents.of(f.take(slice(0, taken)), records[:taken])
-        if taken:
-            self._fixes = f.take(slice(taken, None))
-            self._field_at = self._field_at - taken if self._field_at >= taken else -1
+                        self.hist, self.hs, *queue, self._field_at, q_out, bias_out, vel_out, accel_bias_out, records)
+        if not taken:
+            return _NO_EVENTS
+        events = aided.GnssEvents.of(self._queued.take(slice(0, taken)), records[:taken])
+        self._queue = tuple(a[taken:] for a in queue)
+        self._queued = self._queued.take(slice(taken, None))
+        self._field_at = self._field_at - taken if self._field_at >= taken else -1
         return events
+
+
+def _kernel_arrays(f: GnssFixes, usable: NDArray[np.bool_]) -> tuple[NDArray, ...]:
+    """The kernel's fix arguments (f_t … f_sacc), contiguous and typed."""
+    i8, f8 = np.int64, np.float64
+    return (np.ascontiguousarray(f.t_usec, i8), np.ascontiguousarray(f.t_arrival_usec, i8), usable,
+            np.ascontiguousarray(f.receiver, i8), np.ascontiguousarray(f.lat_deg, f8),
+            np.ascontiguousarray(f.lon_deg, f8), np.ascontiguousarray(f.alt_m, f8),
+            np.ascontiguousarray(f.vel_ned_m_s, f8).reshape(-1, 3), np.ascontiguousarray(f.h_acc_m, f8),
+            np.ascontiguousarray(f.v_acc_m, f8), np.ascontiguousarray(f.speed_acc_m_s, f8))
+
+
+_NO_RECORDS = np.zeros((0, aided.FIX_RECORD))
+_NO_EVENTS = aided.GnssEvents.concatenate([])
+_EMPTY_QUEUE = _kernel_arrays(GnssFixes.empty(), np.zeros(0, np.bool_))

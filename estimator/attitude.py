@@ -565,7 +565,8 @@ class _AidedPhase2:
         self._mag_norm_dip = (aided.field_norm_dip(quat.rotate(al.q_nb, mag_mean))
                               if mag_mean is not None and np.any(mag_mean) else None)
         self._aided: aided.AidedFilter | aided_batch.AidedState | None = None
-        self._pending: list[GnssFixes] = []  # fixes received while fused
+        self._pending: list[GnssFixes] = []  # fixes received while fused, from the first usable one on
+        self._no_fix_while_fused = 0
         # The last run_into's extra outputs: velocity, accelerometer bias (M, 3; NaN while fused), fix events.
         self.vel_n_m_s = np.zeros((0, 3))
         self.accel_bias_m_s2 = np.zeros((0, 3))
@@ -579,9 +580,9 @@ class _AidedPhase2:
 
     @property
     def counts(self) -> aided.AidedCounts:
-        if self._aided is None:
-            return aided.AidedCounts()
-        return self._aided.counts
+        counts = aided.AidedCounts() if self._aided is None else self._aided.counts
+        counts.fixes_no_fix += self._no_fix_while_fused
+        return counts
 
     @property
     def declination_rad(self) -> float:
@@ -593,6 +594,13 @@ class _AidedPhase2:
         if not len(gnss):
             return
         if self._aided is None:
+            if not self._pending:  # only from the first usable fix on: a receiver without a fix costs nothing
+                usable = np.flatnonzero(gnss.usable())
+                first = int(usable[0]) if usable.size else len(gnss)
+                self._no_fix_while_fused += first
+                gnss = gnss.take(slice(first, None))
+                if not len(gnss):
+                    return
             self._pending.append(gnss)
         elif self._compiled:
             self._aided.receive(gnss)
@@ -625,12 +633,11 @@ class _AidedPhase2:
                 innov[i] = [a.innovation for a in self._filters]
 
     def _handover_row(self, t: NDArray[np.int64]) -> int:
-        """The first row stamped after the arrival of the first usable fix received (t.size: none)."""
-        for part in self._pending:
-            usable = np.flatnonzero(part.usable())
-            if usable.size:
-                return int(np.searchsorted(t, part.t_arrival_usec[usable[0]], side="right"))
-        return t.size
+        """The first row stamped after the arrival of the first usable fix received (t.size: none);
+        the pending fixes start with it."""
+        if not self._pending:
+            return t.size
+        return int(np.searchsorted(t, self._pending[0].t_arrival_usec[0], side="right"))
 
     def _run_fused(self, gyro, accel, mag, dt, q, bias) -> None:
         if not dt.size:

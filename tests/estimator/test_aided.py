@@ -249,3 +249,29 @@ def test_fixes_from_the_past_are_stale() -> None:
     est, res = run(f, params(f), with_fixes(f, t_usec=t))
     assert est.gnss_counts.fixes_stale >= 10
     assert np.isfinite(res.q_nb).all()
+
+
+def test_a_repeated_fix_is_taken_once() -> None:
+    """ArduPilot resends its latest fix when the stream is faster than the receiver: the copy, one
+    message later, changes nothing and is counted."""
+    f = flight(40.0, seed=1, circle_s=10.0)
+    fx = f.fixes
+    twice = np.repeat(np.arange(len(fx)), 2)
+    repeated = fx.take(twice)
+    later = repeated.t_arrival_usec.copy()
+    later[1::2] += 10_000  # the copy arrives 10 ms later
+    repeated = dataclasses.replace(repeated, t_arrival_usec=later)
+    est, res = run(f, params(f), repeated)
+    _, once = run(f, params(f))
+    np.testing.assert_array_equal(res.q_nb, once.q_nb)
+    assert est.gnss_counts.fixes_repeated >= len(fx) - est.gnss_fixes_during_alignment - 2
+
+
+def test_a_receiver_without_fix_costs_nothing_while_fused() -> None:
+    f = flight(40.0, seed=1, circle_s=10.0)
+    no_fix = dataclasses.replace(f.fixes, fix_type=np.ones(len(f.fixes), np.int64))
+    est, res = run(f, params(f), no_fix)
+    _, fused = run(f, params(f, mode="fused"))
+    np.testing.assert_array_equal(res.q_nb, fused.q_nb)
+    assert est._phase2._pending == []  # nothing kept
+    assert est.gnss_counts.fixes_no_fix + est.gnss_fixes_during_alignment == len(no_fix)
