@@ -210,7 +210,7 @@ def format_summary(s: dict) -> str:
         rate = f"{g['rate_hz']} Hz" if g["rate_hz"] is not None else "no rate"
         lines.append(f"  GNSS       {g['fixes_read']} fixes read, {g['fixes_3d']} 3-D ({rate}): "
                      f"{g['fixes_used']} used, {g['fixes_rejected']} rejected by the gate, "
-                     f"{g['fixes_stale']} too late, "
+                     f"{g['fixes_stale']} too late, {g['fixes_repeated']} repeated, "
                      f"{g['during_alignment']} during the alignment; {g['position_resets']} position resets, "
                      f"{g['gnss_restarts']} (re)starts of aiding")
     for k, run in enumerate(s["runs"]):
