@@ -99,8 +99,8 @@ class AidedParams:
         from g (an acceleration) in quadrature.
     """
 
-    gyro_noise_rad_s_sqrt_hz: float = 2e-3
-    accel_noise_m_s2_sqrt_hz: float = 0.15
+    gyro_noise_rad_s_sqrt_hz: float = 1e-3
+    accel_noise_m_s2_sqrt_hz: float = 0.08
     gyro_bias_walk_rad_s_sqrt_s: float = 5e-5
     accel_bias_walk_m_s2_sqrt_s: float = 1e-3
     cov_epoch_s: float = 0.02
