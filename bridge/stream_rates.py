@@ -93,6 +93,16 @@ SMI = "SET_MESSAGE_INTERVAL"
 RDS = "REQUEST_DATA_STREAM"
 
 
+def measured_rate(marks, count: int, now: float, window_s: float) -> float | None:
+    """Messages per second over the last ``window_s``: ``marks`` (a deque of (time, count so far))
+    gets (now, count) and forgets what is older than the window; None until half a window is seen."""
+    marks.append((now, count))
+    while len(marks) > 2 and marks[1][0] <= now - window_s:
+        marks.popleft()
+    t0, c0 = marks[0]
+    return (count - c0) / (now - t0) if now - t0 >= 0.5 * window_s else None
+
+
 @dataclass(frozen=True)
 class SetMessageInterval:
     """MAV_CMD_SET_MESSAGE_INTERVAL: ``msgid`` every ``interval_us`` µs."""
@@ -366,13 +376,9 @@ class ImuStreamPlanner:
         return self._request(now)
 
     def _measure(self, now: float) -> None:
-        marks = self._marks
-        marks.append((now, self._count))
-        while len(marks) > 2 and marks[1][0] <= now - self.window_s:
-            marks.popleft()
-        t0, c0 = marks[0]
-        if now - t0 >= 0.5 * self.window_s:
-            self.measured_hz = (self._count - c0) / (now - t0)
+        rate = measured_rate(self._marks, self._count, now, self.window_s)
+        if rate is not None:
+            self.measured_hz = rate
 
     def tick(self, now: float) -> list[Request]:
         """Call a few times a second: time-outs, rate checks, deferred re-assertions."""
@@ -509,13 +515,9 @@ class _KeptMessage:
         return self.request(now)
 
     def _measure(self, now: float) -> None:
-        marks = self._marks
-        marks.append((now, self._count))
-        while len(marks) > 2 and marks[1][0] <= now - self.window_s:
-            marks.popleft()
-        t0, c0 = marks[0]
-        if now - t0 >= 0.5 * self.window_s:
-            self.measured_hz = (self._count - c0) / (now - t0)
+        rate = measured_rate(self._marks, self._count, now, self.window_s)
+        if rate is not None:
+            self.measured_hz = rate
 
     def rate_ok(self) -> bool:
         return self.measured_hz >= self.low_fraction * self.wanted.rate_hz
