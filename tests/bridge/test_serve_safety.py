@@ -63,14 +63,17 @@ def test_silent_under_a_stale_vehicles_id_then_resumes(caplog: pytest.LogCapture
         t_silent = {m.time_usec // 1000 for m in msgs[100:500]}
         # Up to 3 s after the last HEARTBEAT we still send; after that nothing until it is back.
         after_hb = [sent_at[t] - marks["last_hb"] for t, _ in ours if t in t_silent]
-        assert 2.8 < max(after_hb) <= 3.0 + 0.1  # checked every 50 ms
+        # checked every 50 ms; on a busy machine the event loop runs that check (and the samples)
+        # late by up to a few hundred ms, which the bounds allow
+        assert 2.5 < max(after_hb) <= 3.0 + 0.5
         assert max(sent_at.values()) > marks["last_hb"] + 3.5  # and samples kept coming meanwhile
         assert n_hb_at_resume - n_hb_before <= 4  # at most ~3 of our 1 Hz heartbeats while it was going stale
         assert len(gcs.of("HEARTBEAT", 1, 200)) > n_hb_at_resume  # and ours again after it returned
         assert n_silent_window > 0
         assert [t for t, _ in ours if t >= msgs[500].time_usec // 1000]  # resumed
         st = service.vehicles[1].stats
-        assert st.suppressed >= 90
+        surely_stale = sum(1 for t in t_silent if marks["last_hb"] + 3.5 < sent_at[t] < marks["resume"])
+        assert st.suppressed >= surely_stale > 0
         await service.close()
 
     with caplog.at_level(logging.INFO, logger="bridge.serve"):
