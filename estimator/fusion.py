@@ -12,8 +12,27 @@ Seel, Information Fusion 2023), written anew here:
 * The specific force is rotated into I and low-passed there (2nd-order
   Butterworth, time constant ``tau_acc_s``). In I, gravity is fixed up to the
   slow drift of ``q_gyr``, while linear accelerations average out. ``q_acc`` is
-  then the smallest rotation that makes that low-passed vector vertical: the
-  inclination correction, applied whole each sample to the filtered vector.
+  then turned toward the rotation that makes that low-passed vector vertical:
+  the inclination correction.
+* Sustained accelerations do not average out: in a coordinated turn the
+  specific force turns with the vehicle and the low-passed vector follows it,
+  tilting every accelerometer-only filter by up to atan(a/g). What gives them
+  away is speed: in I gravity can only appear to move as fast as the gyro's
+  errors let it, ρ_max² = σ_d² + (k_s·|ω|)² + σ_b² (``gyro_drift_deg_s``; the
+  scale-factor and misalignment error ``gyro_scale_error`` at the rate |ω|; the
+  bias filter's current uncertainty across the vertical), all in rad/s. The
+  low-passed vector's own turn rate ρ (its horizontal part, rad/s) measures the
+  disturbance D = LP(ρ²/ρ_max²), a first-order low-pass of time constant
+  ``accel_disturbance_tau_s`` (ρ = 0 at rest). The accelerometer's noise grows
+  by (1 + D), and a complementary filter's best time constant with the square
+  root of its noise ratio, so the inclination is corrected with the time
+  constant τ = ``tau_acc_s``·√(1 + D): each sample applies the fraction
+  κ = Δt / (Δt + ``tau_acc_s``·(√(1 + D) − 1)) of the correction (κ = 1, the
+  whole correction, while undisturbed). During a sustained acceleration the
+  attitude follows the gyro, and the tilt the acceleration puts into the
+  low-passed vector is mostly not taken. The price: while disturbed, a gyro
+  bias the filter is wrongly sure of (a start-up "rest" that was not) tilts the
+  attitude longer before it is learned.
 * δ turns the result about the vertical so the horizontal field points to
   magnetic north plus the declination, as a first-order filter of time
   constant ``tau_mag_s``. The field's norm and dip are checked against a
@@ -24,11 +43,16 @@ Seel, Information Fusion 2023), written anew here:
   for ``rest_min_s``) the low-passed gyro measures the bias directly. In motion
   the inclination correction measures it: with a bias error δb = b − b̂, vectors
   fixed in space turn in frame I at +R_Ib·δb, so the correction that holds them
-  still turns at −R_nb·δb: −c/Δt equals the horizontal rows of R_nb·δb —
-  only the components the current attitude makes horizontal are observed, and
-  the filter's covariance keeps track of which those were. (The heading
-  correction is not used for the bias: after a disturbance, or from a wrong
-  start, its large transients would be read as a vertical bias.)
+  still turns at −R_nb·δb: −c/Δt (c the correction applied this sample) equals
+  the horizontal rows of R_nb·δb — only the components the current attitude
+  makes horizontal are observed, and the filter's covariance keeps track of
+  which those were. A steady bias error is still fully measured while
+  disturbed: the partial correction lags until it turns at the drift's rate.
+  A sustained turn, whose tilt is fixed in body axes and so looks like a
+  horizontal bias (ω_turn·a/g, several °/s), is not: its correction is mostly
+  not applied, so it does not pull the bias. (The heading correction is not
+  used for the bias: after a disturbance, or from a wrong start, its large
+  transients would be read as a vertical bias.)
 
 Everything here is pure computation on floats. :class:`FusionFilter` is the
 online form (``update`` per sample); the estimator's batch path loops the same
@@ -49,7 +73,13 @@ DEG = math.pi / 180.0
 class FusionParams:
     """Tuning of ``fused`` mode; one set for every vehicle and log. SI units unless named.
 
-    tau_acc_s: time constant of the inclination correction (s).
+    tau_acc_s: time constant of the inclination correction while undisturbed (s).
+    gyro_drift_deg_s: how fast gravity may appear to move in frame I from gyro errors other
+        than scale (residual bias, noise, drift), besides the bias filter's own uncertainty;
+        a faster turn of the low-passed specific force is taken for linear acceleration.
+    gyro_scale_error: the gyro's relative scale-factor and misalignment error: at a rate |ω|
+        gravity may also appear to move at this fraction of |ω|.
+    accel_disturbance_tau_s: time constant of the disturbance estimate D (s).
     tau_mag_s: time constant of the heading correction (s).
     rest_tau_s: low-pass time constant of the rest detector (s).
     rest_gyro_deg_s, rest_accel_m_s2: rest thresholds on the deviation from the low-pass
@@ -59,7 +89,8 @@ class FusionParams:
     bias_sigma_init_deg_s: prior uncertainty of the gyro bias.
     bias_forgetting_s: time for an unobserved bias to regain its prior uncertainty (s).
     bias_sigma_motion_deg_s: noise of the motion measurement of the bias, per independent
-        value (one per ``tau_acc_s``: consecutive low-passed values are correlated).
+        value (one per time constant of the inclination, ``tau_acc_s``·√(1 + D): consecutive
+        corrections are correlated).
     bias_sigma_rest_deg_s: noise of the rest measurement of the bias, per ``rest_tau_s``.
     bias_clip_deg_s: largest bias the filter will estimate.
     bias_vertical_forgetting: in motion, the bias component along the vertical is not
@@ -77,6 +108,9 @@ class FusionParams:
     """
 
     tau_acc_s: float = 3.0
+    gyro_drift_deg_s: float = 1.0
+    gyro_scale_error: float = 0.02
+    accel_disturbance_tau_s: float = 3.0
     tau_mag_s: float = 9.0
     rest_tau_s: float = 0.5
     rest_gyro_deg_s: float = 2.0
@@ -185,7 +219,9 @@ class FusionDiagnostics:
     rest: bool = False
     mag_disturbed: bool = False
     bias_sigma_rad_s: float = 0.0
-    inclination_correction_rad: float = 0.0
+    inclination_correction_rad: float = 0.0  # applied this sample
+    accel_disturbance: float = 0.0  # D (dimensionless)
+    inclination_tau_s: float = 0.0  # the inclination's time constant, tau_acc_s·√(1 + D)
     heading_correction_rad: float = 0.0
 
 
@@ -212,6 +248,8 @@ class FusionFilter:
         sigma = p.bias_sigma_init_deg_s * DEG if bias_sigma_rad_s is None else bias_sigma_rad_s
         self.bias_p = [[sigma * sigma if i == j else 0.0 for j in range(3)] for i in range(3)]
         self.acc_lp = _Butter2(p.tau_acc_s)
+        self.acc_lp_prev = [0.0, 0.0, 0.0]  # direction of the low-passed specific force in I, last sample
+        self.acc_disturbance = 0.0
         self.rest_gyr_lp = _Butter2(p.rest_tau_s)
         self.rest_acc_lp = _Butter2(p.rest_tau_s)
         self.rest_time = 0.0
@@ -272,27 +310,30 @@ class FusionFilter:
         wx, wy, wz = g[0] - b[0], g[1] - b[1], g[2] - b[2]
         self.q_gyr = _qnorm(_qmul(self.q_gyr, _qexp(wx * dt_s, wy * dt_s, wz * dt_s)))
 
-        # Inclination: low-pass the specific force in frame I, then make it vertical.
+        # Inclination: low-pass the specific force in frame I, then turn it toward vertical.
         acc_i = self.acc_lp.step(_rotate(self.q_gyr, a), dt_s)
+        kappa, tau_incl = self._inclination_fraction(acc_i, wx * wx + wy * wy + wz * wz, dt_s)
         v = _rotate(self.q_acc, acc_i)
-        n = math.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2)
+        n = math.sqrt(acc_i[0] ** 2 + acc_i[1] ** 2 + acc_i[2] ** 2)  # = |v|
         corr_x = corr_y = 0.0
         if n > 0.0:
             vx, vy, vz = v[0] / n, v[1] / n, v[2] / n
-            # Smallest rotation taking v onto "up" (0, 0, −1) in NED: axis v × up, cos = −v_z.
+            # Smallest rotation taking v onto "up" (0, 0, −1) in NED: axis v × up, cos = −v_z:
+            # normalize(1 − v_z, −v_y, v_x, 0). Its vector part scaled by κ turns about the same
+            # axis by 2·atan(κ·tan(θ/2)) = κθ (1 + O(θ²)), θ being a small angle each sample.
             if 1.0 - vz > 1e-9:
-                qc = _qnorm((1.0 - vz, -vy, vx, 0.0))
-                self.q_acc = _qnorm(_qmul(qc, self.q_acc))
-                angle = 2.0 * math.atan2(math.hypot(qc[1], qc[2]), qc[0])
+                qc = _qnorm((1.0 - vz, -kappa * vy, kappa * vx, 0.0))
                 s = math.hypot(qc[1], qc[2])
+                angle = 2.0 * math.atan2(s, qc[0])
                 corr_x, corr_y = (angle * qc[1] / s, angle * qc[2] / s) if s > 0 else (0.0, 0.0)
+                self.q_acc = _qnorm(_qmul(qc, self.q_acc))
         d.inclination_correction_rad = math.hypot(corr_x, corr_y)
 
         # The first correction levels the start (the low-pass starts at the first sample):
         # that is initialization, not drift, so it says nothing about the bias.
         self.samples += 1
         if self.samples > 1:
-            self._update_bias(g_lp, corr_x, corr_y, dt_s)
+            self._update_bias(g_lp, corr_x, corr_y, tau_incl, dt_s)
 
         # Heading from the magnetometer.
         d.heading_correction_rad = 0.0
@@ -301,7 +342,43 @@ class FusionFilter:
             if any(m) and all(math.isfinite(x) for x in m):
                 self._update_heading(m, math.sqrt(wx * wx + wy * wy + wz * wz), dt_s)
 
-    def _update_bias(self, g_lp: list[float], corr_x: float, corr_y: float, dt_s: float) -> None:
+    def _inclination_fraction(self, acc_i: list[float], omega2: float, dt_s: float) -> tuple[float, float]:
+        """The fraction κ of this sample's inclination correction to apply and the inclination's
+        time constant tau_acc_s·√(1 + D) (s), see the module docstring; from the low-passed
+        specific force in I (3,), |ω|² (rad/s)², Δt (s)."""
+        p = self.params
+        prev = self.acc_lp_prev  # last direction (unit, or zero before the first)
+        n = math.sqrt(acc_i[0] ** 2 + acc_i[1] ** 2 + acc_i[2] ** 2)
+        rho2 = 0.0
+        if n > 0.0:
+            if dt_s > 0.0 and not self.diag.rest:
+                # Turn rate of the low-passed vector (prev × now / (|now| Δt), rad/s); its
+                # horizontal part in the navigation frame.
+                k = 1.0 / (n * dt_s)
+                rate_i = ((prev[1] * acc_i[2] - prev[2] * acc_i[1]) * k, (prev[2] * acc_i[0] - prev[0] * acc_i[2]) * k,
+                          (prev[0] * acc_i[1] - prev[1] * acc_i[0]) * k)
+                rate_n = _rotate(self.q_acc, rate_i)
+                # What gyro errors can explain: drift, scale at this rate, and the bias uncertainty
+                # across the vertical (mean over the horizontal rows of R_nb: (tr P − uᵀPu) / 2).
+                q_nb = _qmul(self.q_acc, self.q_gyr)
+                u = _rotate((q_nb[0], -q_nb[1], -q_nb[2], -q_nb[3]), (0.0, 0.0, 1.0))
+                P = self.bias_p
+                upu = 0.0
+                for i in range(3):
+                    for j in range(3):
+                        upu += u[i] * P[i][j] * u[j]
+                plausible2 = ((p.gyro_drift_deg_s * DEG) ** 2 + p.gyro_scale_error ** 2 * omega2
+                              + 0.5 * (P[0][0] + P[1][1] + P[2][2] - upu))
+                rho2 = (rate_n[0] ** 2 + rate_n[1] ** 2) / plausible2
+            self.acc_lp_prev = [acc_i[0] / n, acc_i[1] / n, acc_i[2] / n]
+        self.acc_disturbance += dt_s / (p.accel_disturbance_tau_s + dt_s) * (rho2 - self.acc_disturbance)
+        tau_incl = p.tau_acc_s * math.sqrt(1.0 + self.acc_disturbance)
+        self.diag.accel_disturbance = self.acc_disturbance
+        self.diag.inclination_tau_s = tau_incl
+        lag = tau_incl - p.tau_acc_s
+        return (dt_s / (dt_s + lag) if lag > 0.0 else 1.0), tau_incl
+
+    def _update_bias(self, g_lp: list[float], corr_x: float, corr_y: float, tau_incl: float, dt_s: float) -> None:
         p = self.params
         P = self.bias_p
         q_growth = (p.bias_sigma_init_deg_s * DEG) ** 2 / p.bias_forgetting_s * dt_s
@@ -325,7 +402,8 @@ class FusionFilter:
             z = [g_lp[i] - self.bias[i] for i in range(3)]
         else:
             # In motion the inclination correction rate is minus the horizontal part of R_nb·δb.
-            r = (p.bias_sigma_motion_deg_s * DEG) ** 2 * p.tau_acc_s / dt_s
+            # One independent value per time constant of the inclination, tau_acc_s·√(1 + D).
+            r = (p.bias_sigma_motion_deg_s * DEG) ** 2 * tau_incl / dt_s
             c = _rotate(q_nb, (1.0, 0.0, 0.0))
             c2 = _rotate(q_nb, (0.0, 1.0, 0.0))
             c3 = _rotate(q_nb, (0.0, 0.0, 1.0))

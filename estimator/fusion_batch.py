@@ -10,13 +10,16 @@ in small arrays:
   mag candidate (norm, dip, present), candidate time (s), candidate turn (rad/s);
 * ``scal2`` (2,): time the field has looked undisturbed (s), samples so far;
 * ``bias`` (3,) rad/s and its covariance ``p`` (3, 3) (rad/s)²;
+* ``acc_dist`` (4,): the acceleration disturbance D and the last direction of the low-passed
+  specific force in I (unit, zero before the first);
 * the three 2nd-order Butterworth low-passes (rest gyro, rest accel, inclination): ``lp_coef``
   (3, 6) = Δt of the coefficients, b0, b1, b2, a1, a2; states ``lp_s1``, ``lp_s2`` (3, 3);
   ``lp_started`` (3,).
 
 The equations are those of :mod:`estimator.fusion` (see its docstring): strapdown
 q_gyr ← normalize(q_gyr ⊗ exp(½(ω − b̂)Δt)); inclination from the low-passed specific force
-in I; the 3-state bias Kalman filter with sequential scalar updates; the heading filter
+in I, the fraction κ = Δt / (Δt + τ_acc(√(1 + D) − 1)) of its correction applied; the 3-state
+bias Kalman filter with sequential scalar updates; the heading filter
 δ ← δ + (1 − e^(−Δt/τ_mag))·wrap(target − δ).
 
 :class:`FusionState` holds those arrays, made once from a started :class:`FusionFilter`; each
@@ -47,6 +50,7 @@ def _param_vector(p: FusionParams, declination_rad: float) -> NDArray[np.float64
         p.bias_sigma_init_deg_s, p.bias_forgetting_s, p.bias_sigma_motion_deg_s, p.bias_sigma_rest_deg_s,
         p.bias_clip_deg_s, p.bias_vertical_forgetting, p.mag_norm_th, p.mag_dip_th_deg, p.mag_ref_tau_s,
         p.mag_new_time_s, p.mag_new_min_gyro_deg_s, p.mag_min_undisturbed_s, declination_rad, DEG,
+        p.gyro_drift_deg_s, p.gyro_scale_error, p.accel_disturbance_tau_s,
     ], dtype=np.float64)
 
 
@@ -129,12 +133,14 @@ def _differs(n, d, ref_n, ref_d, norm_th, dip_th_rad):  # pragma: no cover - com
 
 @numba.njit(cache=True, nogil=True)
 def _kernel(gyro, accel, mag, use_mag, dt, prm, quat, scal, scal2, bias, p, lp_coef, lp_s1, lp_s2, lp_started,
-            q_out, bias_out):  # pragma: no cover - compiled
+            acc_dist, q_out, bias_out):  # pragma: no cover - compiled
     """The FusionFilter.update recursion over N samples (see the module docstring for the state)."""
     tau_acc, tau_mag, rest_tau, rest_gyro_deg, rest_accel, rest_min = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
     sig_init_deg, forgetting, sig_motion_deg, sig_rest_deg = prm[6], prm[7], prm[8], prm[9]
     clip_deg, vert_forgetting, norm_th, dip_th_deg, ref_tau = prm[10], prm[11], prm[12], prm[13], prm[14]
     new_time, new_min_gyro_deg, min_undisturbed, declination, deg = prm[15], prm[16], prm[17], prm[18], prm[19]
+    drift2 = (prm[20] * prm[19]) ** 2
+    scale2, dist_tau = prm[21] ** 2, prm[22]
     taus = np.array([rest_tau, rest_tau, tau_acc])
     start = np.empty(3)
     for k in range(dt.size):
@@ -166,24 +172,47 @@ def _kernel(gyro, accel, mag, use_mag, dt, prm, quat, scal, scal2, bias, p, lp_c
         qg = _qnorm(*_qmul(quat[0, 0], quat[0, 1], quat[0, 2], quat[0, 3], c, s * ex, s * ey, s * ez))
         quat[0, 0], quat[0, 1], quat[0, 2], quat[0, 3] = qg
 
-        # Inclination.
+        # Inclination: the disturbance D from the low-passed vector's turn rate, then the
+        # fraction κ of the correction that makes it vertical.
         ri = _rotate(qg[0], qg[1], qg[2], qg[3], a0, a1, a2)
         ai0, ai1, ai2 = _lowpass(_ACC, ri[0], ri[1], ri[2], dt_s, taus[2], lp_coef, lp_s1, lp_s2, lp_started)
-        v = _rotate(quat[1, 0], quat[1, 1], quat[1, 2], quat[1, 3], ai0, ai1, ai2)
-        n = math.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2)
+        pv0, pv1, pv2 = acc_dist[1], acc_dist[2], acc_dist[3]  # last direction (unit, or zero)
+        n = math.sqrt(ai0 ** 2 + ai1 ** 2 + ai2 ** 2)
+        rho2 = 0.0
+        if n > 0.0:
+            if dt_s > 0.0 and not rest:
+                kr = 1.0 / (n * dt_s)
+                rn = _rotate(quat[1, 0], quat[1, 1], quat[1, 2], quat[1, 3], (pv1 * ai2 - pv2 * ai1) * kr,
+                             (pv2 * ai0 - pv0 * ai2) * kr, (pv0 * ai1 - pv1 * ai0) * kr)
+                qn = _qmul(quat[1, 0], quat[1, 1], quat[1, 2], quat[1, 3], qg[0], qg[1], qg[2], qg[3])
+                u = _rotate(qn[0], -qn[1], -qn[2], -qn[3], 0.0, 0.0, 1.0)
+                upu = 0.0
+                for i in range(3):
+                    for j in range(3):
+                        upu += u[i] * p[i, j] * u[j]
+                plausible2 = drift2 + scale2 * (wx * wx + wy * wy + wz * wz) + 0.5 * (p[0, 0] + p[1, 1] + p[2, 2] - upu)
+                rho2 = (rn[0] ** 2 + rn[1] ** 2) / plausible2
+            acc_dist[1], acc_dist[2], acc_dist[3] = ai0 / n, ai1 / n, ai2 / n
+        acc_dist[0] += dt_s / (dist_tau + dt_s) * (rho2 - acc_dist[0])
+        tau_incl = tau_acc * math.sqrt(1.0 + acc_dist[0])
+        lag = tau_incl - tau_acc
+        kappa = dt_s / (dt_s + lag) if lag > 0.0 else 1.0
+        v = _rotate(quat[1, 0], quat[1, 1], quat[1, 2], quat[1, 3], ai0, ai1, ai2)  # |v| = n
         corr_x = 0.0
         corr_y = 0.0
         if n > 0.0:
             vx, vy, vz = v[0] / n, v[1] / n, v[2] / n
             if 1.0 - vz > 1e-9:
-                qc = _qnorm(1.0 - vz, -vy, vx, 0.0)
-                qa = _qnorm(*_qmul(qc[0], qc[1], qc[2], qc[3], quat[1, 0], quat[1, 1], quat[1, 2], quat[1, 3]))
-                quat[1, 0], quat[1, 1], quat[1, 2], quat[1, 3] = qa
+                # The whole correction is normalize(1 − v_z, −v_y, v_x, 0); its vector part scaled
+                # by κ turns about the same axis by 2·atan(κ·tan(θ/2)) = κθ (1 + O(θ²)).
+                qc = _qnorm(1.0 - vz, -kappa * vy, kappa * vx, 0.0)
                 hyp = math.hypot(qc[1], qc[2])
-                ang = 2.0 * math.atan2(hyp, qc[0])
-                if hyp > 0:
+                if hyp > 0.0:
+                    ang = 2.0 * math.atan2(hyp, qc[0])
                     corr_x = ang * qc[1] / hyp
                     corr_y = ang * qc[2] / hyp
+                qa = _qnorm(*_qmul(qc[0], qc[1], qc[2], qc[3], quat[1, 0], quat[1, 1], quat[1, 2], quat[1, 3]))
+                quat[1, 0], quat[1, 1], quat[1, 2], quat[1, 3] = qa
 
         scal2[1] += 1.0
         if scal2[1] > 1.0:
@@ -207,7 +236,7 @@ def _kernel(gyro, accel, mag, use_mag, dt, prm, quat, scal, scal2, bias, p, lp_c
                 _scalar_update(p, bias, start, 0.0, 1.0, 0.0, z1, r)
                 _scalar_update(p, bias, start, 0.0, 0.0, 1.0, z2, r)
             else:
-                r = (sig_motion_deg * deg) ** 2 * tau_acc / dt_s
+                r = (sig_motion_deg * deg) ** 2 * tau_incl / dt_s
                 cx = _rotate(qn[0], qn[1], qn[2], qn[3], 1.0, 0.0, 0.0)
                 cy = _rotate(qn[0], qn[1], qn[2], qn[3], 0.0, 1.0, 0.0)
                 cz = _rotate(qn[0], qn[1], qn[2], qn[3], 0.0, 0.0, 1.0)
@@ -291,7 +320,8 @@ class FusionState:
     in place by the compiled kernel. Made once; :meth:`run` costs a few µs plus ≈ 0.3 µs a sample.
     """
 
-    __slots__ = ("use_mag", "prm", "quat", "scal", "scal2", "bias", "p", "lp_coef", "lp_s1", "lp_s2", "lp_started")
+    __slots__ = ("use_mag", "prm", "quat", "scal", "scal2", "bias", "p", "lp_coef", "lp_s1", "lp_s2", "lp_started",
+                 "acc_dist")
 
     def __init__(self, f: FusionFilter) -> None:
         self.use_mag = bool(f.use_mag)
@@ -310,6 +340,7 @@ class FusionState:
         self.lp_s1 = np.array([s[1] for s in states], dtype=np.float64)
         self.lp_s2 = np.array([s[2] for s in states], dtype=np.float64)
         self.lp_started = np.array([s[3] for s in states], dtype=np.bool_)
+        self.acc_dist = np.array([f.acc_disturbance, *f.acc_lp_prev], dtype=np.float64)
 
     def write_to(self, f: FusionFilter) -> None:
         """Copy this state into ``f`` (its diagnostics are reset: the kernel does not keep them)."""
@@ -326,6 +357,8 @@ class FusionState:
         for lp, coef, s1, s2, started in zip((f.rest_gyr_lp, f.rest_acc_lp, f.acc_lp), self.lp_coef, self.lp_s1,
                                              self.lp_s2, self.lp_started, strict=True):
             _set_lp_state(lp, coef, s1, s2, bool(started))
+        f.acc_disturbance = float(self.acc_dist[0])
+        f.acc_lp_prev = [float(v) for v in self.acc_dist[1:]]
         f.diag = FusionDiagnostics()
 
     def run(self, gyro_rad_s: NDArray[np.float64], accel_m_s2: NDArray[np.float64],
@@ -357,7 +390,8 @@ class FusionState:
         of zeros is no field."""
         use_mag = self.use_mag and mag is not None
         _kernel(gyro, accel, mag if use_mag else _NO_MAG, use_mag, dt, self.prm, self.quat, self.scal, self.scal2,
-                self.bias, self.p, self.lp_coef, self.lp_s1, self.lp_s2, self.lp_started, q_out, bias_out)
+                self.bias, self.p, self.lp_coef, self.lp_s1, self.lp_s2, self.lp_started, self.acc_dist, q_out,
+                bias_out)
 
 
 def run(f: FusionFilter, gyro_rad_s: NDArray[np.float64], accel_m_s2: NDArray[np.float64],

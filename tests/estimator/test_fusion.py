@@ -42,6 +42,29 @@ def rotation_motion(duration_s: float, seed: int, amplitude_rad_s: float = 0.8):
     return omega, q, accel, mag
 
 
+def coordinated_turn(rest_s: float = 5.0, turn_s: float = 30.0, after_s: float = 20.0, speed_m_s: float = 5.0,
+                     accel_m_s2: float = 2.5, ramp_s: float = 2.0):
+    """A multicopter's sustained level turn: after ``rest_s`` at rest, the centripetal acceleration
+    ramps (cosine, ``ramp_s``) to ``accel_m_s2`` at ``speed_m_s`` for ``turn_s``, then back to a
+    level straight flight. The thrust, along body −z, supplies it: bank atan(a/g), yaw rate a/v,
+    specific force (0, 0, −√(g² + a²)) in body axes — fixed in the body, turning in space.
+
+    Returns t (N,) s, the truth q_nb (N, 4), body rate (N, 3) rad/s, specific force (N, 3) m/s²,
+    field (N, 3); q[k] is the attitude after sample k (the rate over (t_{k−1}, t_k]).
+    """
+    n = int((rest_s + turn_s + after_s) * FS)
+    t = np.arange(1, n + 1) * DT
+    ramp = np.clip((t - rest_s) / ramp_s, 0.0, 1.0) * np.clip((rest_s + turn_s - t) / ramp_s, 0.0, 1.0)
+    a = accel_m_s2 * (0.5 - 0.5 * np.cos(np.pi * ramp))
+    q = quat.from_euler(np.arctan2(a, G), np.zeros(n), np.cumsum(a / speed_m_s) * DT)
+    q_prev = np.vstack([quat.IDENTITY, q[:-1]])
+    omega = quat.log(quat.multiply(quat.conjugate(q_prev), q)) / DT
+    accel = np.zeros((n, 3))
+    accel[:, 2] = -np.hypot(G, a)
+    _, mag = ideal_readings(q, FIELD, G)
+    return t, q, omega, accel, mag
+
+
 # Rest detection off, for random motions whose slow stretches would pass for rest (a
 # rotation slower than rest_gyro_deg_s for rest_min_s is indistinguishable from a bias).
 NO_REST = FusionParams(rest_min_s=1e9)
@@ -164,6 +187,63 @@ def test_a_constant_rate_turn_is_not_rest():
     assert not f.diag.rest
     assert np.linalg.norm(f.bias) < 0.01 * DEG
     assert quat.angle_between(q[-1], q_true[-1]) < 0.01 * DEG
+
+
+def test_a_sustained_turn_neither_tilts_the_attitude_nor_pulls_the_bias():
+    """In a 30 s turn at 2.5 m/s² the low-passed specific force turns with the vehicle, 14° off the
+    vertical. Taken whole, the correction tilts the attitude toward it and, fixed in body axes, it
+    reads as a horizontal bias of ω·a/g ≈ 7 °/s (clipped to 2). The disturbance estimate lengthens
+    the inclination's time constant instead: the attitude follows the gyro and the bias stays.
+    Measured: inclination RMS 3.3° in the turn against 10.0° with every correction whole; bias off by
+    0.10 against 1.53 °/s; 1.7° against 4.7° in the 20 s after the turn."""
+    t, q_true, omega, accel, mag = coordinated_turn()
+    bias = np.array([0.3, -0.2, 0.1]) * DEG
+    turn, after = (t > 5.0) & (t < 35.0), t > 35.0
+    decl = float(np.arctan2(FIELD[1], FIELD[0]))
+
+    def fly(params: FusionParams):
+        f = FusionFilter(params, declination_rad=decl, use_mag=True)
+        f.start(quat.IDENTITY, bias, True, bias_sigma_rad_s=0.03 * DEG, mag_ref_gauss=mag[0])
+        q = np.empty((t.size, 4))
+        pulled = 0.0
+        for k in range(t.size):
+            f.update(omega[k] + bias, accel[k], mag[k], DT)
+            q[k] = f.q_nb
+            pulled = max(pulled, float(np.abs(np.array(f.bias) - bias).max()))
+        _, _, incl = split_errors(error_quaternion(q, q_true))
+        rms = lambda sel: float(np.degrees(np.sqrt(np.mean(incl[sel] ** 2))))  # noqa: E731
+        return rms(turn), rms(after), np.degrees(pulled), f
+
+    turn_rms, after_rms, pulled, f = fly(FusionParams())
+    # A drift allowance so large that nothing counts as disturbed: every correction whole.
+    whole_turn, whole_after, whole_pulled, _ = fly(FusionParams(gyro_drift_deg_s=1e9))
+    assert turn_rms < 4.0 and turn_rms < 0.4 * whole_turn
+    assert after_rms < 2.5 and after_rms < 0.5 * whole_after
+    assert pulled < 0.2 and whole_pulled > 1.0
+    assert f.diag.accel_disturbance < 0.5  # 20 s of straight flight after the turn: undisturbed again
+
+
+def test_fast_rotation_with_a_gyro_scale_error_is_not_taken_for_acceleration():
+    """Rotations up to 270 °/s and a gyro 1 % off in scale: gravity turns in frame I by 1 % of the
+    rate, which gyro_scale_error allows for, so the accelerometer keeps correcting it about as it
+    would without the disturbance estimate (measured: inclination RMS 1.71° against 1.69°)."""
+    omega, q_true, accel, _ = rotation_motion(120.0, seed=7, amplitude_rad_s=4.0)
+
+    def incl_rms(params: FusionParams) -> float:
+        q = run(started(Q_START, params=params, use_mag=False), omega * 1.01, accel, None)
+        _, _, incl = split_errors(error_quaternion(q, q_true))
+        return float(np.degrees(np.sqrt(np.mean(incl**2))))
+
+    assert incl_rms(NO_REST) < 1.05 * incl_rms(dataclasses.replace(NO_REST, gyro_drift_deg_s=1e9))
+
+
+def test_at_rest_the_inclination_is_corrected_whole():
+    n = int(5 * FS)
+    accel, mag = ideal_readings(np.tile(quat.IDENTITY, (n, 1)), FIELD, G)
+    f = started(quat.IDENTITY)
+    run(f, np.zeros((n, 3)), accel, mag)
+    assert f.diag.rest
+    assert f.diag.accel_disturbance == 0.0 and f.diag.inclination_tau_s == FusionParams().tau_acc_s
 
 
 @pytest.mark.parametrize("mode", ["fused"])

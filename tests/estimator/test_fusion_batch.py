@@ -14,6 +14,7 @@ from estimator import quaternion as quat
 from estimator.alignment import ideal_readings
 from estimator.attitude import _running_alignment
 from estimator.fusion import FusionFilter, FusionParams
+from tests.estimator.test_fusion import coordinated_turn
 
 G = 9.80665
 FIELD = np.array([0.2, 0.03, 0.45])  # gauss, NED
@@ -69,7 +70,8 @@ def online(f: FusionFilter, gyro, accel, mag, dt):
 
 
 STATE = ("q_gyr", "q_acc", "delta", "rest_time", "heading_known", "mag_ref", "mag_candidate",
-         "mag_candidate_time", "mag_candidate_turn", "mag_undisturbed_time", "samples", "bias", "bias_p")
+         "mag_candidate_time", "mag_candidate_turn", "mag_undisturbed_time", "samples", "bias", "bias_p",
+         "acc_disturbance", "acc_lp_prev")
 
 
 def assert_same_state(a: FusionFilter, b: FusionFilter) -> None:
@@ -97,6 +99,26 @@ def test_batch_equals_online(use_mag: bool, has_heading: bool) -> None:
     assert seen["rest"]
     if use_mag:
         assert seen["disturbed"] and len(refs) >= 2
+
+
+def test_batch_equals_online_in_a_sustained_turn() -> None:
+    """The disturbance estimate far from zero: each correction applied in part (κ ≪ 1)."""
+    t, _, omega, accel, mag = coordinated_turn(rest_s=2.0, turn_s=20.0, after_s=5.0)
+    dt = np.full(t.size, 1.0 / FS)
+    gyro = omega + np.array([0.005, -0.003, 0.002])
+    f_on = started(True, True)
+    q_on, b_on = np.empty((t.size, 4)), np.empty((t.size, 3))
+    most = 0.0
+    for k in range(t.size):
+        f_on.update(gyro[k], accel[k], mag[k], float(dt[k]))
+        q_on[k], b_on[k] = f_on.q_nb, f_on.bias
+        most = max(most, f_on.diag.accel_disturbance)
+    assert most > 10.0
+    f_b = started(True, True)
+    q_b, b_b = fusion_batch.run(f_b, gyro, accel, mag, dt)
+    assert np.abs(q_b - q_on).max() < 1e-9
+    assert np.abs(b_b - b_on).max() < 1e-9
+    assert_same_state(f_b, f_on)
 
 
 def test_batch_and_online_take_turns() -> None:
