@@ -208,7 +208,8 @@ def format_summary(s: dict) -> str:
     g = s.get("gnss")
     if g is not None:
         rate = f"{g['rate_hz']} Hz" if g["rate_hz"] is not None else "no rate"
-        lines.append(f"  GNSS       {g['fixes_read']} fixes read, {g['fixes_3d']} 3-D ({rate}): "
+        lines.append(f"  GNSS       {g['source'] or 'receiver'}: {g['fixes_read']} fixes read, {g['fixes_3d']} 3-D "
+                     f"({rate}): "
                      f"{g['fixes_used']} used, {g['fixes_rejected']} rejected by the gate, "
                      f"{g['fixes_stale']} too late, {g['fixes_repeated']} repeated, "
                      f"{g['during_alignment']} during the alignment; {g['position_resets']} position resets, "

@@ -144,6 +144,7 @@ class StreamReplay:
         self._aided = params.mode == "aided"
         self._gnss = GnssFixes.empty()  # the current chunk's fixes, until its samples take them
         self._gnss_received = 0
+        self._receivers: set[int] = set()
         self._gnss_usable = 0
         self._gnss_span_usec: list[int] = []  # first and last arrival of a usable fix
 
@@ -168,6 +169,7 @@ class StreamReplay:
         if fixes is None or not len(fixes):
             return
         self._gnss_received += len(fixes)
+        self._receivers.update(np.unique(fixes.receiver).tolist())
         usable = fixes.usable()
         n_usable = int(usable.sum())
         if n_usable:
@@ -327,9 +329,22 @@ class StreamReplay:
         rate = ((self._gnss_usable - 1) / ((span[1] - span[0]) * 1e-6)
                 if span and self._gnss_usable > 1 and span[1] > span[0] else None)
         declinations = [r.estimator.current_declination_rad for r in self._runs]
-        return {"fixes_read": self._gnss_received, "fixes_3d": self._gnss_usable,
+        return {"source": gnss_source(self.log.format, self._receivers), "fixes_read": self._gnss_received,
+                "fixes_3d": self._gnss_usable,
                 "rate_hz": round(rate, 2) if rate is not None else None, **totals,
                 "declination_deg": round(math.degrees(declinations[-1]), 4) if declinations else None}
+
+
+# The receiver messages each log format holds (receiver 0, receiver 1), as the summary names them.
+_RECEIVER_MESSAGES = {"tlog": ("GPS_RAW_INT", "GPS2_RAW"), "dataflash": ("GPS+GPA", "GPS[1]+GPA[1]"),
+                      "ulog": ("vehicle_gps_position/sensor_gps", "")}
+
+
+def gnss_source(log_format: str, receivers: set[int]) -> str | None:
+    """The receiver messages a replay read, by name ("GPS_RAW_INT", "GPS_RAW_INT and GPS2_RAW", ...)."""
+    names = _RECEIVER_MESSAGES.get(log_format, ("GNSS", "GNSS 2"))
+    found = [names[min(r, 1)] for r in sorted(receivers) if names[min(r, 1)]]
+    return " and ".join(dict.fromkeys(found)) or None
 
 
 def _run_summary(run: _Run) -> dict:

@@ -29,6 +29,7 @@ def test_auto_is_aided_with_a_fix_and_beats_fused(sim_log, run_mavatt, tmp_path:
     assert fused["mode"] == "fused" and fused["gnss"] is None
     g = aided["gnss"]
     assert g["fixes_read"] == g["fixes_3d"] and g["rate_hz"] == pytest.approx(5.0, abs=0.05)
+    assert g["source"] == "GPS_RAW_INT"
     assert g["fixes_used"] + g["during_alignment"] + g["fixes_stale"] >= g["fixes_read"] - 2
     assert g["fixes_rejected"] == 0 and g["gnss_restarts"] == 1
     # true heading without flags: COMPASS_AUTODEC 1 (as ArduPilot's default) leaves the model at the fix
@@ -53,7 +54,7 @@ def test_stdout_has_the_gnss_line(sim_log, run_mavatt) -> None:
     r = run_mavatt("replay", sim_log("gnss_flight", *FLIGHT), "--no-progress")
     assert r.rc == 0
     line = next(x for x in r.out.splitlines() if x.strip().startswith("GNSS"))
-    assert "3-D (5.0 Hz)" in line and "used" in line
+    assert "GPS_RAW_INT: " in line and "3-D (5.0 Hz)" in line and "used" in line
     assert "mode       aided (auto)" in r.out
 
 
@@ -80,3 +81,13 @@ def test_declination_precedence_among_the_parameters(params: dict, expected) -> 
 ])
 def test_resolve_mode(requested: str, no_gnss: bool, has_fix: bool, mode: str) -> None:
     assert declination.resolve_mode(requested, no_gnss, has_fix) == mode
+
+
+@pytest.mark.parametrize(("fmt", "receivers", "name"), [
+    ("tlog", {0}, "GPS_RAW_INT"), ("tlog", {0, 1}, "GPS_RAW_INT and GPS2_RAW"), ("tlog", {1}, "GPS2_RAW"),
+    ("dataflash", {0}, "GPS+GPA"), ("ulog", {0}, "vehicle_gps_position/sensor_gps"), ("tlog", set(), None),
+])
+def test_the_summary_names_the_receiver_messages(fmt: str, receivers: set, name: str | None) -> None:
+    from bridge.replay_stream import gnss_source
+
+    assert gnss_source(fmt, receivers) == name
