@@ -188,4 +188,5 @@ def _draw_navigation(ax, nav: tuple[np.ndarray, ...], fixes: tuple[np.ndarray, .
     for a in ax:
         a.grid(alpha=0.3)
         a.set_xlabel("time (s)")
-        a.legend(loc="best", fontsize="small")
+        if a.get_legend_handles_labels()[0]:  # no fix taken: no innovation curves
+            a.legend(loc="best", fontsize="small")

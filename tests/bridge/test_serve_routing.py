@@ -256,11 +256,11 @@ def test_a_ground_station_that_never_reads_does_not_delay_the_others() -> None:
             await asyncio.sleep(0.001)
         await fast.wait_for(lambda m: m.get_type() == "ATTITUDE_QUATERNION", count=400)
         # Blocked behind the stuck station, the fast one would see nothing once the stuck buffers
-        # filled (delays as long as the whole 450 KB send, or messages lost). Bounds that a busy
-        # machine's scheduling spikes (~0.1 s seen with both cores loaded) do not reach; the
-        # latency itself is bench/serve_latency.py's business.
+        # filled (the stuck station never reads: messages lost, or delays as long as the test).
+        # Bounds that a busy machine's scheduling (median 0.06 s, max 0.13 s seen with both cores
+        # loaded by other work) does not reach; the latency itself is bench/serve_latency.py's.
         assert len(delays) == 400, len(delays)
-        assert float(np.median(delays)) < 0.05 and max(delays) < 1.0, np.percentile(delays, [50, 99, 100])
+        assert float(np.median(delays)) < 0.5 and max(delays) < 2.0, np.percentile(delays, [50, 99, 100])
         assert service.counters()["out_dropped"] > 0  # the stuck one's queue filled: its sends dropped, counted
         assert service.gcs[0].stats.tx_dropped > 0 and service.gcs[1].stats.tx_dropped == 0
         await service.close()
