@@ -62,11 +62,32 @@ def inclination_heading_rms_deg(f: Flight, q: np.ndarray, after_s: float = 15.0)
 
 
 # --------------------------------------------------------------------------- two engines, one filter
+def messy_receiver(f: Flight) -> GnssFixes:
+    """The flight's fixes with every kind of trouble: an outage, a copy, a lost fix, a 50 m jump."""
+    fx = f.fixes
+    t = (fx.t_arrival_usec - fx.t_arrival_usec[0]) * 1e-6
+    fx = fx.take(np.r_[np.arange(60), 59, np.arange(60, len(fx))])  # fix 59 sent twice
+    later = fx.t_arrival_usec.copy()
+    later[60] += 1_000
+    fix_type, lat = fx.fix_type.copy(), fx.lat_deg.copy()
+    fix_type[71] = 1
+    lat[81] += 50.0 / 111_000.0
+    fx = dataclasses.replace(fx, t_arrival_usec=later, fix_type=fix_type, lat_deg=lat)
+    t = np.r_[t[:60], t[59], t[60:]]
+    return fx.take(~((t > 20.0) & (t < 26.0)))
+
+
 def test_compiled_engine_matches_the_reference() -> None:
+    """The compiled engine against the numpy reference, through every branch a receiver can take
+    them down: aided, gated, repeated, no fix, the outage (unaided) and the restart."""
     f = flight(40.0, seed=1, circle_s=10.0)
     p = params(f)
-    est_c, res_c = run(f, p)
-    est_r, res_r = run(f, p, engine="reference")
+    fixes = messy_receiver(f)
+    est_c, res_c = run(f, p, fixes)
+    est_r, res_r = run(f, p, fixes, engine="reference")
+    c = est_c.gnss_counts
+    assert (c.gnss_restarts, c.fixes_repeated, c.fixes_no_fix) == (2, 1, 1) and c.fixes_rejected >= 1
+    assert est_r.gnss_counts == c
     np.testing.assert_allclose(res_c.q_nb, res_r.q_nb, rtol=0, atol=1e-9)
     np.testing.assert_allclose(res_c.bias_per_sample_rad_s, res_r.bias_per_sample_rad_s, rtol=0, atol=1e-11)
     np.testing.assert_allclose(res_c.vel_n_m_s, res_r.vel_n_m_s, rtol=0, atol=1e-7)
