@@ -15,6 +15,9 @@ about the vertical (heading), RMS in degrees.
   a sustained circle, a large turn-on gyro bias, far from zero declination.
 
 VQF 9-D runs on the same samples with the declination mavatt used (its heading is magnetic).
+On logs with GNSS, a plain textbook error-state filter (bench/textbook_eskf.py, Solà 2017) runs
+from the same alignment instant: with each fix applied when it arrived (causal, as aided mode)
+and, as its best case, at its own sample time (non-causal: no live filter can).
 
 Usage:  python bench/flights.py [--seeds 3] [--bias-deg-s 1.5] [--modes aided,fused]
 """
@@ -32,6 +35,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+import textbook_eskf  # noqa: E402
 
 from bridge import compare, logscan, replay, sim  # noqa: E402
 from bridge import simulation as simu  # noqa: E402
@@ -90,6 +95,28 @@ def airborne_mask(path: Path, t_usec: np.ndarray, sysid: int, everything: bool) 
     return np.interp(t_usec, fixes.t_usec, up, left=0.0, right=0.0) > 1.0
 
 
+def reference_yaw_resets(path: Path, t0_usec: int, t1_usec: int) -> list[tuple[float, float]]:
+    """PX4's own attitude resets (vehicle_attitude.delta_q_reset) between t0 and t1: [(boot s, yaw deg)].
+
+    EKF2 steps its attitude when it realigns its yaw (in flight to the magnetometer, or to GNSS):
+    a reference that jumps cannot be followed by an estimate that does not.
+    """
+    if path.suffix != ".ulg":
+        return []
+    from pyulog import ULog
+
+    att = ULog(str(path), ["vehicle_attitude"]).get_dataset("vehicle_attitude").data
+    if "quat_reset_counter" not in att:
+        return []
+    out = []
+    for i in np.flatnonzero(np.diff(att["quat_reset_counter"].astype(np.int64))) + 1:
+        t = int(att["timestamp"][i])
+        if t0_usec <= t <= t1_usec:
+            w, z = float(att["delta_q_reset[0]"][i]), float(att["delta_q_reset[3]"][i])
+            out.append((t * 1e-6, math.degrees(2.0 * math.atan2(z, w))))
+    return out
+
+
 def score_log(path: Path, modes: list[str], everything_airborne: bool = False) -> dict[str, tuple[float, float]]:
     """{estimate: (inclination, heading) RMS deg} against the truth (else the vehicle's own)."""
     out: dict[str, tuple[float, float]] = {}
@@ -106,11 +133,21 @@ def score_log(path: Path, modes: list[str], everything_airborne: bool = False) -
     dec = math.radians(runs[modes[0]].summary["declination_deg"])
     q_vqf = vqf_9d(first.t_usec, first.gyro_rad_s, first.accel_m_s2, first.mag_gauss, dec)
     out["VQF 9-D"] = inclination_heading_deg(q_vqf[i_est], q_ref[i_ref])
+    fixes = logscan.scan_any(path).gnss.get(first.sysid)
+    if fixes is not None:
+        start = int(np.flatnonzero(first.aligned)[0])
+        for column, fix_time in (("textbook ESKF", "arrival"), ("textbook ESKF, fixes at sample time", "sample")):
+            q_tb = textbook_eskf.run(first.t_usec, first.gyro_rad_s, first.accel_m_s2, first.mag_gauss, fixes, start,
+                                     fix_time)
+            if q_tb is not None:
+                out[column] = inclination_heading_deg(q_tb[i_est], q_ref[i_ref])
     vehicle = first.vehicle
     if has_truth and vehicle is not None and len(vehicle.t_usec):
         i_v, i_r = compare.pair_by_time(np.asarray(vehicle.t_usec), t_ref[i_ref], 3000)
         out["autopilot EKF"] = inclination_heading_deg(np.asarray(vehicle.q_nb)[i_v], q_ref[i_ref][i_r])
     out["_reference"] = ("truth" if has_truth else "autopilot", keep.sum())
+    if not has_truth and i_est.size:
+        out["_resets"] = reference_yaw_resets(path, int(first.t_usec[i_est[0]]), int(first.t_usec[i_est[-1]]))
     return out
 
 
@@ -150,6 +187,10 @@ def main() -> int:
         ref, n = r["_reference"]
         cells = [f"{r[k][0]:.2f} / {r[k][1]:.2f}" if k in r else "—" for k in names]
         print(f"| {label} | {ref} | {n} | " + " | ".join(cells) + " |")
+    for label, r in rows:
+        for t_s, yaw in r.get("_resets", []):
+            print(f"\n{label}: the reference itself steps its yaw by {yaw:+.1f}° at {t_s:.2f} s (boot time),"
+                  " inside the scored window")
     return 0
 
 
