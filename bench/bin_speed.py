@@ -3,7 +3,7 @@
 Times, in this process, on the same file:
 
 * ``mavatt replay LOG.bin`` end to end (read, estimate, summary; through ``bridge.cli.main``),
-  and, apart, only reading it (``bridge.logscan.scan_any``: the vectorized DataFlash reader);
+  and, apart, only reading it (``bridge.logs.logscan.scan_any``: the vectorized DataFlash reader);
 * the baseline: pymavlink's ``DFReader_binary`` message loop (``recv_msg`` until the end), doing
   nothing with the messages — what any DFReader script pays before its own work.
 
@@ -27,7 +27,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bridge import cli, logscan  # noqa: E402
+from bridge import cli  # noqa: E402
+from bridge.logs import logscan  # noqa: E402
 
 DEFAULT = REPO / ".." / "shared" / "data" / "sitl" / "sitl_copter_flight.bin"
 

@@ -38,9 +38,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bridge import cli  # noqa: E402
-from bridge.codec import MavlinkCodec  # noqa: E402
-from bridge.tlog import TlogWriter  # noqa: E402
-from bridge.units import si_to_scaled  # noqa: E402
+from bridge.logs.codec import MavlinkCodec  # noqa: E402
+from bridge.logs.tlog import TlogWriter  # noqa: E402
+from bridge.logs.units import si_to_scaled  # noqa: E402
 from estimator import quaternion as quat  # noqa: E402
 from estimator.attitude import EstimatorParams, estimate_batch  # noqa: E402
 from estimator.attitude_error import rms_errors  # noqa: E402

@@ -4,7 +4,7 @@ Makes the log with the simulator (MPU-9250 model, RAW_IMU, 600 000 samples plus 
 truth messages, ~76 MB) in a temporary directory, then times, in this process:
 
 * ``mavatt calib LOG -o calib.toml --report calib.json`` end to end (read, fit, write),
-  split into reading the log (bridge.logscan) and the calibration itself;
+  split into reading the log (bridge.logs.logscan) and the calibration itself;
 * the baseline: pymavlink's ``mavutil`` message loop reading the same file and doing
   nothing with the messages (what any pymavlink script pays before its own work).
 
@@ -23,8 +23,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bridge import cli, logscan, sim  # noqa: E402
-from bridge import simulation as simu  # noqa: E402
+from bridge import cli  # noqa: E402
+from bridge.logs import logscan  # noqa: E402
+from bridge.sim import command as sim  # noqa: E402
+from bridge.sim import simulation as simu  # noqa: E402
 
 
 def pymavlink_loop_s(path: Path) -> tuple[float, int]:

@@ -38,8 +38,11 @@ sys.path.insert(0, str(ROOT))
 
 import textbook_eskf  # noqa: E402
 
-from bridge import compare, logscan, replay, sim  # noqa: E402
-from bridge import simulation as simu  # noqa: E402
+from bridge.logs import logscan  # noqa: E402
+from bridge.replay import command as replay  # noqa: E402
+from bridge.replay import compare  # noqa: E402
+from bridge.sim import command as sim  # noqa: E402
+from bridge.sim import simulation as simu  # noqa: E402
 from estimator import quaternion as quat  # noqa: E402
 from estimator.gnss import to_local_ned  # noqa: E402
 

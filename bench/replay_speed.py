@@ -1,6 +1,6 @@
 """Replay speed (SPEC §7): ``mavatt replay`` end to end against pymavlink's message loop.
 
-Generates two simulated flights with ``bridge.simulation`` + ``bridge.sim.write_tlog``
+Generates two simulated flights with ``bridge.sim.simulation`` + ``bridge.sim.command.write_tlog``
 (RAW_IMU at 1 kHz, HIL_STATE_QUATERNION per sample, GPS_RAW_INT at 5 Hz, HEARTBEAT and
 SYSTEM_TIME at 1 Hz, one PARAM_VALUE):
 a long one (default 1000 s ≈ 1 M IMU samples, 2 M records, 130 MB) and one 4× shorter, in a
@@ -9,7 +9,7 @@ start-up and imports included), with its peak RSS from ``os.wait4``:
 
 * ``pymavlink``: ``mavutil.mavlink_connection(path)`` and ``recv_match(type='RAW_IMU')``
   until None — the bare loop that reads the IMU, nothing else;
-* ``scan``: ``bridge.logscan.scan`` only (read, frame, CRC-check, decode, all of it kept in
+* ``scan``: ``bridge.logs.logscan.scan`` only (read, frame, CRC-check, decode, all of it kept in
   memory as calib uses it; replay streams instead);
 * ``paper`` / ``fused`` / ``aided``: ``python -m bridge replay LOG -o out.csv --mode MODE --no-progress``
   (aided: the GNSS-aided filter on the receiver's fixes; fused and paper do not read them).
@@ -44,7 +44,7 @@ print(n)
 """
 SCAN_ONLY = """
 import sys
-from bridge import logscan
+from bridge.logs import logscan
 log = logscan.scan(sys.argv[1])
 print(sum(len(s.t_usec) for s in log.streams.values()))
 """
@@ -52,8 +52,8 @@ print(sum(len(s.t_usec) for s in log.streams.values()))
 
 GENERATE = """
 import sys
-from bridge import simulation
-from bridge.sim import write_tlog
+from bridge.sim import simulation
+from bridge.sim.command import write_tlog
 duration_s, seed = float(sys.argv[2]), 7
 motion = simulation.flight(duration_s, 1000.0, seed)
 meas = simulation.measure(motion, simulation.ImuErrorModel.mpu9250(), seed)
@@ -65,7 +65,7 @@ print(write_tlog(sys.argv[1], motion, meas, imu="raw_imu", armed=True, gnss=gnss
 SITL_TLOG = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "sitl" / "sitl_copter_flight.tlog"
 COUNT_RAW_IMU = """
 import sys
-from bridge import logscan
+from bridge.logs import logscan
 print(len(logscan.scan(sys.argv[1]).streams[(1, "raw_imu")].t_usec))
 """
 
@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
                             cold_env)
         warm, _ = run_child(replay + [str(logs["short"][0]), "-o", out_csv, "--mode", "fused", "--no-progress"],
                             cold_env)
-        imports, _ = run_child([py, "-c", "import bridge.replay, bridge.outputs"])
+        imports, _ = run_child([py, "-c", "import bridge.replay.command, bridge.replay.outputs"])
         rows = []
         for label, (path, samples) in logs.items():
             size_mb = path.stat().st_size / 1e6
@@ -174,7 +174,7 @@ def print_linear_fit(rows: list[tuple], imports: float) -> None:
         per_sample = (t_long - t_short) / (n_long - n_short)
         fits[what] = (t_long - per_sample * n_long, per_sample)
     base = fits["pymavlink recv_match loop"][1]
-    print(f"start-up (python + imports of bridge.replay, no work): {imports:.2f} s")
+    print(f"start-up (python + imports of bridge.replay.command, no work): {imports:.2f} s")
     print(f"{'what':<38} {'fixed s':>8} {'µs/sample':>10} {'× per sample':>12}")
     for what, (fixed, per_sample) in fits.items():
         print(f"{what:<38} {fixed:>8.2f} {per_sample * 1e6:>10.2f} {base / per_sample:>12.1f}")

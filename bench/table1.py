@@ -28,9 +28,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bridge import imu_messages, logscan, replay, sim  # noqa: E402
-from bridge import simulation as simu  # noqa: E402
 from bridge.cli import build_parser  # noqa: E402
+from bridge.logs import (
+    imu_messages,  # noqa: E402
+    logscan,  # noqa: E402
+)
+from bridge.replay import command as replay  # noqa: E402
+from bridge.sim import command as sim  # noqa: E402
+from bridge.sim import simulation as simu  # noqa: E402
 from estimator import integration  # noqa: E402
 from estimator import quaternion as quat  # noqa: E402
 from estimator.alignment_budget import budget_table  # noqa: E402

@@ -1,1 +1,22 @@
-"""mavatt bridge: MAVLink I/O, log formats, routing and the command line."""
+"""mavatt's bridge: everything between the estimator and the outside world.
+
+Four wings, each a subpackage, and a few modules beside them:
+
+* :mod:`bridge.logs` — bytes in, SI samples out: the MAVLink codec, tlogs, ArduPilot DataFlash,
+  PX4 ULog, format sniffing, units, the IMU and GNSS messages, the time rules; and the log
+  formats mavatt writes (tlog, MCAP).
+* :mod:`bridge.replay` — the post-flight pipeline: the streamed replay, the comparison with
+  the vehicle's own attitude and the truth, batches of logs (Dask), and the outputs (CSV,
+  annotated tlog, MCAP, plots).
+* :mod:`bridge.live` — ``mavatt serve``: links, routing between vehicle and ground stations,
+  stream rates, the spin loop.
+* :mod:`bridge.sim` — the simulated vehicle, written to a file or flown on a live link.
+
+Beside them: :mod:`bridge.cli` (the ``mavatt`` command) and :mod:`bridge.calib_cmd` (``mavatt
+calib``), which may use any wing; and what every wing shares, which imports no wing:
+:mod:`bridge.errors`, :mod:`bridge.calibfile` (calibration files) and
+:mod:`bridge.declination` (where the declination comes from).
+
+Layers, lowest first: the shared modules; ``logs``; ``replay`` and ``live``, which know nothing
+of each other; ``sim``; the commands. :mod:`estimator` and :mod:`calib` import nothing of bridge.
+"""

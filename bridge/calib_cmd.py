@@ -36,8 +36,9 @@ import os
 
 import numpy as np
 
-from bridge import calibfile, imu_messages, logscan, units
+from bridge import calibfile
 from bridge.errors import ConfigError, InputError, MavattError
+from bridge.logs import imu_messages, logscan, units
 from calib.calibrate import CalibParams, CalibrationResult, calibrate
 from calib.detrend import DetrendParams
 from calib.errors import CalibrationError

@@ -19,10 +19,11 @@ logger = logging.getLogger(__name__)
 # Subcommand → (module, one-line help). Modules are imported only when needed: each pulls in
 # heavy libraries (numba, scipy, statsmodels, pandas), and a command needs only its own.
 COMMANDS = {
-    "replay": ("bridge.replay", "estimate the attitude from logs post-flight and compare it with the vehicle's"),
-    "serve": ("bridge.serve", "the live bridge: route vehicle ↔ ground stations and add our attitude"),
+    "replay": ("bridge.replay.command",
+               "estimate the attitude from logs post-flight and compare it with the vehicle's"),
+    "serve": ("bridge.live.serve", "the live bridge: route vehicle ↔ ground stations and add our attitude"),
     "calib": ("bridge.calib_cmd", "fit the gyro error model from the stationary parts of a log"),
-    "sim": ("bridge.sim", "a simulated vehicle with an MPU-9250-like IMU, to a tlog or live"),
+    "sim": ("bridge.sim.command", "a simulated vehicle with an MPU-9250-like IMU, to a tlog or live"),
 }
 
 

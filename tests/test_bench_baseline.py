@@ -12,7 +12,7 @@ import sys
 
 import numpy as np
 
-from bridge import simulation as simu
+from bridge.sim import simulation as simu
 from estimator import quaternion as quat
 from tests.conftest import REPO
 

@@ -12,7 +12,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from bridge import cli
-from bridge.codec import MavlinkCodec
+from bridge.logs.codec import MavlinkCodec
 
 T_HOST0 = 1_767_225_600_000_000  # 2026-01-01 in Unix µs: host time of the hand-built records
 LEVEL_ACC_MG = (0, 0, -1000)

@@ -13,8 +13,8 @@ from mcap.reader import make_reader
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from bridge import cli
-from bridge.codec import MavlinkCodec
-from bridge.tlog import TlogReader, TlogWriter
+from bridge.logs.codec import MavlinkCodec
+from bridge.logs.tlog import TlogReader, TlogWriter
 
 SHORT_FLIGHT = ("--scenario", "flight", "--duration", "12", "--circle-s", "0", "--rate-hz", "50")
 SHORT_STATIONARY = ("--scenario", "stationary", "--duration", "4", "--rate-hz", "50")

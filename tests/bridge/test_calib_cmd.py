@@ -1,6 +1,6 @@
 """``mavatt calib`` end to end on simulated logs: recovery of known models, the file, bad input.
 
-Simulated gyro (bridge.simulation, autopilot low-pass off so that the AR structure stays what
+Simulated gyro (bridge.sim.simulation, autopilot low-pass off so that the AR structure stays what
 it was made): turn-on bias b, AR(p) drift with driving std σ (Q = σ²), white noise of std
 w = density·√(fs/2), and the sensor's quantization (LSB 1.065e-3 rad/s, plus RAW_IMU's whole
 mrad/s). Tolerances: φ, Q and the bias within 4.5 of the fit's own standard errors (the bias's
@@ -21,10 +21,13 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from bridge import calibfile, cli, replay_stream, sim, simulation
-from bridge.codec import MavlinkCodec
-from bridge.tlog import TlogWriter
-from bridge.units import GRAVITY_M_S2
+from bridge import calibfile, cli
+from bridge.logs.codec import MavlinkCodec
+from bridge.logs.tlog import TlogWriter
+from bridge.logs.units import GRAVITY_M_S2
+from bridge.replay import stream as replay_stream
+from bridge.sim import command as sim
+from bridge.sim import simulation
 
 SITL = Path(__file__).resolve().parents[3] / "shared" / "data" / "sitl" / "sitl_copter_stationary.tlog"
 

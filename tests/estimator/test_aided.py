@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bridge import simulation as simu
+from bridge.sim import simulation as simu
 from estimator import aided, aided_batch
 from estimator import quaternion as quat
 from estimator.attitude import AttitudeEstimator, EstimatorParams

@@ -1,0 +1,13 @@
+"""Log formats and messages: bytes in, SI samples out (and the formats mavatt writes).
+
+Owns the MAVLink codec (:mod:`.codec`, :mod:`.fastscan`), telemetry logs (:mod:`.tlog`),
+ArduPilot DataFlash (:mod:`.dataflash`, :mod:`.dataflash_stream`), PX4 ULog (:mod:`.ulog`),
+telling them apart (:mod:`.logformat`) and reading any of them whole or streamed
+(:mod:`.logscan`, :mod:`.prefetch`); the IMU and GNSS messages and their units
+(:mod:`.imu_messages`, :mod:`.gnss_messages`, :mod:`.units`); the time rules that decide which
+sample is used (:mod:`.timeline`, :mod:`.timeline_batch`); and the MCAP channels and their
+schemas (:mod:`.mcap_writer`).
+
+May import :mod:`estimator` and bridge's shared modules (errors, calibfile, declination);
+nothing of the replay, live or sim wings.
+"""

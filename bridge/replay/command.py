@@ -1,0 +1,290 @@
+"""Estimate the attitude from a telemetry log, post-flight, as fast as possible.
+
+Reads every IMU sample of the chosen message (--imu), drops duplicates and
+reordered samples, restarts the estimator at each flight-controller reboot, and
+writes our attitude for every accepted sample (-o FILE.csv, -o FILE.tlog,
+-o FILE.mcap; the format follows the extension, -o may repeat; --plot FILE.png).
+Prints a summary: samples, rate, gaps, rejected samples, and the RMS/max
+difference to the vehicle's own ATTITUDE and to the simulator's true attitude
+when the log has them.
+
+Several logs (several INPUTs, or directories searched recursively for .tlog,
+.bin and .ulg logs by content) are replayed as a batch: one summary line per
+log, a failing log reported and skipped; --jobs N runs them in N processes,
+--dask ADDRESS on a Dask cluster. In a batch, -o and --plot name formats
+(csv, tlog, mcap; png) written per log into --out-dir DIR as LOGNAME.EXT.
+
+Examples:
+  mavatt replay flight.tlog
+  mavatt replay flight.tlog -o flight.csv -o annotated.tlog -o flight.mcap --plot flight.png
+  mavatt replay flight.tlog --mode paper-literal --no-mag
+  mavatt replay logs/ --jobs 4 --out-dir out/ -o csv -o mcap --summary-table fleet.csv
+  mavatt replay /shared/logs --dask tcp://scheduler:8786 --summary-table fleet.parquet
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+
+from bridge import calibfile
+from bridge.declination import NO_DECLINATION, WMM_AT_FIX, first_place, given_declination, resolve_mode
+from bridge.errors import ConfigError, InputError, MavattError
+from bridge.logs import gnss_messages, imu_messages, logformat, logscan, units
+from bridge.replay import outputs
+from bridge.replay import stream as replay_stream
+from bridge.replay.chunks import Collected, Collector, Sink, close_all
+from bridge.replay.sink_thread import SinkThread
+from calib.model import Calibration
+from estimator import aided
+from estimator.attitude import MODES, EstimatorParams
+
+logger = logging.getLogger(__name__)
+
+OUTPUT_FORMATS = (".csv", ".tlog", ".mcap")
+CLI_MODES = ("auto", *MODES)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", metavar="INPUT", nargs="+",
+                   help="log to process: a telemetry log (.tlog), an ArduPilot DataFlash log (.bin) or a PX4 "
+                        "ULog (.ulg), recognized by content; several logs or a directory (searched "
+                        "recursively) make a batch")
+    p.add_argument("-o", "--output", action="append", default=[], metavar="OUT",
+                   help="write our attitude: OUT.csv (one row per sample), OUT.tlog (the input "
+                        "plus our ATTITUDE_QUATERNION after each IMU sample) or OUT.mcap (IMU, attitude, "
+                        "vehicle attitude and diagnostics channels, for Foxglove); may repeat. In a batch: "
+                        "a format (csv, tlog, mcap) written per log into --out-dir")
+    p.add_argument("--plot", metavar="FILE.png",
+                   help="plot our attitude against the vehicle's, raw and filtered rates and the bias "
+                        "estimate (needs mavatt[plot]); in a batch: png, written per log into --out-dir")
+    p.add_argument("--calib", metavar="FILE", help="calibration file (TOML) from `mavatt calib`")
+    p.add_argument("--mode", choices=CLI_MODES, default="auto",
+                   help="auto (default): aided when the log has a 3-D GNSS fix, else fused; "
+                        "aided: GNSS-aided error-state filter (the receiver's own fixes: GPS_RAW_INT, "
+                        "DataFlash GPS/GPA, ULog sensor_gps); "
+                        "fused: drift-free, corrected by accelerometer and magnetometer; "
+                        "paper: the paper's method (steps 1–5) with a rate-augmented filter; "
+                        "paper-literal: the paper's Kalman filter exactly as printed")
+    p.add_argument("--no-gnss", action="store_true",
+                   help="ignore the GNSS receiver: --mode auto and aided run fused")
+    p.add_argument("--literal-tuning", choices=("static", "dynamic"), default="dynamic",
+                   help="the paper's tuning for --mode paper-literal (default: dynamic)")
+    p.add_argument("--imu", choices=imu_messages.IMU_CHOICES, default="auto",
+                   help="IMU message to use (default auto: the highest rate with gyro and accel data)")
+    p.add_argument("--no-mag", action="store_true", help="ignore the magnetometer (no absolute heading)")
+    p.add_argument("--declination-deg", type=float, metavar="D",
+                   help="magnetic declination, east positive (default: the calibration file's, else "
+                        "the autopilot's own where its automatic declination is off (ArduPilot COMPASS_DEC "
+                        "with COMPASS_AUTODEC 0, PX4 EKF2_MAG_DECL without the lookup), else the World "
+                        "Magnetic Model at the first GNSS fix, else 0)")
+    p.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g = p.add_argument_group("batches of logs")
+    g.add_argument("--out-dir", metavar="DIR", help="per-log outputs (-o FORMAT, --plot png) go here as "
+                   "LOGNAME.EXT, keeping each log's sub-directory below the directory given as INPUT")
+    runner = g.add_mutually_exclusive_group()
+    runner.add_argument("--jobs", "-j", type=int, default=1, metavar="N",
+                        help="replay N logs at a time in separate processes (default 1: in this process)")
+    runner.add_argument("--dask", metavar="ADDRESS", help="run the logs as tasks on a Dask distributed "
+                        "cluster (tcp://HOST:8786; needs mavatt[dask]); paths must be readable by the workers")
+    g.add_argument("--summary-table", metavar="FILE", help="write one row per log as FILE.csv or FILE.parquet "
+                   "(Parquet needs pyarrow: mavatt[dask])")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+
+
+def _raw_scale(cal: Calibration | None) -> units.RawScale:
+    if cal is None or not cal.units.given:
+        return units.ARDUPILOT_SCALE
+    u = cal.units
+    d = units.ARDUPILOT_SCALE
+    return units.RawScale(
+        accel_m_s2_per_count=u.accel_m_s2_per_count or d.accel_m_s2_per_count,
+        gyro_rad_s_per_count=u.gyro_rad_s_per_count or d.gyro_rad_s_per_count,
+        mag_gauss_per_count=u.mag_gauss_per_count or d.mag_gauss_per_count,
+        truncated=False,
+    )
+
+
+def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, sinks: list[Sink],
+                progress=None, *, chunk_bytes: int | None = None, decide_bytes: int | None = None) -> dict:
+    """Replay one log into ``sinks`` (:mod:`bridge.replay.stream`, bounded memory) and return
+    its summary. On failure every sink is closed with None (it removes its file) and the
+    error propagates. The sinks run in a thread of their own (:class:`bridge.replay.sink_thread.SinkThread`),
+    overlapping the estimation. ``chunk_bytes``, ``decide_bytes``: see :class:`bridge.logs.logscan.StreamedLog`."""
+    sinks = [SinkThread(sinks)] if sinks else []
+    try:
+        log = logscan.StreamedLog(path, progress, decide_bytes, chunk_bytes)
+        scale = _raw_scale(cal)
+        setup = replay_stream.choose(log, args.imu, args.no_mag, scale)
+        place = first_place(log.prefix.gnss.get(setup.sysid))
+        mode = resolve_mode(args.mode, args.no_gnss, place is not None)
+        log.decode_only(replay_stream.needed_msgids(setup) | (set(gnss_messages.GNSS_MSGIDS) if mode == "aided"
+                                                                else set()))
+        given = given_declination(args.declination_deg, cal, log.prefix.params, setup.sysid)
+        declination_known = given is not None
+        if given is not None:
+            declination_deg, declination_source = given
+        elif mode == "aided":  # the estimator takes it from the model at the first fix, causally
+            declination_deg, declination_source = 0.0, WMM_AT_FIX
+        else:
+            dec = aided.declination_at(place, None) if place is not None else None
+            declination_deg, declination_source = ((math.degrees(dec), WMM_AT_FIX) if dec is not None
+                                                   else (0.0, NO_DECLINATION))
+            declination_known = True
+        params = EstimatorParams(mode=mode, literal_tuning=args.literal_tuning, use_mag=setup.use_mag,
+                                 declination_rad=math.radians(declination_deg), declination_known=declination_known)
+        model = cal.gyro if cal is not None else None
+        log.forget_prefix()
+        numbers = replay_stream.StreamReplay(log, setup, params, model, cal, scale, sinks).run()
+        if numbers["samples_used"] == 0:
+            raise InputError(f"{path}: no usable {setup.source.name.upper()} sample "
+                             f"({numbers['rejected_saturated']} saturated, {numbers['rejected_non_finite']} "
+                             "non-finite)")
+    except BaseException:
+        for sink in sinks:
+            sink.close(None)
+        raise
+    gnss = numbers.get("gnss")
+    if declination_source == WMM_AT_FIX and mode == "aided":
+        if gnss is not None and gnss["declination_deg"] is not None and (gnss["fixes_used"] or
+                                                                         gnss["during_alignment"]):
+            declination_deg = gnss["declination_deg"]
+        else:
+            declination_source = NO_DECLINATION
+    if declination_source == NO_DECLINATION and setup.use_mag:
+        logger.warning("no declination known (no --declination-deg, calibration or parameter, and no GNSS "
+                       "fix): heading is magnetic, the vehicle's own yaw is true heading")
+    st = log.stats
+    summary = {
+        "input": os.fspath(path),
+        "mode": mode,
+        "mode_requested": args.mode,
+        "imu": setup.source.name,
+        "sysid": setup.sysid,
+        "records": st.records,
+        "bytes_skipped": st.bytes_skipped,
+        "bad_frames": st.bad_frames,
+        "truncated_tail": st.truncated_tail,
+    }
+    summary.update({k: v for k, v in numbers.items() if k not in ("runs", "compare", "has_heading", "gnss")})
+    summary.update({
+        "magnetometer": ("rescaled 1e-6 (µG)" if setup.magnetometer_factor != 1.0
+                         else ("used" if setup.use_mag else "not used")),
+        "declination_deg": round(declination_deg, 4),
+        "declination_source": declination_source,
+        "calibration": args.calib,
+        "gnss": gnss,
+        "runs": numbers["runs"],
+        "compare": numbers["compare"],
+    })
+    close_all(sinks, summary)
+    return summary
+
+
+def replay_file(path: str, args: argparse.Namespace, cal: Calibration | None, progress=None,
+                **chunking: int | None) -> Collected:
+    """Replay one log into memory (a :class:`~bridge.replay.chunks.Collector`): every
+    per-sample array and the summary. For tests, benchmarks and short logs; the CLI streams."""
+    collector = Collector()
+    replay_into(path, args, cal, [collector], progress, **chunking)
+    return collector.result
+
+
+def format_summary(s: dict) -> str:
+    """The summary as the lines printed on stdout."""
+    lines = [
+        f"{s['input']}: {s['records']} records, {s['bytes_skipped']} bytes skipped"
+        + (" (truncated tail)" if s["truncated_tail"] else ""),
+        f"  IMU        {s['imu'].upper()} from system {s['sysid']}: {s['samples_used']} of {s['samples_read']} "
+        f"samples used, {s['rate_hz']} Hz, {s['duration_s']} s",
+        f"  rejected   {s['rejected_saturated']} saturated, {s['rejected_non_finite']} non-finite; "
+        f"{s['duplicates']} duplicates, {s['reordered']} reordered dropped; "
+        f"{s['gaps']} gaps (longest {s['longest_gap_s']} s); {s['resets']} resets",
+        f"  mode       {s['mode']}{' (auto)' if s.get('mode_requested') == 'auto' else ''}; magnetometer "
+        f"{s['magnetometer']}; declination {s['declination_deg']}° ({s['declination_source']})",
+    ]
+    g = s.get("gnss")
+    if g is not None:
+        rate = f"{g['rate_hz']} Hz" if g["rate_hz"] is not None else "no rate"
+        lines.append(f"  GNSS       {g['source'] or 'receiver'}: {g['fixes_read']} fixes read, {g['fixes_3d']} 3-D "
+                     f"({rate}): "
+                     f"{g['fixes_used']} used, {g['fixes_rejected']} rejected by the gate, "
+                     f"{g['fixes_stale']} too late, {g['fixes_repeated']} repeated, "
+                     f"{g['during_alignment']} during the alignment; {g['position_resets']} position resets, "
+                     f"{g['gnss_restarts']} (re)starts of aiding")
+    for k, run in enumerate(s["runs"]):
+        label = f"  run {k + 1}    " if len(s["runs"]) > 1 else "  alignment  "
+        if not run["aligned"]:
+            lines.append(label + run["note"])
+            continue
+        rest = "ended by motion" if run["ended_by_motion"] else "full window at rest"
+        bias = "bias from rest" if run["bias_from_rest"] else "bias from prior"
+        lines.append(label + f"roll {run['roll_deg']:.2f}° pitch {run['pitch_deg']:.2f}° yaw "
+                     f"{run['yaw_deg']:.2f}°{'' if run['has_heading'] else ' (no heading)'} over "
+                     f"{run['alignment_samples']} samples, {rest}, {bias} "
+                     f"{run['gyro_bias_deg_s']} °/s")
+    for name, d in s["compare"].items():
+        label = "vs ATTITUDE" if name == "vehicle" else f"vs {d['reference']} (truth)"
+        yaw = (f", yaw {d['yaw_rms_deg']:.3f}/{d['yaw_max_deg']:.3f}, total {d['total_rms_deg']:.3f}/"
+               f"{d['total_max_deg']:.3f}" if d["yaw_rms_deg"] is not None else ", no heading compared")
+        lines.append(f"  {label:<12} RMS/max deg over {d['samples']} samples: roll {d['roll_rms_deg']:.3f}/"
+                     f"{d['roll_max_deg']:.3f}, pitch {d['pitch_rms_deg']:.3f}/{d['pitch_max_deg']:.3f}{yaw}")
+    return "\n".join(lines)
+
+
+def _progress_bar(path: str, enabled: bool):
+    if not enabled or not sys.stderr.isatty():
+        return None, None
+    from tqdm import tqdm
+
+    bar = tqdm(total=os.path.getsize(path), unit="B", unit_scale=True, desc=os.path.basename(path),
+               leave=False, file=sys.stderr)
+
+    def update(done: int) -> None:
+        bar.update(done - bar.n)
+
+    return bar, update
+
+
+def _is_batch(args: argparse.Namespace) -> bool:
+    return (len(args.input) > 1 or os.path.isdir(args.input[0]) or args.dask is not None
+            or args.out_dir is not None or args.summary_table is not None)
+
+
+def run(args: argparse.Namespace) -> int:
+    if _is_batch(args):
+        from bridge.replay import batch
+
+        return batch.run(args)
+    path = args.input[0]
+    for out in args.output:
+        if os.path.splitext(out)[1].lower() not in OUTPUT_FORMATS:
+            raise ConfigError(f"-o {out}: unknown output format (use {', '.join(OUTPUT_FORMATS)})")
+    if args.plot:
+        from bridge.replay.plotting import _matplotlib
+
+        _matplotlib()  # fail before the work when matplotlib is missing
+    if not os.path.isfile(path):
+        raise InputError(f"{path}: no such file" if not os.path.exists(path) else f"{path}: not a file")
+    cal = calibfile.load(args.calib) if args.calib else None
+    bar, update = _progress_bar(path, not args.no_progress)
+    try:
+        summary = replay_into(path, args, cal, outputs.open_sinks(path, logformat.sniff(path), args.output,
+                                                                     args.plot), update)
+    finally:
+        if bar is not None:
+            bar.close()
+    print(format_summary(summary))
+    if args.summary_json:
+        try:
+            with open(args.summary_json, "w") as f:
+                json.dump(summary, f, indent=2)
+                f.write("\n")
+        except OSError as exc:
+            raise MavattError(f"cannot write {args.summary_json}: {exc.strerror or exc}") from exc
+    return 0

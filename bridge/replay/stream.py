@@ -1,0 +1,371 @@
+"""The replay of one log, streamed: read a chunk, estimate its samples, hand them on, forget them.
+
+Memory does not grow with the log (:class:`bridge.logs.logscan.StreamedLog` holds one chunk of a
+tlog at a time; the estimator, the time rules and the comparisons carry only their state),
+so a multi-GB tlog replays in the memory of a short one. What needs a view of the whole log
+is decided on its first part (:data:`bridge.logs.logscan.DECIDE_BYTES`, so on the whole of any
+shorter log): the vehicle and its IMU stream (``--imu auto``), the magnetometer's units, its
+presence, the declination parameter and the pairing tolerance.
+
+Per chunk, the chosen stream's samples are converted to SI (:func:`bridge.logs.imu_messages.to_si`),
+the calibration's accelerometer bias and magnetometer offset removed, duplicates and
+reordered samples dropped by the time rules (:class:`bridge.logs.timeline_batch.StreamClassifier`),
+and each run (a flight-controller reset starts the next) goes through its own
+:class:`estimator.attitude.AttitudeEstimator` in chunks, which gives the numbers of one batch
+over the run. The outputs (:class:`bridge.replay.chunks.Sink`) receive every chunk's
+estimates and references; the summary comes from running sums.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from bridge.logs import imu_messages, logscan, timeline, timeline_batch, units
+from bridge.logs.imu_messages import RawStream
+from bridge.logs.timeline import Verdict
+from bridge.replay import compare
+from bridge.replay.chunks import EstimateChunk, ReferenceChunk, Sink, StreamInfo
+from calib.model import Calibration
+from estimator.attitude import AttitudeEstimator, EstimatorParams, GyroModel
+from estimator.gnss import GnssFixes
+
+logger = logging.getLogger(__name__)
+
+_INTERVAL_BINS = 1 << 20  # intervals (µs) counted exactly below ~1 s; longer ones share the last bin
+
+
+@dataclass
+class _Run:
+    """One run between flight-controller resets: its estimator and what the summary needs."""
+
+    estimator: AttitudeEstimator
+    first_time_usec: int
+    samples: int = 0
+    last_time_usec: int = 0
+
+
+@dataclass
+class _Counts:
+    samples_read: int = 0
+    saturated: int = 0
+    non_finite: int = 0
+    intervals: NDArray[np.int64] = field(default_factory=lambda: np.zeros(_INTERVAL_BINS, np.int64))
+
+    def add_intervals(self, steps: NDArray[np.int64]) -> None:
+        _count_into(self.intervals, np.ascontiguousarray(steps, np.int64))
+
+    def median_interval(self) -> float:
+        """np.median of every forward interval within runs (exact unless the median is ≥ ~1 s)."""
+        n = int(self.intervals.sum())
+        if n == 0:
+            return float("nan")
+        cum = np.cumsum(self.intervals)
+        lo = int(np.searchsorted(cum, (n - 1) // 2, side="right"))
+        hi = int(np.searchsorted(cum, n // 2, side="right"))
+        return 0.5 * (lo + hi)
+
+
+@numba.njit(cache=True, nogil=True)
+def _count_into(counts, steps):  # pragma: no cover - compiled
+    """counts[step clipped to the bins] += 1 for each step (a histogram that never reallocates)."""
+    last = counts.size - 1
+    for s in steps:
+        counts[max(0, min(s, last))] += 1
+
+
+@dataclass(frozen=True)
+class Setup:
+    """The choices made on the log's first part (see the module docstring)."""
+
+    sysid: int
+    source: imu_messages.ImuSource  # the chosen stream's message
+    magnetometer_factor: float
+    use_mag: bool
+    tolerance_usec: float
+    truth_kind: str | None  # the key of the truth track (its name in the summary: the track's kind)
+    kind_names: dict[str, str]  # reference key → name as the log calls it (onboard logs: ATT, …)
+
+
+def choose(log: logscan.StreamedLog, imu: str, no_mag: bool, scale: units.RawScale) -> Setup:
+    """The vehicle, its stream and the rest of :class:`Setup` from the log's first part."""
+    prefix = log.prefix
+    sysid, _, stream = logscan.choose_vehicle_stream(prefix, imu)
+    factor = imu_messages.mag_factor(stream)
+    if factor != 1.0:
+        logger.warning("HIGHRES_IMU magnetometer reads ~10⁶ too large (ArduPilot before 2026 sends µG): "
+                       "rescaled by 1e-6")
+    samples = imu_messages.to_si(stream, scale, factor)
+    valid_t = samples.t_usec[samples.valid]
+    verdicts, _ = timeline_batch.classify(valid_t)
+    steps = [np.diff(valid_t[r]) for r in timeline.runs(verdicts)]
+    steps_all = np.concatenate(steps) if steps else np.zeros(0, np.int64)
+    interval = float(np.median(steps_all)) if steps_all.size else float("nan")
+    tolerance = max(1.5 * interval, 2000.0) if math.isfinite(interval) else 2000.0
+    if not no_mag and not samples.has_mag:
+        logger.info("no magnetometer data in %s: attitude without absolute heading", stream.source.name.upper())
+    truth = prefix.truth(sysid)
+    truth_key = next((k for k in logscan.TRUTH_PRIORITY if prefix.references.get((sysid, k)) is truth), None)
+    names = {key: track.kind for (sid, key), track in prefix.references.items() if sid == sysid}
+    return Setup(sysid, stream.source, factor, not no_mag and samples.has_mag, tolerance, truth_key, names)
+
+
+def needed_msgids(setup: Setup) -> set[int]:
+    """The MAVLink messages a replay with ``setup`` reads: its IMU stream's, ATTITUDE and the
+    truth's (every truth message while none was seen on the log's first part)."""
+    truth = ({logscan.TRUTH_MSGIDS[setup.truth_kind]} if setup.truth_kind in logscan.TRUTH_MSGIDS
+             else set(logscan.TRUTH_MSGIDS.values()))
+    return {setup.source.msgid, logscan.ATTITUDE} | truth
+
+
+class StreamReplay:
+    """Replays one log into ``sinks``: :meth:`run` returns the summary's numbers (a dict)."""
+
+    def __init__(self, log: logscan.StreamedLog, setup: Setup, params: EstimatorParams, model: GyroModel | None,
+                 cal: Calibration | None, scale: units.RawScale, sinks: list[Sink]) -> None:
+        self.log = log
+        self.setup = setup
+        self.params = params
+        self.model = model
+        self.scale = scale
+        self.sinks = sinks
+        self._accel_bias = np.asarray(cal.accel_bias_m_s2) if cal is not None else None
+        self._mag_offset = np.asarray(cal.mag_offset_gauss) if cal is not None else None
+        self._clock = timeline_batch.StreamClassifier()
+        self._pairings = {"vehicle": compare.StreamPairing(setup.tolerance_usec),
+                          "truth": compare.StreamPairing(setup.tolerance_usec)}
+        self._runs: list[_Run] = []
+        self._counts = _Counts()
+        self._truth_kind = setup.truth_kind
+        self._aided = params.mode == "aided"
+        self._gnss = GnssFixes.empty()  # the current chunk's fixes, until its samples take them
+        self._gnss_received = 0
+        self._receivers: set[int] = set()
+        self._gnss_usable = 0
+        self._gnss_span_usec: list[int] = []  # first and last arrival of a usable fix
+
+    def run(self) -> dict:
+        s = self.setup
+        info = StreamInfo(self.log.path, self.log.format, s.sysid, s.source.name, s.use_mag)
+        for sink in self.sinks:
+            sink.start(info)
+        for chunk in self.log.chunks():
+            if self._aided:
+                self._take_gnss(chunk.gnss.get(s.sysid))
+            part = chunk.streams.get((s.sysid, s.source.name))
+            if part is not None:
+                est = self._estimate(*part)
+                for sink in self.sinks:
+                    sink.estimates(est)
+            self._references(chunk)
+        return self._numbers()
+
+    def _take_gnss(self, fixes: GnssFixes | None) -> None:
+        """The chunk's receiver fixes (arrival order), held for its samples (:meth:`_gnss_for`)."""
+        if fixes is None or not len(fixes):
+            return
+        self._gnss_received += len(fixes)
+        self._receivers.update(np.unique(fixes.receiver).tolist())
+        usable = fixes.usable()
+        n_usable = int(usable.sum())
+        if n_usable:
+            self._gnss_usable += n_usable
+            arrivals = fixes.t_arrival_usec[usable]
+            if not self._gnss_span_usec:
+                self._gnss_span_usec = [int(arrivals[0]), int(arrivals[-1])]
+            self._gnss_span_usec[1] = int(arrivals[-1])
+        self._gnss = GnssFixes.concatenate([self._gnss, fixes]) if len(self._gnss) else fixes
+
+    def _gnss_for(self, t_first: int, t_last: int, last_piece: bool) -> GnssFixes | None:
+        """The held fixes of one run's piece of samples [t_first, t_last]: those that arrived up to
+        its last sample (all that remain, for the chunk's last piece: later ones wait for the next
+        chunk's samples in the run's queue). A reset inside a chunk splits it into pieces whose
+        times do not overlap, so arrival times tell the runs apart; a fix from before a piece's
+        first sample that no earlier piece took belongs to the run that was cut (dropped)."""
+        held = self._gnss
+        if not self._aided or not len(held):
+            return None
+        if last_piece:
+            self._gnss = GnssFixes.empty()
+            return held
+        n = int(np.searchsorted(held.t_arrival_usec, t_last, side="left"))
+        first = int(np.searchsorted(held.t_arrival_usec[:n], t_first, side="left"))
+        self._gnss = held.take(slice(n, None))
+        return held.take(slice(first, n))
+
+    def _estimate(self, t_usec: NDArray[np.int64], values: NDArray[np.float64],
+                  record_index: NDArray[np.int64]) -> EstimateChunk:
+        """The chunk's samples of the chosen stream, through the time rules and the estimators."""
+        samples = imu_messages.to_si(RawStream(self.setup.sysid, self.setup.source, t_usec, values,
+                                               record_index), self.scale, self.setup.magnetometer_factor)
+        c = self._counts
+        c.samples_read += t_usec.size
+        c.saturated += samples.saturated
+        c.non_finite += samples.non_finite
+        valid = np.flatnonzero(samples.valid)
+        verdicts = self._clock.classify(samples.t_usec[valid])
+        keep = verdicts <= Verdict.RESET
+        used = valid[keep]
+        # A reset starts a new run; so does the first sample of all.
+        starts = np.flatnonzero(verdicts[keep] == Verdict.RESET)
+        if not self._runs and used.size and (starts.size == 0 or starts[0] != 0):
+            starts = np.concatenate([[0], starts])
+        # Every sample of a chunk is used, in the common case: then no copies.
+        pick = (lambda a: a) if used.size == t_usec.size else (lambda a: a[used])
+        accel = pick(samples.accel_m_s2)
+        mag = pick(samples.mag_gauss)
+        if self._accel_bias is not None:
+            accel = accel - self._accel_bias
+            mag = np.where(np.any(mag != 0, axis=1, keepdims=True), mag - self._mag_offset, 0.0)
+        t = pick(samples.t_usec)
+        gyro = pick(samples.gyro_rad_s)
+        rec = pick(record_index)
+        pieces = []
+        bounds = np.concatenate([[0], starts, [used.size]]).astype(np.int64)
+        last = max((k for k in range(bounds.size - 1) if bounds[k] < bounds[k + 1]), default=-1)
+        for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
+            if a == b:
+                continue
+            if a in starts:
+                self._start_run(int(t[a]), int(rec[a]))
+            gnss = self._gnss_for(int(t[a]), int(t[b - 1]), k == last)
+            pieces.append(self._run_piece(t[a:b], gyro[a:b], accel[a:b], mag[a:b], gnss))
+        if len(pieces) == 1:
+            q, rate, innov, bias, aligned, *nav = pieces[0]
+        elif pieces:
+            q, rate, innov, bias, aligned, *nav = (np.concatenate(p) for p in zip(*pieces, strict=True))
+        else:
+            q, rate, innov, bias, aligned = np.zeros((0, 4)), *(np.zeros((0, 3)),) * 3, np.zeros(0, bool)
+            nav = [np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 6))] if self._aided else []
+        return EstimateChunk(t, rec, q, rate, gyro, accel, mag, bias, innov, aligned, *nav)
+
+    def _start_run(self, t_usec: int, record: int) -> None:
+        if self._runs:
+            logger.debug("run %d starts at record %d (IMU time went back)", len(self._runs) + 1, record)
+        self._runs.append(_Run(AttitudeEstimator(self.params, self.model), t_usec, 0, t_usec))
+        for p in self._pairings.values():
+            p.start_run(record)
+
+    def _run_piece(self, t, gyro, accel, mag, gnss: GnssFixes | None = None):
+        run = self._runs[-1]
+        steps = np.diff(t) if run.samples == 0 else np.diff(np.concatenate([[run.last_time_usec], t]))
+        self._counts.add_intervals(steps)
+        run.samples += t.size
+        run.last_time_usec = int(t[-1])
+        res = run.estimator.update_batch(t, gyro, accel, mag if self.params.use_mag else None, gnss)
+        for p in self._pairings.values():
+            p.estimates(t, res.q_nb, res.aligned)
+        out = res.q_nb, res.rate_rad_s, res.innovation_rad_s, res.bias_per_sample_rad_s, res.aligned
+        if not self._aided:
+            return out
+        # each fix taken at the first sample stamped after its arrival (the last one, if several)
+        verdict = np.full(t.size, -1, np.int64)
+        innovation = np.full((t.size, 6), np.nan)
+        ev = res.gnss_events
+        if len(ev):
+            at = np.minimum(np.searchsorted(t, ev.t_arrival_usec, side="right"), t.size - 1)
+            verdict[at] = ev.verdict
+            innovation[at] = np.column_stack([ev.pos_innovation_m, ev.vel_innovation_m_s])
+        return *out, res.vel_n_m_s, res.accel_bias_m_s2, verdict, innovation
+
+    def _references(self, chunk: logscan.DecodedChunk) -> None:
+        sysid = self.setup.sysid
+        if self._truth_kind is None:
+            self._truth_kind = next((k for k in logscan.TRUTH_PRIORITY if (sysid, k) in chunk.references), None)
+        for name, kind in (("vehicle", "ATTITUDE"), ("truth", self._truth_kind)):
+            part = chunk.references.get((sysid, kind)) if kind is not None else None
+            if part is None:
+                continue
+            rec, t, q = part
+            label = self.setup.kind_names.get(kind, kind)
+            self._pairings[name].references(label, rec, t, q)
+            ref = ReferenceChunk(label, rec, t, q)
+            for sink in self.sinks:
+                sink.references(name, ref)
+
+    def _numbers(self) -> dict:
+        """The summary's counts, runs and comparisons (:func:`bridge.replay.command.replay_into` adds the rest)."""
+        c = self._counts
+        stats = self._clock.stats
+        runs = [_run_summary(r) for r in self._runs]
+        has_heading = self.params.use_mag and all(r["has_heading"] for r in runs)
+        interval = c.median_interval()
+        comparisons = {}
+        for name, pairing in self._pairings.items():
+            diff = pairing.finish(has_heading)
+            if diff is not None:
+                comparisons[name] = diff.as_dict()
+        return {
+            "samples_read": c.samples_read,
+            "samples_used": sum(r.samples for r in self._runs),
+            "rate_hz": round(1e6 / interval, 2) if interval > 0 else None,
+            "duration_s": round(sum(r.last_time_usec - r.first_time_usec for r in self._runs) * 1e-6, 3),
+            "rejected_saturated": c.saturated,
+            "rejected_non_finite": c.non_finite,
+            "duplicates": stats.duplicates,
+            "reordered": stats.reordered,
+            "resets": stats.resets,
+            "gaps": stats.gaps,
+            "longest_gap_s": round(stats.longest_gap_usec * 1e-6, 3),
+            "runs": runs,
+            "compare": comparisons,
+            "has_heading": has_heading,
+            "gnss": self._gnss_numbers() if self._aided else None,
+        }
+
+    def _gnss_numbers(self) -> dict:
+        """What aided mode made of the receiver's fixes, over every run."""
+        totals: dict[str, int] = {}
+        for r in self._runs:
+            counts = r.estimator.gnss_counts
+            for name, value in vars(counts).items():
+                totals[name] = totals.get(name, 0) + value
+            totals["during_alignment"] = totals.get("during_alignment", 0) + r.estimator.gnss_fixes_during_alignment
+        span = self._gnss_span_usec
+        rate = ((self._gnss_usable - 1) / ((span[1] - span[0]) * 1e-6)
+                if span and self._gnss_usable > 1 and span[1] > span[0] else None)
+        declinations = [r.estimator.current_declination_rad for r in self._runs]
+        return {"source": gnss_source(self.log.format, self._receivers), "fixes_read": self._gnss_received,
+                "fixes_3d": self._gnss_usable,
+                "rate_hz": round(rate, 2) if rate is not None else None, **totals,
+                "declination_deg": round(math.degrees(declinations[-1]), 4) if declinations else None}
+
+
+# The receiver messages each log format holds (receiver 0, receiver 1), as the summary names them.
+_RECEIVER_MESSAGES = {"tlog": ("GPS_RAW_INT", "GPS2_RAW"), "dataflash": ("GPS+GPA", "GPS[1]+GPA[1]"),
+                      "ulog": ("vehicle_gps_position/sensor_gps", "")}
+
+
+def gnss_source(log_format: str, receivers: set[int]) -> str | None:
+    """The receiver messages a replay read, by name ("GPS_RAW_INT", "GPS_RAW_INT and GPS2_RAW", ...)."""
+    names = _RECEIVER_MESSAGES.get(log_format, ("GNSS", "GNSS 2"))
+    found = [names[min(r, 1)] for r in sorted(receivers) if names[min(r, 1)]]
+    return " and ".join(dict.fromkeys(found)) or None
+
+
+def _run_summary(run: _Run) -> dict:
+    s = run.estimator.summary
+    info = {"first_time_usec": run.first_time_usec, "samples": run.samples}
+    if s is None:
+        info.update(aligned=False, has_heading=False, note="log ends inside the alignment window")
+        return info
+    al = s.alignment
+    info.update(
+        aligned=True,
+        alignment_samples=s.samples,
+        ended_by_motion=s.ended_by_motion,
+        bias_from_rest=s.bias_from_rest,
+        roll_deg=round(math.degrees(al.roll_rad), 4),
+        pitch_deg=round(math.degrees(al.pitch_rad), 4),
+        yaw_deg=round(math.degrees(al.yaw_rad), 4),
+        has_heading=al.has_heading,
+        near_gimbal_lock=al.near_gimbal_lock,
+        gyro_bias_deg_s=[round(math.degrees(b), 5) for b in s.bias_rad_s],
+    )
+    return info
+

@@ -1,0 +1,94 @@
+"""replay with a GNSS receiver in the log: --mode auto picks aided, --no-gnss forces unaided, the
+declination comes in SPEC §5's order, the summary counts the fixes."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from bridge import declination
+from bridge.sim import simulation
+
+FLIGHT = ("--scenario", "flight", "--duration", "60", "--rate-hz", "100", "--seed", "2", "--compass-autodec")
+
+
+def summary(run_mavatt, log: Path, tmp_path: Path, name: str, *args: str) -> dict:
+    out = tmp_path / f"{name}.json"
+    r = run_mavatt("replay", log, "--no-progress", "--summary-json", out, *args)
+    assert r.rc == 0, r.err
+    return json.loads(out.read_text())
+
+
+def test_auto_is_aided_with_a_fix_and_beats_fused(sim_log, run_mavatt, tmp_path: Path) -> None:
+    log = sim_log("gnss_flight", *FLIGHT)
+    aided = summary(run_mavatt, log, tmp_path, "auto")
+    fused = summary(run_mavatt, log, tmp_path, "nognss", "--no-gnss")
+    assert (aided["mode"], aided["mode_requested"]) == ("aided", "auto")
+    assert fused["mode"] == "fused" and fused["gnss"] is None
+    g = aided["gnss"]
+    assert g["fixes_read"] == g["fixes_3d"] and g["rate_hz"] == pytest.approx(5.0, abs=0.05)
+    assert g["source"] == "GPS_RAW_INT"
+    assert g["fixes_used"] + g["during_alignment"] + g["fixes_stale"] >= g["fixes_read"] - 2
+    assert g["fixes_rejected"] == 0 and g["gnss_restarts"] == 1
+    # true heading without flags: COMPASS_AUTODEC 1 (as ArduPilot's default) leaves the model at the fix
+    assert aided["declination_source"] == declination.WMM_AT_FIX
+    assert aided["declination_deg"] == pytest.approx(simulation.earth_field_at().declination_deg, abs=0.01)
+    t_a, t_f = aided["compare"]["truth"], fused["compare"]["truth"]
+    tilt = lambda t: math.hypot(t["roll_rms_deg"], t["pitch_rms_deg"])  # noqa: E731
+    assert tilt(t_a) < 0.5 and t_a["yaw_rms_deg"] < 1.5
+    assert tilt(t_a) < tilt(t_f) / 2
+
+
+def test_a_log_without_fix_runs_fused(sim_log, run_mavatt, tmp_path: Path) -> None:
+    log = sim_log("no_gnss_flight", *FLIGHT, "--no-gnss")
+    s = summary(run_mavatt, log, tmp_path, "auto")
+    assert s["mode"] == "fused" and s["gnss"] is None
+    forced = summary(run_mavatt, log, tmp_path, "aided", "--mode", "aided")
+    assert forced["mode"] == "aided" and forced["gnss"]["fixes_read"] == 0
+    assert forced["declination_source"] in ("log COMPASS_DEC", declination.NO_DECLINATION)
+
+
+def test_stdout_has_the_gnss_line(sim_log, run_mavatt) -> None:
+    r = run_mavatt("replay", sim_log("gnss_flight", *FLIGHT), "--no-progress")
+    assert r.rc == 0
+    line = next(x for x in r.out.splitlines() if x.strip().startswith("GNSS"))
+    assert "GPS_RAW_INT: " in line and "3-D (5.0 Hz)" in line and "used" in line
+    assert "mode       aided (auto)" in r.out
+
+
+@pytest.mark.parametrize(("params", "expected"), [
+    ({"COMPASS_DEC": 0.2, "COMPASS_AUTODEC": 0.0}, (math.degrees(0.2), "log COMPASS_DEC")),
+    ({"COMPASS_DEC": 0.2}, (math.degrees(0.2), "log COMPASS_DEC")),
+    ({"COMPASS_DEC": 0.0, "COMPASS_AUTODEC": 1.0}, None),  # ArduPilot's default: learned, never logged
+    ({"EKF2_MAG_DECL": 3.3, "EKF2_DECL_TYPE": 6.0}, (3.3, "log EKF2_MAG_DECL")),
+    ({"EKF2_MAG_DECL": 3.3, "EKF2_DECL_TYPE": 7.0}, None),  # bit 0: PX4 looks it up itself
+    ({}, None),
+])
+def test_declination_precedence_among_the_parameters(params: dict, expected) -> None:
+    by_system = {(1, k): v for k, v in params.items()}
+    assert declination.given_declination(None, None, by_system, 1) == expected
+    assert declination.given_declination(5.0, None, by_system, 1) == (5.0, "--declination-deg")
+    if expected is not None:  # a live autopilot's parameters name their origin so
+        assert declination.given_declination(None, None, by_system, 1, "autopilot") == (
+            expected[0], expected[1].replace("log", "autopilot"))
+
+
+@pytest.mark.parametrize(("requested", "no_gnss", "has_fix", "mode"), [
+    ("auto", False, True, "aided"), ("auto", False, False, "fused"), ("auto", True, True, "fused"),
+    ("aided", False, False, "aided"), ("aided", True, True, "fused"), ("paper", False, True, "paper"),
+])
+def test_resolve_mode(requested: str, no_gnss: bool, has_fix: bool, mode: str) -> None:
+    assert declination.resolve_mode(requested, no_gnss, has_fix) == mode
+
+
+@pytest.mark.parametrize(("fmt", "receivers", "name"), [
+    ("tlog", {0}, "GPS_RAW_INT"), ("tlog", {0, 1}, "GPS_RAW_INT and GPS2_RAW"), ("tlog", {1}, "GPS2_RAW"),
+    ("dataflash", {0}, "GPS+GPA"), ("ulog", {0}, "vehicle_gps_position/sensor_gps"), ("tlog", set(), None),
+])
+def test_the_summary_names_the_receiver_messages(fmt: str, receivers: set, name: str | None) -> None:
+    from bridge.replay.stream import gnss_source
+
+    assert gnss_source(fmt, receivers) == name
