@@ -40,7 +40,7 @@ import textbook_eskf  # noqa: E402
 
 from bridge.logs import logscan  # noqa: E402
 from bridge.replay import command as replay  # noqa: E402
-from bridge.replay import compare  # noqa: E402
+from bridge.replay import compare, pipeline  # noqa: E402
 from bridge.sim import command as sim  # noqa: E402
 from bridge.sim import simulation as simu  # noqa: E402
 from estimator import quaternion as quat  # noqa: E402
@@ -82,7 +82,7 @@ def vqf_9d(t_usec, gyro, accel, mag, declination_rad: float) -> np.ndarray:
 def replay_run(path: Path, mode: str):
     parser = argparse.ArgumentParser()
     replay.add_arguments(parser)
-    return replay.replay_file(str(path), parser.parse_args([str(path), "--mode", mode, "--no-progress"]), None)
+    return pipeline.replay_file(str(path), parser.parse_args([str(path), "--mode", mode, "--no-progress"]), None)
 
 
 def airborne_mask(path: Path, t_usec: np.ndarray, sysid: int, everything: bool) -> np.ndarray:

@@ -33,7 +33,7 @@ from bridge.logs import (
     imu_messages,  # noqa: E402
     logscan,  # noqa: E402
 )
-from bridge.replay import command as replay  # noqa: E402
+from bridge.replay import pipeline  # noqa: E402
 from bridge.sim import command as sim  # noqa: E402
 from bridge.sim import simulation as simu  # noqa: E402
 from estimator import integration  # noqa: E402
@@ -61,7 +61,7 @@ def one_trial(rate_deg_s: float, seed: int, rate_hz: float, workdir: Path) -> di
     errors = {}
     for mode in ("paper-literal", "paper"):
         args = build_parser().parse_args(["replay", str(path), "--mode", mode])
-        result = replay.replay_file(str(path), args, None)
+        result = pipeline.replay_file(str(path), args, None)
         start = int(np.searchsorted(result.t_usec, motion.t_usec[0] + REST_BEFORE_S * 1e6))
         measured = rotation_about_x_deg(result.q_nb[start], result.q_nb[-1])
         errors[mode] = abs(measured - true_deg) / 100.0 * 100.0

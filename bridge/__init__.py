@@ -13,10 +13,14 @@ Four wings, each a subpackage, and a few modules beside them:
 * :mod:`bridge.sim` — the simulated vehicle, written to a file or flown on a live link.
 
 Beside them: :mod:`bridge.cli` (the ``mavatt`` command) and :mod:`bridge.calib_cmd` (``mavatt
-calib``), which may use any wing; and what every wing shares, which imports no wing:
-:mod:`bridge.errors`, :mod:`bridge.calibfile` (calibration files) and
-:mod:`bridge.declination` (where the declination comes from).
+calib``); and what several wings share, which imports no wing: :mod:`bridge.errors`,
+:mod:`bridge.calibfile` (calibration files) and :mod:`bridge.declination` (where the
+declination comes from).
 
-Layers, lowest first: the shared modules; ``logs``; ``replay`` and ``live``, which know nothing
-of each other; ``sim``; the commands. :mod:`estimator` and :mod:`calib` import nothing of bridge.
+Layers, lowest first, each importing only from those below it: ``errors``; ``logs``,
+``calibfile`` and ``declination``, independent of one another; ``live``; ``replay``, ``sim`` and
+``calib_cmd``, independent of one another, and ``replay`` reaching into neither ``live`` nor
+``sim``; ``cli``. :mod:`estimator` and :mod:`calib` import nothing of bridge, and no package
+has an import circle. pyproject.toml's ``[tool.importlinter]`` states this as contracts, which
+the test suite checks.
 """

@@ -114,7 +114,7 @@ def _set_normalized(q, w, x, y, z):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _phi_left(M, R, dv, T, aided):  # pragma: no cover - compiled
+def phi_left(M, R, dv, T, aided):  # pragma: no cover - compiled
     """M ← Φ·M in place, Φ = I + F·T (see aided.AidedFilter._predict): rows of δθ get −R·T·M_bg;
     aided, rows of δv get −[Δv]×·M_θ − R·T·M_ba and rows of δp get T·M_v (old rows on the right)."""
     n = M.shape[1]
@@ -145,11 +145,11 @@ def _predict(nom, P, sc, prm, R, work):  # pragma: no cover - compiled
     aided = sc[_S_AIDED] != 0.0
     _dcm(nom[0:4], R)
     dv = sc[_S_DV:_S_DV + 3]
-    _phi_left(P, R, dv, T, aided)  # P ← Φ·P
+    phi_left(P, R, dv, T, aided)  # P ← Φ·P
     for i in range(15):
         for j in range(15):
             work[i, j] = P[j, i]
-    _phi_left(work, R, dv, T, aided)  # Φ·(Φ·P)ᵀ = Φ·P·Φᵀ
+    phi_left(work, R, dv, T, aided)  # Φ·(Φ·P)ᵀ = Φ·P·Φᵀ
     qg = prm[P_GYRO_NOISE] ** 2 * T
     qbg = prm[P_BG_WALK] ** 2 * T
     qba = prm[P_BA_WALK] ** 2 * T

@@ -399,7 +399,7 @@ class AttitudeEstimator:
         ``align_window_s`` after it until one is moving (the decisions and running sums:
         :func:`_window_kernel`, compiled; the sums add in one order however the run is split).
         The outputs are the alignment of the window's mean specific force and field so far
-        (:func:`_running_alignment`), rate = gyro − mean gyro, bias = mean gyro, innovation 0.
+        (:func:`running_alignment`), rate = gyro − mean gyro, bias = mean gyro, innovation 0.
         Only rows up to the first ones past ``align_window_s`` (the latest end; t increasing)
         are looked at, so the cost does not grow with the chunk.
         """
@@ -422,9 +422,9 @@ class AttitudeEstimator:
             placed_at = self._window_fixes(int(t[end - 1])) if p.mode == "aided" else None
             cut = end if placed_at is None else int(np.searchsorted(t[:end], placed_at, side="right"))
             accel_mean, has = after[:, _SUM_ACCEL] / cnt, n_mag > 0
-            q[:cut] = _running_alignment(accel_mean[:cut], mag_mean[:cut], has[:cut], old_declination)
+            q[:cut] = running_alignment(accel_mean[:cut], mag_mean[:cut], has[:cut], old_declination)
             if cut < end:
-                q[cut:end] = _running_alignment(accel_mean[cut:], mag_mean[cut:], has[cut:], self.declination_rad)
+                q[cut:end] = running_alignment(accel_mean[cut:], mag_mean[cut:], has[cut:], self.declination_rad)
             np.subtract(gyro[:end], gyro_mean, out=rate[:end])
             bias[:end] = gyro_mean
             innov[:end] = 0.0
@@ -500,7 +500,7 @@ class _CompiledPhase2:
         bias[:] = self._bias
         self._kalman.run_into(gyro - self._bias, dt, rate, innov)
         if dt.size:
-            integration_batch._integrate(self._q, rate, dt, q)
+            integration_batch.integrate_into(self._q, rate, dt, q)
             self._q[:] = q[-1]
 
 
@@ -701,7 +701,7 @@ def _start_fusion(p: EstimatorParams, summary: AlignmentSummary, mag_mean: NDArr
     return f
 
 
-def _running_alignment(accel_mean: NDArray[np.float64], mag_mean: NDArray[np.float64], has_mag: NDArray[np.bool_],
+def running_alignment(accel_mean: NDArray[np.float64], mag_mean: NDArray[np.float64], has_mag: NDArray[np.bool_],
                        declination_rad: float) -> NDArray[np.float64]:
     """q_nb (N, 4) of :func:`alignment.align` for each row of the running means, vectorized.
 

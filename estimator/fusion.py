@@ -130,7 +130,7 @@ class FusionParams:
     mag_min_undisturbed_s: float = 0.5
 
 
-class _Butter2:
+class Butter2:
     """2nd-order Butterworth low-pass on a 3-vector, direct form II transposed.
 
     Cutoff from a time constant as f_c = √2 / (2π τ); coefficients are derived
@@ -247,11 +247,11 @@ class FusionFilter:
         self.bias = [float(b) for b in bias_rad_s]
         sigma = p.bias_sigma_init_deg_s * DEG if bias_sigma_rad_s is None else bias_sigma_rad_s
         self.bias_p = [[sigma * sigma if i == j else 0.0 for j in range(3)] for i in range(3)]
-        self.acc_lp = _Butter2(p.tau_acc_s)
+        self.acc_lp = Butter2(p.tau_acc_s)
         self.acc_lp_prev = [0.0, 0.0, 0.0]  # direction of the low-passed specific force in I, last sample
         self.acc_disturbance = 0.0
-        self.rest_gyr_lp = _Butter2(p.rest_tau_s)
-        self.rest_acc_lp = _Butter2(p.rest_tau_s)
+        self.rest_gyr_lp = Butter2(p.rest_tau_s)
+        self.rest_acc_lp = Butter2(p.rest_tau_s)
         self.rest_time = 0.0
         self.heading_known = has_heading
         self.mag_ref: tuple[float, float] | None = None

@@ -38,7 +38,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from estimator.fusion import DEG, FusionDiagnostics, FusionFilter, FusionParams, _Butter2
+from estimator.fusion import DEG, Butter2, FusionDiagnostics, FusionFilter, FusionParams
 
 _REST_GYR, _REST_ACC, _ACC = 0, 1, 2
 
@@ -81,7 +81,7 @@ def _rotate(w, x, y, z, vx, vy, vz):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def _lowpass(j, x0, x1, x2, dt, tau, coef, s1, s2, started):  # pragma: no cover - compiled
-    """One step of low-pass ``j`` (fusion._Butter2.step): f_c = √2/(2πτ), bilinear transform."""
+    """One step of low-pass ``j`` (fusion.Butter2.step): f_c = √2/(2πτ), bilinear transform."""
     if dt != coef[j, 0]:
         fc = math.sqrt(2.0) / (2.0 * math.pi * tau)
         k = math.tan(math.pi * min(fc * dt, 0.49))
@@ -296,13 +296,13 @@ def _kernel(gyro, accel, mag, use_mag, dt, prm, quat, scal, scal2, bias, p, lp_c
         bias_out[k, 0], bias_out[k, 1], bias_out[k, 2] = bias[0], bias[1], bias[2]
 
 
-def _lp_state(lp: _Butter2) -> tuple[list[float], list[float], list[float], bool]:
+def _lp_state(lp: Butter2) -> tuple[list[float], list[float], list[float], bool]:
     coef = [lp.dt, *(getattr(lp, name, 0.0) for name in ("b0", "b1", "b2", "a1", "a2"))]
     s1 = lp.s1 if lp.s1 is not None else [0.0, 0.0, 0.0]
     return coef, list(s1), list(lp.s2), lp.s1 is not None
 
 
-def _set_lp_state(lp: _Butter2, coef: NDArray[np.float64], s1: NDArray[np.float64], s2: NDArray[np.float64],
+def _set_lp_state(lp: Butter2, coef: NDArray[np.float64], s1: NDArray[np.float64], s2: NDArray[np.float64],
                   started: bool) -> None:
     if coef[0] != lp.dt:
         lp.dt = float(coef[0])

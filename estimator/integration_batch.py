@@ -20,7 +20,7 @@ from numpy.typing import ArrayLike, NDArray
 
 
 @numba.njit(cache=True, nogil=True)
-def _integrate(q0, omega, dt, out):  # pragma: no cover - compiled
+def integrate_into(q0, omega, dt, out):  # pragma: no cover - compiled
     w, x, y, z = q0[0], q0[1], q0[2], q0[3]
     for k in range(dt.size):
         vx, vy, vz = omega[k, 0] * dt[k], omega[k, 1] * dt[k], omega[k, 2] * dt[k]
@@ -44,5 +44,5 @@ def integrate(q0_nb: ArrayLike, omega_b_rad_s: ArrayLike, dt_s: ArrayLike) -> ND
     if omega.shape != (dt.size, 3):
         raise ValueError("omega must be (N, 3) and dt (N,)")
     out = np.empty((dt.size, 4))
-    _integrate(np.asarray(q0_nb, dtype=np.float64), omega, dt, out)
+    integrate_into(np.asarray(q0_nb, dtype=np.float64), omega, dt, out)
     return out

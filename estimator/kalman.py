@@ -206,7 +206,7 @@ class BatchFilter:
         self.ring = np.zeros((axes, _RING, dim + 1, dim))
         self.ring_dt = np.zeros((axes, _RING))
         self.cycle_state = np.zeros((axes, 6), dtype=np.int64)
-        self.cycle_state[:, _ST_DT_FREE] = [not d.q_rate.any() for d in designs]
+        self.cycle_state[:, ST_DT_FREE] = [not d.q_rate.any() for d in designs]
         self._kernel = _KERNELS.get(dim, _kalman_kernel)
 
     @property
@@ -267,7 +267,7 @@ _RING = _CYCLE_MAX + 1  # posteriors P_{j−8} … P_j
 # and 1 if the axis has no rate-dependent process noise (Q_rate = 0; set once). Without it Δt enters
 # P⁻ as (F P Fᵀ + Q_const) + 0·Δt, which for a finite Δt adds ±0 to a sum that is never −0 (sums
 # start from +0.0): such an axis's cycle holds for any finite Δt.
-_ST_CUR, _ST_CHAIN, _ST_PERIOD, _ST_POS, _ST_BASE, _ST_DT_FREE = range(6)
+ST_CUR, ST_CHAIN, ST_PERIOD, ST_POS, ST_BASE, ST_DT_FREE = range(6)
 
 
 def _make_kernel(dim: int):
@@ -310,7 +310,7 @@ def _make_kernel(dim: int):
             ph = np.empty(n)
         for a in range(n_axes):
             # The ring's current posterior is p unless p was set from outside: then restart from p.
-            cur = cycle_state[a, _ST_CUR]
+            cur = cycle_state[a, ST_CUR]
             same = True
             for i in range(n):
                 for j in range(n):
@@ -320,32 +320,32 @@ def _make_kernel(dim: int):
                 for i in range(n):
                     for j in range(n):
                         ring[a, 0, i, j] = p[a, i, j]
-                cycle_state[a, _ST_CUR] = 0
-                cycle_state[a, _ST_CHAIN] = 0
-                cycle_state[a, _ST_PERIOD] = 0
+                cycle_state[a, ST_CUR] = 0
+                cycle_state[a, ST_CHAIN] = 0
+                cycle_state[a, ST_PERIOD] = 0
             if not shortcut:
-                cycle_state[a, _ST_PERIOD] = 0
+                cycle_state[a, ST_PERIOD] = 0
         for k in range(dt.size):
             dtk = dt[k]
             for a in range(n_axes):
                 slot = -1
-                period = cycle_state[a, _ST_PERIOD]
+                period = cycle_state[a, ST_PERIOD]
                 if period != 0:
                     # In a cycle: this step is the one in ring slot `slot` again if its Δt is.
-                    pos = cycle_state[a, _ST_POS]
-                    slot = cycle_state[a, _ST_BASE] + pos
+                    pos = cycle_state[a, ST_POS]
+                    slot = cycle_state[a, ST_BASE] + pos
                     if slot >= _RING:
                         slot -= _RING
-                    if dtk == ring_dt[a, slot] or (cycle_state[a, _ST_DT_FREE] != 0 and math.isfinite(dtk)):
+                    if dtk == ring_dt[a, slot] or (cycle_state[a, ST_DT_FREE] != 0 and math.isfinite(dtk)):
                         pos += 1
-                        cycle_state[a, _ST_POS] = 0 if pos == period else pos
-                        cycle_state[a, _ST_CUR] = slot
+                        cycle_state[a, ST_POS] = 0 if pos == period else pos
+                        cycle_state[a, ST_CUR] = slot
                     else:
                         # Another Δt: the recursion again from the current posterior, whose ring slot
                         # is now the end of the chain (the slots after it no longer follow from it).
                         slot = -1
-                        cycle_state[a, _ST_PERIOD] = 0
-                        cycle_state[a, _ST_CHAIN] = 0
+                        cycle_state[a, ST_PERIOD] = 0
+                        cycle_state[a, ST_CHAIN] = 0
                 if slot >= 0:
                     # The state update of the full step below, with the gain of `slot`.
                     if dim == 3:
@@ -393,13 +393,13 @@ def _make_kernel(dim: int):
                         rates[k, a] = out / scale[a]
                         innov[k, a] = y / scale[a]
                     continue
-                chain = cycle_state[a, _ST_CHAIN]
+                chain = cycle_state[a, ST_CHAIN]
                 if chain < _CYCLE_MAX:
                     chain += 1
-                    cycle_state[a, _ST_CHAIN] = chain
-                cur = cycle_state[a, _ST_CUR]
+                    cycle_state[a, ST_CHAIN] = chain
+                cur = cycle_state[a, ST_CUR]
                 nxt = cur + 1 if cur + 1 < _RING else 0
-                cycle_state[a, _ST_CUR] = nxt
+                cycle_state[a, ST_CUR] = nxt
                 ring_dt[a, nxt] = dtk
                 # The full step: from the posterior in ring slot `cur` to slot `nxt`, its gain to
                 # ring[a, nxt, n].
@@ -558,12 +558,12 @@ def _make_kernel(dim: int):
                             if not same:
                                 break
                         if same:
-                            cycle_state[a, _ST_PERIOD] = q
-                            cycle_state[a, _ST_POS] = 0
-                            cycle_state[a, _ST_BASE] = old + 1 if old + 1 < _RING else 0
+                            cycle_state[a, ST_PERIOD] = q
+                            cycle_state[a, ST_POS] = 0
+                            cycle_state[a, ST_BASE] = old + 1 if old + 1 < _RING else 0
                             break
         for a in range(n_axes):
-            cur = cycle_state[a, _ST_CUR]
+            cur = cycle_state[a, ST_CUR]
             for i in range(n):
                 for j in range(n):
                     p[a, i, j] = ring[a, cur, i, j]

@@ -64,13 +64,11 @@ from bridge.live.transports import (
     open_link,
     parse_connection,
 )
-from bridge.logs import gnss_messages, imu_messages, units
+from bridge.logs import attitude_message, gnss_messages, imu_messages, units
 from bridge.logs.codec import Frame, MavlinkCodec
 from bridge.logs.mcap_writer import McapRecorder
 from bridge.logs.timeline import SampleClock, Verdict
 from bridge.logs.tlog import TlogReader, TlogWriter
-from bridge.replay import outputs
-from bridge.replay.command import _raw_scale
 from calib.model import Calibration
 from estimator import aided
 from estimator import quaternion as quat
@@ -111,7 +109,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="IMU message (default auto: ask for HIGHRES_IMU, fall back to RAW_IMU after 2 s)")
     p.add_argument("--imu-rate", type=float, default=100.0, metavar="HZ",
                    help="IMU rate to request from the vehicle (default: 100)")
-    p.add_argument("--compid", type=int, default=outputs.MAV_COMP_ID_IMU, metavar="ID",
+    p.add_argument("--compid", type=int, default=attitude_message.MAV_COMP_ID_IMU, metavar="ID",
                    help="our component id (default: 200, MAV_COMP_ID_IMU)")
     p.add_argument("--replace-attitude", action="store_true",
                    help="drop the autopilot's ATTITUDE/ATTITUDE_QUATERNION towards the ground stations and "
@@ -155,7 +153,7 @@ class ServeConfig:
     literal_tuning: str = "dynamic"
     imu: str = "auto"
     imu_rate_hz: float = 100.0
-    compid: int = outputs.MAV_COMP_ID_IMU
+    compid: int = attitude_message.MAV_COMP_ID_IMU
     replace_attitude: bool = False
     use_mag: bool = True
     declination_deg: float | None = None
@@ -753,7 +751,7 @@ class Service:
                 gnss_planner = stream_rates.GnssStreamPlanner(label=label)
                 gnss_planner.sending = self._fc_writable
             params = EstimatorParams(mode=mode, literal_tuning=cfg.literal_tuning, use_mag=use_mag)
-            v = Vehicle(sysid, planner, params, cfg, gnss_planner=gnss_planner, scale=_raw_scale(cfg.calibration),
+            v = Vehicle(sysid, planner, params, cfg, gnss_planner=gnss_planner, scale=units.raw_scale(cfg.calibration),
                         from_log=look is not None)
             if look is not None:
                 v.given = declination.given_declination(cfg.declination_deg, cfg.calibration, look.params, sysid)
@@ -891,7 +889,7 @@ class Service:
         rate = est.rate_rad_s
         compid = self.config.compid
         pack = self.codec.pack
-        aq = pack(outputs.attitude_quaternion(t, q, rate), sysid=sysid, compid=compid)
+        aq = pack(attitude_message.attitude_quaternion(t, q, rate), sysid=sysid, compid=compid)
         roll, pitch, yaw = quat.to_euler_scalar(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
         att = pack(mav.MAVLink_attitude_message((t // 1000) & 0xFFFFFFFF, float(roll), float(pitch), float(yaw),
                                                 float(rate[0]), float(rate[1]), float(rate[2])),
@@ -926,7 +924,7 @@ class Service:
         rate = est.rate_rad_s
         t = est.t_usec
         if frame.msgid == router.ATTITUDE_QUATERNION:
-            msg = outputs.attitude_quaternion(t, q, rate)
+            msg = attitude_message.attitude_quaternion(t, q, rate)
         else:
             roll, pitch, yaw = quat.to_euler_scalar(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
             msg = mav.MAVLink_attitude_message((t // 1000) & 0xFFFFFFFF, float(roll), float(pitch), float(yaw),

@@ -39,16 +39,24 @@ __all__ = [
     "Frame",
     "MavlinkCodec",
     "scan_frame",
+    "frame_status",
+    "make_frame",
+    "BAD_CRC",
+    "BAD_HEADER",
+    "UNKNOWN",
+    "START_RE",
+    "V1_INFO",
+    "V2_INFO",
 ]
 
 # Public scan statuses.
 OK: Final = 0
 NEED_MORE: Final = 1
 BAD: Final = 2
-# Internal refinements of BAD (scan_frame maps them to BAD).
-_BAD_CRC: Final = 3  # plausible header, complete frame, CRC mismatch
-_BAD_HEADER: Final = 4  # impossible header: reserved incompat bit, length impossible for msgid
-_UNKNOWN: Final = 5  # msgid not in the dialect: plausible, but cannot be CRC-checked
+# Refinements of BAD that frame_status gives the readers (scan_frame maps them to BAD).
+BAD_CRC: Final = 3  # plausible header, complete frame, CRC mismatch
+BAD_HEADER: Final = 4  # impossible header: reserved incompat bit, length impossible for msgid
+UNKNOWN: Final = 5  # msgid not in the dialect: plausible, but cannot be CRC-checked
 
 MAGIC_V1: Final = 0xFE
 MAGIC_V2: Final = 0xFD
@@ -59,7 +67,7 @@ IFLAG_SIGNED: Final = 0x01
 MAX_FRAME_LEN_V1: Final = HEADER_LEN_V1 + 255 + 2  # 263
 MAX_FRAME_LEN_V2: Final = HEADER_LEN_V2 + 255 + 2 + SIGNATURE_LEN  # 280
 
-_START_RE: Final = re.compile(b"[\xfd\xfe]")
+START_RE: Final = re.compile(b"[\xfd\xfe]")
 
 
 def _build_tables() -> tuple[dict[int, tuple[int, bytes]], dict[int, tuple[int, int, bytes]]]:
@@ -80,61 +88,61 @@ def _build_tables() -> tuple[dict[int, tuple[int, bytes]], dict[int, tuple[int, 
     return v2, v1
 
 
-_V2_INFO, _V1_INFO = _build_tables()
+V2_INFO, V1_INFO = _build_tables()
 
 
-def _scan(buf: bytes | bytearray | memoryview, pos: int, keep_unknown: bool) -> tuple[int, int]:
-    """Classify the candidate frame at ``buf[pos]``; return (internal status, total length).
+def frame_status(buf: bytes | bytearray | memoryview, pos: int, keep_unknown: bool) -> tuple[int, int]:
+    """Classify the candidate frame at ``buf[pos]``; return (status, total length), BAD refined.
 
     The length is meaningful for OK, NEED_MORE (when the header is complete; else 0) and
-    _UNKNOWN.  ``buf[pos]`` is assumed to exist.
+    UNKNOWN.  ``buf[pos]`` is assumed to exist.
     """
     avail = len(buf) - pos
     magic = buf[pos]
     if magic == MAGIC_V2:
         if avail < HEADER_LEN_V2:
             if avail >= 3 and buf[pos + 2] & ~IFLAG_SIGNED:
-                return _BAD_HEADER, 0
+                return BAD_HEADER, 0
             return NEED_MORE, 0
         plen = buf[pos + 1]
         incompat = buf[pos + 2]
         if incompat & ~IFLAG_SIGNED:
-            return _BAD_HEADER, 0
+            return BAD_HEADER, 0
         total = HEADER_LEN_V2 + 2 + plen + (SIGNATURE_LEN if incompat else 0)
-        info = _V2_INFO.get(buf[pos + 7] | (buf[pos + 8] << 8) | (buf[pos + 9] << 16))
+        info = V2_INFO.get(buf[pos + 7] | (buf[pos + 8] << 8) | (buf[pos + 9] << 16))
         if info is None:
             if keep_unknown and avail < total:
                 return NEED_MORE, total
-            return _UNKNOWN, total
+            return UNKNOWN, total
         if plen > info[0]:
-            return _BAD_HEADER, 0
+            return BAD_HEADER, 0
         if avail < total:
             return NEED_MORE, total
         end = pos + HEADER_LEN_V2 + plen
         crc = mcrf4xx(info[1], mcrf4xx(buf[pos + 1 : end], 0xFFFF))
         if crc != buf[end] | (buf[end + 1] << 8):
-            return _BAD_CRC, 0
+            return BAD_CRC, 0
         return OK, total
     if magic == MAGIC_V1:
         if avail < HEADER_LEN_V1:
             return NEED_MORE, 0
         plen = buf[pos + 1]
         total = HEADER_LEN_V1 + 2 + plen
-        info1 = _V1_INFO.get(buf[pos + 5])
+        info1 = V1_INFO.get(buf[pos + 5])
         if info1 is None:
             if keep_unknown and avail < total:
                 return NEED_MORE, total
-            return _UNKNOWN, total
+            return UNKNOWN, total
         if plen < info1[0] or plen > info1[1]:
-            return _BAD_HEADER, 0
+            return BAD_HEADER, 0
         if avail < total:
             return NEED_MORE, total
         end = pos + HEADER_LEN_V1 + plen
         crc = mcrf4xx(info1[2], mcrf4xx(buf[pos + 1 : end], 0xFFFF))
         if crc != buf[end] | (buf[end + 1] << 8):
-            return _BAD_CRC, 0
+            return BAD_CRC, 0
         return OK, total
-    return _BAD_HEADER, 0
+    return BAD_HEADER, 0
 
 
 def scan_frame(
@@ -153,10 +161,10 @@ def scan_frame(
     """
     if pos >= len(buf):
         return NEED_MORE, 0
-    status, length = _scan(buf, pos, keep_unknown)
+    status, length = frame_status(buf, pos, keep_unknown)
     if status == OK or status == NEED_MORE:
         return status, length
-    if status == _UNKNOWN and keep_unknown:
+    if status == UNKNOWN and keep_unknown:
         return OK, length
     return BAD, 0
 
@@ -186,7 +194,7 @@ class CodecStats:
     decode_errors: int = 0  # known frames that pymavlink could not decode (decode() -> None)
 
 
-def _make_frame(buf: bytes, pos: int, length: int, known: bool) -> Frame:
+def make_frame(buf: bytes, pos: int, length: int, known: bool) -> Frame:
     """Build a :class:`Frame` for the validated frame at ``buf[pos:pos+length]``."""
     if buf[pos] == MAGIC_V2:
         return Frame(
@@ -287,8 +295,8 @@ class MavlinkCodec:
         stats = self.stats
         keep_unknown = self.keep_unknown
         max_buffer = self.max_buffer
-        search = _START_RE.search
-        scan = _scan
+        search = START_RE.search
+        scan = frame_status
         frames: list[Frame] = []
         n = len(buf)
         i = 0  # next position to examine
@@ -305,7 +313,7 @@ class MavlinkCodec:
             status, length = scan(buf, i, keep_unknown and in_sync)
             if status == OK:
                 stats.bytes_skipped += i - acc
-                frames.append(_make_frame(buf, i, length, True))
+                frames.append(make_frame(buf, i, length, True))
                 i += length
                 acc = sync = i
                 continue
@@ -314,7 +322,7 @@ class MavlinkCodec:
                     break
                 i += 1
                 continue
-            if status == _UNKNOWN:
+            if status == UNKNOWN:
                 if in_sync:
                     if keep_unknown:
                         end = i + length
@@ -322,14 +330,14 @@ class MavlinkCodec:
                             if end == n or buf[end] == MAGIC_V2 or buf[end] == MAGIC_V1:
                                 stats.unknown_msgid += 1
                                 stats.bytes_skipped += i - acc
-                                frames.append(_make_frame(buf, i, length, False))
+                                frames.append(make_frame(buf, i, length, False))
                                 i = acc = sync = end
                                 continue
                         elif n - i <= max_buffer:
                             break  # wait for the byte after the frame
                     else:
                         stats.unknown_msgid += 1
-            elif status == _BAD_CRC:
+            elif status == BAD_CRC:
                 stats.bad_crc += 1
             i += 1
         stats.bytes_skipped += i - acc

@@ -1,4 +1,4 @@
-"""ArduPilot DataFlash onboard logs (``.bin``) → the same :class:`~bridge.logs.logscan.LogContents` as a tlog.
+"""ArduPilot DataFlash onboard logs (``.bin``) → the same :class:`~bridge.logs.contents.LogContents` as a tlog.
 
 Format (ArduPilot ``libraries/AP_Logger/LogStructure.h``; pymavlink ``DFReader.DFReader_binary``):
 a sequence of messages ``A3 95 <type> <body>``, each of the fixed length its ``FMT`` message
@@ -56,6 +56,7 @@ from numpy.typing import NDArray
 
 from bridge.errors import InputError
 from bridge.logs import gnss_messages, units
+from bridge.logs.contents import LogContents, ReferenceTrack
 from bridge.logs.imu_messages import ONBOARD_BY_NAME, RawStream
 from bridge.logs.tlog import TlogStats
 from estimator.gnss import GnssFixes
@@ -574,8 +575,7 @@ def warn_damage(reader: DataFlashReader) -> None:
 
 def contents(reader: DataFlashReader, window: Window, choices: Choices, streams: dict, references: dict,
              gnss: GnssFixes | None = None):
-    """A :class:`~bridge.logs.logscan.LogContents` of decoded arrays (:func:`decode`, :func:`gnss_fixes`)."""
-    from bridge.logs.logscan import LogContents, ReferenceTrack
+    """A :class:`~bridge.logs.contents.LogContents` of decoded arrays (:func:`decode`, :func:`gnss_fixes`)."""
 
     raw = {key: RawStream(key[0], ONBOARD_BY_NAME[key[1]], *arrays) for key, arrays in streams.items()}
     tracks: dict[tuple[int, str], ReferenceTrack] = {}
@@ -591,7 +591,7 @@ def contents(reader: DataFlashReader, window: Window, choices: Choices, streams:
 
 
 def scan(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None):
-    """Read a DataFlash ``.bin`` into a :class:`~bridge.logs.logscan.LogContents` (see module docstring)."""
+    """Read a DataFlash ``.bin`` into a :class:`~bridge.logs.contents.LogContents` (see module docstring)."""
     reader = DataFlashReader(path, progress=progress)
     try:
         if reader.stats.messages == 0:

@@ -3,7 +3,7 @@ memory of a short one.
 
 :class:`~bridge.logs.dataflash.DataFlashReader` indexes the log one stretch (``chunk_bytes``) at a
 time and each stretch's messages are decoded by :func:`bridge.logs.dataflash.decode` into one
-:class:`~bridge.logs.logscan.DecodedChunk`; the mapped pages behind the stretch being decoded are
+:class:`~bridge.logs.contents.DecodedChunk`; the mapped pages behind the stretch being decoded are
 then given back to the OS. What needs the whole log in :func:`bridge.logs.dataflash.scan` is decided
 on its first part (``decide_bytes``, all of a shorter log, which therefore reads exactly as
 ``scan`` reads it): the parameters (system id, COMPASS_DEC), which message is the vehicle's
@@ -32,19 +32,19 @@ import numpy as np
 
 from bridge.errors import InputError
 from bridge.logs import dataflash
+from bridge.logs.contents import DecodedChunk
 from bridge.logs.dataflash import Choices, DataFlashReader, Window
 from bridge.logs.tlog import TlogStats
 
 
 class DataFlashStream:
-    """A DataFlash log as :class:`~bridge.logs.logscan.DecodedChunk` objects: :attr:`first_chunk`
+    """A DataFlash log as :class:`~bridge.logs.contents.DecodedChunk` objects: :attr:`first_chunk`
     (the first part's), then :meth:`chunks` for the rest. :attr:`prefix` is the
-    :class:`~bridge.logs.logscan.LogContents` of the first part, :attr:`choices` what was decided on
+    :class:`~bridge.logs.contents.LogContents` of the first part, :attr:`choices` what was decided on
     it; :attr:`stats` fills as the log is read and is complete after the last chunk."""
 
     def __init__(self, path: str | os.PathLike[str], progress: Callable[[int], None] | None,
                  decide_bytes: int, chunk_bytes: int) -> None:
-        from bridge.logs.logscan import DecodedChunk
 
         self._chunk = DecodedChunk
         self.reader = r = DataFlashReader(path, progress=progress, index_all=False)

@@ -33,30 +33,30 @@ import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import ardupilotmega as _v20
 
-from bridge.logs.codec import _V1_INFO, _V2_INFO, HEADER_LEN_V1, HEADER_LEN_V2, MAGIC_V1, MAGIC_V2
+from bridge.logs.codec import HEADER_LEN_V1, HEADER_LEN_V2, MAGIC_V1, MAGIC_V2, V1_INFO, V2_INFO
 from bridge.logs.tlog import TlogStats, chunk_end, open_log, read_into
 
 __all__ = ["Chunk", "field", "payloads", "records", "wire_dtype"]
 
 DEFAULT_CHUNK_BYTES = 8 << 20
 _TS_LEN = 8
-# Statuses of _frame_at, as bridge.logs.codec._scan.
+# Statuses of _frame_at, as bridge.logs.codec.frame_status.
 _OK, _NEED_MORE, _BAD_CRC, _BAD_HEADER, _UNKNOWN = 0, 1, 3, 4, 5
 
 
 def _tables() -> tuple[NDArray[np.int64], ...]:
     """Per-msgid limits of bridge.logs.codec as arrays: v2 full length and crc_extra (−1: unknown
     msgid), v1 base/full length and crc_extra (msgid < 256)."""
-    size = max(_V2_INFO) + 1
+    size = max(V2_INFO) + 1
     v2_full = np.full(size, -1, np.int64)
     v2_extra = np.zeros(size, np.int64)
-    for msgid, (full, extra) in _V2_INFO.items():
+    for msgid, (full, extra) in V2_INFO.items():
         v2_full[msgid] = full
         v2_extra[msgid] = extra[0]
     v1_base = np.full(256, -1, np.int64)
     v1_full = np.full(256, -1, np.int64)
     v1_extra = np.zeros(256, np.int64)
-    for msgid, (base, full, extra) in _V1_INFO.items():
+    for msgid, (base, full, extra) in V1_INFO.items():
         v1_base[msgid], v1_full[msgid], v1_extra[msgid] = base, full, extra[0]
     return v2_full, v2_extra, v1_base, v1_full, v1_extra
 
@@ -82,7 +82,7 @@ _CRC = _crc_tables()
 
 
 @numba.njit(cache=True, nogil=True)
-def _crc_x25(buf, start, end, extra):  # pragma: no cover - compiled
+def crc_x25(buf, start, end, extra):  # pragma: no cover - compiled
     """MCRF4XX (X.25) CRC of buf[start:end] then the byte ``extra``, from 0xFFFF.
 
     Eight bytes a step (slicing-by-8): the register meets only the first two, the other six
@@ -103,7 +103,7 @@ def _crc_x25(buf, start, end, extra):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def _frame_at(buf, n, pos, v2_full, v2_extra, v1_base, v1_full, v1_extra):  # pragma: no cover - compiled
-    """bridge.logs.codec._scan(buf, pos, keep_unknown=False) on a uint8 array: (status, total length)."""
+    """bridge.logs.codec.frame_status(buf, pos, keep_unknown=False) on a uint8 array: (status, total length)."""
     avail = n - pos
     magic = buf[pos]
     if magic == 0xFD:
@@ -124,7 +124,7 @@ def _frame_at(buf, n, pos, v2_full, v2_extra, v1_base, v1_full, v1_extra):  # pr
         if avail < total:
             return _NEED_MORE, total
         end = pos + 10 + plen
-        crc = _crc_x25(buf, pos + 1, end, v2_extra[msgid])
+        crc = crc_x25(buf, pos + 1, end, v2_extra[msgid])
         if crc != (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8)):
             return _BAD_CRC, 0
         return _OK, total
@@ -141,7 +141,7 @@ def _frame_at(buf, n, pos, v2_full, v2_extra, v1_base, v1_full, v1_extra):  # pr
         if avail < total:
             return _NEED_MORE, total
         end = pos + 6 + plen
-        crc = _crc_x25(buf, pos + 1, end, v1_extra[msgid])
+        crc = crc_x25(buf, pos + 1, end, v1_extra[msgid])
         if crc != (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8)):
             return _BAD_CRC, 0
         return _OK, total
@@ -232,7 +232,7 @@ def _first_bad_crc(buf, pos, r0, r1, v2_extra, v1_extra):  # pragma: no cover - 
             end, extra = p + 10 + plen, v2_extra[msgid]
         else:
             end, extra = p + 6 + plen, v1_extra[np.int64(buf[p + 5])]
-        if _crc_x25(buf, p + 1, end, extra) != (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8)):
+        if crc_x25(buf, p + 1, end, extra) != (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8)):
             return k
     return r1
 

@@ -27,7 +27,8 @@ from pymavlink.dialects.v20 import ardupilotmega as dialect
 
 from bridge.errors import InputError
 from bridge.logs import fastscan, gnss_messages, timeline, timeline_batch
-from bridge.logs.codec import MavlinkCodec, _make_frame
+from bridge.logs.codec import MavlinkCodec, make_frame
+from bridge.logs.contents import DecodedChunk, LogContents, ReferenceTrack
 from bridge.logs.gnss_messages import (  # GNSS_MSGIDS: GPS_RAW_INT, GPS2_RAW, SYSTEM_TIME
     GNSS_MSGIDS,
     RECEIVER,
@@ -46,68 +47,12 @@ logger = logging.getLogger(__name__)
 
 ATTITUDE, SIMSTATE, SIM_STATE, HIL_STATE_QUATERNION, PARAM_VALUE = 30, 164, 108, 115, 22
 DECODED = set(BY_MSGID) | {ATTITUDE, SIMSTATE, SIM_STATE, HIL_STATE_QUATERNION, PARAM_VALUE} | GNSS_MSGIDS
-# Truth, best first: MAVLink (tlog), then onboard logs (ArduPilot SITL's SIM, PX4 SITL's ground truth).
-TRUTH_PRIORITY = ("HIL_STATE_QUATERNION", "SIM_STATE", "SIMSTATE", "SIM", "vehicle_attitude_groundtruth")
 TRUTH_MSGIDS = {"HIL_STATE_QUATERNION": HIL_STATE_QUATERNION, "SIM_STATE": SIM_STATE, "SIMSTATE": SIMSTATE}
 
 
 def message_name(msgid: int) -> str:
     cls = dialect.mavlink_map.get(msgid)
     return cls.msgname if cls is not None else f"msgid {msgid}"
-
-
-@dataclass
-class ReferenceTrack:
-    """Attitudes of one kind from one system: record index, time (µs) and q_nb (N, 4).
-
-    ``q_nb`` is a list of (4,) arrays (built with :meth:`add`) or, from the bulk scan, one
-    (N, 4) array; ``np.asarray(track.q_nb)`` is (N, 4) either way.
-    """
-
-    kind: str
-    record_index: list[int] = field(default_factory=list)
-    t_usec: list[int] = field(default_factory=list)
-    q_nb: list[np.ndarray] | np.ndarray = field(default_factory=list)  # (4,) each, or (N, 4)
-
-    def add(self, index: int, t_usec: int, q: np.ndarray) -> None:
-        self.record_index.append(index)
-        self.t_usec.append(t_usec)
-        self.q_nb.append(q)
-
-
-@dataclass
-class LogContents:
-    path: str
-    stats: TlogStats
-    decode_errors: int
-    counts: Counter
-    streams: dict[tuple[int, str], RawStream]
-    references: dict[tuple[int, str], ReferenceTrack]
-    params: dict[tuple[int, str], float]
-    # Per system id, the GNSS receivers' fixes in arrival order (both receivers in one GnssFixes,
-    # told apart by ``receiver``); ``gnss_unplaced``: tlog fixes in UNIX time dropped because no
-    # SYSTEM_TIME placed them on the boot clock.
-    gnss: dict[int, GnssFixes] = field(default_factory=dict)
-    gnss_unplaced: int = 0
-
-    def systems_with_imu(self) -> list[int]:
-        """System ids with IMU data, the one with most samples first."""
-        totals: Counter = Counter()
-        for (sysid, _), s in self.streams.items():
-            totals[sysid] += len(s.t_usec)
-        return [sid for sid, _ in totals.most_common()]
-
-    def truth(self, sysid: int) -> ReferenceTrack | None:
-        for kind in TRUTH_PRIORITY:
-            track = self.references.get((sysid, kind))
-            if track is not None and track.t_usec:
-                return track
-        return None
-
-    def found_types(self) -> str:
-        names = [name for name, _ in self.counts.most_common(12)]
-        more = len(self.counts) - len(names)
-        return ", ".join(names) + (f" and {more} more" if more > 0 else "") if names else "no MAVLink messages"
 
 
 def scan(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None) -> LogContents:
@@ -217,21 +162,6 @@ def _groups(ids: np.ndarray, sysids: np.ndarray, counts: Counter) -> list[tuple[
 
 
 @dataclass
-class DecodedChunk:
-    """What one chunk of a log holds for mavatt, decoded: per (sysid, IMU source name) the raw
-    samples (t (N,) µs, fields (N, 9) in message units, record index (N,)), and per (sysid,
-    reference kind) the attitudes (record index (M,), t (M,) µs, q_nb (M, 4)); per sysid the GNSS
-    fixes that arrived in the chunk (:class:`~estimator.gnss.GnssFixes`, arrival order), and how
-    many fixes could not be placed on the boot clock (a tlog's UNIX-time fixes before SYSTEM_TIME)."""
-
-    streams: dict[tuple[int, str], tuple[np.ndarray, np.ndarray, np.ndarray]]
-    references: dict[tuple[int, str], tuple[np.ndarray, np.ndarray, np.ndarray]]
-    bytes_read: int
-    gnss: dict[int, GnssFixes] = field(default_factory=dict)
-    gnss_unplaced: int = 0
-
-
-@dataclass
 class ChunkScan:
     """A tlog read chunk by chunk (:mod:`bridge.logs.fastscan`): framing compiled, payloads decoded
     per message type with numpy; PARAM_VALUE (a few per log) through pymavlink.
@@ -320,7 +250,7 @@ class ChunkScan:
 
         param_groups = [g[2] for g in groups if g[0] == PARAM_VALUE]
         for k in np.sort(np.concatenate(param_groups)) if param_groups else ():
-            msg = self.codec.decode(_make_frame(chunk.frame_bytes(int(k)), 0, int(chunk.length[k]), True))
+            msg = self.codec.decode(make_frame(chunk.frame_bytes(int(k)), 0, int(chunk.length[k]), True))
             if msg is None:
                 continue
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")

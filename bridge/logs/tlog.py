@@ -24,17 +24,17 @@ from typing import TYPE_CHECKING, BinaryIO
 
 from bridge.errors import InputError, MavattError
 from bridge.logs.codec import (
-    _BAD_CRC,
-    _BAD_HEADER,
-    _START_RE,
-    _UNKNOWN,
+    BAD_CRC,
+    BAD_HEADER,
     MAGIC_V1,
     MAGIC_V2,
     NEED_MORE,
     OK,
+    START_RE,
+    UNKNOWN,
     Frame,
-    _make_frame,
-    _scan,
+    frame_status,
+    make_frame,
 )
 
 if TYPE_CHECKING:
@@ -74,8 +74,8 @@ class TlogStats:
 
 def _iter_records(chunks: Iterable[bytes], stats: TlogStats) -> Iterator[TlogRecord]:
     """Parse tlog records out of consecutive chunks of one stream, updating ``stats``."""
-    search = _START_RE.search
-    scan = _scan
+    search = START_RE.search
+    scan = frame_status
     from_bytes = int.from_bytes
     held = b""
     i = _TS_LEN  # next candidate frame start, relative to the current buffer
@@ -99,7 +99,7 @@ def _iter_records(chunks: Iterable[bytes], stats: TlogStats) -> Iterator[TlogRec
                 r = i - _TS_LEN
                 stats.bytes_skipped += r - acc
                 stats.records += 1
-                yield TlogRecord(from_bytes(buf[r:i], "big"), _make_frame(buf, i, length, True))
+                yield TlogRecord(from_bytes(buf[r:i], "big"), make_frame(buf, i, length, True))
                 acc = i + length
                 i = expect = acc + _TS_LEN
                 continue
@@ -108,10 +108,10 @@ def _iter_records(chunks: Iterable[bytes], stats: TlogStats) -> Iterator[TlogRec
                     break
                 if i == expect or length:
                     stats.truncated_tail = True
-            elif status == _UNKNOWN:
+            elif status == UNKNOWN:
                 if i == expect:
                     stats.unknown_msgid += 1
-            elif status == _BAD_CRC or status == _BAD_HEADER:
+            elif status == BAD_CRC or status == BAD_HEADER:
                 stats.bad_frames += 1
             i += 1
         k = chunk_end(stats, n, acc, i, expect, eof)
@@ -286,16 +286,16 @@ def is_probably_tlog(path: str | os.PathLike[str]) -> bool:
     except OSError:
         return False
     n = len(head)
-    for m in _START_RE.finditer(head, _TS_LEN):
+    for m in START_RE.finditer(head, _TS_LEN):
         j = m.start()
-        status, length = _scan(head, j, False)
+        status, length = frame_status(head, j, False)
         if status != OK or not _plausible_ts(head, j - _TS_LEN):
             continue
         nxt = j + length + _TS_LEN
         if nxt >= n:
             return True
         if head[nxt] in (MAGIC_V1, MAGIC_V2) and _plausible_ts(head, nxt - _TS_LEN):
-            status, _ = _scan(head, nxt, False)
+            status, _ = frame_status(head, nxt, False)
             if status == OK or status == NEED_MORE:
                 return True
     return False

@@ -1,4 +1,4 @@
-"""PX4 ULog onboard logs (``.ulg``) → the same :class:`~bridge.logs.logscan.LogContents` as a tlog.
+"""PX4 ULog onboard logs (``.ulg``) → the same :class:`~bridge.logs.contents.LogContents` as a tlog.
 
 Read with pyulog (PX4's own parser); topics used (all timestamps µs since boot):
 
@@ -43,6 +43,7 @@ from numpy.typing import NDArray
 
 from bridge.errors import InputError
 from bridge.logs import units
+from bridge.logs.contents import LogContents, ReferenceTrack
 from bridge.logs.dataflash import hold_latest
 from bridge.logs.imu_messages import ONBOARD_BY_NAME, RawStream
 from bridge.logs.tlog import TlogStats
@@ -154,10 +155,9 @@ def _quaternion(data: dict) -> NDArray[np.float64] | None:
 
 
 def scan(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None):
-    """Read a PX4 ``.ulg`` into a :class:`~bridge.logs.logscan.LogContents` (see module docstring)."""
+    """Read a PX4 ``.ulg`` into a :class:`~bridge.logs.contents.LogContents` (see module docstring)."""
     from pyulog import ULog
 
-    from bridge.logs.logscan import LogContents, ReferenceTrack
 
     path = os.fspath(path)
     try:

@@ -27,6 +27,8 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from calib.model import Calibration
+
 GRAVITY_M_S2 = 9.80665
 
 # Milli-units used by RAW_IMU (ArduPilot) and SCALED_IMU*: value_SI = count × scale.
@@ -56,6 +58,21 @@ class RawScale:
 
 
 ARDUPILOT_SCALE = RawScale()
+
+
+def raw_scale(cal: Calibration | None) -> RawScale:
+    """The scale of a calibration's ``[units]`` (each factor it leaves out ArduPilot's); the
+    factors are then the counts' own, not truncated. ArduPilot's scale without any."""
+    if cal is None or not cal.units.given:
+        return ARDUPILOT_SCALE
+    given = cal.units
+    d = ARDUPILOT_SCALE
+    return RawScale(
+        accel_m_s2_per_count=given.accel_m_s2_per_count or d.accel_m_s2_per_count,
+        gyro_rad_s_per_count=given.gyro_rad_s_per_count or d.gyro_rad_s_per_count,
+        mag_gauss_per_count=given.mag_gauss_per_count or d.mag_gauss_per_count,
+        truncated=False,
+    )
 
 
 def _untruncate(counts: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from bridge import calibfile
 from bridge.errors import ConfigError, InputError, MavattError, TransportError
 from bridge.logs import logformat
-from bridge.replay import outputs
+from bridge.replay import outputs, pipeline
 
 logger = logging.getLogger(__name__)
 
@@ -74,8 +74,6 @@ def process_log(job: LogJob, options: ReplayOptions) -> dict:
     """Replay one log and write its outputs. Never raises for a bad log: the row's ``error``
     holds the one-line reason. Row: ``file``, ``ok``, ``error``, ``summary`` (as
     ``--summary-json`` of a single log) and ``elapsed_s``."""
-    from bridge.replay import command as replay
-
     start = time.perf_counter()
     row: dict = {"file": job.name, "ok": False, "error": None, "summary": None}
     try:
@@ -87,7 +85,7 @@ def process_log(job: LogJob, options: ReplayOptions) -> dict:
             if parent:
                 os.makedirs(parent, exist_ok=True)
         sinks = outputs.open_sinks(job.path, logformat.sniff(job.path), list(job.outputs), job.plot)
-        row.update(ok=True, summary=replay.replay_into(job.path, options, cal, sinks))
+        row.update(ok=True, summary=pipeline.replay_into(job.path, options, cal, sinks))
     except MavattError as exc:
         row["error"] = str(exc)
     except MemoryError:
@@ -216,7 +214,7 @@ def run_processes(jobs: list[LogJob], options: ReplayOptions, n: int, done: Call
     methods = multiprocessing.get_all_start_methods()
     ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
     if "forkserver" in methods:
-        ctx.set_forkserver_preload(["bridge.replay.batch", "bridge.replay.command"])
+        ctx.set_forkserver_preload(["bridge.replay.batch"])
     rows: list[dict | None] = [None] * len(jobs)
     with ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_worker_init,
                              initargs=(options.verbose,)) as pool:
@@ -346,9 +344,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--jobs {args.jobs}: must be at least 1")
     _check_table_path(args.summary_table)
     if args.plot:
-        from bridge.replay.plotting import _matplotlib
+        from bridge.replay.plotting import load_pyplot
 
-        _matplotlib()
+        load_pyplot()
     if args.calib:
         calibfile.load(args.calib)  # a bad calibration file fails the batch once, up front
     options = ReplayOptions.from_args(args)

@@ -55,7 +55,7 @@ def parse_format(fmt: str) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     return np.array(kinds, np.int64), np.array(precisions, np.int64)
 
 
-def _compiled_kinds(kinds: NDArray[np.int64], precs: NDArray[np.int64]) -> NDArray[np.int64]:
+def compiled_kinds(kinds: NDArray[np.int64], precs: NDArray[np.int64]) -> NDArray[np.int64]:
     """The kinds the compiled loop handles: precisions it cannot (``%.Nf``/``%.Ng`` with N > 13,
     ``%.0g``) become :data:`_KIND_PYTHON`, whose rows Python formats."""
     out = kinds.copy()
@@ -244,10 +244,10 @@ def _put_general(out, pos, x, n, e, prec):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _format_rows(table, kinds, precs, out, row_end, fallback):  # pragma: no cover - compiled
+def format_rows(table, kinds, precs, out, row_end, fallback):  # pragma: no cover - compiled
     """Format every row into ``out``; row_end (N,) the end offset of each row; fallback (N,) rows
     that Python must format (their bytes in ``out`` are then left empty). ``kinds`` as
-    :func:`_compiled_kinds` gives them."""
+    :func:`compiled_kinds` gives them."""
     bits = table.view(np.int64)
     ncol = table.shape[1]
     margins = np.empty(ncol)
@@ -302,14 +302,14 @@ def table_blocks(table: NDArray[np.float64], fmt: str) -> Iterator[bytes | memor
     kinds, precs = parse_format(fmt)
     if kinds.size != table.shape[1]:
         raise ValueError(f"format has {kinds.size} fields, table {table.shape[1]} columns")
-    kinds = _compiled_kinds(kinds, precs)
+    kinds = compiled_kinds(kinds, precs)
     py_fmt = fmt + "\n"
     for b in range(0, table.shape[0], _ROWS_PER_BLOCK):
         block = table[b:b + _ROWS_PER_BLOCK]
         out = np.empty(block.shape[0] * (_MAX_FIELD + 1) * block.shape[1] + 1, np.uint8)
         row_end = np.empty(block.shape[0], np.int64)
         fallback = np.zeros(block.shape[0], np.bool_)
-        _format_rows(block, kinds, precs, out, row_end, fallback)
+        format_rows(block, kinds, precs, out, row_end, fallback)
         view = memoryview(out)
         start = 0
         for r in np.flatnonzero(fallback).tolist():

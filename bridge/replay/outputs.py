@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Iterator
-from typing import BinaryIO
 
 import numba
 import numpy as np
@@ -25,86 +24,20 @@ from pymavlink.dialects.v20 import ardupilotmega as dialect
 
 from bridge.errors import ConfigError, MavattError
 from bridge.logs import fastscan
+from bridge.logs.attitude_message import MAV_COMP_ID_IMU, attitude_quaternion
 from bridge.logs.codec import MavlinkCodec
-from bridge.logs.fastscan import _crc_x25
+from bridge.logs.fastscan import crc_x25
 from bridge.logs.tlog import TlogStats
 from bridge.replay import csvfast
 from bridge.replay.chunks import EstimateChunk, ReferenceChunk, Sink, StreamInfo
+from bridge.replay.outfile import OutputFile, finish_output
 from estimator import quaternion as quat
 
 CSV_HEADER = "time_usec,qw,qx,qy,qz,roll_deg,pitch_deg,yaw_deg,p_rad_s,q_rad_s,r_rad_s"
 CSV_FORMAT = "%d," + ",".join(["%.9f"] * 4) + "," + ",".join(["%.6f"] * 3) + "," + ",".join(["%.9g"] * 3)
-MAV_COMP_ID_IMU = 200
 OUTPUT_FORMATS = (".csv", ".tlog", ".mcap")
 SOURCE_CHUNK_BYTES = 4 << 20  # how much of the input tlog the annotated copy reads at a time
 _TS_LEN = 8
-
-
-def attitude_quaternion(t_usec: int, q_nb: NDArray[np.float64], rate: NDArray[np.float64]):
-    """Our ATTITUDE_QUATERNION for a sample (time_boot_ms = the sample's time // 1000)."""
-    return dialect.MAVLink_attitude_quaternion_message(
-        (int(t_usec) // 1000) & 0xFFFFFFFF, *(float(v) for v in q_nb), *(float(v) for v in rate), [0.0] * 4
-    )
-
-
-# --------------------------------------------------------------------------- output files
-
-
-class OutputFile:
-    """A binary output file: every OS error becomes ``MavattError("cannot write PATH: reason")``."""
-
-    def __init__(self, path: str | os.PathLike[str]) -> None:
-        self.path = os.fspath(path)
-        try:
-            self._f: BinaryIO | None = open(self.path, "wb")
-        except OSError as exc:
-            raise self._error(exc) from exc
-
-    def _error(self, exc: OSError) -> MavattError:
-        return MavattError(f"cannot write {self.path}: {exc.strerror or exc}")
-
-    def write(self, data) -> None:
-        """Append ``data`` (bytes or any buffer)."""
-        if self._f is None:
-            raise ValueError(f"write to closed {self.path}")
-        try:
-            self._f.write(data)
-        except OSError as exc:
-            raise self._error(exc) from exc
-
-    def write_all(self, pieces: Iterator) -> None:
-        """Append each buffer of ``pieces`` in turn."""
-        for piece in pieces:
-            self.write(piece)
-
-    def close(self) -> None:
-        """Flush and close (idempotent)."""
-        f, self._f = self._f, None
-        if f is not None:
-            try:
-                f.close()
-            except OSError as exc:
-                raise self._error(exc) from exc
-
-    def discard(self) -> None:
-        """Close without raising and remove the file."""
-        f, self._f = self._f, None
-        if f is not None:
-            try:
-                f.close()
-            except OSError:
-                pass
-        remove_partial(self.path)
-
-
-def remove_partial(path: str) -> None:
-    """Remove the output ``path`` of a failed replay when it is a regular file (never a device
-    such as /dev/null), silently."""
-    try:
-        if os.path.isfile(path):
-            os.remove(path)
-    except OSError:
-        pass
 
 
 # --------------------------------------------------------------------------- CSV
@@ -140,20 +73,6 @@ class CsvSink:
         finish_output(self._out, summary)
 
 
-def finish_output(out: OutputFile | None, summary: dict | None) -> None:
-    """Close ``out`` after a replay; remove it when the replay failed (``summary`` None)."""
-    if out is None:
-        return
-    if summary is None:
-        out.discard()
-        return
-    try:
-        out.close()
-    except MavattError:
-        out.discard()
-        raise
-
-
 # --------------------------------------------------------------------------- MAVLink packing
 
 _AQ_ID = dialect.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
@@ -183,7 +102,7 @@ def _frame_payloads(payload, msgid, crc_extra, seq, sysid, compid, frames, lengt
         f[9] = (msgid >> 16) & 0xFF
         for j in range(plen):
             f[10 + j] = payload[k, j]
-        crc = _crc_x25(f, 1, 10 + plen, crc_extra)
+        crc = crc_x25(f, 1, 10 + plen, crc_extra)
         f[10 + plen] = crc & 0xFF
         f[11 + plen] = crc >> 8
         lengths[k] = 12 + plen

@@ -12,6 +12,7 @@ import numpy as np
 
 from bridge.errors import ConfigError, MavattError
 from bridge.replay.chunks import EstimateChunk, ReferenceChunk, StreamInfo
+from bridge.replay.outfile import remove_partial
 from estimator import quaternion as quat
 
 AXES = ("roll", "pitch", "yaw")
@@ -19,7 +20,7 @@ MAX_POINTS = 8000  # per curve: a ~1000-pixel-wide panel shows no more, and long
 RATE_AXES = ("p (x)", "q (y)", "r (z)")
 
 
-def _matplotlib():
+def load_pyplot():
     try:
         import matplotlib
     except ImportError as exc:
@@ -30,7 +31,7 @@ def _matplotlib():
     return plt
 
 
-class _Decimated:
+class Decimated:
     """Every ``step``-th row of a stream (by position in the whole stream), in bounded memory:
     when more than 2 × MAX_POINTS rows are kept, every other one is dropped and ``step`` doubles."""
 
@@ -81,11 +82,11 @@ class PlotSink:
     def __init__(self, path: str | os.PathLike[str], *, dpi: int = 80) -> None:
         self.path = os.fspath(path)
         self.dpi = dpi
-        _matplotlib()
-        self._samples = _Decimated()
-        self._nav = _Decimated()  # aided mode: t, velocity, accelerometer bias
-        self._fixes = _Decimated()  # aided mode: t, verdict, innovations of each fix taken
-        self._refs: dict[str, _Decimated] = {}
+        load_pyplot()
+        self._samples = Decimated()
+        self._nav = Decimated()  # aided mode: t, velocity, accelerometer bias
+        self._fixes = Decimated()  # aided mode: t, verdict, innovations of each fix taken
+        self._refs: dict[str, Decimated] = {}
 
     def start(self, info: StreamInfo) -> None:
         pass
@@ -101,7 +102,7 @@ class PlotSink:
 
     def references(self, name: str, chunk: ReferenceChunk) -> None:
         if len(chunk.t_usec):
-            self._refs.setdefault(name, _Decimated()).add(np.asarray(chunk.t_usec), np.asarray(chunk.q_nb))
+            self._refs.setdefault(name, Decimated()).add(np.asarray(chunk.t_usec), np.asarray(chunk.q_nb))
 
     def close(self, summary: dict | None) -> None:
         if summary is None:
@@ -118,7 +119,7 @@ def draw(path: str, samples: tuple[np.ndarray, ...] | None, refs: dict[str, tupl
     ``refs``: "vehicle" and "truth" (t µs, q_nb) rows or None; aided mode: ``nav`` (t µs, velocity
     NED m/s, accelerometer bias m/s²) and ``fixes`` (t µs, verdict, innovations (6,)) rows: a
     fourth row of panels."""
-    plt = _matplotlib()
+    plt = load_pyplot()
     if samples is None:
         samples = (np.zeros(0, np.int64), np.zeros((0, 4)), *(np.zeros((0, 3)),) * 3)
     t, q, gyro, rate, bias = samples
@@ -159,8 +160,6 @@ def draw(path: str, samples: tuple[np.ndarray, ...] | None, refs: dict[str, tupl
     try:
         fig.savefig(path, dpi=dpi)
     except OSError as exc:
-        from bridge.replay.outputs import remove_partial
-
         remove_partial(os.fspath(path))
         raise MavattError(f"cannot write {os.fspath(path)}: {exc.strerror or exc}") from exc
     finally:

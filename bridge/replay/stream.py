@@ -26,7 +26,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge.logs import imu_messages, logscan, timeline, timeline_batch, units
+from bridge.logs import contents, imu_messages, logscan, timeline, timeline_batch, units
 from bridge.logs.imu_messages import RawStream
 from bridge.logs.timeline import Verdict
 from bridge.replay import compare
@@ -110,7 +110,7 @@ def choose(log: logscan.StreamedLog, imu: str, no_mag: bool, scale: units.RawSca
     if not no_mag and not samples.has_mag:
         logger.info("no magnetometer data in %s: attitude without absolute heading", stream.source.name.upper())
     truth = prefix.truth(sysid)
-    truth_key = next((k for k in logscan.TRUTH_PRIORITY if prefix.references.get((sysid, k)) is truth), None)
+    truth_key = next((k for k in contents.TRUTH_PRIORITY if prefix.references.get((sysid, k)) is truth), None)
     names = {key: track.kind for (sid, key), track in prefix.references.items() if sid == sysid}
     return Setup(sysid, stream.source, factor, not no_mag and samples.has_mag, tolerance, truth_key, names)
 
@@ -273,10 +273,10 @@ class StreamReplay:
             innovation[at] = np.column_stack([ev.pos_innovation_m, ev.vel_innovation_m_s])
         return *out, res.vel_n_m_s, res.accel_bias_m_s2, verdict, innovation
 
-    def _references(self, chunk: logscan.DecodedChunk) -> None:
+    def _references(self, chunk: contents.DecodedChunk) -> None:
         sysid = self.setup.sysid
         if self._truth_kind is None:
-            self._truth_kind = next((k for k in logscan.TRUTH_PRIORITY if (sysid, k) in chunk.references), None)
+            self._truth_kind = next((k for k in contents.TRUTH_PRIORITY if (sysid, k) in chunk.references), None)
         for name, kind in (("vehicle", "ATTITUDE"), ("truth", self._truth_kind)):
             part = chunk.references.get((sysid, kind)) if kind is not None else None
             if part is None:

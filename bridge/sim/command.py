@@ -208,7 +208,7 @@ def motion_for(args: argparse.Namespace) -> Motion:
     raise ConfigError(f"unknown scenario {args.scenario!r}")
 
 
-def _imu_messages(meas: ImuMeasurements, imu: str) -> list[mav.MAVLink_message]:
+def imu_message_list(meas: ImuMeasurements, imu: str) -> list[mav.MAVLink_message]:
     """The IMU message of every sample."""
     t_usec = meas.t_usec.tolist()
     if imu == "highres_imu":
@@ -343,7 +343,7 @@ def write_tlog(
                           or np.any(motion.t_usec[gnss.after_sample] != gnss.fixes.t_arrival_usec)):
             raise ValueError("the GNSS fixes were not simulated on this motion")
         home = gnss.home
-    imu_msgs = _imu_messages(meas, imu)
+    imu_msgs = imu_message_list(meas, imu)
     truth_msgs = _truth_messages(motion, home or simulation.SITL_HOME)
     heartbeat = mav.MAVLink_heartbeat_message(
         mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
@@ -468,7 +468,7 @@ def _live_messages(motion: Motion, meas: ImuMeasurements, imu: str, home: Place 
             attitude = [mav.MAVLink_attitude_message(t // 1000, r, p, y, *w)
                         for t, r, p, y, w in zip(m.t_usec.tolist(), roll, pitch, yaw, rates, strict=True)]
             cache.clear()
-            lists = cache[c] = (_imu_messages(sliced(meas, sl), imu), _truth_messages(m, home), attitude)
+            lists = cache[c] = (imu_message_list(sliced(meas, sl), imu), _truth_messages(m, home), attitude)
         i = k - c * chunk
         return lists[0][i], lists[1][i], lists[2][i]
 

@@ -145,9 +145,9 @@ def test_structured_covariance_prediction_is_phi_p_phi_t(seed: int, is_aided: bo
         F[3:6, 12:15] = -R * T
         F[6:9, 3:6] = np.eye(3) * T
     M = P.copy()
-    aided_batch._phi_left(M, R, dv, T, is_aided)
+    aided_batch.phi_left(M, R, dv, T, is_aided)
     W = np.ascontiguousarray(M.T)
-    aided_batch._phi_left(W, R, dv, T, is_aided)
+    aided_batch.phi_left(W, R, dv, T, is_aided)
     np.testing.assert_allclose(W, F @ P @ F.T, rtol=1e-12, atol=1e-12)
 
 

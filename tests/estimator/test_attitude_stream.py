@@ -22,8 +22,8 @@ from estimator.attitude import (
     AttitudeEstimator,
     BatchResult,
     EstimatorParams,
-    _running_alignment,
     estimate_batch,
+    running_alignment,
 )
 
 G = 9.80665
@@ -234,7 +234,7 @@ def test_window_decides_as_its_definition(seed, window_s, min_rest, onset, noise
     n_mag = np.cumsum(has_mag)
     accel_mean = np.cumsum(accel[:end], axis=0) / counts
     mag_mean = np.cumsum(np.where(has_mag[:, None], mag[:end], 0.0), axis=0) / np.maximum(n_mag, 1)[:, None]
-    np.testing.assert_array_equal(out["q_nb"][:end], _running_alignment(accel_mean, mag_mean, n_mag > 0, 0.0))
+    np.testing.assert_array_equal(out["q_nb"][:end], running_alignment(accel_mean, mag_mean, n_mag > 0, 0.0))
     for k in range(0, end, 37):
         expected = alignment.align(accel_mean[k], mag_mean[k] if n_mag[k] else None).q_nb
         assert np.abs(out["q_nb"][k] - expected).max() < 1e-12

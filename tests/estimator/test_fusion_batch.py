@@ -12,7 +12,7 @@ import pytest
 from estimator import alignment, fusion_batch, integration
 from estimator import quaternion as quat
 from estimator.alignment import ideal_readings
-from estimator.attitude import _running_alignment
+from estimator.attitude import running_alignment
 from estimator.fusion import FusionFilter, FusionParams
 from tests.estimator.test_fusion import coordinated_turn
 
@@ -149,12 +149,12 @@ def test_running_alignment_equals_align_per_sample() -> None:
     mag = np.array([0.2, 0.05, 0.4]) + rng.normal(0, 0.05, (n, 3))
     mag[60] = [0.0, 0.0, 0.5]  # field along gravity: no heading
     has_mag = rng.random(n) < 0.8
-    q = _running_alignment(accel, mag, has_mag, 0.3)
+    q = running_alignment(accel, mag, has_mag, 0.3)
     for k in range(n):
         expected = alignment.align(accel[k], mag[k] if has_mag[k] else None, 0.3).q_nb
         assert np.abs(q[k] - expected).max() < 1e-12
     with pytest.raises(ValueError, match="finite, nonzero"):
-        _running_alignment(np.vstack([accel[:3], [0.0, 0.0, 0.0]]), mag[:4], has_mag[:4], 0.0)
+        running_alignment(np.vstack([accel[:3], [0.0, 0.0, 0.0]]), mag[:4], has_mag[:4], 0.0)
 
 
 @pytest.mark.parametrize("use_mag", [True, False])

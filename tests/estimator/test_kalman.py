@@ -307,11 +307,11 @@ def test_shortcut_gives_the_bits_of_the_full_recursion(name, kind):
     full = full_filter.run(z, dt)
     assert_same_bits(fast, full)
     assert_same_bits(full, kernel_by_hand(designs, z, dt))
-    assert not full_filter.cycle_state[:, kalman._ST_PERIOD].any()
+    assert not full_filter.cycle_state[:, kalman.ST_PERIOD].any()
 
 
 def shortcut_on(f):
-    return f.cycle_state[:, kalman._ST_PERIOD] != 0
+    return f.cycle_state[:, kalman.ST_PERIOD] != 0
 
 
 @pytest.mark.parametrize("name", ["rate_augmented AR(2), n=3", "rate_augmented per axis, n=3",
@@ -338,7 +338,7 @@ def test_periodic_dt_gives_a_cycle_of_its_period(kind, period):
     designs = DESIGNS["rate_augmented AR(2), n=3"]
     f = kalman.BatchFilter(designs)
     f.run(measurements(3), dt_series(kind))
-    assert (f.cycle_state[:, kalman._ST_PERIOD] == period).all()
+    assert (f.cycle_state[:, kalman.ST_PERIOD] == period).all()
 
 
 def test_without_rate_noise_the_cycle_holds_for_any_finite_dt():

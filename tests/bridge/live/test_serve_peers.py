@@ -222,7 +222,7 @@ def raw_imu_messages(n: int = 600, rate_hz: float = 100.0, seed: int = 1) -> lis
     motion = simulation.turntable(-30.0, -30.0, rest_before_s=0.4 * n / rate_hz,
                                   rest_after_s=max(0.6 * n / rate_hz - 1.2, 0.5), rate_hz=rate_hz)
     meas = simulation.measure(motion, simulation.ImuErrorModel.mpu9250(), seed)
-    return sim._imu_messages(meas, "raw_imu")[:n]
+    return sim.imu_message_list(meas, "raw_imu")[:n]
 
 
 class Autopilot:

@@ -91,7 +91,9 @@ def test_vehicle_frames_reach_the_ground_station_unchanged_with_our_attitude_add
         q = np.array([attitude_quaternion_q(m) for m in aq])
         assert np.abs(q - batch_estimate(msgs)).max() < 1e-6  # replay's numbers
         assert max(abs(a.roll) for a in att) > 0.4  # the turn shows (−30° about x)
-        ours_hb = gcs.of("HEARTBEAT", 1, 200)
+        # ours at 1 Hz once the vehicle is live: the stream may take less than the first second
+        ours_hb = await gcs.wait_for(lambda m: m.get_type() == "HEARTBEAT"
+                                     and (m.get_srcSystem(), m.get_srcComponent()) == (1, 200))
         assert ours_hb and ours_hb[0].type == mav.MAV_TYPE_IMU and ours_hb[0].autopilot == mav.MAV_AUTOPILOT_INVALID
 
         # Uplink: the ground station's frames reach the vehicle unchanged.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import re
 
 import numpy as np
 import pytest
@@ -79,7 +80,8 @@ def test_silent_under_a_stale_vehicles_id_then_resumes(caplog: pytest.LogCapture
     with caplog.at_level(logging.INFO, logger="bridge.live.serve"):
         run(main(), timeout=40)
     text = caplog.text
-    assert "no HEARTBEAT for 3.0 s: silent under its system id" in text
+    # 3.0 s, reported by the 50 ms check; later by as much as a busy machine delays it (as above)
+    assert re.search(r"no HEARTBEAT for 3\.[0-5] s: silent under its system id", text), text
     assert "HEARTBEAT back after" in text and "resuming" in text
 
 

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from bridge.errors import InputError
 from bridge.logs import dataflash
 from bridge.logs.dataflash_stream import DataFlashStream
-from bridge.replay import command as replay
+from bridge.replay import pipeline
 from estimator.gnss import GnssFixes
 from tests.bridge.damage import OPS, mangle
 from tests.bridge.onboard_logs import TYPES, fmt_message, hand_made_bin, message, message_length, old_imu_types_bin
@@ -173,8 +173,8 @@ def test_replay_of_a_streamed_bin_equals_the_whole_read(tmp_path) -> None:
     path.write_bytes(hand_made_bin(n_imu=6000).data)
     args = argparse.Namespace(imu="auto", no_mag=False, mode="fused", no_gnss=False, literal_tuning="dynamic",
                               declination_deg=None, calib=None)
-    whole = replay.replay_file(str(path), args, None)
-    parts = replay.replay_file(str(path), args, None, chunk_bytes=3000, decide_bytes=20_000)
+    whole = pipeline.replay_file(str(path), args, None)
+    parts = pipeline.replay_file(str(path), args, None, chunk_bytes=3000, decide_bytes=20_000)
     assert parts.summary == whole.summary
     for name in ("t_usec", "record_index", "q_nb", "rate_rad_s", "mag_gauss", "bias_rad_s", "aligned"):
         np.testing.assert_array_equal(getattr(parts, name), getattr(whole, name), err_msg=name)

@@ -20,7 +20,7 @@ from pymavlink.dialects.v20 import ardupilotmega as v20
 from pymavlink.generator.mavcrc import x25crc
 
 from bridge.errors import InputError
-from bridge.logs import fastscan, logscan
+from bridge.logs import contents, fastscan, logscan
 from bridge.logs.tlog import TlogStats
 from estimator.gnss import GnssFixes
 from tests.bridge.logs.test_gnss_tlog import v1_base_frame
@@ -30,7 +30,7 @@ LOGS = sorted((REPO / "logs").glob("*.tlog"))
 T0 = 1_767_225_600_000_000
 
 
-def assert_same(a: logscan.LogContents, b: logscan.LogContents) -> None:
+def assert_same(a: contents.LogContents, b: contents.LogContents) -> None:
     """Every field of two scans equal (values bit for bit, NaN equal to NaN)."""
     assert a.stats == b.stats
     assert a.decode_errors == b.decode_errors
@@ -260,4 +260,4 @@ def test_sliced_crc_equals_pymavlinks_x25(data: bytes, start: int, extra: int) -
     expected = x25crc(data[start:])
     expected.accumulate(bytes([extra]))
     buf = np.frombuffer(data, np.uint8)
-    assert fastscan._crc_x25(buf, start, len(data), extra) == expected.crc
+    assert fastscan.crc_x25(buf, start, len(data), extra) == expected.crc

@@ -14,7 +14,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 from pymavlink.generator.mavcrc import x25crc
 
-from bridge.logs import gnss_messages, logscan
+from bridge.logs import contents, gnss_messages, logscan
 from bridge.logs.logscan import GNSS_MSGIDS, ChunkScan
 from estimator.gnss import GnssFixes
 from tests.bridge.conftest import LogBuilder
@@ -184,14 +184,14 @@ def test_unix_or_boot_time_by_magnitude() -> None:
 
 # --------------------------------------------------------------------------- the shared SITL tlogs
 @pytest.fixture(scope="module")
-def sitl_flight(shared_data: Path) -> logscan.LogContents:
+def sitl_flight(shared_data: Path) -> contents.LogContents:
     path = shared_data / "sitl" / "sitl_copter_flight.tlog"
     if not path.is_file():
         pytest.skip(f"{path} not found")
     return logscan.scan_bulk(path)
 
 
-def test_sitl_flight_tlog_fixes(sitl_flight: logscan.LogContents) -> None:
+def test_sitl_flight_tlog_fixes(sitl_flight: contents.LogContents) -> None:
     log = sitl_flight
     assert list(log.gnss) == [1] and log.gnss_unplaced == 0
     f = log.gnss[1]

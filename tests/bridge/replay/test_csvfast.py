@@ -183,7 +183,7 @@ def test_replay_rows_are_compiled_except_exact_ties() -> None:
     out = np.empty(n * 49 * 11 + 1, np.uint8)
     row_end = np.empty(n, np.int64)
     fallback = np.zeros(n, np.bool_)
-    csvfast._format_rows(table, csvfast._compiled_kinds(kinds, precs), precs, out, row_end, fallback)
+    csvfast.format_rows(table, csvfast.compiled_kinds(kinds, precs), precs, out, row_end, fallback)
     assert np.flatnonzero(fallback).tolist() == [7]
     assert fast(table, CSV_FORMAT) == savetxt(table, CSV_FORMAT)
 

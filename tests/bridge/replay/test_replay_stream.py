@@ -14,8 +14,7 @@ import pytest
 
 from bridge import cli
 from bridge.logs import logscan
-from bridge.replay import command as replay
-from bridge.replay import compare
+from bridge.replay import compare, pipeline
 from estimator.attitude import EstimatorParams, estimate_batch
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -66,7 +65,7 @@ def whole_log(path: Path, mode: str) -> tuple[np.ndarray, dict]:
 @pytest.mark.parametrize("chunk_bytes", [None, 4096, 777])
 def test_any_chunking_gives_the_whole_logs_numbers(mode: str, chunk_bytes: int | None) -> None:
     q_ref, diff_ref = whole_log(SAMPLE_FLIGHT, mode)
-    result = replay.replay_file(str(SAMPLE_FLIGHT), args_for(SAMPLE_FLIGHT, "--mode", mode), None,
+    result = pipeline.replay_file(str(SAMPLE_FLIGHT), args_for(SAMPLE_FLIGHT, "--mode", mode), None,
                                 chunk_bytes=chunk_bytes)
     np.testing.assert_allclose(result.q_nb, q_ref, rtol=0, atol=1e-9)
     got = result.summary["compare"]["truth"]
@@ -90,11 +89,11 @@ def test_resets_duplicates_and_reordering_split_across_chunks(tmp_path: Path, lo
     log = tmp_path / "messy.tlog"
     b.write(log)
     args = args_for(log, "--mode", "paper")
-    whole = replay.replay_file(str(log), args, None)
+    whole = pipeline.replay_file(str(log), args, None)
     q_ref, _ = whole_log(log, "paper")
     np.testing.assert_allclose(whole.q_nb, q_ref, rtol=0, atol=1e-9)
     for chunk_bytes in (300, 1000, 5000):
-        pieces = replay.replay_file(str(log), args, None, chunk_bytes=chunk_bytes)
+        pieces = pipeline.replay_file(str(log), args, None, chunk_bytes=chunk_bytes)
         np.testing.assert_array_equal(pieces.t_usec, whole.t_usec)
         np.testing.assert_allclose(pieces.q_nb, whole.q_nb, rtol=0, atol=1e-12)
         assert pieces.summary == whole.summary
@@ -103,8 +102,8 @@ def test_resets_duplicates_and_reordering_split_across_chunks(tmp_path: Path, lo
 def test_choices_on_the_first_part_of_a_long_log(tmp_path: Path) -> None:
     """With the choices made on the first 64 KiB only, a homogeneous log replays the same."""
     args = args_for(SAMPLE_FLIGHT)
-    whole = replay.replay_file(str(SAMPLE_FLIGHT), args, None)
-    part = replay.replay_file(str(SAMPLE_FLIGHT), args, None, chunk_bytes=16384, decide_bytes=65536)
+    whole = pipeline.replay_file(str(SAMPLE_FLIGHT), args, None)
+    part = pipeline.replay_file(str(SAMPLE_FLIGHT), args, None, chunk_bytes=16384, decide_bytes=65536)
     np.testing.assert_allclose(part.q_nb, whole.q_nb, rtol=0, atol=1e-12)
     assert part.summary["imu"] == whole.summary["imu"]
     assert part.summary["samples_used"] == whole.summary["samples_used"]
@@ -157,9 +156,9 @@ def test_decoding_only_the_chosen_stream_changes_nothing_it_reads(tmp_path: Path
 def test_a_replay_reads_only_what_it_uses(tmp_path: Path) -> None:
     path = tmp_path / "multi.tlog"
     multi_imu_tlog(path)
-    full = replay.replay_file(str(path), args_for(path, "--imu", "raw_imu"), None, chunk_bytes=8192,
+    full = pipeline.replay_file(str(path), args_for(path, "--imu", "raw_imu"), None, chunk_bytes=8192,
                               decide_bytes=1 << 30)
-    streamed = replay.replay_file(str(path), args_for(path, "--imu", "raw_imu"), None, chunk_bytes=8192,
+    streamed = pipeline.replay_file(str(path), args_for(path, "--imu", "raw_imu"), None, chunk_bytes=8192,
                                   decide_bytes=30_000)  # decode_only from the second part on
     assert streamed.summary == full.summary
     np.testing.assert_array_equal(streamed.q_nb, full.q_nb)

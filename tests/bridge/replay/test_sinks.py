@@ -16,7 +16,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
 from bridge.errors import ConfigError, MavattError
-from bridge.logs import fastscan, imu_messages, logscan
+from bridge.logs import attitude_message, fastscan, imu_messages, logscan
 from bridge.logs.codec import MavlinkCodec
 from bridge.logs.tlog import TlogReader, TlogStats, TlogWriter
 from bridge.replay import outputs
@@ -142,7 +142,7 @@ def old_annotated_tlog(source, path, record_index, t_usec, q_nb, rate_rad_s, sys
         for index, record in enumerate(TlogReader(source)):
             out.write(record.t_usec, record.frame.buf)
             while k < n and record_index[k] == index:
-                msg = outputs.attitude_quaternion(t_usec[k], q_nb[k], rate_rad_s[k])
+                msg = attitude_message.attitude_quaternion(t_usec[k], q_nb[k], rate_rad_s[k])
                 out.write(record.t_usec, codec.pack(msg, sysid=sysid, compid=compid))
                 k += 1
 
@@ -180,7 +180,7 @@ def old_onboard_tlog(source, path, result, imu: str) -> None:
                 tk, *(float(v) for v in a[k]), *(float(v) for v in g[k]), *(float(v) for v in m[k]),
                 0.0, 0.0, 0.0, 0.0, fields, instance)
             out.write(rec_t, codec.pack(imu_msg, sysid=sysid, compid=1))
-            msg = outputs.attitude_quaternion(tk, result.q_nb[k], result.rate_rad_s[k])
+            msg = attitude_message.attitude_quaternion(tk, result.q_nb[k], result.rate_rad_s[k])
             out.write(rec_t, codec.pack(msg, sysid=sysid, compid=200))
 
 
@@ -300,7 +300,7 @@ def test_attitude_quaternion_frames_are_the_codecs() -> None:
     frames, lengths = outputs.attitude_quaternion_frames(t, q, rate, seq, 7, 200)
     codec = MavlinkCodec()
     for k in range(n):
-        expected = codec.pack(outputs.attitude_quaternion(t[k], q[k], rate[k]), sysid=7, compid=200,
+        expected = codec.pack(attitude_message.attitude_quaternion(t[k], q[k], rate[k]), sysid=7, compid=200,
                               seq=int(seq[k]) & 0xFF)
         assert frames[k, :lengths[k]].tobytes() == expected, k
     with pytest.raises(OverflowError, match="float too large"):  # as the codec raises
@@ -485,7 +485,7 @@ def test_decimation_keeps_every_step_th_sample_however_cut(monkeypatch) -> None:
     x = np.arange(1037)
     kept = []
     for bounds in ([], [0, 3, 3, 400, 401, 1000], list(range(0, 1037, 7))):
-        d = plotting._Decimated()
+        d = plotting.Decimated()
         for lo, hi in zip([0, *bounds], [*bounds, x.size], strict=True):
             d.add(x[lo:hi])
         assert 50 <= d._columns()[0].size <= 100

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from bridge import cli
-from bridge.logs import logscan
-from bridge.replay import command as replay
+from bridge.logs import contents, logscan
+from bridge.replay import pipeline
 from bridge.replay.chunks import Collected
 from estimator import quaternion as quat
 
@@ -39,12 +39,12 @@ def sitl(shared_data: Path) -> Path:
 
 
 @pytest.fixture(scope="module", autouse=True)
-def scans() -> Iterator[dict[str, logscan.LogContents]]:
+def scans() -> Iterator[dict[str, contents.LogContents]]:
     """Read each log once for the whole module: ``logscan.scan`` memoized by path."""
-    cache: dict[str, logscan.LogContents] = {}
+    cache: dict[str, contents.LogContents] = {}
     original = logscan.scan
 
-    def scan(path, progress=None) -> logscan.LogContents:
+    def scan(path, progress=None) -> contents.LogContents:
         key = str(path)
         if key not in cache:
             cache[key] = original(path, progress)
@@ -67,7 +67,7 @@ class Collect(logging.Handler):
 @dataclass
 class Replayed:
     result: Collected
-    log: logscan.LogContents
+    log: contents.LogContents
     messages: list[str]
 
     @property
@@ -84,7 +84,7 @@ def replay_log(path: Path, *options: str) -> Replayed:
     logger.addHandler(handler)
     logger.setLevel(logging.INFO)
     try:
-        result = replay.replay_file(str(path), args, None)
+        result = pipeline.replay_file(str(path), args, None)
     finally:
         logger.removeHandler(handler)
         logger.setLevel(saved)
