@@ -65,7 +65,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         stream=sys.stderr,
     )
     try:
-        return int(_module(args.command).run(args) or 0)
+        from bridge.compile_notice import compile_notice
+
+        with compile_notice(logger.info):  # a machine's first run compiles the kernels: say so
+            return int(_module(args.command).run(args) or 0)
     except MavattError as exc:
         print(f"mavatt {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code

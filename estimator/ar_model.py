@@ -24,7 +24,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg import solve_discrete_lyapunov
 
 # The paper's MPU-9250 roll axis (section 2): AR(2), bias −0.0186 °/s.
 PAPER_AR_COEFFS = (0.1850, 0.0798)
@@ -154,6 +153,8 @@ def is_stationary(coeffs: ArrayLike) -> bool:
 def stationary_covariance(coeffs: ArrayLike, noise_var: float) -> NDArray[np.float64]:
     """Covariance (p, p) of the stationary state x_k: solves P = F P Fᵀ + G σ² Gᵀ (discrete Lyapunov)."""
     f, g, _ = state_space(coeffs)
+    from scipy.linalg import solve_discrete_lyapunov  # lazy: scipy.linalg costs ≈ 0.1–0.2 s to import
+
     return solve_discrete_lyapunov(f, noise_var * (g @ g.T))
 
 

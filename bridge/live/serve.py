@@ -53,7 +53,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 from bridge import calibfile, declination
 from bridge.declination import NO_DECLINATION, WMM_AT_FIX
 from bridge.errors import ConfigError, InputError, MavattError
-from bridge.live import router, spinloop, stream_rates
+from bridge.live import router, spinloop, stream_rates, warmup
 from bridge.live.transports import (
     Endpoint,
     Link,
@@ -639,6 +639,7 @@ class Service:
                 raise ConfigError(f"--fc {cfg.fc.path}: no such file")
             self._look = tlog_lookahead(cfg.fc.path, cfg.imu)
             self._fc_writable = False
+        self.warm_up()
         try:
             if cfg.record:
                 self.mcap = McapRecorder(cfg.record)
@@ -669,11 +670,22 @@ class Service:
                     "" if cfg.uplink else " (no uplink)", ", replacing the autopilot's attitude"
                     if cfg.replace_attitude else "")
         self._tasks.append(asyncio.create_task(self._ticker(), name="serve-tick"))
-        # The World Magnetic Model's coefficients load at the first lookup (~10 ms): not at the first fix.
-        aided.declination_at((0.0, 0.0, 0.0, 1_767_225_600_000_000), None)
         # Everything allocated so far (modules, dialect tables) lives as long as the process: keep the
         # collector's full passes off it, so a pass costs microseconds instead of ~50 ms at 1 kHz.
         gc.freeze()
+
+    def warm_up(self) -> None:
+        """Before any link opens, compile (a machine's first run) or load the estimator's kernels
+        for every mode a vehicle may get, ATTITUDE's Euler angles, and the World Magnetic Model's
+        coefficients (~10 ms at the first lookup): the first samples and the first fix of a link
+        then wait for none of it."""
+        cfg = self.config
+        model = cfg.calibration.gyro if cfg.calibration is not None else None
+        with_fix = [look.place is not None for look in self._look.values()] or [True]  # live: a fix may come
+        for mode in sorted({declination.resolve_mode(cfg.mode, not cfg.gnss, fix) for fix in with_fix}):
+            warmup.warm_up(EstimatorParams(mode=mode, literal_tuning=cfg.literal_tuning, use_mag=cfg.use_mag), model)
+        quat.to_euler_scalar(1.0, 0.0, 0.0, 0.0)
+        aided.declination_at((0.0, 0.0, 0.0, warmup.DATE_UTC_USEC), None)
 
     async def wait(self) -> None:
         """Until stopped (signal, :meth:`stop`) or a played tlog ends."""

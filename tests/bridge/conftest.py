@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from bridge import cli
+from bridge import cli, compile_notice
 from bridge.logs.codec import MavlinkCodec
 
 T_HOST0 = 1_767_225_600_000_000  # 2026-01-01 in Unix µs: host time of the hand-built records
@@ -29,7 +29,8 @@ class CliRun:
 
     @property
     def err_lines(self) -> list[str]:
-        return [line for line in self.err.splitlines() if line.strip()]
+        """stderr's lines, without the notice of a machine's first run that the kernels compile."""
+        return [line for line in self.err.splitlines() if line.strip() and not compile_notice.is_notice(line)]
 
 
 @pytest.fixture
