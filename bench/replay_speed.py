@@ -15,11 +15,13 @@ start-up and imports included), with its peak RSS from ``os.wait4``:
   (aided: the GNSS-aided filter on the receiver's fixes; fused and paper do not read them).
 
 A first ``fused`` run on the short log with an empty numba cache (``NUMBA_CACHE_DIR``) gives
-the one-time compile cost. From the two lengths, each command's time is split into a fixed
+the one-time compile cost. Memory flat in the number of runs: the long log ``--runs`` times end
+to end (each copy a flight-controller reboot to mavatt), replayed in each mode, its peak RSS
+against the long log's (goal: within 10 %). From the two lengths, each command's time is split into a fixed
 part (start-up, imports, loading the compiled kernels) and a cost per sample; the ratio of the
 per-sample costs is what the speed-up tends to on ever longer logs. Usage::
 
-    python bench/replay_speed.py [--duration-s 1000] [--keep DIR]
+    python bench/replay_speed.py [--duration-s 1000] [--runs 10] [--keep DIR]
     python bench/replay_speed.py --sitl-copies 40    # SITL's telemetry mix, ~1 M samples
 """
 
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -71,10 +74,11 @@ print(len(logscan.scan(sys.argv[1]).streams[(1, "raw_imu")].t_usec))
 
 
 def concatenate(source: Path, copies: int, path: Path) -> None:
-    data = source.read_bytes()
+    """``copies`` of ``source`` end to end, streamed (this process must stay small: see :func:`generate`)."""
     with open(path, "wb") as f:
         for _ in range(copies):
-            f.write(data)
+            with open(source, "rb") as src:
+                shutil.copyfileobj(src, f, 1 << 20)
 
 
 def generate(path: Path, duration_s: float) -> None:
@@ -103,6 +107,8 @@ def run_child(argv: list[str], env: dict[str, str] | None = None) -> tuple[float
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration-s", type=float, default=1000.0, help="long log's length (s at 1 kHz)")
+    parser.add_argument("--runs", type=int, default=10, metavar="N",
+                        help="the memory rows: the long log N times end to end (0: none)")
     parser.add_argument("--keep", metavar="DIR", help="write the logs here and keep them (default: a temp dir)")
     parser.add_argument("--sitl-copies", type=int, metavar="N",
                         help="instead of the simulated flight: N copies (and N/4) of the shared ArduPilot SITL "
@@ -149,6 +155,17 @@ def main(argv: list[str] | None = None) -> int:
             for mode in ("paper", "fused", "aided"):
                 t, rss = run_child(replay + [str(path), "-o", out_csv, "--mode", mode, "--no-progress"])
                 rows.append((label, samples, size_mb, f"mavatt replay -o csv --mode {mode}", t, rss, base / t))
+        memory = []
+        if args.runs > 1:
+            path, samples = logs["long"]
+            many = Path(tmp) / f"{path.stem}_x{args.runs}.tlog"
+            concatenate(path, args.runs, many)
+            one = {what: rss for label, _, _, what, _, rss, _ in rows if label == "long"}
+            for mode in ("paper", "fused", "aided"):
+                what = f"mavatt replay -o csv --mode {mode}"
+                t, rss = run_child(replay + [str(many), "-o", out_csv, "--mode", mode, "--no-progress"])
+                memory.append((what, samples * args.runs, t, one[what], rss))
+            many.unlink()
     print(f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs; every row a child process, wall time "
           "from start to exit")
     print(f"{'log':<6} {'IMU samples':>11} {'MB':>6}  {'what':<38} {'time s':>7} {'peak RSS MiB':>12} "
@@ -159,6 +176,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"numba compile (first fused replay of the short log, empty cache): {cold:.2f} s; "
           f"same run with the cache: {warm:.2f} s; one-time cost {cold - warm:.2f} s")
     print_linear_fit(rows, imports)
+    if memory:
+        print(f"memory flat in the number of runs: the long log {args.runs}× end to end ({args.runs} runs)")
+        print(f"{'what':<38} {'IMU samples':>11} {'time s':>7} {'1 run MiB':>10} {f'{args.runs} runs MiB':>12} "
+              f"{'ratio':>6}")
+        for what, samples, t, one_rss, rss in memory:
+            print(f"{what:<38} {samples:>11} {t:>7.2f} {one_rss:>10.0f} {rss:>12.0f} {rss / one_rss:>6.2f}")
     return 0
 
 

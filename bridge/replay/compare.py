@@ -230,8 +230,12 @@ class StreamPairing:
                 sel = owner == k
                 run.pending = (run.pending or []) + [(t_usec[sel], q_nb[sel])]
                 self._settle(run)
-        # Runs before the current one are complete once their references (recorded before the
-        # current run's first record, so never in a later chunk) have been taken.
+
+    def chunk_done(self) -> None:
+        """Every reference of the chunk has been given: the runs before the current one are
+        complete (their references were recorded before the current run's first record, so
+        never in a later chunk) and are let go — also when this kind of reference never comes,
+        so that memory does not grow with the number of runs."""
         for run in self._runs[:-1]:
             self._settle(run)
         self._runs = self._runs[-1:]

@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 _KIND_INT, _KIND_FIXED, _KIND_GENERAL, _KIND_PYTHON = 0, 1, 2, 3
 _MAX_PREC = 13  # beyond, the margin 10^prec·2⁻⁵¹ (≥ 0.04) would send many numbers to Python
-_ROWS_PER_BLOCK = 1 << 16
+_ROWS_PER_BLOCK = 1 << 13
 _MAX_FIELD = 48  # bytes: sign, up to 19 integer digits, point, 13 decimals (%g: at most 24 bytes)
 
 _P10I = np.array([10**k for k in range(19)], np.int64)

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numba
 import numpy as np
@@ -32,7 +32,8 @@ from bridge.logs.timeline import Verdict
 from bridge.replay import compare
 from bridge.replay.chunks import EstimateChunk, ReferenceChunk, Sink, StreamInfo
 from calib.model import Calibration
-from estimator.attitude import AttitudeEstimator, EstimatorParams, GyroModel
+from estimator.aided import AidedCounts
+from estimator.attitude import AlignmentSummary, AttitudeEstimator, EstimatorParams, GyroModel
 from estimator.gnss import GnssFixes
 
 logger = logging.getLogger(__name__)
@@ -42,12 +43,26 @@ _INTERVAL_BINS = 1 << 20  # intervals (µs) counted exactly below ~1 s; longer o
 
 @dataclass
 class _Run:
-    """One run between flight-controller resets: its estimator and what the summary needs."""
+    """One run between flight-controller resets: its estimator while it lasts, then what the
+    summary needs of it (:meth:`end`), so that nothing of an ended run's chunks stays alive."""
 
-    estimator: AttitudeEstimator
+    estimator: AttitudeEstimator | None
     first_time_usec: int
     samples: int = 0
     last_time_usec: int = 0
+    summary: AlignmentSummary | None = None
+    gnss_counts: AidedCounts | None = None
+    gnss_fixes_during_alignment: int = 0
+    declination_rad: float = 0.0
+
+    def end(self) -> None:
+        e = self.estimator
+        if e is None:
+            return
+        self.summary, self.gnss_fixes_during_alignment = e.summary, e.gnss_fixes_during_alignment
+        self.gnss_counts = replace(e.gnss_counts) if e.gnss_counts is not None else None
+        self.declination_rad = e.current_declination_rad
+        self.estimator = None
 
 
 @dataclass
@@ -247,6 +262,7 @@ class StreamReplay:
     def _start_run(self, t_usec: int, record: int) -> None:
         if self._runs:
             logger.debug("run %d starts at record %d (IMU time went back)", len(self._runs) + 1, record)
+            self._runs[-1].end()
         self._runs.append(_Run(AttitudeEstimator(self.params, self.model), t_usec, 0, t_usec))
         for p in self._pairings.values():
             p.start_run(record)
@@ -287,11 +303,15 @@ class StreamReplay:
             ref = ReferenceChunk(label, rec, t, q)
             for sink in self.sinks:
                 sink.references(name, ref)
+        for pairing in self._pairings.values():
+            pairing.chunk_done()
 
     def _numbers(self) -> dict:
         """The summary's counts, runs and comparisons (:func:`bridge.replay.command.replay_into` adds the rest)."""
         c = self._counts
         stats = self._clock.stats
+        if self._runs:
+            self._runs[-1].end()
         runs = [_run_summary(r) for r in self._runs]
         has_heading = self.params.use_mag and all(r["has_heading"] for r in runs)
         interval = c.median_interval()
@@ -322,14 +342,13 @@ class StreamReplay:
         """What aided mode made of the receiver's fixes, over every run."""
         totals: dict[str, int] = {}
         for r in self._runs:
-            counts = r.estimator.gnss_counts
-            for name, value in vars(counts).items():
+            for name, value in vars(r.gnss_counts).items():
                 totals[name] = totals.get(name, 0) + value
-            totals["during_alignment"] = totals.get("during_alignment", 0) + r.estimator.gnss_fixes_during_alignment
+            totals["during_alignment"] = totals.get("during_alignment", 0) + r.gnss_fixes_during_alignment
         span = self._gnss_span_usec
         rate = ((self._gnss_usable - 1) / ((span[1] - span[0]) * 1e-6)
                 if span and self._gnss_usable > 1 and span[1] > span[0] else None)
-        declinations = [r.estimator.current_declination_rad for r in self._runs]
+        declinations = [r.declination_rad for r in self._runs]
         return {"source": gnss_source(self.log.format, self._receivers), "fixes_read": self._gnss_received,
                 "fixes_3d": self._gnss_usable,
                 "rate_hz": round(rate, 2) if rate is not None else None, **totals,
@@ -349,7 +368,7 @@ def gnss_source(log_format: str, receivers: set[int]) -> str | None:
 
 
 def _run_summary(run: _Run) -> dict:
-    s = run.estimator.summary
+    s = run.summary
     info = {"first_time_usec": run.first_time_usec, "samples": run.samples}
     if s is None:
         info.update(aligned=False, has_heading=False, note="log ends inside the alignment window")

@@ -98,6 +98,7 @@ def test_streamed_pairing_equals_whole_runs(seed: int, cuts: list[int]) -> None:
                 pairing.start_run(int(rec[lo]))
             pairing.estimates(t[lo:hi], q[lo:hi], aligned[lo:hi])
         pairing.references("R", ref_rec[a:b], ref_t[a:b], ref_q[a:b])
+        pairing.chunk_done()
     got = pairing.finish(True)
     want = expected.result(True)
     assert (got is None) == (want is None)
@@ -105,3 +106,16 @@ def test_streamed_pairing_equals_whole_runs(seed: int, cuts: list[int]) -> None:
         assert got.samples == want.samples
         assert got.total_rms_deg == pytest.approx(want.total_rms_deg, rel=1e-12)
         assert got.roll_max_deg == want.roll_max_deg
+
+
+def test_a_reference_that_never_comes_keeps_no_run_but_the_current() -> None:
+    """A log without this kind of reference (no ATTITUDE, say) through many reboots: the
+    estimates of the runs before the current one are let go chunk by chunk."""
+    pairing = compare.StreamPairing(3000.0)
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (1000, 1))
+    for run in range(20):
+        pairing.start_run(1000 * run)
+        pairing.estimates(1_000_000 + 5000 * np.arange(1000), q, np.ones(1000, bool))
+        pairing.chunk_done()
+        assert len(pairing._runs) == 1
+    assert pairing.finish(True) is None
