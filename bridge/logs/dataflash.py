@@ -359,9 +359,9 @@ def choose(reader: DataFlashReader, window: Window, warn: bool = True) -> Choice
         # PARM holds the value at log start; with COMPASS_AUTODEC the autopilot then learns the
         # declination from its GPS position without logging it. 0 here is "not learned yet".
         del params["COMPASS_DEC"]
-        if warn:
-            logger.warning("%s: COMPASS_DEC is 0 in the log while COMPASS_AUTODEC is on (the autopilot's "
-                           "learned value is not logged): give --declination-deg for true heading", reader.path)
+        if warn:  # the replay then takes the model's at the first fix, or warns that it has none
+            logger.info("%s: COMPASS_DEC is 0 in the log while COMPASS_AUTODEC is on: the autopilot's learned "
+                        "declination is not logged, so the log's is not used", reader.path)
     _, xkq = reader.messages("XKQ", window)
     core = (int(xkq["C"].min()) if "C" in xkq.dtype.names else 0) if xkq.size else None
     has = {name: reader.messages(name, window)[0].size > 0 for name in ("ATT", "XKQ")}
