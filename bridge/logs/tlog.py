@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import TYPE_CHECKING, BinaryIO
 
-from bridge.errors import InputError, MavattError
+from bridge.errors import InputError
 from bridge.logs.codec import (
     BAD_CRC,
     BAD_HEADER,
@@ -36,6 +36,7 @@ from bridge.logs.codec import (
     frame_status,
     make_frame,
 )
+from bridge.logs.outfile import OutputFile
 
 if TYPE_CHECKING:
     import numpy as np
@@ -233,31 +234,18 @@ class TlogWriter:
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         """Open ``path`` for writing; raise :class:`MavattError` if that fails."""
-        self.path = os.fspath(path)
-        try:
-            self._f: BinaryIO | None = open(self.path, "wb")
-        except OSError as exc:
-            raise MavattError(f"cannot write tlog {self.path}: {exc.strerror or exc}") from exc
+        self._out = OutputFile(path)
+        self.path = self._out.path
 
     def write(self, t_usec: int, frame_bytes: bytes | bytearray | memoryview) -> None:
         """Append one record: ``t_usec`` (Unix µs, 0 .. 2**64-1) and the raw frame bytes."""
-        if self._f is None:
-            raise ValueError("write to a closed TlogWriter")
         if not 0 <= t_usec < 1 << 64:
             raise ValueError(f"t_usec out of range: {t_usec}")
-        try:
-            self._f.write(_TS_STRUCT.pack(t_usec) + bytes(frame_bytes))
-        except OSError as exc:
-            raise MavattError(f"cannot write tlog {self.path}: {exc.strerror or exc}") from exc
+        self._out.write(_TS_STRUCT.pack(t_usec) + bytes(frame_bytes))
 
     def close(self) -> None:
         """Flush and close the file (idempotent)."""
-        f, self._f = self._f, None
-        if f is not None:
-            try:
-                f.close()
-            except OSError as exc:
-                raise MavattError(f"cannot write tlog {self.path}: {exc.strerror or exc}") from exc
+        self._out.close()
 
     def __enter__(self) -> TlogWriter:
         """Return self."""

@@ -25,9 +25,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridge.logs.mcap_writer import SCHEMAS, TOPIC_SCHEMAS, VERDICTS
+from bridge.logs.outfile import OutputFile, finish_output
 from bridge.replay.chunks import EstimateChunk, ReferenceChunk, StreamInfo, concat_references
 from bridge.replay.mcap_bulk import BulkMcapWriter
-from bridge.replay.outfile import OutputFile, finish_output
 from estimator import quaternion as quat
 
 SAMPLE_TOPICS = ("/imu", "/attitude", "/attitude/euler", "/attitude/enu", "/diagnostics")

@@ -27,10 +27,10 @@ from bridge.logs import fastscan
 from bridge.logs.attitude_message import MAV_COMP_ID_IMU, attitude_quaternion
 from bridge.logs.codec import MavlinkCodec
 from bridge.logs.fastscan import crc_x25
+from bridge.logs.outfile import OutputFile, finish_output
 from bridge.logs.tlog import TlogStats
 from bridge.replay import csvfast
 from bridge.replay.chunks import EstimateChunk, ReferenceChunk, Sink, StreamInfo
-from bridge.replay.outfile import OutputFile, finish_output
 from estimator import quaternion as quat
 
 CSV_HEADER = "time_usec,qw,qx,qy,qz,roll_deg,pitch_deg,yaw_deg,p_rad_s,q_rad_s,r_rad_s"

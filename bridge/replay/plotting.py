@@ -11,8 +11,8 @@ import os
 import numpy as np
 
 from bridge.errors import ConfigError, MavattError
+from bridge.logs.outfile import remove_partial
 from bridge.replay.chunks import EstimateChunk, ReferenceChunk, StreamInfo
-from bridge.replay.outfile import remove_partial
 from estimator import quaternion as quat
 
 AXES = ("roll", "pitch", "yaw")

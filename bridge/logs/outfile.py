@@ -1,5 +1,6 @@
-"""An output file of a replay, from open to its end: OS errors as one line, and the partial file
-removed when the replay fails (every sink — CSV, tlog, MCAP, plot — ends its file this way)."""
+"""An output file, from open to its end: OS errors as one line, and the partial file removed
+when the work that writes it fails (the tlog writer, and every replay sink — CSV, tlog, MCAP,
+plot — ends its file this way)."""
 
 from __future__ import annotations
 
