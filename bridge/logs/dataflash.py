@@ -331,11 +331,6 @@ class DataFlashReader:
             self._buf.close()
 
 
-def is_dataflash(head: bytes) -> bool:
-    """True when ``head`` (the first bytes of a file) starts with DataFlash's FMT-of-FMT message."""
-    return len(head) >= 5 and head[:3] == b"\xa3\x95\x80" and head[3] == FMT_TYPE and head[4] == FMT_LENGTH
-
-
 @dataclass(frozen=True)
 class Choices:
     """What the decoding needs decided for the whole log: the system id (SYSID_THISMAV from PARM,

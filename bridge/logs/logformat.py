@@ -13,11 +13,21 @@ from __future__ import annotations
 import os
 
 from bridge.errors import InputError
-from bridge.logs.dataflash import is_dataflash
 from bridge.logs.tlog import is_probably_tlog
-from bridge.logs.ulog import is_ulog
 
 FORMATS = ("tlog", "dataflash", "ulog")
+ULOG_MAGIC = b"ULog\x01\x12\x35"
+DATAFLASH_START = b"\xa3\x95\x80\x80\x59"  # header A3 95, FMT (128) describing FMT (128), 89 bytes long
+
+
+def is_ulog(head: bytes) -> bool:
+    """True when ``head`` (the first bytes of a file) starts with ULog's magic."""
+    return head[:7] == ULOG_MAGIC
+
+
+def is_dataflash(head: bytes) -> bool:
+    """True when ``head`` (the first bytes of a file) starts with DataFlash's FMT-of-FMT message."""
+    return head[:5] == DATAFLASH_START
 
 
 def sniff(path: str | os.PathLike[str]) -> str:

@@ -397,11 +397,14 @@ def _from_euler_each(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np
 
 
 def _onboard(path: str, kind: str, progress: Callable[[int], None] | None) -> LogContents | None:
-    from bridge.logs import dataflash, ulog
-
+    """An onboard log read whole, None for any other kind (the readers are imported only for theirs)."""
     if kind == "dataflash":
+        from bridge.logs import dataflash
+
         return dataflash.scan(path, progress)
     if kind == "ulog":
+        from bridge.logs import ulog
+
         return ulog.scan(path, progress)
     return None
 

@@ -51,7 +51,6 @@ from estimator.gnss import GnssFixes
 
 logger = logging.getLogger(__name__)
 
-MAGIC = b"ULog\x01\x12\x35"
 HEADER_LEN = 16
 SYNC = b"\x2f\x73\x13\x20\x25\x0c\xbb\x12"
 MESSAGE_TYPES = frozenset(b"BFIMPQARDLCSO")
@@ -59,11 +58,6 @@ MAX_MESSAGE_SIZE = 10000  # pyulog's bound
 GNSS_TOPICS = ("sensor_gps", "vehicle_gps_position")
 TOPICS = ["sensor_combined", "vehicle_magnetometer", "sensor_mag", "vehicle_attitude",
           "vehicle_attitude_groundtruth", *GNSS_TOPICS]
-
-
-def is_ulog(head: bytes) -> bool:
-    """True when ``head`` (the first bytes of a file) starts with ULog's magic."""
-    return head[:7] == MAGIC
 
 
 _DEFINITIONS = frozenset(b"IMFPQB")  # what pyulog's definitions loop parses
