@@ -149,6 +149,26 @@ class AidedCounts:
     mag_rejected: int = 0
 
 
+class MagVerdict(IntEnum):
+    """The latest magnetometer check's outcome (at ``mag_rate_hz``)."""
+
+    NONE = 0  # no check yet, or no field
+    USED = 1  # a heading update (or the first heading)
+    DISTURBED = 2  # the field's norm or dip is off the reference, or it points (nearly) down
+    REJECTED = 3  # the heading innovation is outside its gate
+
+
+# The per-sample status of aided mode (an int8): bit 0 set while the receiver aids velocity and
+# position; bits 1–2 the latest :class:`MagVerdict`.
+STATUS_GNSS_AIDING = 1
+STATUS_MAG_SHIFT = 1
+
+
+def status(gnss_aiding: bool, mag_verdict: int) -> int:
+    """The status code of a sample (see ``STATUS_GNSS_AIDING``)."""
+    return int(gnss_aiding) | (int(mag_verdict) << STATUS_MAG_SHIFT)
+
+
 class FixVerdict(IntEnum):
     """What became of one receiver fix (a :class:`GnssEvents` row)."""
 
@@ -214,6 +234,11 @@ class AidedDiagnostics:
     vel_innovation_m_s: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
     heading_innovation_rad: float = 0.0
     mag_disturbed: bool = False
+    mag_verdict: int = 0  # MagVerdict
+
+    @property
+    def status(self) -> int:
+        return status(self.aided, self.mag_verdict)
 
 
 def skew(v: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -575,11 +600,13 @@ class AidedFilter:
         self.diag.mag_disturbed = disturbed
         if disturbed or math.hypot(m_n[0], m_n[1]) < 0.05 * norm:
             self.counts.mag_disturbed += 1
+            self.diag.mag_verdict = MagVerdict.DISTURBED
             return
         y = wrap(self.declination - math.atan2(m_n[1], m_n[0]))
         if not self.heading_known:
             self.q = quat.normalize(quat.multiply(quat.exp(np.array([0.0, 0.0, y])), self.q))
             self.heading_known = True
+            self.diag.mag_verdict = MagVerdict.USED
             return
         r = (p.mag_heading_sigma_deg * DEG) ** 2
         s = self.P[2, 2] + r
@@ -589,11 +616,13 @@ class AidedFilter:
                 self.mag_reject_since = self.t_usec
             if self.t_usec - self.mag_reject_since < p.mag_reset_s * 1e6:
                 self.counts.mag_rejected += 1
+                self.diag.mag_verdict = MagVerdict.REJECTED
                 return
             self.P[2, 2] = max(self.P[2, 2], y * y)  # heading reset: trust the field again
         self.mag_reject_since = None
         self._update([(2, y, r)])
         self.counts.mag_used += 1
+        self.diag.mag_verdict = MagVerdict.USED
 
 
 def earth_field_at(place: tuple[float, float, float, int], fallback_decimal_year: float | None):

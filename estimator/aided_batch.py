@@ -35,8 +35,11 @@ HISTORY = aided.HISTORY_MAX
 # scalars
 (_S_T, _S_AIDED, _S_EPOCH_DT, _S_DV, _S_LAST_ACCEPT, _S_POS_REJECT, _S_MAG_REJECT, _S_LAST_MAG, _S_DECL,
  _S_DECL_KNOWN, _S_DIP, _S_NORM_REF, _S_HEADING, _S_ORIGIN, _S_PLACE_DIP, _S_PLACE_DECL, _S_G, _S_FIELD_KNOWN,
- _S_LAST_FIX) = (0, 1, 2, 3, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 18, 19, 20, 21, 22)
-_N_SCALARS = 24  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
+ _S_LAST_FIX, _S_MAG_VERDICT) = (0, 1, 2, 3, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 18, 19, 20, 21, 22, 24)
+_N_SCALARS = 25  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
+MAG_USED, MAG_DISTURBED, MAG_REJECTED = (float(aided.MagVerdict.USED), float(aided.MagVerdict.DISTURBED),
+                                         float(aided.MagVerdict.REJECTED))
+STATUS_GNSS_AIDING, STATUS_MAG_SHIFT = aided.STATUS_GNSS_AIDING, aided.STATUS_MAG_SHIFT
 _PARAMS = tuple(f.name for f in dataclasses.fields(aided.AidedParams))
 _P = {name: i for i, name in enumerate(_PARAMS)}
 _COUNTS = tuple(f.name for f in dataclasses.fields(aided.AidedCounts))
@@ -430,12 +433,14 @@ def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, hist, hs, dx, h, ph, kk):
                  or abs(dip - dip_ref) > prm[P_MAG_DIP] * DEG)
     if disturbed or math.hypot(n0, n1) < 0.05 * norm:
         counts[C_MAG_DISTURBED] += 1
+        sc[_S_MAG_VERDICT] = MAG_DISTURBED
         return
     y = sc[_S_DECL] - math.atan2(n1, n0)
     y = math.atan2(math.sin(y), math.cos(y))
     if sc[_S_HEADING] == 0.0:
         _left_rotate(nom[0:4], 0.0, 0.0, y)
         sc[_S_HEADING] = 1.0
+        sc[_S_MAG_VERDICT] = MAG_USED
         return
     r = (prm[P_MAG_SIGMA] * DEG) ** 2
     s = P[2, 2] + r
@@ -444,6 +449,7 @@ def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, hist, hs, dx, h, ph, kk):
             sc[_S_MAG_REJECT] = t
         if t - sc[_S_MAG_REJECT] < prm[P_MAG_RESET] * 1e6:
             counts[C_MAG_REJECTED] += 1
+            sc[_S_MAG_VERDICT] = MAG_REJECTED
             return
         P[2, 2] = max(P[2, 2], y * y)
     sc[_S_MAG_REJECT] = np.nan
@@ -451,6 +457,7 @@ def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, hist, hs, dx, h, ph, kk):
     _scalar(P, dx, h, 2, y, r, ph, kk)
     _inject(nom, dx, prm, hist, hs)
     counts[C_MAG_USED] += 1
+    sc[_S_MAG_VERDICT] = MAG_USED
 
 
 @numba.njit(cache=True, nogil=True)
@@ -477,9 +484,10 @@ def _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk):  # pragma
 @numba.njit(cache=True, nogil=True)
 def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs, f_t, f_arr, f_usable, f_rcv,
             f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc, field_at, q_out, bias_out, vel_out, ba_out,
-            rec_out):  # pragma: no cover - compiled
+            status_out, rec_out):  # pragma: no cover - compiled
     """AidedFilter.update + fix over N samples; returns how many fixes were taken (their records
-    in ``rec_out``'s first rows); q_nb, gyro bias, velocity and accelerometer bias after each sample."""
+    in ``rec_out``'s first rows); q_nb, gyro bias, velocity, accelerometer bias and status
+    (aided.status) after each sample."""
     R = np.empty((3, 3))
     work = np.empty((15, 15))
     dx = np.empty(15)
@@ -556,6 +564,8 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs,
             bias_out[k, i] = nom[10 + i]
             vel_out[k, i] = nom[4 + i]
             ba_out[k, i] = nom[13 + i]
+        aiding = STATUS_GNSS_AIDING if sc[_S_AIDED] != 0.0 else 0
+        status_out[k] = aiding | (int(sc[_S_MAG_VERDICT]) << STATUS_MAG_SHIFT)
     return j
 
 
@@ -586,6 +596,7 @@ class AidedState:
         sc[_S_G] = gravity_m_s2
         sc[_S_FIELD_KNOWN] = 0.0
         sc[_S_LAST_FIX:_S_LAST_FIX + 2] = -1.0
+        sc[_S_MAG_VERDICT] = float(aided.MagVerdict.NONE)
         self.sc = sc
         self.counts_array = np.zeros(len(_COUNTS), np.int64)
         self.hist = np.zeros((HISTORY, 7))
@@ -646,14 +657,16 @@ class AidedState:
     def run_into(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
                  mag: NDArray[np.float64], dt: NDArray[np.float64], q_out: NDArray[np.float64],
                  bias_out: NDArray[np.float64], vel_out: NDArray[np.float64],
-                 accel_bias_out: NDArray[np.float64]) -> aided.GnssEvents:
+                 accel_bias_out: NDArray[np.float64], status_out: NDArray[np.int8]) -> aided.GnssEvents:
         """M samples (C-contiguous rows) → q_nb (M, 4), the gyro bias, velocity and accelerometer
-        bias (M, 3), in place; returns what became of the fixes taken."""
+        bias (M, 3) and the status (M,) (:func:`aided.status`), in place; returns what became of
+        the fixes taken."""
         queue = self._queue
         n = len(queue[0])
         records = np.full((n, aided.FIX_RECORD), np.nan) if n else _NO_RECORDS
         taken = _kernel(t, gyro, accel, mag, self.use_mag, dt, self.prm, self.nom, self.P, self.sc, self.counts_array,
-                        self.hist, self.hs, *queue, self._field_at, q_out, bias_out, vel_out, accel_bias_out, records)
+                        self.hist, self.hs, *queue, self._field_at, q_out, bias_out, vel_out, accel_bias_out,
+                        status_out, records)
         if not taken:
             return _NO_EVENTS
         events = aided.GnssEvents.of(self._queued.take(slice(0, taken)), records[:taken])

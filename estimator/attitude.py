@@ -338,9 +338,11 @@ class AttitudeEstimator:
             result.vel_n_m_s = np.full((n, 3), np.nan)
             result.accel_bias_m_s2 = np.full((n, 3), np.nan)
             result.gnss_events = aided.GnssEvents.concatenate([])
+            result.status = np.zeros(n, np.int8)
             if k < n:
                 result.vel_n_m_s[k:] = self._phase2.vel_n_m_s
                 result.accel_bias_m_s2[k:] = self._phase2.accel_bias_m_s2
+                result.status[k:] = self._phase2.status
                 result.gnss_events = self._phase2.events
         return result
 
@@ -567,9 +569,11 @@ class _AidedPhase2:
         self._aided: aided.AidedFilter | aided_batch.AidedState | None = None
         self._pending: list[GnssFixes] = []  # fixes received while fused, from the first usable one on
         self._no_fix_while_fused = 0
-        # The last run_into's extra outputs: velocity, accelerometer bias (M, 3; NaN while fused), fix events.
+        # The last run_into's extra outputs: velocity, accelerometer bias (M, 3; NaN while fused), the
+        # status (M,; aided.status, 0 while fused), fix events.
         self.vel_n_m_s = np.zeros((0, 3))
         self.accel_bias_m_s2 = np.zeros((0, 3))
+        self.status = np.zeros(0, np.int8)
         self.events = aided.GnssEvents.concatenate([])
 
     @property
@@ -614,6 +618,7 @@ class _AidedPhase2:
         k = 0
         self.vel_n_m_s = vel = np.full((n, 3), np.nan)
         self.accel_bias_m_s2 = ba = np.full((n, 3), np.nan)
+        self.status = st = np.zeros(n, np.int8)  # aided.status; 0 while the fused filter runs
         events = []
         if self._aided is None:
             cut = self._handover_row(t)
@@ -623,7 +628,7 @@ class _AidedPhase2:
                 self._hand_over(int(t[cut]), q[cut], bias[cut])
         if k < n:
             events.append(self._run_aided(t[k:], gyro[k:], accel[k:], mag[k:], dt[k:], q[k:], bias[k:], vel[k:],
-                                          ba[k:]))
+                                          ba[k:], st[k:]))
         self.events = aided.GnssEvents.concatenate(events)
         if self._compiled:
             self._kalman.run_into(gyro - bias, dt, rate, innov)
@@ -672,9 +677,9 @@ class _AidedPhase2:
                 self._aided.receive(part)
             self._pending = []
 
-    def _run_aided(self, t, gyro, accel, mag, dt, q, bias, vel, ba) -> aided.GnssEvents:
+    def _run_aided(self, t, gyro, accel, mag, dt, q, bias, vel, ba, st) -> aided.GnssEvents:
         if self._compiled:
-            return self._aided.run_into(t, gyro, accel, mag, dt, q, bias, vel, ba)
+            return self._aided.run_into(t, gyro, accel, mag, dt, q, bias, vel, ba, st)
         f = self._aided
         fixes = GnssFixes.concatenate(self._pending)
         records = []
@@ -683,7 +688,7 @@ class _AidedPhase2:
             f.update(int(t[i]), gyro[i], accel[i], mag[i] if use_mag else None, float(dt[i]))
             while len(records) < len(fixes) and fixes.t_arrival_usec[len(records)] < t[i]:
                 records.append(f.fix(fixes, len(records)))
-            q[i], bias[i], vel[i], ba[i] = f.q, f.bg, f.v, f.ba
+            q[i], bias[i], vel[i], ba[i], st[i] = f.q, f.bg, f.v, f.ba, f.diag.status
         j = len(records)
         self._pending = [fixes.take(slice(j, None))] if j < len(fixes) else []
         return aided.GnssEvents.of(fixes.take(slice(0, j)), np.array(records).reshape(-1, aided.FIX_RECORD))
@@ -740,6 +745,7 @@ class BatchResult:
     vel_n_m_s: NDArray[np.float64] | None = None
     accel_bias_m_s2: NDArray[np.float64] | None = None
     gnss_events: aided.GnssEvents | None = None
+    status: NDArray[np.int8] | None = None  # (N,) aided.status: GNSS aiding, the magnetometer's verdict
 
 
 def estimate_batch(

@@ -25,7 +25,9 @@ topic                  schema                   content
 =====================  =======================  ==============================================
 
 In aided mode ``/diagnostics`` also carries the velocity ``vel_n_m_s`` (NED) and the
-accelerometer bias ``accel_bias_m_s2`` (null before aiding starts).
+accelerometer bias ``accel_bias_m_s2`` (null before aiding starts), whether the receiver aids
+velocity and position at that sample (``gnss_aiding``) and the latest magnetometer check's
+verdict (``magnetometer``: none, used, disturbed, rejected).
 
 The first vehicle (system id) recorded gets these topics; any other vehicle gets them under
 ``/sysN`` (``/sys2/imu``, ...) with child frames ``body_frd_sysN`` and
@@ -43,6 +45,7 @@ from types import TracebackType
 from mcap.writer import CompressionType, Writer
 
 from bridge.errors import MavattError
+from estimator import aided
 
 logger = logging.getLogger(__name__)
 
@@ -97,6 +100,11 @@ DIAGNOSTICS = {
                       "description": "aided mode: velocity north, east, down (m/s); null before aiding starts"},
         "accel_bias_m_s2": {"type": ["array", "null"], "items": {"type": "number"},
                             "description": "aided mode: accelerometer bias, body FRD (m/s²)"},
+        "gnss_aiding": {"type": "boolean",
+                        "description": "aided mode: the receiver's fixes aid velocity and position now (false "
+                                       "before the first, and after an outage's timeout until the next)"},
+        "magnetometer": {"type": "string", "enum": ["none", "used", "disturbed", "rejected"],
+                         "description": "aided mode: the latest magnetometer check's verdict"},
     },
 }
 _NULLABLE_TRIPLE = {"type": ["array", "null"], "items": {"type": ["number", "null"]}, "minItems": 3, "maxItems": 3}
@@ -127,6 +135,7 @@ TOPIC_SCHEMAS = {"/imu": "mavatt.Imu", "/attitude": "foxglove.FrameTransform",
            "/vehicle/attitude": "foxglove.FrameTransform", "/diagnostics": "mavatt.Diagnostics",
            "/attitude/euler": "mavatt.Euler", "/attitude/enu": "foxglove.FrameTransform", "/gnss": "mavatt.GnssFix"}
 VERDICTS = ("used", "partial", "gated", "no_fix", "stale", "restart", "before_start", "repeated")  # by FixVerdict
+MAG_VERDICTS = ("none", "used", "disturbed", "rejected")  # by estimator.aided.MagVerdict
 
 
 def json_triple(v: Sequence[float] | None, whole: bool = True) -> list | None:
@@ -249,14 +258,18 @@ class McapRecorder:
 
     def diagnostics(self, sysid: int, t_usec: int, aligned: bool, bias_rad_s: Sequence[float],
                     innovation_rad_s: Sequence[float], rate_rad_s: Sequence[float],
-                    navigation: tuple[Sequence[float], Sequence[float]] | None = None) -> None:
+                    navigation: tuple[Sequence[float], Sequence[float], int] | None = None) -> None:
         """The estimator's state after the sample stamped ``t_usec``; ``navigation`` (aided mode):
-        velocity NED (m/s) and accelerometer bias (m/s²), NaN before aiding starts."""
+        velocity NED (m/s) and accelerometer bias (m/s²), NaN before aiding starts, and the
+        sample's status (estimator.aided.status)."""
         doc = {"timestamp": _stamp(t_usec), "sysid": sysid, "aligned": bool(aligned),
                "bias_rad_s": _floats(bias_rad_s), "innovation_rad_s": _floats(innovation_rad_s),
                "rate_rad_s": _floats(rate_rad_s)}
         if navigation is not None:
-            doc["vel_n_m_s"], doc["accel_bias_m_s2"] = (json_triple(v) for v in navigation)
+            vel, accel_bias, status = navigation
+            doc["vel_n_m_s"], doc["accel_bias_m_s2"] = json_triple(vel), json_triple(accel_bias)
+            doc["gnss_aiding"] = bool(status & aided.STATUS_GNSS_AIDING)
+            doc["magnetometer"] = MAG_VERDICTS[int(status) >> aided.STATUS_MAG_SHIFT]
         self._add(sysid, "/diagnostics", t_usec, doc)
 
     def gnss_fix(self, sysid: int, t_usec: int, verdict: int, pos_innovation_m: Sequence[float],

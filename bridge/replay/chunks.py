@@ -55,6 +55,8 @@ class EstimateChunk:
     accel_bias_m_s2: NDArray[np.float64] | None = None
     gnss_verdict: NDArray[np.int64] | None = None
     gnss_innovation: NDArray[np.float64] | None = None
+    # estimator.aided.status of each sample: the receiver aiding, the magnetometer check's verdict
+    aided_status: NDArray[np.int8] | None = None
 
     def __len__(self) -> int:
         return int(self.t_usec.size)
@@ -127,6 +129,7 @@ class Collected:
     accel_bias_m_s2: NDArray[np.float64] | None = None
     gnss_verdict: NDArray[np.int64] | None = None
     gnss_innovation: NDArray[np.float64] | None = None
+    aided_status: NDArray[np.int8] | None = None
 
     @property
     def sysid(self) -> int:
@@ -143,8 +146,9 @@ class Collected:
 
 _ESTIMATE_FIELDS = tuple(f.name for f in fields(EstimateChunk))
 _EMPTY_SHAPES = {"t_usec": ((0,), np.int64), "record_index": ((0,), np.int64), "q_nb": ((0, 4), np.float64),
-                 "aligned": ((0,), np.bool_), "gnss_verdict": ((0,), np.int64), "gnss_innovation": ((0, 6), np.float64)}
-_AIDED_FIELDS = ("vel_n_m_s", "accel_bias_m_s2", "gnss_verdict", "gnss_innovation")
+                 "aligned": ((0,), np.bool_), "gnss_verdict": ((0,), np.int64), "gnss_innovation": ((0, 6), np.float64),
+                 "aided_status": ((0,), np.int8)}
+_AIDED_FIELDS = ("vel_n_m_s", "accel_bias_m_s2", "gnss_verdict", "gnss_innovation", "aided_status")
 
 
 @dataclass

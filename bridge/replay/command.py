@@ -111,6 +111,10 @@ def format_summary(s: dict) -> str:
                      f"{g['fixes_stale']} too late, {g['fixes_repeated']} repeated, "
                      f"{g['during_alignment']} during the alignment; {g['position_resets']} position resets, "
                      f"{g['gnss_restarts']} (re)starts of aiding")
+        lost, disturbed, rejected = g["gnss_lost"], g["magnetometer_disturbed"], g["magnetometer_rejected"]
+        lines.append(f"  lapses     GNSS aiding lost {lost['intervals']}× ({lost['seconds']} s in all) after it began; "
+                     f"magnetometer disturbed {disturbed['intervals']}× ({disturbed['seconds']} s), "
+                     f"rejected {rejected['intervals']}× ({rejected['seconds']} s)")
     for k, run in enumerate(s["runs"]):
         label = f"  run {k + 1}    " if len(s["runs"]) > 1 else "  alignment  "
         if not run["aligned"]:

@@ -24,11 +24,12 @@ import os
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge.logs.mcap_writer import SCHEMAS, TOPIC_SCHEMAS, VERDICTS
+from bridge.logs.mcap_writer import MAG_VERDICTS, SCHEMAS, TOPIC_SCHEMAS, VERDICTS
 from bridge.logs.outfile import OutputFile, finish_output
 from bridge.replay.chunks import EstimateChunk, ReferenceChunk, StreamInfo, concat_references
 from bridge.replay.mcap_bulk import BulkMcapWriter
 from estimator import quaternion as quat
+from estimator.aided import STATUS_GNSS_AIDING, STATUS_MAG_SHIFT
 
 SAMPLE_TOPICS = ("/imu", "/attitude", "/attitude/euler", "/attitude/enu", "/diagnostics")
 VEHICLE_TOPIC = "/vehicle/attitude"
@@ -115,7 +116,8 @@ class SampleMessages:
         self.enu = _transform_template("enu", "body_flu")
         self.diagnostics = (head + f'"aligned": %s, "bias_rad_s": {triple}, "innovation_rad_s": {triple}, '
                             f'"rate_rad_s": {triple}}}')
-        self.diagnostics_aided = self.diagnostics[:-1] + ', "vel_n_m_s": %s, "accel_bias_m_s2": %s}'
+        self.diagnostics_aided = (self.diagnostics[:-1] + ', "vel_n_m_s": %s, "accel_bias_m_s2": %s, '
+                                  '"gnss_aiding": %s, "magnetometer": "%s"}')
         self.gnss = head + '"verdict": "%s", "pos_innovation_m": %s, "vel_innovation_m_s": %s}'
 
     def gnss_fixes(self, c: EstimateChunk) -> tuple[NDArray[np.int64], list[int], list[bytes]]:
@@ -141,8 +143,11 @@ class SampleMessages:
         aligned = ["true" if a else "false" for a in c.aligned.tolist()]
         d = _columns(c.bias_rad_s, c.innovation_rad_s, c.rate_rad_s)
         if c.aided:
+            status = c.aided_status.astype(np.int64)
+            aiding = ["true" if s else "false" for s in (status & STATUS_GNSS_AIDING).tolist()]
+            magnetometer = [MAG_VERDICTS[v] for v in (status >> STATUS_MAG_SHIFT).tolist()]
             diagnostics = _fill(self.diagnostics_aided, sec, nsec, aligned, *d, _triples(c.vel_n_m_s, True),
-                                _triples(c.accel_bias_m_s2, True))
+                                _triples(c.accel_bias_m_s2, True), aiding, magnetometer)
         else:
             diagnostics = _fill(self.diagnostics, sec, nsec, aligned, *d)
         return t_ns, [

@@ -32,7 +32,7 @@ from bridge.logs.timeline import Verdict
 from bridge.replay import compare
 from bridge.replay.chunks import EstimateChunk, ReferenceChunk, Sink, StreamInfo
 from calib.model import Calibration
-from estimator.aided import AidedCounts
+from estimator import aided
 from estimator.attitude import AlignmentSummary, AttitudeEstimator, EstimatorParams, GyroModel
 from estimator.gnss import GnssFixes
 
@@ -51,9 +51,11 @@ class _Run:
     samples: int = 0
     last_time_usec: int = 0
     summary: AlignmentSummary | None = None
-    gnss_counts: AidedCounts | None = None
+    gnss_counts: aided.AidedCounts | None = None
     gnss_fixes_during_alignment: int = 0
     declination_rad: float = 0.0
+
+    aiding_started: bool = False  # aided mode: the receiver has aided this run
 
     def end(self) -> None:
         e = self.estimator
@@ -63,6 +65,32 @@ class _Run:
         self.gnss_counts = replace(e.gnss_counts) if e.gnss_counts is not None else None
         self.declination_rad = e.current_declination_rad
         self.estimator = None
+
+
+@dataclass
+class Intervals:
+    """How often a per-sample condition began, and for how long in all it held (from the first
+    sample with it to the last of each stretch); stretches end at a run's end."""
+
+    count: int = 0
+    seconds: float = 0.0
+    _on: bool = False
+    _t_prev: int | None = None
+
+    def add(self, t_usec: NDArray[np.int64], on: NDArray[np.bool_]) -> None:
+        if not t_usec.size:
+            return
+        prev_on = np.concatenate([[self._on], on[:-1]])
+        prev_t = np.concatenate([[t_usec[0] if self._t_prev is None else self._t_prev], t_usec[:-1]])
+        self.count += int(np.count_nonzero(on & ~prev_on))
+        self.seconds += float(np.sum((t_usec - prev_t)[on & prev_on])) * 1e-6
+        self._on, self._t_prev = bool(on[-1]), int(t_usec[-1])
+
+    def end_run(self) -> None:
+        self._on, self._t_prev = False, None
+
+    def as_dict(self) -> dict:
+        return {"intervals": self.count, "seconds": round(self.seconds, 2)}
 
 
 @dataclass
@@ -163,6 +191,10 @@ class StreamReplay:
         self._receivers: set[int] = set()
         self._gnss_usable = 0
         self._gnss_span_usec: list[int] = []  # first and last arrival of a usable fix
+        # aided mode: stretches without the receiver's aiding once it had begun, and of the
+        # magnetometer found disturbed or rejected
+        self._intervals = {name: Intervals() for name in ("gnss_lost", "magnetometer_disturbed",
+                                                           "magnetometer_rejected")}
 
     def run(self) -> dict:
         s = self.setup
@@ -256,13 +288,16 @@ class StreamReplay:
             q, rate, innov, bias, aligned, *nav = (np.concatenate(p) for p in zip(*pieces, strict=True))
         else:
             q, rate, innov, bias, aligned = np.zeros((0, 4)), *(np.zeros((0, 3)),) * 3, np.zeros(0, bool)
-            nav = [np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 6))] if self._aided else []
+            nav = ([np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 6)), np.zeros(0, np.int8)]
+                   if self._aided else [])
         return EstimateChunk(t, rec, q, rate, gyro, accel, mag, bias, innov, aligned, *nav)
 
     def _start_run(self, t_usec: int, record: int) -> None:
         if self._runs:
             logger.debug("run %d starts at record %d (IMU time went back)", len(self._runs) + 1, record)
             self._runs[-1].end()
+            for stretch in self._intervals.values():
+                stretch.end_run()
         self._runs.append(_Run(AttitudeEstimator(self.params, self.model), t_usec, 0, t_usec))
         for p in self._pairings.values():
             p.start_run(record)
@@ -279,6 +314,7 @@ class StreamReplay:
         out = res.q_nb, res.rate_rad_s, res.innovation_rad_s, res.bias_per_sample_rad_s, res.aligned
         if not self._aided:
             return out
+        self._stretches(run, t, res.status)
         # each fix taken at the first sample stamped after its arrival (the last one, if several)
         verdict = np.full(t.size, -1, np.int64)
         innovation = np.full((t.size, 6), np.nan)
@@ -287,7 +323,16 @@ class StreamReplay:
             at = np.minimum(np.searchsorted(t, ev.t_arrival_usec, side="right"), t.size - 1)
             verdict[at] = ev.verdict
             innovation[at] = np.column_stack([ev.pos_innovation_m, ev.vel_innovation_m_s])
-        return *out, res.vel_n_m_s, res.accel_bias_m_s2, verdict, innovation
+        return *out, res.vel_n_m_s, res.accel_bias_m_s2, verdict, innovation, res.status
+
+    def _stretches(self, run: _Run, t: NDArray[np.int64], status: NDArray[np.int8]) -> None:
+        aiding = (status & aided.STATUS_GNSS_AIDING) != 0
+        started = np.logical_or.accumulate(aiding) | run.aiding_started
+        run.aiding_started = bool(started[-1])
+        verdict = status >> aided.STATUS_MAG_SHIFT
+        self._intervals["gnss_lost"].add(t, started & ~aiding)
+        self._intervals["magnetometer_disturbed"].add(t, verdict == aided.MagVerdict.DISTURBED)
+        self._intervals["magnetometer_rejected"].add(t, verdict == aided.MagVerdict.REJECTED)
 
     def _references(self, chunk: contents.DecodedChunk) -> None:
         sysid = self.setup.sysid
@@ -352,6 +397,7 @@ class StreamReplay:
         return {"source": gnss_source(self.log.format, self._receivers), "fixes_read": self._gnss_received,
                 "fixes_3d": self._gnss_usable,
                 "rate_hz": round(rate, 2) if rate is not None else None, **totals,
+                **{name: stretch.as_dict() for name, stretch in self._intervals.items()},
                 "declination_deg": round(math.degrees(declinations[-1]), 4) if declinations else None}
 
 

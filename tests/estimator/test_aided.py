@@ -92,6 +92,7 @@ def test_compiled_engine_matches_the_reference() -> None:
     np.testing.assert_allclose(res_c.bias_per_sample_rad_s, res_r.bias_per_sample_rad_s, rtol=0, atol=1e-11)
     np.testing.assert_allclose(res_c.vel_n_m_s, res_r.vel_n_m_s, rtol=0, atol=1e-7)
     np.testing.assert_allclose(res_c.accel_bias_m_s2, res_r.accel_bias_m_s2, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(res_c.status, res_r.status)
     ev_c, ev_r = res_c.gnss_events, res_r.gnss_events
     np.testing.assert_array_equal(ev_c.verdict, ev_r.verdict)
     np.testing.assert_allclose(ev_c.pos_innovation_m, ev_r.pos_innovation_m, rtol=0, atol=1e-7)
@@ -261,6 +262,33 @@ def test_an_outage_goes_unaided_and_aiding_restarts() -> None:
     _, fused = run(f, params(f, mode="fused"))
     # never worse than unaided over the flight
     assert inclination_heading_rms_deg(f, res.q_nb)[0] < inclination_heading_rms_deg(f, fused.q_nb)[0]
+
+
+def test_the_status_says_when_the_receiver_aids_and_what_the_magnetometer_check_found() -> None:
+    f = flight()
+    t_fix = (f.fixes.t_arrival_usec - f.fixes.t_arrival_usec[0]) * 1e-6
+    kept = f.fixes.take(~((t_fix > 30.0) & (t_fix < 50.0)))
+    est, res = run(f, params(f), kept)
+    t = (f.meas.t_usec - f.fixes.t_arrival_usec[0]) * 1e-6
+    aiding = (res.status & aided.STATUS_GNSS_AIDING) != 0
+    verdict = res.status >> aided.STATUS_MAG_SHIFT
+    t_aligned = t[np.argmax(res.aligned)]  # the fixes come from the start, the aiding once aligned
+    assert not aiding[~res.aligned].any() and (verdict[~res.aligned] == aided.MagVerdict.NONE).all()
+    assert aiding[(t > t_aligned + 0.5) & (t < 30.0)].all() and aiding[t > 52.0].all()
+    lost = ~aiding[(t > 30.0) & (t < 50.0)]
+    assert 0.6 < lost.mean() < 0.95  # the timeout after the last fix, then unaided until the next
+    after = t > t_aligned + 0.5
+    assert set(np.unique(verdict[after])) <= {aided.MagVerdict.USED, aided.MagVerdict.DISTURBED,
+                                               aided.MagVerdict.REJECTED}
+    assert (verdict[after] == aided.MagVerdict.USED).mean() > 0.9
+    # a magnet near the compass for 5 s: the check says disturbed, then used again
+    mag = f.meas.mag_gauss.copy()
+    near = (t > 15.0) & (t < 20.0)
+    mag[near] *= 1.6
+    _, res = run(dataclasses.replace(f, meas=dataclasses.replace(f.meas, mag_gauss=mag)), params(f), kept)
+    verdict = res.status >> aided.STATUS_MAG_SHIFT
+    assert (verdict[(t > 15.5) & (t < 20.0)] == aided.MagVerdict.DISTURBED).mean() > 0.9
+    assert (verdict[(t > 21.0) & (t < 30.0)] == aided.MagVerdict.USED).mean() > 0.9
 
 
 def test_fixes_from_the_past_are_stale() -> None:

@@ -10,7 +10,11 @@ from pathlib import Path
 import pytest
 
 from bridge import declination
+from bridge.logs.tlog import TlogReader, TlogWriter
 from bridge.sim import simulation
+from estimator.aided import AidedParams
+
+GPS_RAW_INT = 24
 
 FLIGHT = ("--scenario", "flight", "--duration", "60", "--rate-hz", "100", "--seed", "2", "--compass-autodec")
 
@@ -49,6 +53,29 @@ def test_a_log_without_fix_runs_fused(sim_log, run_mavatt, tmp_path: Path) -> No
     forced = summary(run_mavatt, log, tmp_path, "aided", "--mode", "aided")
     assert forced["mode"] == "aided" and forced["gnss"]["fixes_read"] == 0
     assert forced["declination_source"] in ("log COMPASS_DEC", declination.NO_DECLINATION)
+
+
+def test_a_receiver_outage_and_its_length_are_in_the_summary(sim_log, run_mavatt, tmp_path: Path) -> None:
+    """The receiver's messages dropped for 15 s of the flight: aiding lapses once, for the outage
+    less the timeout before the filter gives the receiver up, and the summary says so."""
+    log = sim_log("gnss_flight", *FLIGHT)
+    records = list(TlogReader(log))
+    t0 = next(r.t_usec for r in records if r.frame.msgid == GPS_RAW_INT)
+    cut = tmp_path / "outage.tlog"
+    with TlogWriter(cut) as out:
+        for r in records:
+            if not (r.frame.msgid == GPS_RAW_INT and 25e6 < r.t_usec - t0 < 40e6):
+                out.write(r.t_usec, r.frame.buf)
+    whole = summary(run_mavatt, log, tmp_path, "whole")["gnss"]
+    outage = summary(run_mavatt, cut, tmp_path, "outage")["gnss"]
+    assert whole["gnss_lost"] == {"intervals": 0, "seconds": 0.0}
+    lost = outage["gnss_lost"]
+    timeout = AidedParams().gnss_timeout_s
+    assert lost["intervals"] == 1 and 15.0 - timeout - 0.5 < lost["seconds"] < 15.0 - timeout + 0.5
+    assert outage["gnss_restarts"] == 2
+    r = run_mavatt("replay", cut, "--no-progress")
+    line = next(x for x in r.out.splitlines() if x.strip().startswith("lapses"))
+    assert f"GNSS aiding lost 1× ({lost['seconds']} s in all)" in line and "magnetometer disturbed" in line
 
 
 def test_stdout_has_the_gnss_line(sim_log, run_mavatt) -> None:

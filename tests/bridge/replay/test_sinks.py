@@ -196,7 +196,7 @@ def old_mcap(path, est: EstimateChunk, vehicle: ReferenceChunk | None, sysid: in
             rec.attitude(sysid, t, q[k])
             rec.attitude_euler(sysid, t, *euler[k])
             rec.attitude_enu(sysid, t, q[k])
-            nav = (est.vel_n_m_s[k], est.accel_bias_m_s2[k]) if est.aided else None
+            nav = (est.vel_n_m_s[k], est.accel_bias_m_s2[k], int(est.aided_status[k])) if est.aided else None
             rec.diagnostics(sysid, t, bool(est.aligned[k]), est.bias_rad_s[k], est.innovation_rad_s[k],
                             est.rate_rad_s[k], nav)
             if est.aided and est.gnss_verdict[k] >= 0:
@@ -393,8 +393,9 @@ def with_aided_fields(est: EstimateChunk, seed: int = 5) -> EstimateChunk:
     innov[:, 5] = np.nan
     innov[verdict < 0] = np.nan
     innov[(verdict == 3) | (verdict == 4)] = np.nan
+    status = (rng.random(n) < 0.7) | (rng.integers(0, 4, n) << 1)  # aided.status: every flag and verdict
     return dataclasses.replace(est, vel_n_m_s=vel, accel_bias_m_s2=ba, gnss_verdict=verdict.astype(np.int64),
-                               gnss_innovation=innov)
+                               gnss_innovation=innov, aided_status=status.astype(np.int8))
 
 
 def test_aided_mcap_is_the_recorders_messages_however_cut(tmp_path: Path, flight, monkeypatch) -> None:
@@ -420,6 +421,9 @@ def test_aided_mcap_is_the_recorders_messages_however_cut(tmp_path: Path, flight
         assert out.read_bytes() == first
     doc = json.loads(expected["/diagnostics"][0][3])
     assert doc["vel_n_m_s"] is None and doc["accel_bias_m_s2"] is None
+    docs = [json.loads(m[3]) for m in expected["/diagnostics"]]
+    assert {d["magnetometer"] for d in docs} == {"none", "used", "disturbed", "rejected"}
+    assert {d["gnss_aiding"] for d in docs} == {True, False}
 
 
 def test_mcap_json_special_values(tmp_path: Path, flight) -> None:
