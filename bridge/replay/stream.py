@@ -54,7 +54,6 @@ class _Run:
     gnss_counts: aided.AidedCounts | None = None
     gnss_fixes_during_alignment: int = 0
     declination_rad: float = 0.0
-
     aiding_started: bool = False  # aided mode: the receiver has aided this run
 
     def end(self) -> None:

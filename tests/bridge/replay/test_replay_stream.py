@@ -11,10 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from bridge import cli
 from bridge.logs import logscan
 from bridge.replay import compare, pipeline
+from bridge.replay.stream import Intervals
 from estimator.attitude import EstimatorParams, estimate_batch
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -162,3 +165,21 @@ def test_a_replay_reads_only_what_it_uses(tmp_path: Path) -> None:
                                   decide_bytes=30_000)  # decode_only from the second part on
     assert streamed.summary == full.summary
     np.testing.assert_array_equal(streamed.q_nb, full.q_nb)
+
+
+@settings(max_examples=60, deadline=None)
+@given(flags=st.lists(st.booleans(), min_size=1, max_size=60), cuts=st.lists(st.integers(0, 60), max_size=5))
+def test_intervals_are_the_same_however_the_samples_are_cut(flags: list[bool], cuts: list[int]) -> None:
+    """Stretches of a per-sample flag, counted and timed over chunks, against a plain loop."""
+    on = np.array(flags)
+    t = np.cumsum(np.random.default_rng(len(flags)).integers(1, 20_000, on.size)).astype(np.int64)
+    want_count = sum(1 for k in range(on.size) if on[k] and (k == 0 or not on[k - 1]))
+    want_seconds = sum(int(t[k] - t[k - 1]) for k in range(1, on.size) if on[k] and on[k - 1]) * 1e-6
+    got = Intervals()
+    bounds = sorted({0, on.size, *(c for c in cuts if c <= on.size)})
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        got.add(t[a:b], on[a:b])
+    assert got.count == want_count and got.seconds == pytest.approx(want_seconds, abs=1e-9)
+    got.end_run()  # a new run: a stretch open at the end does not continue into it
+    got.add(t[-1:] + 1, np.array([True]))
+    assert got.count == want_count + 1
