@@ -433,8 +433,9 @@ def _decode(reader: DataFlashReader, window: Window, choices: Choices, mag_t: ND
         references[(sysid, "XKQ")] = (xkq_ord[sel], xkq["TimeUS"][sel].astype(np.int64), q)
     sim_ord, sim = reader.messages("SIM", window)
     if sim.size:
-        if "Q1" in sim.dtype.names:
-            q = np.column_stack([sim[c].astype(float) for c in ("Q1", "Q2", "Q3", "Q4")])
+        quaternion = ("Q1", "Q2", "Q3", "Q4")
+        if all(c in sim.dtype.names for c in quaternion):  # else the Euler angles (MessageFormat.usable)
+            q = np.column_stack([sim[c].astype(float) for c in quaternion])
         else:
             q = quat.from_euler(*[np.radians(reader.column("SIM", sim, c).astype(float))
                                   for c in ("Roll", "Pitch", "Yaw")])

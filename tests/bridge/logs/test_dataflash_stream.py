@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from bridge.errors import InputError
@@ -190,6 +190,8 @@ _BASE = hand_made_bin(n_imu=3000, seed=9, gps=True).data  # with GPS + GPA: the 
        ops=OPS,
        cut=st.one_of(st.none(), st.integers(0, 200_000)), decide=st.sampled_from([20_000, 1 << 30]),
        chunk=st.sampled_from([97, 4096, 1 << 20]))
+# a deletion that leaves SIM's FMT with Q1 but not Q2-Q4: its Euler angles are read instead
+@example(seed=0, ops=[("delete", 418, 37)], cut=None, decide=20_000, chunk=97)
 def test_mangled_logs_read_streamed_as_read_whole(tmp_path_factory, seed, ops, cut, decide, chunk) -> None:
     path = tmp_path_factory.mktemp("mangled") / "log.bin"
     path.write_bytes(mangle(_BASE, ops, seed, cut))
