@@ -14,6 +14,7 @@ from bridge.errors import ConfigError, MavattError
 from bridge.logs.outfile import remove_partial
 from bridge.replay.chunks import EstimateChunk, ReferenceChunk, StreamInfo
 from estimator import quaternion as quat
+from estimator.aided import STATUS_GNSS_AIDING, STATUS_MAG_SHIFT, MagVerdict
 
 AXES = ("roll", "pitch", "yaw")
 MAX_POINTS = 8000  # per curve: a ~1000-pixel-wide panel shows no more, and long logs plot fast
@@ -84,7 +85,7 @@ class PlotSink:
         self.dpi = dpi
         load_pyplot()
         self._samples = Decimated()
-        self._nav = Decimated()  # aided mode: t, velocity, accelerometer bias
+        self._nav = Decimated()  # aided mode: t, velocity, accelerometer bias, status
         self._fixes = Decimated()  # aided mode: t, verdict, innovations of each fix taken
         self._refs: dict[str, Decimated] = {}
 
@@ -95,7 +96,7 @@ class PlotSink:
         if len(chunk):
             self._samples.add(chunk.t_usec, chunk.q_nb, chunk.gyro_rad_s, chunk.rate_rad_s, chunk.bias_rad_s)
             if chunk.aided:
-                self._nav.add(chunk.t_usec, chunk.vel_n_m_s, chunk.accel_bias_m_s2)
+                self._nav.add(chunk.t_usec, chunk.vel_n_m_s, chunk.accel_bias_m_s2, chunk.aided_status)
                 taken = chunk.gnss_verdict >= 0
                 if taken.any():
                     self._fixes.add(chunk.t_usec[taken], chunk.gnss_verdict[taken], chunk.gnss_innovation[taken])
@@ -117,8 +118,9 @@ def draw(path: str, samples: tuple[np.ndarray, ...] | None, refs: dict[str, tupl
          fixes: tuple[np.ndarray, ...] | None = None) -> None:
     """Draw and save the figure. ``samples``: (t µs, q_nb, gyro, rate, bias rad/s) rows or None;
     ``refs``: "vehicle" and "truth" (t µs, q_nb) rows or None; aided mode: ``nav`` (t µs, velocity
-    NED m/s, accelerometer bias m/s²) and ``fixes`` (t µs, verdict, innovations (6,)) rows: a
-    fourth row of panels."""
+    NED m/s, accelerometer bias m/s², status (estimator.aided.status)) and ``fixes`` (t µs,
+    verdict, innovations (6,)) rows: a fourth row of panels, and the lapses (GNSS aiding lost,
+    the magnetometer disturbed or rejected) shaded behind the attitude."""
     plt = load_pyplot()
     if samples is None:
         samples = (np.zeros(0, np.int64), np.zeros((0, 4)), *(np.zeros((0, 3)),) * 3)
@@ -139,6 +141,8 @@ def draw(path: str, samples: tuple[np.ndarray, ...] | None, refs: dict[str, tupl
                 a.plot((ref_t - t0) * 1e-6, ref[:, j], lw=0.8, ls="--", color=color, label=label)
         a.set_title(f"{name} (deg)")
         a.grid(alpha=0.3)
+    if nav is not None:
+        _shade_lapses(ax[0], (nav[0] - t0) * 1e-6, nav[3])
     ax[0, 0].legend(loc="best", fontsize="small")
     for j, name in enumerate(RATE_AXES):
         a = ax[1, j]
@@ -166,10 +170,31 @@ def draw(path: str, samples: tuple[np.ndarray, ...] | None, refs: dict[str, tupl
         plt.close(fig)
 
 
+def spans(t_s: np.ndarray, on: np.ndarray) -> list[tuple[float, float]]:
+    """The (start, end) times of each stretch of consecutive samples with ``on``."""
+    edges = np.diff(np.concatenate([[0], on.astype(np.int8), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    return [(float(t_s[a]), float(t_s[b])) for a, b in zip(starts, ends, strict=True)]
+
+
+def _shade_lapses(ax, t_s: np.ndarray, status: np.ndarray) -> None:
+    """Behind the attitude panels: where the receiver stopped aiding after it had begun, and
+    where the magnetometer was found disturbed or rejected."""
+    aiding = (status & STATUS_GNSS_AIDING) != 0
+    lost = np.logical_or.accumulate(aiding) & ~aiding
+    verdict = status >> STATUS_MAG_SHIFT
+    magnetometer = (verdict == MagVerdict.DISTURBED) | (verdict == MagVerdict.REJECTED)
+    lapses = ((lost, "C1", "GNSS aiding lost"), (magnetometer, "0.5", "magnetometer disturbed or rejected"))
+    for on, color, label in lapses:
+        for k, (a, b) in enumerate(spans(t_s, on)):
+            for j, panel in enumerate(ax):
+                panel.axvspan(a, b, color=color, alpha=0.15, lw=0, label=label if j == 0 and k == 0 else None)
+
+
 def _draw_navigation(ax, nav: tuple[np.ndarray, ...], fixes: tuple[np.ndarray, ...] | None, t0: int) -> None:
     """Aided mode's panels: velocity NED, accelerometer bias, and each fix's position innovation
     (used fixes as dots, gated ones as crosses)."""
-    t, vel, ba = nav
+    t, vel, ba, _ = nav
     t_s = (t - t0) * 1e-6
     for k, (axis, color) in enumerate(zip("NED", ("C0", "C1", "C2"), strict=True)):
         ax[0].plot(t_s, vel[:, k], lw=0.8, color=color, label=f"v {axis}")

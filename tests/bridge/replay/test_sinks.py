@@ -475,11 +475,21 @@ def test_plot_sink_draws_the_aided_panels(tmp_path: Path, flight, monkeypatch) -
     monkeypatch.setattr(plotting, "draw", spy)
     png = tmp_path / "aided.png"
     feed(plotting.PlotSink(png), info, cut(est, refs, splits(6420)[1]))
-    t_nav, vel, ba = drawn["nav"]
+    t_nav, vel, ba, status = drawn["nav"]
     assert t_nav.size == len(est) and np.isnan(vel[0]).all() and np.isfinite(vel[-1]).all()
+    np.testing.assert_array_equal(status, est.aided_status)
     t_fix, verdict, innov = drawn["fixes"]
     np.testing.assert_array_equal(t_fix, est.t_usec[est.gnss_verdict >= 0])
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_spans_are_the_stretches_of_consecutive_samples() -> None:
+    from bridge.replay.plotting import spans
+
+    t = np.arange(10.0)
+    on = np.array([1, 1, 0, 0, 1, 0, 1, 1, 1, 0], bool)
+    assert spans(t, on) == [(0.0, 1.0), (4.0, 4.0), (6.0, 8.0)]
+    assert spans(t, np.zeros(10, bool)) == [] and spans(t, np.ones(10, bool)) == [(0.0, 9.0)]
 
 
 def test_decimation_keeps_every_step_th_sample_however_cut(monkeypatch) -> None:
