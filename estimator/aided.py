@@ -54,7 +54,7 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from estimator import gnss as gnss_mod
 from estimator import quaternion as quat
@@ -167,6 +167,32 @@ STATUS_MAG_SHIFT = 1
 def status(gnss_aiding: bool, mag_verdict: int) -> int:
     """The status code of a sample (see ``STATUS_GNSS_AIDING``)."""
     return int(gnss_aiding) | (int(mag_verdict) << STATUS_MAG_SHIFT)
+
+
+def split_status(codes: ArrayLike) -> tuple[NDArray[np.bool_], NDArray[np.int64]]:
+    """Status codes (any shape) → (the receiver aids, the :class:`MagVerdict`)."""
+    c = np.asarray(codes, dtype=np.int64)
+    return (c & STATUS_GNSS_AIDING) != 0, c >> STATUS_MAG_SHIFT
+
+
+@dataclass(frozen=True)
+class Lapses:
+    """Per sample of a run: the receiver not aiding after it had begun (``gnss_lost``), the
+    magnetometer check disturbed or rejected."""
+
+    gnss_lost: NDArray[np.bool_]
+    magnetometer_disturbed: NDArray[np.bool_]
+    magnetometer_rejected: NDArray[np.bool_]
+    aiding_started: bool  # at the last sample: for the run's next samples
+
+
+def lapses(codes: ArrayLike, aiding_started: bool = False) -> Lapses:
+    """The :class:`Lapses` of consecutive samples of one run (``aiding_started``: the receiver
+    aided an earlier sample of it)."""
+    aiding, verdict = split_status(codes)
+    started = np.logical_or.accumulate(aiding) | aiding_started
+    return Lapses(started & ~aiding, verdict == MagVerdict.DISTURBED, verdict == MagVerdict.REJECTED,
+                  bool(started[-1]) if started.size else aiding_started)
 
 
 class FixVerdict(IntEnum):

@@ -268,8 +268,8 @@ class McapRecorder:
         if navigation is not None:
             vel, accel_bias, status = navigation
             doc["vel_n_m_s"], doc["accel_bias_m_s2"] = json_triple(vel), json_triple(accel_bias)
-            doc["gnss_aiding"] = bool(status & aided.STATUS_GNSS_AIDING)
-            doc["magnetometer"] = MAG_VERDICTS[int(status) >> aided.STATUS_MAG_SHIFT]
+            aiding, verdict = aided.split_status(status)
+            doc["gnss_aiding"], doc["magnetometer"] = bool(aiding), MAG_VERDICTS[int(verdict)]
         self._add(sysid, "/diagnostics", t_usec, doc)
 
     def gnss_fix(self, sysid: int, t_usec: int, verdict: int, pos_innovation_m: Sequence[float],

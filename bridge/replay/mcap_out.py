@@ -29,7 +29,7 @@ from bridge.logs.outfile import OutputFile, finish_output
 from bridge.replay.chunks import EstimateChunk, ReferenceChunk, StreamInfo, concat_references
 from bridge.replay.mcap_bulk import BulkMcapWriter
 from estimator import quaternion as quat
-from estimator.aided import STATUS_GNSS_AIDING, STATUS_MAG_SHIFT
+from estimator.aided import split_status
 
 SAMPLE_TOPICS = ("/imu", "/attitude", "/attitude/euler", "/attitude/enu", "/diagnostics")
 VEHICLE_TOPIC = "/vehicle/attitude"
@@ -143,9 +143,9 @@ class SampleMessages:
         aligned = ["true" if a else "false" for a in c.aligned.tolist()]
         d = _columns(c.bias_rad_s, c.innovation_rad_s, c.rate_rad_s)
         if c.aided:
-            status = c.aided_status.astype(np.int64)
-            aiding = ["true" if s else "false" for s in (status & STATUS_GNSS_AIDING).tolist()]
-            magnetometer = [MAG_VERDICTS[v] for v in (status >> STATUS_MAG_SHIFT).tolist()]
+            aiding, verdict = split_status(c.aided_status)
+            aiding = ["true" if a else "false" for a in aiding.tolist()]
+            magnetometer = [MAG_VERDICTS[v] for v in verdict.tolist()]
             diagnostics = _fill(self.diagnostics_aided, sec, nsec, aligned, *d, _triples(c.vel_n_m_s, True),
                                 _triples(c.accel_bias_m_s2, True), aiding, magnetometer)
         else:

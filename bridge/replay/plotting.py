@@ -13,8 +13,8 @@ import numpy as np
 from bridge.errors import ConfigError, MavattError
 from bridge.logs.outfile import remove_partial
 from bridge.replay.chunks import EstimateChunk, ReferenceChunk, StreamInfo
+from estimator import aided
 from estimator import quaternion as quat
-from estimator.aided import STATUS_GNSS_AIDING, STATUS_MAG_SHIFT, MagVerdict
 
 AXES = ("roll", "pitch", "yaw")
 MAX_POINTS = 8000  # per curve: a ~1000-pixel-wide panel shows no more, and long logs plot fast
@@ -180,12 +180,10 @@ def spans(t_s: np.ndarray, on: np.ndarray) -> list[tuple[float, float]]:
 def _shade_lapses(ax, t_s: np.ndarray, status: np.ndarray) -> None:
     """Behind the attitude panels: where the receiver stopped aiding after it had begun, and
     where the magnetometer was found disturbed or rejected."""
-    aiding = (status & STATUS_GNSS_AIDING) != 0
-    lost = np.logical_or.accumulate(aiding) & ~aiding
-    verdict = status >> STATUS_MAG_SHIFT
-    magnetometer = (verdict == MagVerdict.DISTURBED) | (verdict == MagVerdict.REJECTED)
-    lapses = ((lost, "C1", "GNSS aiding lost"), (magnetometer, "0.5", "magnetometer disturbed or rejected"))
-    for on, color, label in lapses:
+    found = aided.lapses(status)
+    shaded = ((found.gnss_lost, "C1", "GNSS aiding lost"),
+              (found.magnetometer_disturbed | found.magnetometer_rejected, "0.5", "magnetometer disturbed or rejected"))
+    for on, color, label in shaded:
         for k, (a, b) in enumerate(spans(t_s, on)):
             for j, panel in enumerate(ax):
                 panel.axvspan(a, b, color=color, alpha=0.15, lw=0, label=label if j == 0 and k == 0 else None)

@@ -325,13 +325,10 @@ class StreamReplay:
         return *out, res.vel_n_m_s, res.accel_bias_m_s2, verdict, innovation, res.status
 
     def _stretches(self, run: _Run, t: NDArray[np.int64], status: NDArray[np.int8]) -> None:
-        aiding = (status & aided.STATUS_GNSS_AIDING) != 0
-        started = np.logical_or.accumulate(aiding) | run.aiding_started
-        run.aiding_started = bool(started[-1])
-        verdict = status >> aided.STATUS_MAG_SHIFT
-        self._intervals["gnss_lost"].add(t, started & ~aiding)
-        self._intervals["magnetometer_disturbed"].add(t, verdict == aided.MagVerdict.DISTURBED)
-        self._intervals["magnetometer_rejected"].add(t, verdict == aided.MagVerdict.REJECTED)
+        found = aided.lapses(status, run.aiding_started)
+        run.aiding_started = found.aiding_started
+        for name, stretch in self._intervals.items():
+            stretch.add(t, getattr(found, name))
 
     def _references(self, chunk: contents.DecodedChunk) -> None:
         sysid = self.setup.sysid
