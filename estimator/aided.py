@@ -89,7 +89,11 @@ class AidedParams:
     gnss_timeout_s: without an accepted fix this long, the filter goes unaided.
     max_fix_age_s: the state history kept for late fixes; an older fix is dropped as stale.
     mag_rate_hz: heading updates per second at most.
-    mag_heading_sigma_deg: 1σ of one heading measurement.
+    mag_heading_sigma_deg: 1σ of one heading measurement, and in quadrature the turn rate about
+        the vertical times ``mag_age_s``, the spread of the field's age against the IMU sample it
+        comes with: a compass sampled slower than the IMU is read as a field held over several
+        samples (10 Hz: up to 0.1 s old), a telemetry stream may send it later still, and a turn
+        rotates the vehicle away from the attitude it was measured at.
     mag_norm_th, mag_dip_th_deg: a field whose norm differs from the reference by more than
         this fraction, or its dip by more than this, is disturbed and not used.
     mag_gate_sigmas: heading innovation gate; ``mag_reset_s``: rejected this long in a row,
@@ -125,6 +129,7 @@ class AidedParams:
     max_fix_age_s: float = 0.6
     mag_rate_hz: float = 10.0
     mag_heading_sigma_deg: float = 10.0
+    mag_age_s: float = 0.2
     mag_norm_th: float = 0.15
     mag_dip_th_deg: float = 8.0
     mag_gate_sigmas: float = 5.0
@@ -162,6 +167,16 @@ class MagVerdict(IntEnum):
 # position; bits 1–2 the latest :class:`MagVerdict`.
 STATUS_GNSS_AIDING = 1
 STATUS_MAG_SHIFT = 1
+
+
+# The attitude error's covariance per sample, (N, 6): the entries (row, column) of P's δθ block
+# (NED, rad²) in this order.
+ATTITUDE_COV = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+
+
+def attitude_cov(P: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The :data:`ATTITUDE_COV` row (6,) of a covariance P (15, 15)."""
+    return np.array([P[i, j] for i, j in ATTITUDE_COV])
 
 
 def status(gnss_aiding: bool, mag_verdict: int) -> int:
@@ -374,7 +389,8 @@ class AidedFilter:
         if self.epoch_dt >= p.cov_epoch_s:
             self._end_epoch()
             if self.use_mag and mag is not None:
-                self._magnetometer(np.asarray(mag, dtype=float))
+                turn = float(quat.rotate(self.q, gyro - self.bg)[2])
+                self._magnetometer(np.asarray(mag, dtype=float), turn)
 
     def _go_unaided(self) -> None:
         self._predict()
@@ -609,7 +625,8 @@ class AidedFilter:
         self.P[:, POS] = 0.0
         self.P[POS, POS] = np.diag(np.square(sig_pos))
 
-    def _magnetometer(self, m_b: NDArray[np.float64]) -> None:
+    def _magnetometer(self, m_b: NDArray[np.float64], turn_rad_s: float) -> None:
+        """A heading update from the field ``m_b``, the vehicle turning about the vertical at ``turn_rad_s``."""
         p = self.params
         if not (np.all(np.isfinite(m_b)) and np.any(m_b)):
             return
@@ -634,7 +651,7 @@ class AidedFilter:
             self.heading_known = True
             self.diag.mag_verdict = MagVerdict.USED
             return
-        r = (p.mag_heading_sigma_deg * DEG) ** 2
+        r = (p.mag_heading_sigma_deg * DEG) ** 2 + (turn_rad_s * p.mag_age_s) ** 2
         s = self.P[2, 2] + r
         self.diag.heading_innovation_rad = y
         if y * y > p.mag_gate_sigmas**2 * s:

@@ -40,6 +40,8 @@ _N_SCALARS = 25  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'
 MAG_USED, MAG_DISTURBED, MAG_REJECTED = (float(aided.MagVerdict.USED), float(aided.MagVerdict.DISTURBED),
                                          float(aided.MagVerdict.REJECTED))
 STATUS_GNSS_AIDING, STATUS_MAG_SHIFT = aided.STATUS_GNSS_AIDING, aided.STATUS_MAG_SHIFT
+_COV_ROW, _COV_COL = (np.array([i for i, _ in aided.ATTITUDE_COV], np.int64),
+                      np.array([j for _, j in aided.ATTITUDE_COV], np.int64))
 _PARAMS = tuple(f.name for f in dataclasses.fields(aided.AidedParams))
 _P = {name: i for i, name in enumerate(_PARAMS)}
 _COUNTS = tuple(f.name for f in dataclasses.fields(aided.AidedCounts))
@@ -59,7 +61,7 @@ P_GATE, P_RESET, P_TIMEOUT, P_AGE = (_P["gnss_gate_sigmas"], _P["gnss_reset_s"],
 P_MAG_RATE, P_MAG_SIGMA, P_MAG_NORM, P_MAG_DIP, P_MAG_GATE, P_MAG_RESET = (
     _P["mag_rate_hz"], _P["mag_heading_sigma_deg"], _P["mag_norm_th"], _P["mag_dip_th_deg"], _P["mag_gate_sigmas"],
     _P["mag_reset_s"])
-P_TILT_SIGMA, P_TILT_CORR = _P["tilt_accel_sigma_m_s2"], _P["tilt_corr_s"]
+P_TILT_SIGMA, P_TILT_CORR, P_MAG_AGE = _P["tilt_accel_sigma_m_s2"], _P["tilt_corr_s"], _P["mag_age_s"]
 V_USED, V_PARTIAL, V_GATED, V_NO_FIX, V_STALE, V_RESTART, V_REPEATED = (
     int(aided.FixVerdict.USED), int(aided.FixVerdict.PARTIAL), int(aided.FixVerdict.GATED),
     int(aided.FixVerdict.NO_FIX), int(aided.FixVerdict.STALE), int(aided.FixVerdict.RESTART),
@@ -415,7 +417,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
 
 
 @numba.njit(cache=True, nogil=True)
-def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, hist, hs, dx, h, ph, kk):  # pragma: no cover - compiled
+def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, hist, hs, dx, h, ph, kk):  # pragma: no cover - compiled
     """A heading update from the field (aided.AidedFilter._magnetometer)."""
     if not (math.isfinite(m0) and math.isfinite(m1) and math.isfinite(m2)) or (m0 == 0.0 and m1 == 0.0 and m2 == 0.0):
         return
@@ -442,7 +444,7 @@ def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, hist, hs, dx, h, ph, kk):
         sc[_S_HEADING] = 1.0
         sc[_S_MAG_VERDICT] = MAG_USED
         return
-    r = (prm[P_MAG_SIGMA] * DEG) ** 2
+    r = (prm[P_MAG_SIGMA] * DEG) ** 2 + (turn * prm[P_MAG_AGE]) ** 2
     s = P[2, 2] + r
     if y * y > prm[P_MAG_GATE] ** 2 * s:
         if sc[_S_MAG_REJECT] != sc[_S_MAG_REJECT]:
@@ -484,10 +486,10 @@ def _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk):  # pragma
 @numba.njit(cache=True, nogil=True)
 def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs, f_t, f_arr, f_usable, f_rcv,
             f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc, field_at, q_out, bias_out, vel_out, ba_out,
-            status_out, rec_out):  # pragma: no cover - compiled
+            status_out, cov_out, rec_out):  # pragma: no cover - compiled
     """AidedFilter.update + fix over N samples; returns how many fixes were taken (their records
-    in ``rec_out``'s first rows); q_nb, gyro bias, velocity, accelerometer bias and status
-    (aided.status) after each sample."""
+    in ``rec_out``'s first rows); q_nb, gyro bias, velocity, accelerometer bias, status
+    (aided.status) and the attitude error's covariance (aided.ATTITUDE_COV layout) after each sample."""
     R = np.empty((3, 3))
     work = np.empty((15, 15))
     dx = np.empty(15)
@@ -553,7 +555,8 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs,
             if sc[_S_AIDED] == 0.0:
                 _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk)
             if use_mag:
-                _magnetometer(nom, P, sc, counts, prm, mag[k, 0], mag[k, 1], mag[k, 2], hist, hs, dx, h, ph, kk)
+                turn = _rotate(q, gyro[k, 0] - nom[10], gyro[k, 1] - nom[11], gyro[k, 2] - nom[12])[2]
+                _magnetometer(nom, P, sc, counts, prm, mag[k, 0], mag[k, 1], mag[k, 2], turn, hist, hs, dx, h, ph, kk)
         while j < n_fix and f_arr[j] < t[k]:
             _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc,
                  f_sacc, j, field_at, rec_out[j], R, work, dx, h, ph, kk)
@@ -566,6 +569,8 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs,
             ba_out[k, i] = nom[13 + i]
         aiding = STATUS_GNSS_AIDING if sc[_S_AIDED] != 0.0 else 0
         status_out[k] = aiding | (int(sc[_S_MAG_VERDICT]) << STATUS_MAG_SHIFT)
+        for i in range(6):
+            cov_out[k, i] = P[_COV_ROW[i], _COV_COL[i]]
     return j
 
 
@@ -657,16 +662,17 @@ class AidedState:
     def run_into(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
                  mag: NDArray[np.float64], dt: NDArray[np.float64], q_out: NDArray[np.float64],
                  bias_out: NDArray[np.float64], vel_out: NDArray[np.float64],
-                 accel_bias_out: NDArray[np.float64], status_out: NDArray[np.int8]) -> aided.GnssEvents:
+                 accel_bias_out: NDArray[np.float64], status_out: NDArray[np.int8],
+                 cov_out: NDArray[np.float64]) -> aided.GnssEvents:
         """M samples (C-contiguous rows) → q_nb (M, 4), the gyro bias, velocity and accelerometer
-        bias (M, 3) and the status (M,) (:func:`aided.status`), in place; returns what became of
-        the fixes taken."""
+        bias (M, 3), the status (M,) (:func:`aided.status`) and the attitude covariance (M, 6)
+        (:data:`aided.ATTITUDE_COV`), in place; returns what became of the fixes taken."""
         queue = self._queue
         n = len(queue[0])
         records = np.full((n, aided.FIX_RECORD), np.nan) if n else _NO_RECORDS
         taken = _kernel(t, gyro, accel, mag, self.use_mag, dt, self.prm, self.nom, self.P, self.sc, self.counts_array,
                         self.hist, self.hs, *queue, self._field_at, q_out, bias_out, vel_out, accel_bias_out,
-                        status_out, records)
+                        status_out, cov_out, records)
         if not taken:
             return _NO_EVENTS
         events = aided.GnssEvents.of(self._queued.take(slice(0, taken)), records[:taken])

@@ -339,10 +339,12 @@ class AttitudeEstimator:
             result.accel_bias_m_s2 = np.full((n, 3), np.nan)
             result.gnss_events = aided.GnssEvents.concatenate([])
             result.status = np.zeros(n, np.int8)
+            result.attitude_cov = np.full((n, 6), np.nan)
             if k < n:
                 result.vel_n_m_s[k:] = self._phase2.vel_n_m_s
                 result.accel_bias_m_s2[k:] = self._phase2.accel_bias_m_s2
                 result.status[k:] = self._phase2.status
+                result.attitude_cov[k:] = self._phase2.attitude_cov
                 result.gnss_events = self._phase2.events
         return result
 
@@ -570,10 +572,12 @@ class _AidedPhase2:
         self._pending: list[GnssFixes] = []  # fixes received while fused, from the first usable one on
         self._no_fix_while_fused = 0
         # The last run_into's extra outputs: velocity, accelerometer bias (M, 3; NaN while fused), the
-        # status (M,; aided.status, 0 while fused), fix events.
+        # status (M,; aided.status, 0 while fused), the attitude covariance (M, 6; aided.ATTITUDE_COV,
+        # NaN while fused), fix events.
         self.vel_n_m_s = np.zeros((0, 3))
         self.accel_bias_m_s2 = np.zeros((0, 3))
         self.status = np.zeros(0, np.int8)
+        self.attitude_cov = np.zeros((0, 6))
         self.events = aided.GnssEvents.concatenate([])
 
     @property
@@ -619,6 +623,7 @@ class _AidedPhase2:
         self.vel_n_m_s = vel = np.full((n, 3), np.nan)
         self.accel_bias_m_s2 = ba = np.full((n, 3), np.nan)
         self.status = st = np.zeros(n, np.int8)  # aided.status; 0 while the fused filter runs
+        self.attitude_cov = cov = np.full((n, 6), np.nan)
         events = []
         if self._aided is None:
             cut = self._handover_row(t)
@@ -628,7 +633,7 @@ class _AidedPhase2:
                 self._hand_over(int(t[cut]), q[cut], bias[cut])
         if k < n:
             events.append(self._run_aided(t[k:], gyro[k:], accel[k:], mag[k:], dt[k:], q[k:], bias[k:], vel[k:],
-                                          ba[k:], st[k:]))
+                                          ba[k:], st[k:], cov[k:]))
         self.events = aided.GnssEvents.concatenate(events)
         if self._compiled:
             self._kalman.run_into(gyro - bias, dt, rate, innov)
@@ -677,9 +682,9 @@ class _AidedPhase2:
                 self._aided.receive(part)
             self._pending = []
 
-    def _run_aided(self, t, gyro, accel, mag, dt, q, bias, vel, ba, st) -> aided.GnssEvents:
+    def _run_aided(self, t, gyro, accel, mag, dt, q, bias, vel, ba, st, cov) -> aided.GnssEvents:
         if self._compiled:
-            return self._aided.run_into(t, gyro, accel, mag, dt, q, bias, vel, ba, st)
+            return self._aided.run_into(t, gyro, accel, mag, dt, q, bias, vel, ba, st, cov)
         f = self._aided
         fixes = GnssFixes.concatenate(self._pending)
         records = []
@@ -689,6 +694,7 @@ class _AidedPhase2:
             while len(records) < len(fixes) and fixes.t_arrival_usec[len(records)] < t[i]:
                 records.append(f.fix(fixes, len(records)))
             q[i], bias[i], vel[i], ba[i], st[i] = f.q, f.bg, f.v, f.ba, f.diag.status
+            cov[i] = aided.attitude_cov(f.P)
         j = len(records)
         self._pending = [fixes.take(slice(j, None))] if j < len(fixes) else []
         return aided.GnssEvents.of(fixes.take(slice(0, j)), np.array(records).reshape(-1, aided.FIX_RECORD))
@@ -746,6 +752,8 @@ class BatchResult:
     accel_bias_m_s2: NDArray[np.float64] | None = None
     gnss_events: aided.GnssEvents | None = None
     status: NDArray[np.int8] | None = None  # (N,) aided.status: GNSS aiding, the magnetometer's verdict
+    # (N, 6) the attitude error's covariance (aided.ATTITUDE_COV; rad², NED), NaN while fused
+    attitude_cov: NDArray[np.float64] | None = None
 
 
 def estimate_batch(

@@ -26,8 +26,9 @@ topic                  schema                   content
 
 In aided mode ``/diagnostics`` also carries the velocity ``vel_n_m_s`` (NED) and the
 accelerometer bias ``accel_bias_m_s2`` (null before aiding starts), whether the receiver aids
-velocity and position at that sample (``gnss_aiding``) and the latest magnetometer check's
-verdict (``magnetometer``: none, used, disturbed, rejected).
+velocity and position at that sample (``gnss_aiding``), the latest magnetometer check's
+verdict (``magnetometer``: none, used, disturbed, rejected) and the filter's 1σ of roll, pitch
+and yaw (``sigma_deg``, null before aiding starts).
 
 The first vehicle (system id) recorded gets these topics; any other vehicle gets them under
 ``/sysN`` (``/sys2/imu``, ...) with child frames ``body_frd_sysN`` and
@@ -105,6 +106,9 @@ DIAGNOSTICS = {
                                        "before the first, and after an outage's timeout until the next)"},
         "magnetometer": {"type": "string", "enum": ["none", "used", "disturbed", "rejected"],
                          "description": "aided mode: the latest magnetometer check's verdict"},
+        "sigma_deg": {"type": ["array", "null"], "items": {"type": "number"},
+                      "description": "aided mode: the filter's 1σ of roll, pitch and yaw (deg); null before "
+                                     "aiding starts"},
     },
 }
 _NULLABLE_TRIPLE = {"type": ["array", "null"], "items": {"type": ["number", "null"]}, "minItems": 3, "maxItems": 3}
@@ -258,18 +262,20 @@ class McapRecorder:
 
     def diagnostics(self, sysid: int, t_usec: int, aligned: bool, bias_rad_s: Sequence[float],
                     innovation_rad_s: Sequence[float], rate_rad_s: Sequence[float],
-                    navigation: tuple[Sequence[float], Sequence[float], int] | None = None) -> None:
+                    navigation: tuple[Sequence[float], Sequence[float], int, Sequence[float]] | None = None
+                    ) -> None:
         """The estimator's state after the sample stamped ``t_usec``; ``navigation`` (aided mode):
-        velocity NED (m/s) and accelerometer bias (m/s²), NaN before aiding starts, and the
-        sample's status (estimator.aided.status)."""
+        velocity NED (m/s) and accelerometer bias (m/s²), NaN before aiding starts, the sample's
+        status (estimator.aided.status) and the 1σ of roll, pitch and yaw (deg, NaN before aiding)."""
         doc = {"timestamp": _stamp(t_usec), "sysid": sysid, "aligned": bool(aligned),
                "bias_rad_s": _floats(bias_rad_s), "innovation_rad_s": _floats(innovation_rad_s),
                "rate_rad_s": _floats(rate_rad_s)}
         if navigation is not None:
-            vel, accel_bias, status = navigation
+            vel, accel_bias, status, sigma_deg = navigation
             doc["vel_n_m_s"], doc["accel_bias_m_s2"] = json_triple(vel), json_triple(accel_bias)
             aiding, verdict = aided.split_status(status)
             doc["gnss_aiding"], doc["magnetometer"] = bool(aiding), MAG_VERDICTS[int(verdict)]
+            doc["sigma_deg"] = json_triple(sigma_deg)
         self._add(sysid, "/diagnostics", t_usec, doc)
 
     def gnss_fix(self, sysid: int, t_usec: int, verdict: int, pos_innovation_m: Sequence[float],

@@ -26,6 +26,7 @@ class StreamInfo:
     sysid: int
     imu: str  # the IMU source's name, e.g. "raw_imu", "imu0"
     has_mag: bool
+    has_sigma: bool = False  # the chunks carry sigma_rad (aided mode)
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,8 @@ class EstimateChunk:
     gnss_innovation: NDArray[np.float64] | None = None
     # estimator.aided.status of each sample: the receiver aiding, the magnetometer check's verdict
     aided_status: NDArray[np.int8] | None = None
+    # 1σ of roll, pitch and yaw (N, 3) rad from the filter's covariance, NaN before aiding starts
+    sigma_rad: NDArray[np.float64] | None = None
 
     def __len__(self) -> int:
         return int(self.t_usec.size)
@@ -130,6 +133,7 @@ class Collected:
     gnss_verdict: NDArray[np.int64] | None = None
     gnss_innovation: NDArray[np.float64] | None = None
     aided_status: NDArray[np.int8] | None = None
+    sigma_rad: NDArray[np.float64] | None = None
 
     @property
     def sysid(self) -> int:
@@ -148,7 +152,7 @@ _ESTIMATE_FIELDS = tuple(f.name for f in fields(EstimateChunk))
 _EMPTY_SHAPES = {"t_usec": ((0,), np.int64), "record_index": ((0,), np.int64), "q_nb": ((0, 4), np.float64),
                  "aligned": ((0,), np.bool_), "gnss_verdict": ((0,), np.int64), "gnss_innovation": ((0, 6), np.float64),
                  "aided_status": ((0,), np.int8)}
-_AIDED_FIELDS = ("vel_n_m_s", "accel_bias_m_s2", "gnss_verdict", "gnss_innovation", "aided_status")
+_AIDED_FIELDS = ("vel_n_m_s", "accel_bias_m_s2", "gnss_verdict", "gnss_innovation", "aided_status", "sigma_rad")
 
 
 @dataclass

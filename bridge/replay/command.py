@@ -115,6 +115,10 @@ def format_summary(s: dict) -> str:
         lines.append(f"  lapses     GNSS aiding lost {lost['intervals']}× ({lost['seconds']} s in all) after it began; "
                      f"magnetometer disturbed {disturbed['intervals']}× ({disturbed['seconds']} s), "
                      f"rejected {rejected['intervals']}× ({rejected['seconds']} s)")
+        sig = g["sigma_median_deg"]
+        if sig["samples"]:
+            lines.append(f"  σ          median 1σ roll {sig['roll']}°, pitch {sig['pitch']}°, yaw {sig['yaw']}° "
+                         f"({sig['samples']} samples with the filter's covariance; CSV sigma_*_deg)")
     for k, run in enumerate(s["runs"]):
         label = f"  run {k + 1}    " if len(s["runs"]) > 1 else "  alignment  "
         if not run["aligned"]:

@@ -264,7 +264,10 @@ def format_rows(table, kinds, precs, out, row_end, fallback):  # pragma: no cove
                 pos += 1
             x = table[r, c]
             kind = kinds[c]
-            if kind == 0:
+            if x != x and (kind == 1 or kind == 2):  # NaN: '%f' and '%g' both print "nan"
+                out[pos], out[pos + 1], out[pos + 2] = 110, 97, 110
+                pos += 3
+            elif kind == 0:
                 if not abs(x) < 9e18:  # also NaN
                     ok = False
                     break

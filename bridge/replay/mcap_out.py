@@ -117,7 +117,7 @@ class SampleMessages:
         self.diagnostics = (head + f'"aligned": %s, "bias_rad_s": {triple}, "innovation_rad_s": {triple}, '
                             f'"rate_rad_s": {triple}}}')
         self.diagnostics_aided = (self.diagnostics[:-1] + ', "vel_n_m_s": %s, "accel_bias_m_s2": %s, '
-                                  '"gnss_aiding": %s, "magnetometer": "%s"}')
+                                  '"gnss_aiding": %s, "magnetometer": "%s", "sigma_deg": %s}')
         self.gnss = head + '"verdict": "%s", "pos_innovation_m": %s, "vel_innovation_m_s": %s}'
 
     def gnss_fixes(self, c: EstimateChunk) -> tuple[NDArray[np.int64], list[int], list[bytes]]:
@@ -147,7 +147,8 @@ class SampleMessages:
             aiding = ["true" if a else "false" for a in aiding.tolist()]
             magnetometer = [MAG_VERDICTS[v] for v in verdict.tolist()]
             diagnostics = _fill(self.diagnostics_aided, sec, nsec, aligned, *d, _triples(c.vel_n_m_s, True),
-                                _triples(c.accel_bias_m_s2, True), aiding, magnetometer)
+                                _triples(c.accel_bias_m_s2, True), aiding, magnetometer,
+                                _triples(np.rad2deg(c.sigma_rad), True))
         else:
             diagnostics = _fill(self.diagnostics, sec, nsec, aligned, *d)
         return t_ns, [

@@ -35,6 +35,9 @@ from estimator import quaternion as quat
 
 CSV_HEADER = "time_usec,qw,qx,qy,qz,roll_deg,pitch_deg,yaw_deg,p_rad_s,q_rad_s,r_rad_s"
 CSV_FORMAT = "%d," + ",".join(["%.9f"] * 4) + "," + ",".join(["%.6f"] * 3) + "," + ",".join(["%.9g"] * 3)
+# aided mode: the filter's 1σ of the Euler angles after the columns above ("nan" before aiding starts)
+CSV_SIGMA_HEADER = ",sigma_roll_deg,sigma_pitch_deg,sigma_yaw_deg"
+CSV_SIGMA_FORMAT = ",%.4f,%.4f,%.4f"
 OUTPUT_FORMATS = (".csv", ".tlog", ".mcap")
 SOURCE_CHUNK_BYTES = 4 << 20  # how much of the input tlog the annotated copy reads at a time
 _TS_LEN = 8
@@ -44,10 +47,14 @@ _TS_LEN = 8
 
 
 def csv_rows(chunk: EstimateChunk) -> NDArray[np.float64]:
-    """The CSV table of a chunk (N, 11): time (µs, as float64: exact below 2⁵³ µs, 285 years of
-    boot time), q_nb (w, x, y, z), ZYX Euler (deg), filtered rates (rad/s)."""
+    """The CSV table of a chunk (N, 11; with σ, N, 14): time (µs, as float64: exact below 2⁵³ µs,
+    285 years of boot time), q_nb (w, x, y, z), ZYX Euler (deg), filtered rates (rad/s), and in
+    aided mode the 1σ of roll, pitch and yaw (deg)."""
     roll, pitch, yaw = (np.rad2deg(a) for a in quat.to_euler(chunk.q_nb))
-    return np.column_stack([chunk.t_usec.astype(float), chunk.q_nb, roll, pitch, yaw, chunk.rate_rad_s])
+    columns = [chunk.t_usec.astype(float), chunk.q_nb, roll, pitch, yaw, chunk.rate_rad_s]
+    if chunk.sigma_rad is not None:
+        columns.append(np.rad2deg(chunk.sigma_rad))
+    return np.column_stack(columns)
 
 
 class CsvSink:
@@ -60,11 +67,12 @@ class CsvSink:
 
     def start(self, info: StreamInfo) -> None:
         self._out = OutputFile(self.path)
-        self._out.write((CSV_HEADER + "\n").encode("ascii"))
+        self._format = CSV_FORMAT + (CSV_SIGMA_FORMAT if info.has_sigma else "")
+        self._out.write((CSV_HEADER + (CSV_SIGMA_HEADER if info.has_sigma else "") + "\n").encode("ascii"))
 
     def estimates(self, chunk: EstimateChunk) -> None:
         if len(chunk):
-            self._out.write_all(csvfast.table_blocks(csv_rows(chunk), CSV_FORMAT))
+            self._out.write_all(csvfast.table_blocks(csv_rows(chunk), self._format))
 
     def references(self, name: str, chunk: ReferenceChunk) -> None:
         pass

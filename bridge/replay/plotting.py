@@ -94,7 +94,8 @@ class PlotSink:
 
     def estimates(self, chunk: EstimateChunk) -> None:
         if len(chunk):
-            self._samples.add(chunk.t_usec, chunk.q_nb, chunk.gyro_rad_s, chunk.rate_rad_s, chunk.bias_rad_s)
+            sigma = chunk.sigma_rad if chunk.sigma_rad is not None else np.full((len(chunk), 3), np.nan)
+            self._samples.add(chunk.t_usec, chunk.q_nb, chunk.gyro_rad_s, chunk.rate_rad_s, chunk.bias_rad_s, sigma)
             if chunk.aided:
                 self._nav.add(chunk.t_usec, chunk.vel_n_m_s, chunk.accel_bias_m_s2, chunk.aided_status)
                 taken = chunk.gnss_verdict >= 0
@@ -116,15 +117,16 @@ class PlotSink:
 def draw(path: str, samples: tuple[np.ndarray, ...] | None, refs: dict[str, tuple[np.ndarray, ...] | None],
          summary: dict, *, dpi: int = 80, nav: tuple[np.ndarray, ...] | None = None,
          fixes: tuple[np.ndarray, ...] | None = None) -> None:
-    """Draw and save the figure. ``samples``: (t µs, q_nb, gyro, rate, bias rad/s) rows or None;
+    """Draw and save the figure. ``samples``: (t µs, q_nb, gyro, rate, bias rad/s, the attitude's
+    1σ rad (NaN: none) — a ±2σ band around the estimate) rows or None;
     ``refs``: "vehicle" and "truth" (t µs, q_nb) rows or None; aided mode: ``nav`` (t µs, velocity
     NED m/s, accelerometer bias m/s², status (estimator.aided.status)) and ``fixes`` (t µs,
     verdict, innovations (6,)) rows: a fourth row of panels, and the lapses (GNSS aiding lost,
     the magnetometer disturbed or rejected) shaded behind the attitude."""
     plt = load_pyplot()
     if samples is None:
-        samples = (np.zeros(0, np.int64), np.zeros((0, 4)), *(np.zeros((0, 3)),) * 3)
-    t, q, gyro, rate, bias = samples
+        samples = (np.zeros(0, np.int64), np.zeros((0, 4)), *(np.zeros((0, 3)),) * 4)
+    t, q, gyro, rate, bias, sigma = samples
     t0 = int(t[0]) if t.size else 0
     t_s = (t - t0) * 1e-6
     ours = np.rad2deg(np.column_stack(quat.to_euler(q))) if t.size else np.zeros((0, 3))
@@ -134,6 +136,10 @@ def draw(path: str, samples: tuple[np.ndarray, ...] | None, refs: dict[str, tupl
     for j, name in enumerate(AXES):
         a = ax[0, j]
         a.plot(t_s, ours[:, j], lw=1.0, color="C0", label="mavatt")
+        if np.isfinite(sigma[:, j]).any():
+            two = 2.0 * np.rad2deg(sigma[:, j])
+            a.fill_between(t_s, ours[:, j] - two, ours[:, j] + two, color="C0", alpha=0.25, lw=0,
+                           label="±2σ (the filter's)")
         for label, track, color in tracks:
             if track is not None:
                 ref_t, ref_q = track

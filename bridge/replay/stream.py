@@ -32,7 +32,7 @@ from bridge.logs.timeline import Verdict
 from bridge.replay import compare
 from bridge.replay.chunks import EstimateChunk, ReferenceChunk, Sink, StreamInfo
 from calib.model import Calibration
-from estimator import aided
+from estimator import aided, uncertainty
 from estimator.attitude import AlignmentSummary, AttitudeEstimator, EstimatorParams, GyroModel
 from estimator.gnss import GnssFixes
 
@@ -90,6 +90,34 @@ class Intervals:
 
     def as_dict(self) -> dict:
         return {"intervals": self.count, "seconds": round(self.seconds, 2)}
+
+
+class SigmaMedians:
+    """The median 1σ of roll, pitch and yaw over a replay, in bounded memory: a histogram per
+    axis with 200 log-spaced bins a decade from 10⁻⁴° to 10³° (a median within 1.2 %)."""
+
+    EDGES_DEG = np.logspace(-4.0, 3.0, 1401)
+
+    def __init__(self) -> None:
+        self.counts = np.zeros((3, self.EDGES_DEG.size + 1), np.int64)
+
+    def add(self, sigma_rad: NDArray[np.float64]) -> None:
+        known = np.all(np.isfinite(sigma_rad), axis=1)
+        for axis in range(3):
+            bins = np.searchsorted(self.EDGES_DEG, np.degrees(sigma_rad[known, axis]))
+            self.counts[axis] += np.bincount(bins, minlength=self.counts.shape[1])
+
+    def as_dict(self) -> dict:
+        n = int(self.counts[0].sum())
+        out: dict = {"samples": n}
+        for axis, name in enumerate(("roll", "pitch", "yaw")):
+            if not n:
+                out[name] = None
+                continue
+            k = int(np.searchsorted(np.cumsum(self.counts[axis]), (n + 1) // 2))
+            lo, hi = self.EDGES_DEG[max(k - 1, 0)], self.EDGES_DEG[min(k, self.EDGES_DEG.size - 1)]
+            out[name] = float(f"{math.sqrt(lo * hi):.3g}")  # the bin's geometric centre
+        return out
 
 
 @dataclass
@@ -194,10 +222,11 @@ class StreamReplay:
         # magnetometer found disturbed or rejected
         self._intervals = {name: Intervals() for name in ("gnss_lost", "magnetometer_disturbed",
                                                            "magnetometer_rejected")}
+        self._sigma = SigmaMedians()
 
     def run(self) -> dict:
         s = self.setup
-        info = StreamInfo(self.log.path, self.log.format, s.sysid, s.source.name, s.use_mag)
+        info = StreamInfo(self.log.path, self.log.format, s.sysid, s.source.name, s.use_mag, self._aided)
         for sink in self.sinks:
             sink.start(info)
         for chunk in self.log.chunks():
@@ -287,8 +316,8 @@ class StreamReplay:
             q, rate, innov, bias, aligned, *nav = (np.concatenate(p) for p in zip(*pieces, strict=True))
         else:
             q, rate, innov, bias, aligned = np.zeros((0, 4)), *(np.zeros((0, 3)),) * 3, np.zeros(0, bool)
-            nav = ([np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 6)), np.zeros(0, np.int8)]
-                   if self._aided else [])
+            nav = ([np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 6)), np.zeros(0, np.int8),
+                    np.zeros((0, 3))] if self._aided else [])
         return EstimateChunk(t, rec, q, rate, gyro, accel, mag, bias, innov, aligned, *nav)
 
     def _start_run(self, t_usec: int, record: int) -> None:
@@ -322,7 +351,9 @@ class StreamReplay:
             at = np.minimum(np.searchsorted(t, ev.t_arrival_usec, side="right"), t.size - 1)
             verdict[at] = ev.verdict
             innovation[at] = np.column_stack([ev.pos_innovation_m, ev.vel_innovation_m_s])
-        return *out, res.vel_n_m_s, res.accel_bias_m_s2, verdict, innovation, res.status
+        sigma = uncertainty.euler_sigma(res.q_nb, res.attitude_cov)
+        self._sigma.add(sigma)
+        return *out, res.vel_n_m_s, res.accel_bias_m_s2, verdict, innovation, res.status, sigma
 
     def _stretches(self, run: _Run, t: NDArray[np.int64], status: NDArray[np.int8]) -> None:
         found = aided.lapses(status, run.aiding_started)
@@ -394,6 +425,7 @@ class StreamReplay:
                 "fixes_3d": self._gnss_usable,
                 "rate_hz": round(rate, 2) if rate is not None else None, **totals,
                 **{name: stretch.as_dict() for name, stretch in self._intervals.items()},
+                "sigma_median_deg": self._sigma.as_dict(),
                 "declination_deg": round(math.degrees(declinations[-1]), 4) if declinations else None}
 
 

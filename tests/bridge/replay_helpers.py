@@ -78,6 +78,7 @@ def read_mcap(path: Path) -> dict[str, list[tuple[int, dict, str]]]:
 
 
 def read_csv(path: Path) -> np.ndarray:
-    """The CSV's rows as floats (N, 11)."""
+    """The CSV's rows as floats (N, 11; aided mode's σ columns make it 14)."""
     lines = path.read_text().splitlines()
-    return np.array([[float(v) for v in line.split(",")] for line in lines[1:]]).reshape(-1, 11)
+    columns = len(lines[0].split(","))
+    return np.array([[float(v) for v in line.split(",")] for line in lines[1:]]).reshape(-1, columns)

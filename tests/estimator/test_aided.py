@@ -93,6 +93,10 @@ def test_compiled_engine_matches_the_reference() -> None:
     np.testing.assert_allclose(res_c.vel_n_m_s, res_r.vel_n_m_s, rtol=0, atol=1e-7)
     np.testing.assert_allclose(res_c.accel_bias_m_s2, res_r.accel_bias_m_s2, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(res_c.status, res_r.status)
+    fused = np.isnan(res_r.attitude_cov[:, 0])
+    np.testing.assert_array_equal(np.isnan(res_c.attitude_cov[:, 0]), fused)
+    assert fused.any() and not fused.all()
+    np.testing.assert_allclose(res_c.attitude_cov[~fused], res_r.attitude_cov[~fused], rtol=1e-9, atol=1e-15)
     ev_c, ev_r = res_c.gnss_events, res_r.gnss_events
     np.testing.assert_array_equal(ev_c.verdict, ev_r.verdict)
     np.testing.assert_allclose(ev_c.pos_innovation_m, ev_r.pos_innovation_m, rtol=0, atol=1e-7)

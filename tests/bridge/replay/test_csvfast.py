@@ -10,7 +10,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from bridge.replay import csvfast
-from bridge.replay.outputs import CSV_FORMAT
+from bridge.replay.outputs import CSV_FORMAT, CSV_SIGMA_FORMAT
 
 
 def savetxt(table: np.ndarray, fmt: str) -> str:
@@ -35,6 +35,24 @@ def test_random_rows_like_replay() -> None:
     rates = rng.normal(0, 1, (n, 3)) * 10.0 ** rng.integers(-9, 4, (n, 3))
     table = np.column_stack([t.astype(float), q, euler, rates])
     assert fast(table, CSV_FORMAT) == savetxt(table, CSV_FORMAT)
+
+
+def test_sigma_columns_with_nan_stay_compiled() -> None:
+    # aided mode's σ columns: "nan" before aiding starts, written without the Python fallback
+    rng = np.random.default_rng(1)
+    n = 9000
+    base = np.column_stack([np.arange(n, dtype=float), rng.normal(0, 1, (n, 10))])
+    sigma = rng.uniform(0, 5, (n, 3))
+    sigma[: n // 3] = np.nan
+    table = np.column_stack([base, sigma])
+    fmt = CSV_FORMAT + CSV_SIGMA_FORMAT
+    kinds, precs = csvfast.parse_format(fmt)
+    out = np.empty(n * 49 * 14 + 1, np.uint8)
+    row_end = np.empty(n, np.int64)
+    fallback = np.zeros(n, np.bool_)
+    csvfast.format_rows(table, csvfast.compiled_kinds(kinds, precs), precs, out, row_end, fallback)
+    assert not fallback[: n // 3].any()
+    assert fast(table, fmt) == savetxt(table, fmt)
 
 
 TRICKY = [0.0, -0.0, 1.0, -1.0, 0.5, 0.0009765625, -0.0009765625, 1e-12, -1e-12, 0.1, 0.123456789,

@@ -7,12 +7,14 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bridge import declination
 from bridge.logs.tlog import TlogReader, TlogWriter
 from bridge.sim import simulation
 from estimator.aided import AidedParams
+from tests.bridge.replay_helpers import read_csv, read_mcap
 
 GPS_RAW_INT = 24
 
@@ -119,3 +121,31 @@ def test_the_summary_names_the_receiver_messages(fmt: str, receivers: set, name:
     from bridge.replay.stream import gnss_source
 
     assert gnss_source(fmt, receivers) == name
+
+
+def test_sigma_columns_mcap_field_and_summary_agree(sim_log, run_mavatt, tmp_path: Path) -> None:
+    """Aided mode's 1σ: three CSV columns after the usual ones ("nan" before aiding starts), the
+    same numbers in MCAP /diagnostics, their median in the summary; the truth mostly within 2σ."""
+    log = sim_log("gnss_flight", *FLIGHT)
+    csv, mcap = tmp_path / "out.csv", tmp_path / "out.mcap"
+    s = summary(run_mavatt, log, tmp_path, "sigma", "-o", csv, "-o", mcap)
+    header = csv.read_text().splitlines()[0]
+    assert header.endswith(",r_rad_s,sigma_roll_deg,sigma_pitch_deg,sigma_yaw_deg")
+    rows = read_csv(csv)
+    sigma = rows[:, 11:]
+    known = np.isfinite(sigma).all(axis=1)
+    first = int(np.argmax(known))
+    assert first > 0 and known[first:].all() and not known[:first].any()  # NaN until aiding starts, then always
+    start = AidedParams().tilt_sigma_init_deg  # the aided filter's start; then the fixes shrink it
+    assert sigma[first, :2] == pytest.approx([start, start], rel=0.01) and (sigma[-1, :2] < start / 4).all()
+    assert (sigma[known] > 0.0).all()
+    diag = [doc for _, doc, _ in read_mcap(mcap)["/diagnostics"]]
+    assert len(diag) == len(rows)
+    assert all(d["sigma_deg"] is None for d in diag[:first])
+    np.testing.assert_allclose([d["sigma_deg"] for d in diag[first:]], sigma[first:], atol=6e-5)
+    med = s["gnss"]["sigma_median_deg"]
+    assert med["samples"] == int(known.sum())
+    for j, axis in enumerate(("roll", "pitch", "yaw")):
+        assert med[axis] == pytest.approx(float(np.median(sigma[known, j])), rel=0.02)
+    r = run_mavatt("replay", log, "--no-progress")
+    assert f"median 1σ roll {med['roll']}°" in r.out

@@ -196,7 +196,8 @@ def old_mcap(path, est: EstimateChunk, vehicle: ReferenceChunk | None, sysid: in
             rec.attitude(sysid, t, q[k])
             rec.attitude_euler(sysid, t, *euler[k])
             rec.attitude_enu(sysid, t, q[k])
-            nav = (est.vel_n_m_s[k], est.accel_bias_m_s2[k], int(est.aided_status[k])) if est.aided else None
+            nav = ((est.vel_n_m_s[k], est.accel_bias_m_s2[k], int(est.aided_status[k]), np.rad2deg(est.sigma_rad[k]))
+                   if est.aided else None)
             rec.diagnostics(sysid, t, bool(est.aligned[k]), est.bias_rad_s[k], est.innovation_rad_s[k],
                             est.rate_rad_s[k], nav)
             if est.aided and est.gnss_verdict[k] >= 0:
@@ -394,8 +395,10 @@ def with_aided_fields(est: EstimateChunk, seed: int = 5) -> EstimateChunk:
     innov[verdict < 0] = np.nan
     innov[(verdict == 3) | (verdict == 4)] = np.nan
     status = (rng.random(n) < 0.7) | (rng.integers(0, 4, n) << 1)  # aided.status: every flag and verdict
+    sigma = np.abs(rng.normal(0, 0.01, (n, 3)))
+    sigma[: n // 3] = np.nan
     return dataclasses.replace(est, vel_n_m_s=vel, accel_bias_m_s2=ba, gnss_verdict=verdict.astype(np.int64),
-                               gnss_innovation=innov, aided_status=status.astype(np.int8))
+                               gnss_innovation=innov, aided_status=status.astype(np.int8), sigma_rad=sigma)
 
 
 def test_aided_mcap_is_the_recorders_messages_however_cut(tmp_path: Path, flight, monkeypatch) -> None:

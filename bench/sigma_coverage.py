@@ -1,0 +1,73 @@
+"""Is the σ honest? The share of true errors within 2σ, per axis, against the truth.
+
+For each log with a true attitude (ArduPilot SITL's telemetry and onboard logs from
+../shared/data when present, and ``mavatt sim`` flights with a receiver, several seeds),
+replay it as a user would (``mavatt replay LOG --mode aided``) and, on the airborne samples
+where the filter carries a covariance, compare each sample's roll, pitch and yaw error with
+the σ the replay reports (CSV ``sigma_*_deg``). A σ that is honest for Gaussian errors has
+about 95 % of the errors within 2σ; the issue's bar is 90–98 % per axis.
+
+Usage:  python bench/sigma_coverage.py [--seeds 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import flights  # noqa: E402
+
+from bridge.replay import compare  # noqa: E402
+from estimator import uncertainty  # noqa: E402
+
+AXES = ("roll", "pitch", "yaw")
+
+
+def coverage(path: Path, everything_airborne: bool = False) -> dict:
+    """Per axis: the share of |error| ≤ 2σ, the error RMS and the median σ (deg), and the samples."""
+    res = flights.replay_run(path, "aided")
+    ref = res.truth
+    i_est, i_ref = compare.pair_by_time(res.t_usec, np.asarray(ref.t_usec), 3000)
+    keep = (res.aligned[i_est] & np.all(np.isfinite(res.sigma_rad[i_est]), axis=1)
+            & flights.airborne_mask(path, res.t_usec[i_est], res.sysid, everything_airborne))
+    i_est, i_ref = i_est[keep], i_ref[keep]
+    err = np.abs(uncertainty.euler_errors(res.q_nb[i_est], np.asarray(ref.q_nb)[i_ref]))
+    sigma = res.sigma_rad[i_est]
+    return {"inside": np.mean(err <= 2.0 * sigma, axis=0), "rms_deg": np.degrees(np.sqrt(np.mean(err**2, axis=0))),
+            "sigma_deg": np.degrees(np.median(sigma, axis=0)), "samples": int(keep.sum())}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--bias-deg-s", type=float, default=1.5, help="simulated turn-on gyro bias per axis")
+    args = ap.parse_args()
+    rows = []
+    for label, path in flights.REAL_LOGS:
+        if path.exists() and "SITL" in label:
+            rows.append((label, coverage(path)))
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in range(args.seeds):
+            path = flights.sim_flight_log(Path(tmp), seed, args.bias_deg_s)
+            rows.append((f"sim flight 120 s + GNSS, seed {seed}", coverage(path, everything_airborne=True)))
+    print("Causal aided estimate, airborne: share of errors within 2σ (goal 90–98 %), "
+          "error RMS / median σ (deg).\n")
+    print("| flight | samples | " + " | ".join(f"{a} within 2σ" for a in AXES) + " | "
+          + " | ".join(f"{a} RMS / σ" for a in AXES) + " |")
+    print("|---|---|" + "---|" * 6)
+    for label, r in rows:
+        cells = [f"{100 * v:.1f} %" for v in r["inside"]]
+        cells += [f"{e:.2f} / {s:.2f}" for e, s in zip(r["rms_deg"], r["sigma_deg"], strict=True)]
+        print(f"| {label} | {r['samples']} | " + " | ".join(cells) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
