@@ -328,3 +328,27 @@ def test_a_receiver_without_fix_costs_nothing_while_fused() -> None:
     np.testing.assert_array_equal(res.q_nb, fused.q_nb)
     assert est._phase2._pending == []  # nothing kept
     assert est.gnss_counts.fixes_no_fix + est.gnss_fixes_during_alignment == len(no_fix)
+
+
+@pytest.mark.parametrize(("roll_deg", "gyro_body", "turn_deg_s"), [
+    (0.0, (0.0, 0.0, 50.0), 50.0),  # level, turning about the vertical
+    (90.0, (0.0, 50.0, 0.0), 50.0),  # on its side: body y points down, so a pitch rate is a turn
+    (90.0, (0.0, 0.0, 50.0), 0.0),  # on its side: body z is horizontal, no turn
+])
+def test_the_heading_measurement_is_noisier_while_the_vehicle_turns(roll_deg, gyro_body, turn_deg_s) -> None:
+    """The heading update's variance is σ² + (turn rate about the vertical × mag_age_s)²."""
+    p = aided.AidedParams()
+    q0 = quat.from_euler(math.radians(roll_deg), 0.0, 0.0)
+    f = aided.AidedFilter(p)
+    f.start(aided.Start(q0, np.zeros(3), True, True, None, 0.0, True), 0)
+    variances = []
+    update = f._update
+    f._update = lambda rows: (variances.extend(r for h, _, r in rows if isinstance(h, int) and h == 2), update(rows))
+    field_n = np.array([0.2, 0.0, 0.4])
+    gyro = np.radians(gyro_body)
+    g_b = quat.rotate(quat.conjugate(q0), [0.0, 0.0, -9.80665])
+    for k in range(1, 30):
+        f.update(k * 10_000, gyro, g_b, quat.rotate(quat.conjugate(f.q), field_n), 0.01)
+    assert variances
+    expected = math.radians(p.mag_heading_sigma_deg) ** 2 + (math.radians(turn_deg_s) * p.mag_age_s) ** 2
+    np.testing.assert_allclose(variances, expected, rtol=1e-6, atol=1e-12)
