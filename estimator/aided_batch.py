@@ -27,8 +27,9 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from estimator import aided
+from estimator import aided, smoother
 from estimator.gnss import WGS84_A_M, WGS84_E2, GnssFixes
+from estimator.smoother import RN_CUT, RN_T, open_epoch, record_injection, record_update
 
 HISTORY = aided.HISTORY_MAX
 
@@ -142,9 +143,13 @@ def phi_left(M, R, dv, T, aided):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _predict(nom, P, sc, prm, R, work):  # pragma: no cover - compiled
-    """Φ·P·Φᵀ + Q over the epoch since the last prediction (aided.AidedFilter._predict)."""
+def _predict(nom, P, sc, prm, R, work, ep, rn):  # pragma: no cover - compiled
+    """Φ·P·Φᵀ + Q over the epoch since the last prediction (aided.AidedFilter._predict); recorded
+    for the smoother when ``ep`` has rows (also without a prediction after a cut)."""
     T = sc[_S_EPOCH_DT]
+    if ep.shape[0] > 0 and (T > 0.0 or rn[RN_CUT] != 0.0):
+        _dcm(nom[0:4], R)
+        open_epoch(ep, rn, max(T, 0.0), sc[_S_AIDED], R, sc[_S_DV:_S_DV + 3], P)
     if T <= 0.0:
         return
     aided = sc[_S_AIDED] != 0.0
@@ -172,9 +177,10 @@ def _predict(nom, P, sc, prm, R, work):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _scalar(P, dx, h, idx, y, r, ph, k):  # pragma: no cover - compiled
+def _scalar(P, dx, h, idx, y, r, ph, k, ep, up, rn):  # pragma: no cover - compiled
     """One scalar measurement of the sequence (aided.AidedFilter._update): h a row (15,), or the
-    state ``idx`` ≥ 0 alone. Updates the error state dx and P in place (expanded Joseph form)."""
+    state ``idx`` ≥ 0 alone. Updates the error state dx and P in place (expanded Joseph form);
+    recorded for the smoother when ``ep`` has rows."""
     n = 15
     if idx >= 0:
         for i in range(n):
@@ -195,6 +201,9 @@ def _scalar(P, dx, h, idx, y, r, ph, k):  # pragma: no cover - compiled
     innovation = y - hdx
     for i in range(n):
         k[i] = ph[i] / s
+    if ep.shape[0] > 0:
+        record_update(ep, up, rn, P, idx, h, s, innovation, k)
+    for i in range(n):
         dx[i] += k[i] * innovation
     for i in range(n):
         for j in range(i, n):
@@ -204,8 +213,10 @@ def _scalar(P, dx, h, idx, y, r, ph, k):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _inject(nom, dx, prm, hist, hs):  # pragma: no cover - compiled
+def _inject(nom, dx, prm, hist, hs, ep, rn):  # pragma: no cover - compiled
     """Fold the error state into the nominal state (aided.AidedFilter._inject), the history too."""
+    if ep.shape[0] > 0:
+        record_injection(ep, rn, dx[0], dx[1], dx[2])
     _left_rotate(nom[0:4], dx[0], dx[1], dx[2])
     for i in range(3):
         nom[4 + i] += dx[3 + i]
@@ -267,26 +278,27 @@ def _sigma(reported, floor, default):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _set_declination(nom, sc, declination):  # pragma: no cover - compiled
+def _set_declination(nom, sc, declination, rn):  # pragma: no cover - compiled
+    rn[RN_CUT] = 1.0  # the heading jumps: the smoother does not reach across
     _left_rotate(nom[0:4], 0.0, 0.0, declination - sc[_S_DECL])
     sc[_S_DECL] = declination
     sc[_S_DECL_KNOWN] = 1.0
 
 
 @numba.njit(cache=True, nogil=True)
-def _apply_field(nom, sc):  # pragma: no cover - compiled
+def _apply_field(nom, sc, rn):  # pragma: no cover - compiled
     """The earth field looked up for the placing fix (aided.AidedFilter.place): expected dip and,
     unless given, the declination."""
     sc[_S_FIELD_KNOWN] = 1.0
     if sc[_S_PLACE_DIP] == sc[_S_PLACE_DIP]:
         sc[_S_DIP] = sc[_S_PLACE_DIP]
     if sc[_S_DECL_KNOWN] == 0.0 and sc[_S_PLACE_DECL] == sc[_S_PLACE_DECL]:
-        _set_declination(nom, sc, sc[_S_PLACE_DECL])
+        _set_declination(nom, sc, sc[_S_PLACE_DECL], rn)
 
 
 @numba.njit(cache=True, nogil=True)
 def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc,
-         j, field_at, rec, R, work, dx, h, ph, kk):  # pragma: no cover - compiled
+         j, field_at, rec, R, work, dx, h, ph, kk, ep, up, rn):  # pragma: no cover - compiled
     """Receiver fix j (aided.AidedFilter.fix); ``field_at`` is the placing fix's index (−1: none here);
     its record (aided.FIX_RECORD, NaN-filled) goes to ``rec``."""
     if not f_usable[j]:
@@ -303,7 +315,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
     if sc[_S_ORIGIN] != sc[_S_ORIGIN]:  # the first usable fix is the origin of the local position
         sc[_S_ORIGIN], sc[_S_ORIGIN + 1], sc[_S_ORIGIN + 2] = lat, lon, alt
     if j == field_at:
-        _apply_field(nom, sc)
+        _apply_field(nom, sc, rn)
     # the state at the fix's own time, from the history
     size = hist.shape[0]
     t_fix = float(f_t[j])
@@ -334,7 +346,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
     sig_v = _sigma(f_vacc[j], prm[P_ALT_FLOOR], prm[P_ALT_DEF])
     sig_vel = _sigma(f_sacc[j], prm[P_VEL_FLOOR], prm[P_VEL_DEF])
     now = sc[_S_T]
-    _predict(nom, P, sc, prm, R, work)
+    _predict(nom, P, sc, prm, R, work, ep, rn)
     r_pos = np.array([sig_h * sig_h, sig_h * sig_h, sig_v * sig_v])
     if sc[_S_AIDED] == 0.0:  # restart: velocity and position from the fix
         rec[0] = V_RESTART
@@ -358,6 +370,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
             P[3 + i, 3 + i] = sv * sv
             P[6 + i, 6 + i] = r_pos[i]
         sc[_S_AIDED] = 1.0
+        rn[RN_CUT] = 1.0
         counts[C_RESTARTS] += 1
         sc[_S_LAST_ACCEPT] = now
         counts[C_USED] += 1
@@ -395,6 +408,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
             P[6 + i, 6 + i] = r_pos[i]
             y_pos[i] = 0.0
         sc[_S_POS_REJECT] = np.nan
+        rn[RN_CUT] = 1.0
         counts[C_RESETS] += 1
         pos_ok = True
     if not (pos_ok and vel_ok):
@@ -406,18 +420,19 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
     if vel_ok:
         for i in range(3):
             if math.isfinite(y_vel[i]):
-                _scalar(P, dx, h, 3 + i, y_vel[i], r_vel[i], ph, kk)
+                _scalar(P, dx, h, 3 + i, y_vel[i], r_vel[i], ph, kk, ep, up, rn)
     if pos_ok:
         for i in range(3):
-            _scalar(P, dx, h, 6 + i, y_pos[i], r_pos[i], ph, kk)
-    _inject(nom, dx, prm, hist, hs)
+            _scalar(P, dx, h, 6 + i, y_pos[i], r_pos[i], ph, kk, ep, up, rn)
+    _inject(nom, dx, prm, hist, hs, ep, rn)
     sc[_S_LAST_ACCEPT] = now
     if pos_ok and vel_ok:
         counts[C_USED] += 1
 
 
 @numba.njit(cache=True, nogil=True)
-def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, hist, hs, dx, h, ph, kk):  # pragma: no cover - compiled
+def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, hist, hs, dx, h, ph, kk, ep, up,
+                  rn):  # pragma: no cover - compiled
     """A heading update from the field (aided.AidedFilter._magnetometer)."""
     if not (math.isfinite(m0) and math.isfinite(m1) and math.isfinite(m2)) or (m0 == 0.0 and m1 == 0.0 and m2 == 0.0):
         return
@@ -441,6 +456,7 @@ def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, hist, hs, dx, h, ph
     y = math.atan2(math.sin(y), math.cos(y))
     if sc[_S_HEADING] == 0.0:
         _left_rotate(nom[0:4], 0.0, 0.0, y)
+        rn[RN_CUT] = 1.0
         sc[_S_HEADING] = 1.0
         sc[_S_MAG_VERDICT] = MAG_USED
         return
@@ -456,14 +472,14 @@ def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, hist, hs, dx, h, ph
         P[2, 2] = max(P[2, 2], y * y)
     sc[_S_MAG_REJECT] = np.nan
     dx[:] = 0.0
-    _scalar(P, dx, h, 2, y, r, ph, kk)
-    _inject(nom, dx, prm, hist, hs)
+    _scalar(P, dx, h, 2, y, r, ph, kk, ep, up, rn)
+    _inject(nom, dx, prm, hist, hs, ep, rn)
     counts[C_MAG_USED] += 1
     sc[_S_MAG_VERDICT] = MAG_USED
 
 
 @numba.njit(cache=True, nogil=True)
-def _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk):  # pragma: no cover - compiled
+def _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk, ep, up, rn):  # pragma: no cover - compiled
     """The unaided tilt measurement from the epoch's mean specific force (aided.AidedFilter._tilt)."""
     g = sc[_S_G]
     z0, z1 = -f0, -f1
@@ -475,21 +491,22 @@ def _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk):  # pragma
     h[:] = 0.0
     h[1], h[2] = f2, -f1
     h[12], h[13], h[14] = -R[0, 0], -R[0, 1], -R[0, 2]
-    _scalar(P, dx, h, -1, z0, r, ph, kk)
+    _scalar(P, dx, h, -1, z0, r, ph, kk, ep, up, rn)
     h[:] = 0.0
     h[0], h[2] = -f2, f0
     h[12], h[13], h[14] = -R[1, 0], -R[1, 1], -R[1, 2]
-    _scalar(P, dx, h, -1, z1, r, ph, kk)
-    _inject(nom, dx, prm, hist, hs)
+    _scalar(P, dx, h, -1, z1, r, ph, kk, ep, up, rn)
+    _inject(nom, dx, prm, hist, hs, ep, rn)
 
 
 @numba.njit(cache=True, nogil=True)
 def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs, f_t, f_arr, f_usable, f_rcv,
             f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc, field_at, q_out, bias_out, vel_out, ba_out,
-            status_out, cov_out, rec_out):  # pragma: no cover - compiled
+            status_out, cov_out, rec_out, ep, up, rn):  # pragma: no cover - compiled
     """AidedFilter.update + fix over N samples; returns how many fixes were taken (their records
     in ``rec_out``'s first rows); q_nb, gyro bias, velocity, accelerometer bias, status
-    (aided.status) and the attitude error's covariance (aided.ATTITUDE_COV layout) after each sample."""
+    (aided.status) and the attitude error's covariance (aided.ATTITUDE_COV layout) after each sample;
+    the smoother's records into ``ep``, ``up`` (when they have rows; :mod:`estimator.smoother`)."""
     R = np.empty((3, 3))
     work = np.empty((15, 15))
     dx = np.empty(15)
@@ -528,6 +545,7 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs,
         sc[_S_DV + 1] += fn1 * d
         sc[_S_DV + 2] += fn2 * d
         sc[_S_T] = float(t[k])
+        rn[RN_T] = sc[_S_T]
         # history: append, then drop the oldest while the next is past the horizon (or the ring is full)
         if hs[1] == size:
             hs[0] = (hs[0] + 1) % size
@@ -543,23 +561,25 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs,
             hs[0] = (hs[0] + 1) % size
             hs[1] -= 1
         if sc[_S_AIDED] != 0.0 and sc[_S_T] - sc[_S_LAST_ACCEPT] > prm[P_TIMEOUT] * 1e6:
-            _predict(nom, P, sc, prm, R, work)
+            _predict(nom, P, sc, prm, R, work, ep, rn)
             sc[_S_AIDED] = 0.0
+            rn[RN_CUT] = 1.0
             nom[4] = nom[5] = nom[6] = 0.0
             _decouple(P, 3)
             _decouple(P, 6)
         if sc[_S_EPOCH_DT] >= prm[P_EPOCH]:
             T = sc[_S_EPOCH_DT]
             f0, f1, f2 = sc[_S_DV] / T, sc[_S_DV + 1] / T, sc[_S_DV + 2] / T
-            _predict(nom, P, sc, prm, R, work)
+            _predict(nom, P, sc, prm, R, work, ep, rn)
             if sc[_S_AIDED] == 0.0:
-                _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk)
+                _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk, ep, up, rn)
             if use_mag:
                 turn = _rotate(q, gyro[k, 0] - nom[10], gyro[k, 1] - nom[11], gyro[k, 2] - nom[12])[2]
-                _magnetometer(nom, P, sc, counts, prm, mag[k, 0], mag[k, 1], mag[k, 2], turn, hist, hs, dx, h, ph, kk)
+                _magnetometer(nom, P, sc, counts, prm, mag[k, 0], mag[k, 1], mag[k, 2], turn, hist, hs, dx, h, ph, kk,
+                             ep, up, rn)
         while j < n_fix and f_arr[j] < t[k]:
             _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc,
-                 f_sacc, j, field_at, rec_out[j], R, work, dx, h, ph, kk)
+                 f_sacc, j, field_at, rec_out[j], R, work, dx, h, ph, kk, ep, up, rn)
             j += 1
         for i in range(4):
             q_out[k, i] = nom[i]
@@ -611,6 +631,30 @@ class AidedState:
         self._queued = GnssFixes.empty()
         self._field_at = -1  # index in the queue of the fix whose earth field was looked up, −1 none
         self._decimal_year = decimal_year
+        # The smoother's recording (estimator.smoother), off until :meth:`record`: buffers for one
+        # piece of at most RECORD_PIECE samples, and the records taken so far.
+        self.ep, self.up, self.rn = smoother.recorder(0, 0)
+        self.recording = False
+        self._epochs: list[NDArray[np.float64]] = []
+        self._updates: list[NDArray[np.float64]] = []
+
+    def record(self) -> None:
+        """Record, from now on, what the smoother's backward pass needs (:meth:`take_records`)."""
+        self.recording = True
+
+    def take_records(self, final: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The epochs and updates recorded since the last call (estimator.smoother layouts);
+        ``final``: the run ends here, and a last epoch without a prediction holds the final P⁺."""
+        if final:
+            row = np.zeros((1, smoother.EPOCH_WIDTH))
+            row[0, smoother.EP_T] = self.sc[_S_T]
+            row[0, smoother.EP_CUT] = self.rn[RN_CUT]
+            row[0, smoother.EP_P:smoother.EP_P + 45] = self.P[0:3].ravel()
+            self._epochs.append(row)
+        epochs = np.concatenate(self._epochs) if self._epochs else np.zeros((0, smoother.EPOCH_WIDTH))
+        updates = np.concatenate(self._updates) if self._updates else np.zeros((0, smoother.UPDATE_WIDTH))
+        self._epochs, self._updates = [], []
+        return epochs, updates
 
     @property
     def counts(self) -> aided.AidedCounts:
@@ -631,7 +675,7 @@ class AidedState:
     def place(self, lat_deg: float, lon_deg: float, alt_m: float, utc_usec: int) -> None:
         """The earth field now (as :meth:`aided.AidedFilter.place`)."""
         self._look_up_field((lat_deg, lon_deg, alt_m, utc_usec))
-        _apply_field(self.nom, self.sc)
+        _apply_field(self.nom, self.sc, self.rn)
 
     def _look_up_field(self, place: tuple[float, float, float, int]) -> None:
         ef = aided.earth_field_at(place, self._decimal_year)
@@ -667,12 +711,25 @@ class AidedState:
         """M samples (C-contiguous rows) → q_nb (M, 4), the gyro bias, velocity and accelerometer
         bias (M, 3), the status (M,) (:func:`aided.status`) and the attitude covariance (M, 6)
         (:data:`aided.ATTITUDE_COV`), in place; returns what became of the fixes taken."""
+        if not self.recording or t.size <= RECORD_PIECE:
+            return self._run(t, gyro, accel, mag, dt, q_out, bias_out, vel_out, accel_bias_out, status_out, cov_out)
+        parts = [self._run(*(a[i:i + RECORD_PIECE] for a in (t, gyro, accel, mag, dt, q_out, bias_out, vel_out,
+                                                             accel_bias_out, status_out, cov_out)))
+                 for i in range(0, t.size, RECORD_PIECE)]
+        return aided.GnssEvents.concatenate(parts)
+
+    def _run(self, t, gyro, accel, mag, dt, q_out, bias_out, vel_out, accel_bias_out, status_out,
+             cov_out) -> aided.GnssEvents:
         queue = self._queue
         n = len(queue[0])
         records = np.full((n, aided.FIX_RECORD), np.nan) if n else _NO_RECORDS
+        if self.recording:
+            self._make_room(t.size, n)
         taken = _kernel(t, gyro, accel, mag, self.use_mag, dt, self.prm, self.nom, self.P, self.sc, self.counts_array,
                         self.hist, self.hs, *queue, self._field_at, q_out, bias_out, vel_out, accel_bias_out,
-                        status_out, cov_out, records)
+                        status_out, cov_out, records, self.ep, self.up, self.rn)
+        if self.recording:
+            self._keep_records()
         if not taken:
             return _NO_EVENTS
         events = aided.GnssEvents.of(self._queued.take(slice(0, taken)), records[:taken])
@@ -680,6 +737,29 @@ class AidedState:
         self._queued = self._queued.take(slice(taken, None))
         self._field_at = self._field_at - taken if self._field_at >= taken else -1
         return events
+
+
+    def _make_room(self, samples: int, fixes: int) -> None:
+        """Buffers for the records of ``samples`` samples and ``fixes`` fixes at most: an epoch per
+        prediction and per cut (a sample predicts once; aiding lost is one cut, each fix up to two),
+        up to three updates per sample (tilt, heading) and six per fix."""
+        epochs, updates = 2 * samples + 2 * fixes + 4, 3 * samples + 6 * fixes
+        if self.ep.shape[0] < epochs or self.up.shape[0] < updates:
+            self.ep = np.zeros((epochs, smoother.EPOCH_WIDTH))
+            self.up = np.zeros((updates, smoother.UPDATE_WIDTH))
+
+    def _keep_records(self) -> None:
+        rn = self.rn
+        e, u = int(rn[smoother.RN_EPOCHS]), int(rn[smoother.RN_UPDATES])
+        if e:
+            self._epochs.append(self.ep[:e].copy())
+        if u:
+            self._updates.append(self.up[:u].copy())
+        rn[smoother.RN_EPOCHS] = rn[smoother.RN_UPDATES] = 0.0
+        rn[smoother.RN_CURRENT] = -1.0
+
+
+RECORD_PIECE = 4096  # samples per kernel call while recording (bounds the buffers)
 
 
 def _kernel_arrays(f: GnssFixes, usable: NDArray[np.bool_]) -> tuple[NDArray, ...]:

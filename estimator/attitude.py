@@ -39,7 +39,17 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from estimator import aided, aided_batch, alignment, fusion, fusion_batch, integration, integration_batch, kalman
+from estimator import (
+    aided,
+    aided_batch,
+    alignment,
+    fusion,
+    fusion_batch,
+    integration,
+    integration_batch,
+    kalman,
+    smoother,
+)
 from estimator import quaternion as quat
 from estimator.ar_model import GyroAxisModel
 from estimator.gnss import GnssFixes
@@ -226,12 +236,17 @@ class AttitudeEstimator:
     sample) or :meth:`update_batch` (the next chunk), in any mix.
 
     engine: "compiled" (numba kernels) or "reference" (filterpy, pure-Python fusion).
+    record_smoother: aided mode, compiled engine: record what the smoother's backward pass needs
+    (:mod:`estimator.smoother`; :meth:`take_smoother_records`).
     """
 
     def __init__(self, params: EstimatorParams | None = None, model: GyroModel | None = None,
-                 engine: str = "compiled") -> None:
+                 engine: str = "compiled", record_smoother: bool = False) -> None:
         if engine not in ENGINES:
             raise ValueError(f"engine must be one of {ENGINES}, not {engine!r}")
+        if record_smoother and (engine != "compiled" or (params or EstimatorParams()).mode != "aided"):
+            raise ValueError("the smoother records the compiled aided filter only")
+        self.record_smoother = record_smoother
         self.params = p = params or EstimatorParams()
         self.model = model or GyroModel()
         self.engine = engine
@@ -281,6 +296,14 @@ class AttitudeEstimator:
         if self._phase2 is None:
             return aided.AidedCounts()
         return self._phase2.counts
+
+    def take_smoother_records(self, final: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The smoother's epochs and updates recorded since the last call (none before the aided
+        filter starts); ``final``: the run ends here (see :meth:`aided_batch.AidedState.take_records`)."""
+        aided_state = self._phase2._aided if isinstance(self._phase2, _AidedPhase2) else None
+        if aided_state is None:
+            return np.zeros((0, smoother.EPOCH_WIDTH)), np.zeros((0, smoother.UPDATE_WIDTH))
+        return aided_state.take_records(final)
 
     def update(
         self, t_usec: int, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike, mag_gauss: ArrayLike | None = None,
@@ -450,7 +473,8 @@ class AttitudeEstimator:
         self.summary = AlignmentSummary(al, n, ended_by_motion, bias.copy(), from_rest)
         if p.mode == "aided":
             self._phase2 = _AidedPhase2(p, self.model, self.summary, mag_mean, self.declination_rad,
-                                        p.declination_known or self._place is not None, self._place, self.engine)
+                                        p.declination_known or self._place is not None, self._place, self.engine,
+                                        self.record_smoother)
             self._phase2.receive(self._pending)
             self._pending = GnssFixes.empty()
             return
@@ -551,8 +575,9 @@ class _AidedPhase2:
 
     def __init__(self, p: EstimatorParams, model: GyroModel, summary: AlignmentSummary,
                  mag_mean: NDArray[np.float64] | None, declination_rad: float, declination_known: bool,
-                 place: tuple[float, float, float, int] | None, engine: str) -> None:
+                 place: tuple[float, float, float, int] | None, engine: str, record: bool = False) -> None:
         self._p = p
+        self._record = record
         self._compiled = engine == "compiled"
         f = _start_fusion(p, summary, mag_mean, declination_rad)
         self._fusion: fusion.FusionFilter | fusion_batch.FusionState = (fusion_batch.FusionState(f) if self._compiled
@@ -672,6 +697,8 @@ class _AidedPhase2:
                             self._declination, self._declination_known, bias_cov)
         if self._compiled:
             self._aided = aided_batch.AidedState(p.aided, p.use_mag, p.gravity_m_s2, p.decimal_year, start, t_usec)
+            if self._record:
+                self._aided.record()
         else:
             self._aided = aided.AidedFilter(p.aided, p.use_mag, p.gravity_m_s2, p.decimal_year)
             self._aided.start(start, t_usec)

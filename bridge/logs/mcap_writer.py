@@ -133,6 +133,23 @@ EULER = {
     "properties": {"timestamp": _TIME, "sysid": {"type": "integer"},
                    **{k: {"type": "number"} for k in ("roll_deg", "pitch_deg", "yaw_deg")}},
 }
+SMOOTHED_ATTITUDE = {
+    "title": "mavatt.SmoothedAttitude",
+    "description": "replay --smooth: the smoothed attitude, NON-CAUSAL (estimated from the whole run, before and "
+                   "after this sample, by a backward pass over the aided filter); NED → body FRD",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "sysid": {"type": "integer"},
+        "non_causal": {"type": "boolean", "const": True},
+        "rotation": FRAME_TRANSFORM["properties"]["rotation"],
+        **{k: {"type": "number"} for k in ("roll_deg", "pitch_deg", "yaw_deg")},
+        "sigma_deg": {"type": ["array", "null"], "items": {"type": "number"},
+                      "description": "the smoother's 1σ of roll, pitch and yaw (deg); null (and the causal "
+                                     "attitude) before aiding starts"},
+    },
+}
+SMOOTHED_TOPIC = "/attitude/smoothed"
 SCHEMAS = {"foxglove.FrameTransform": FRAME_TRANSFORM, "mavatt.Imu": IMU, "mavatt.Diagnostics": DIAGNOSTICS,
            "mavatt.Euler": EULER, "mavatt.GnssFix": GNSS_FIX}
 TOPIC_SCHEMAS = {"/imu": "mavatt.Imu", "/attitude": "foxglove.FrameTransform",

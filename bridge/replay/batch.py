@@ -51,12 +51,13 @@ class ReplayOptions:
     calib: str | None = None  # path of the calibration file, read where the log is processed
     verbose: bool = False
     no_gnss: bool = False
+    smooth: bool = False
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> ReplayOptions:
         calib = os.path.abspath(args.calib) if args.calib else None
         return cls(args.mode, args.literal_tuning, args.imu, args.no_mag, args.declination_deg, calib, args.verbose,
-                   args.no_gnss)
+                   args.no_gnss, args.smooth)
 
 
 @dataclass(frozen=True)

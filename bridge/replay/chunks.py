@@ -27,6 +27,7 @@ class StreamInfo:
     imu: str  # the IMU source's name, e.g. "raw_imu", "imu0"
     has_mag: bool
     has_sigma: bool = False  # the chunks carry sigma_rad (aided mode)
+    has_smoothed: bool = False  # the chunks carry smoothed_q_nb and smoothed_sigma_rad (--smooth)
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,10 @@ class EstimateChunk:
     aided_status: NDArray[np.int8] | None = None
     # 1σ of roll, pitch and yaw (N, 3) rad from the filter's covariance, NaN before aiding starts
     sigma_rad: NDArray[np.float64] | None = None
+    # --smooth only: the smoothed attitude (N, 4) — non-causal, from the whole run — and its 1σ (N, 3)
+    # (before aiding starts: the causal attitude, NaN)
+    smoothed_q_nb: NDArray[np.float64] | None = None
+    smoothed_sigma_rad: NDArray[np.float64] | None = None
 
     def __len__(self) -> int:
         return int(self.t_usec.size)
@@ -134,6 +139,8 @@ class Collected:
     gnss_innovation: NDArray[np.float64] | None = None
     aided_status: NDArray[np.int8] | None = None
     sigma_rad: NDArray[np.float64] | None = None
+    smoothed_q_nb: NDArray[np.float64] | None = None  # --smooth only
+    smoothed_sigma_rad: NDArray[np.float64] | None = None
 
     @property
     def sysid(self) -> int:
@@ -151,8 +158,9 @@ class Collected:
 _ESTIMATE_FIELDS = tuple(f.name for f in fields(EstimateChunk))
 _EMPTY_SHAPES = {"t_usec": ((0,), np.int64), "record_index": ((0,), np.int64), "q_nb": ((0, 4), np.float64),
                  "aligned": ((0,), np.bool_), "gnss_verdict": ((0,), np.int64), "gnss_innovation": ((0, 6), np.float64),
-                 "aided_status": ((0,), np.int8)}
-_AIDED_FIELDS = ("vel_n_m_s", "accel_bias_m_s2", "gnss_verdict", "gnss_innovation", "aided_status", "sigma_rad")
+                 "aided_status": ((0,), np.int8), "smoothed_q_nb": ((0, 4), np.float64)}
+_AIDED_FIELDS = ("vel_n_m_s", "accel_bias_m_s2", "gnss_verdict", "gnss_innovation", "aided_status", "sigma_rad",
+                 "smoothed_q_nb", "smoothed_sigma_rad")
 
 
 @dataclass

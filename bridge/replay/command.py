@@ -64,6 +64,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "paper-literal: the paper's Kalman filter exactly as printed")
     p.add_argument("--no-gnss", action="store_true",
                    help="ignore the GNSS receiver: --mode auto and aided run fused")
+    p.add_argument("--smooth", action="store_true",
+                   help="also the smoothed attitude (aided mode): NON-CAUSAL, each sample estimated from the "
+                        "whole run, before and after it, by a backward pass over the aided filter (a "
+                        "Rauch–Tung–Striebel smoother); with its 1σ, as smoothed_* CSV columns, the MCAP "
+                        "channel /attitude/smoothed and a summary line. Reads the log twice")
     p.add_argument("--literal-tuning", choices=("static", "dynamic"), default="dynamic",
                    help="the paper's tuning for --mode paper-literal (default: dynamic)")
     p.add_argument("--imu", choices=imu_messages.IMU_CHOICES, default="auto",
@@ -130,13 +135,27 @@ def format_summary(s: dict) -> str:
                      f"{run['yaw_deg']:.2f}°{'' if run['has_heading'] else ' (no heading)'} over "
                      f"{run['alignment_samples']} samples, {rest}, {bias} "
                      f"{run['gyro_bias_deg_s']} °/s")
-    for name, d in s["compare"].items():
-        label = "vs ATTITUDE" if name == "vehicle" else f"vs {d['reference']} (truth)"
+    lines += _compare_lines(s["compare"], "")
+    sm = s.get("smoothed")
+    if sm is not None:
+        sig = sm["sigma_median_deg"]
+        lines.append("  smoothed   NON-CAUSAL: each sample from the whole run, before and after it (CSV smoothed_*, "
+                     f"MCAP /attitude/smoothed); {sm['epochs']} epochs"
+                     + (f"; median 1σ roll {sig['roll']}°, pitch {sig['pitch']}°, yaw {sig['yaw']}°"
+                        if sig["samples"] else ""))
+        lines += _compare_lines(sm["compare"], "smoothed ")
+    return "\n".join(lines)
+
+
+def _compare_lines(compare: dict, prefix: str) -> list[str]:
+    lines = []
+    for name, d in compare.items():
+        label = prefix + ("vs ATTITUDE" if name == "vehicle" else f"vs {d['reference']} (truth)")
         yaw = (f", yaw {d['yaw_rms_deg']:.3f}/{d['yaw_max_deg']:.3f}, total {d['total_rms_deg']:.3f}/"
                f"{d['total_max_deg']:.3f}" if d["yaw_rms_deg"] is not None else ", no heading compared")
         lines.append(f"  {label:<12} RMS/max deg over {d['samples']} samples: roll {d['roll_rms_deg']:.3f}/"
                      f"{d['roll_max_deg']:.3f}, pitch {d['pitch_rms_deg']:.3f}/{d['pitch_max_deg']:.3f}{yaw}")
-    return "\n".join(lines)
+    return lines
 
 
 def _progress_bar(path: str, enabled: bool):

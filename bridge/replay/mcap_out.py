@@ -2,7 +2,8 @@
 of :class:`bridge.logs.mcap_writer.McapRecorder` (the channels ``serve --record`` writes too).
 
 Per accepted sample, in the CSV's order and with its values: ``/imu``, ``/attitude``,
-``/attitude/euler``, ``/attitude/enu`` and ``/diagnostics``; per vehicle ATTITUDE record,
+``/attitude/euler``, ``/attitude/enu`` and ``/diagnostics`` (with ``--smooth``, then
+``/attitude/smoothed``: non-causal, its own schema, registered after the recorder's); per vehicle ATTITUDE record,
 ``/vehicle/attitude``, placed among the samples by its record in the log; in aided mode, per
 receiver fix the filter took, ``/gnss`` after the messages of the sample that took it. Log time = the
 sample's own time (boot time, ns).
@@ -24,7 +25,7 @@ import os
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge.logs.mcap_writer import MAG_VERDICTS, SCHEMAS, TOPIC_SCHEMAS, VERDICTS
+from bridge.logs.mcap_writer import MAG_VERDICTS, SCHEMAS, SMOOTHED_ATTITUDE, SMOOTHED_TOPIC, TOPIC_SCHEMAS, VERDICTS
 from bridge.logs.outfile import OutputFile, finish_output
 from bridge.replay.chunks import EstimateChunk, ReferenceChunk, StreamInfo, concat_references
 from bridge.replay.mcap_bulk import BulkMcapWriter
@@ -119,6 +120,8 @@ class SampleMessages:
         self.diagnostics_aided = (self.diagnostics[:-1] + ', "vel_n_m_s": %s, "accel_bias_m_s2": %s, '
                                   '"gnss_aiding": %s, "magnetometer": "%s", "sigma_deg": %s}')
         self.gnss = head + '"verdict": "%s", "pos_innovation_m": %s, "vel_innovation_m_s": %s}'
+        self.smoothed = (head + '"non_causal": true, "rotation": {"x": %s, "y": %s, "z": %s, "w": %s}, '
+                         '"roll_deg": %s, "pitch_deg": %s, "yaw_deg": %s, "sigma_deg": %s}')
 
     def gnss_fixes(self, c: EstimateChunk) -> tuple[NDArray[np.int64], list[int], list[bytes]]:
         """(index of the sample that took each fix, log times in ns, data) of ``/gnss``."""
@@ -151,13 +154,19 @@ class SampleMessages:
                                 _triples(np.rad2deg(c.sigma_rad), True))
         else:
             diagnostics = _fill(self.diagnostics, sec, nsec, aligned, *d)
-        return t_ns, [
+        topics = [
             _fill(self.imu, sec, nsec, *g),
             _fill(self.attitude, sec, nsec, *q),
             _fill(self.euler, sec, nsec, *e),
             _fill(self.enu, sec, nsec, *qe),
             diagnostics,
         ]
+        if c.smoothed_q_nb is not None:
+            qs = c.smoothed_q_nb
+            topics.append(_fill(self.smoothed, sec, nsec, *_columns(qs[:, 1:], qs[:, :1],
+                                                                    *(np.rad2deg(a) for a in quat.to_euler(qs))),
+                                _triples(np.rad2deg(c.smoothed_sigma_rad), True)))
+        return t_ns, topics
 
 
 def _fill(template: str, *columns: list) -> list[bytes]:
@@ -193,7 +202,12 @@ class McapSink:
         schema = {name: w.register_schema(name, "jsonschema", json.dumps(doc).encode())
                   for name, doc in SCHEMAS.items()}
         self._channel = lambda topic: w.register_channel(topic, "json", schema[TOPIC_SCHEMAS[topic]])
-        self._sample_channels = np.array([self._channel(topic) for topic in SAMPLE_TOPICS], np.uint16)
+        sample_channels = [self._channel(topic) for topic in SAMPLE_TOPICS]
+        if info.has_smoothed:
+            smoothed = w.register_schema(SMOOTHED_ATTITUDE["title"], "jsonschema",
+                                         json.dumps(SMOOTHED_ATTITUDE).encode())
+            sample_channels.append(w.register_channel(SMOOTHED_TOPIC, "json", smoothed))
+        self._sample_channels = np.array(sample_channels, np.uint16)
         self._vehicle_channel: int | None = None
         self._gnss_channel: int | None = None
         self._format = SampleMessages(info.sysid, info.imu)
@@ -244,13 +258,14 @@ class McapSink:
 
     def _write_block(self, rows: EstimateChunk | None, before: NDArray[np.int64], v_t: list[int],
                      v_data: list[bytes]) -> None:
-        """Five messages per sample of ``rows``, the vehicle's after ``before`` samples each."""
+        """Five messages per sample of ``rows`` (six with --smooth), the vehicle's after ``before`` samples each."""
         k = len(rows) if rows is not None else 0
+        per = self._sample_channels.size
         channel = np.tile(self._sample_channels, k)
-        seq = np.repeat(self._samples + np.arange(k, dtype=np.int64), 5)
+        seq = np.repeat(self._samples + np.arange(k, dtype=np.int64), per)
         if k:
             t_ns, data = self._format.format(rows)
-            times = np.repeat(np.asarray(t_ns, np.uint64), 5)
+            times = np.repeat(np.asarray(t_ns, np.uint64), per)
             payload = [d for row in zip(*data, strict=True) for d in row]
         else:
             times, payload = np.zeros(0, np.uint64), []
@@ -260,7 +275,7 @@ class McapSink:
         if v_t or g_t:
             # after the messages of the sample that took it, a fix; before the sample messages whose
             # record follows it, a vehicle attitude (a fix first where both fall)
-            at = np.concatenate([5 * (g_at + 1), 5 * before]).astype(np.int64)
+            at = np.concatenate([per * (g_at + 1), per * before]).astype(np.int64)
             extra_channel = np.concatenate([np.full(len(g_t), self._gnss_channel or 0), np.full(len(v_t),
                                             self._vehicle_channel or 0)]).astype(channel.dtype)
             extra_seq = np.concatenate([self._gnss + np.arange(len(g_t)), self._vehicle + np.arange(len(v_t))])

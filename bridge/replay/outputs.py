@@ -38,6 +38,10 @@ CSV_FORMAT = "%d," + ",".join(["%.9f"] * 4) + "," + ",".join(["%.6f"] * 3) + ","
 # aided mode: the filter's 1σ of the Euler angles after the columns above ("nan" before aiding starts)
 CSV_SIGMA_HEADER = ",sigma_roll_deg,sigma_pitch_deg,sigma_yaw_deg"
 CSV_SIGMA_FORMAT = ",%.4f,%.4f,%.4f"
+# --smooth: the smoothed attitude (NON-CAUSAL: from the whole run) and its 1σ after those
+CSV_SMOOTHED_HEADER = (",smoothed_qw,smoothed_qx,smoothed_qy,smoothed_qz,smoothed_roll_deg,smoothed_pitch_deg,"
+                       "smoothed_yaw_deg,smoothed_sigma_roll_deg,smoothed_sigma_pitch_deg,smoothed_sigma_yaw_deg")
+CSV_SMOOTHED_FORMAT = "," + ",".join(["%.9f"] * 4) + "," + ",".join(["%.6f"] * 3) + CSV_SIGMA_FORMAT
 OUTPUT_FORMATS = (".csv", ".tlog", ".mcap")
 SOURCE_CHUNK_BYTES = 4 << 20  # how much of the input tlog the annotated copy reads at a time
 _TS_LEN = 8
@@ -47,13 +51,17 @@ _TS_LEN = 8
 
 
 def csv_rows(chunk: EstimateChunk) -> NDArray[np.float64]:
-    """The CSV table of a chunk (N, 11; with σ, N, 14): time (µs, as float64: exact below 2⁵³ µs,
-    285 years of boot time), q_nb (w, x, y, z), ZYX Euler (deg), filtered rates (rad/s), and in
-    aided mode the 1σ of roll, pitch and yaw (deg)."""
+    """The CSV table of a chunk (N, 11; with σ, N, 14; with --smooth, N, 24): time (µs, as float64:
+    exact below 2⁵³ µs, 285 years of boot time), q_nb (w, x, y, z), ZYX Euler (deg), filtered rates
+    (rad/s); in aided mode the 1σ of roll, pitch and yaw (deg); with --smooth the smoothed q_nb,
+    its Euler angles and their 1σ."""
     roll, pitch, yaw = (np.rad2deg(a) for a in quat.to_euler(chunk.q_nb))
     columns = [chunk.t_usec.astype(float), chunk.q_nb, roll, pitch, yaw, chunk.rate_rad_s]
     if chunk.sigma_rad is not None:
         columns.append(np.rad2deg(chunk.sigma_rad))
+    if chunk.smoothed_q_nb is not None:
+        columns += [chunk.smoothed_q_nb, *(np.rad2deg(a) for a in quat.to_euler(chunk.smoothed_q_nb)),
+                    np.rad2deg(chunk.smoothed_sigma_rad)]
     return np.column_stack(columns)
 
 
@@ -67,8 +75,11 @@ class CsvSink:
 
     def start(self, info: StreamInfo) -> None:
         self._out = OutputFile(self.path)
-        self._format = CSV_FORMAT + (CSV_SIGMA_FORMAT if info.has_sigma else "")
-        self._out.write((CSV_HEADER + (CSV_SIGMA_HEADER if info.has_sigma else "") + "\n").encode("ascii"))
+        self._format = (CSV_FORMAT + (CSV_SIGMA_FORMAT if info.has_sigma else "")
+                        + (CSV_SMOOTHED_FORMAT if info.has_smoothed else ""))
+        header = (CSV_HEADER + (CSV_SIGMA_HEADER if info.has_sigma else "")
+                  + (CSV_SMOOTHED_HEADER if info.has_smoothed else ""))
+        self._out.write((header + "\n").encode("ascii"))
 
     def estimates(self, chunk: EstimateChunk) -> None:
         if len(chunk):

@@ -10,16 +10,19 @@ estimate streamed (:class:`bridge.replay.stream.StreamReplay`) into the sinks' o
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import math
 import os
+from dataclasses import dataclass
 
 from bridge.declination import NO_DECLINATION, WMM_AT_FIX, first_place, given_declination, resolve_mode
-from bridge.errors import InputError
+from bridge.errors import ConfigError, InputError
 from bridge.logs import gnss_messages, logscan, units
 from bridge.replay import stream as replay_stream
 from bridge.replay.chunks import Collected, Collector, Sink, close_all
 from bridge.replay.sink_thread import SinkThread
+from bridge.replay.smoothing import SmootherFiles
 from calib.model import Calibration
 from estimator import aided
 from estimator.attitude import EstimatorParams
@@ -27,37 +30,93 @@ from estimator.attitude import EstimatorParams
 logger = logging.getLogger(__name__)
 
 
+@dataclass
+class _Prepared:
+    """A log opened for a streamed replay, with the choices made on its first part."""
+
+    log: logscan.StreamedLog
+    setup: replay_stream.Setup
+    mode: str
+    scale: units.RawScale
+    params: EstimatorParams
+    declination_deg: float
+    declination_source: str
+
+
+def _prepare(path: str, args: argparse.Namespace, cal: Calibration | None, progress, decide_bytes: int | None,
+             chunk_bytes: int | None) -> _Prepared:
+    log = logscan.StreamedLog(path, progress, decide_bytes, chunk_bytes)
+    scale = units.raw_scale(cal)
+    setup = replay_stream.choose(log, args.imu, args.no_mag, scale)
+    place = first_place(log.prefix.gnss.get(setup.sysid))
+    mode = resolve_mode(args.mode, args.no_gnss, place is not None)
+    if getattr(args, "smooth", False) and mode != "aided":
+        raise ConfigError(f"{path}: --smooth smooths the GNSS-aided filter, and this replay runs {mode} mode"
+                          + (" (the log has no 3-D GNSS fix)" if args.mode == "auto" and place is None else ""))
+    log.decode_only(replay_stream.needed_msgids(setup) | (set(gnss_messages.GNSS_MSGIDS) if mode == "aided"
+                                                            else set()))
+    given = given_declination(args.declination_deg, cal, log.prefix.params, setup.sysid)
+    declination_known = given is not None
+    if given is not None:
+        declination_deg, declination_source = given
+    elif mode == "aided":  # the estimator takes it from the model at the first fix, causally
+        declination_deg, declination_source = 0.0, WMM_AT_FIX
+    else:
+        dec = aided.declination_at(place, None) if place is not None else None
+        declination_deg, declination_source = ((math.degrees(dec), WMM_AT_FIX) if dec is not None
+                                               else (0.0, NO_DECLINATION))
+        declination_known = True
+    params = EstimatorParams(mode=mode, literal_tuning=args.literal_tuning, use_mag=setup.use_mag,
+                             declination_rad=math.radians(declination_deg), declination_known=declination_known)
+    log.forget_prefix()
+    return _Prepared(log, setup, mode, scale, params, declination_deg, declination_source)
+
+
+def _halves(progress, second: bool, size: int):
+    """Progress over the file of ``size`` bytes for each of --smooth's two passes: the first half, the second."""
+    if progress is None:
+        return None
+    return lambda done: progress(done // 2 + (size // 2 if second else 0))
+
+
+@contextlib.contextmanager
+def _warnings_once():
+    """--smooth's first pass meets every warning the second will give again: keep it quiet."""
+    root = logging.getLogger("bridge")
+    level = root.level
+    root.setLevel(max(logging.ERROR, level))
+    try:
+        yield
+    finally:
+        root.setLevel(level)
+
+
 def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, sinks: list[Sink],
                 progress=None, *, chunk_bytes: int | None = None, decide_bytes: int | None = None) -> dict:
     """Replay one log into ``sinks`` (:mod:`bridge.replay.stream`, bounded memory) and return
     its summary. On failure every sink is closed with None (it removes its file) and the
     error propagates. The sinks run in a thread of their own (:class:`bridge.replay.sink_thread.SinkThread`),
-    overlapping the estimation. ``chunk_bytes``, ``decide_bytes``: see :class:`bridge.logs.logscan.StreamedLog`."""
+    overlapping the estimation. ``chunk_bytes``, ``decide_bytes``: see :class:`bridge.logs.logscan.StreamedLog`.
+
+    ``args.smooth``: the log is replayed twice (:mod:`bridge.replay.smoothing`): first to record
+    the aided filter for the smoother, then into the sinks with the smoothed attitude."""
     sinks = [SinkThread(sinks)] if sinks else []
+    smoothing = SmootherFiles() if getattr(args, "smooth", False) else None
+    model = cal.gyro if cal is not None else None
     try:
-        log = logscan.StreamedLog(path, progress, decide_bytes, chunk_bytes)
-        scale = units.raw_scale(cal)
-        setup = replay_stream.choose(log, args.imu, args.no_mag, scale)
-        place = first_place(log.prefix.gnss.get(setup.sysid))
-        mode = resolve_mode(args.mode, args.no_gnss, place is not None)
-        log.decode_only(replay_stream.needed_msgids(setup) | (set(gnss_messages.GNSS_MSGIDS) if mode == "aided"
-                                                                else set()))
-        given = given_declination(args.declination_deg, cal, log.prefix.params, setup.sysid)
-        declination_known = given is not None
-        if given is not None:
-            declination_deg, declination_source = given
-        elif mode == "aided":  # the estimator takes it from the model at the first fix, causally
-            declination_deg, declination_source = 0.0, WMM_AT_FIX
-        else:
-            dec = aided.declination_at(place, None) if place is not None else None
-            declination_deg, declination_source = ((math.degrees(dec), WMM_AT_FIX) if dec is not None
-                                                   else (0.0, NO_DECLINATION))
-            declination_known = True
-        params = EstimatorParams(mode=mode, literal_tuning=args.literal_tuning, use_mag=setup.use_mag,
-                                 declination_rad=math.radians(declination_deg), declination_known=declination_known)
-        model = cal.gyro if cal is not None else None
-        log.forget_prefix()
-        numbers = replay_stream.StreamReplay(log, setup, params, model, cal, scale, sinks).run()
+        if smoothing is not None:
+            with _warnings_once():
+                first = _prepare(path, args, cal, _halves(progress, False, os.path.getsize(path)), decide_bytes,
+                                 chunk_bytes)
+                replay_stream.StreamReplay(first.log, first.setup, first.params, model, cal, first.scale, [],
+                                           record_to=smoothing).run()
+            smoothing.smooth()
+            progress = _halves(progress, True, os.path.getsize(path))
+        prep = _prepare(path, args, cal, progress, decide_bytes, chunk_bytes)
+        log, setup, mode = prep.log, prep.setup, prep.mode
+        declination_deg, declination_source = prep.declination_deg, prep.declination_source
+        numbers = replay_stream.StreamReplay(log, setup, prep.params, model, cal, prep.scale, sinks,
+                                             smoothed_from=smoothing).run()
         if numbers["samples_used"] == 0:
             raise InputError(f"{path}: no usable {setup.source.name.upper()} sample "
                              f"({numbers['rejected_saturated']} saturated, {numbers['rejected_non_finite']} "
@@ -66,6 +125,9 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
         for sink in sinks:
             sink.close(None)
         raise
+    finally:
+        if smoothing is not None:
+            smoothing.close()
     gnss = numbers.get("gnss")
     if declination_source == WMM_AT_FIX and mode == "aided":
         if gnss is not None and gnss["declination_deg"] is not None and (gnss["fixes_used"] or
@@ -88,7 +150,8 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
         "bad_frames": st.bad_frames,
         "truncated_tail": st.truncated_tail,
     }
-    summary.update({k: v for k, v in numbers.items() if k not in ("runs", "compare", "has_heading", "gnss")})
+    summary.update({k: v for k, v in numbers.items() if k not in ("runs", "compare", "has_heading", "gnss",
+                                                                  "smoothed")})
     summary.update({
         "magnetometer": ("rescaled 1e-6 (µG)" if setup.magnetometer_factor != 1.0
                          else ("used" if setup.use_mag else "not used")),
@@ -96,6 +159,7 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
         "declination_source": declination_source,
         "calibration": args.calib,
         "gnss": gnss,
+        "smoothed": numbers["smoothed"],
         "runs": numbers["runs"],
         "compare": numbers["compare"],
     })

@@ -31,6 +31,7 @@ from bridge.logs.imu_messages import RawStream
 from bridge.logs.timeline import Verdict
 from bridge.replay import compare
 from bridge.replay.chunks import EstimateChunk, ReferenceChunk, Sink, StreamInfo
+from bridge.replay.smoothing import SmoothedRun, SmootherFiles
 from calib.model import Calibration
 from estimator import aided, uncertainty
 from estimator.attitude import AlignmentSummary, AttitudeEstimator, EstimatorParams, GyroModel
@@ -55,6 +56,7 @@ class _Run:
     gnss_fixes_during_alignment: int = 0
     declination_rad: float = 0.0
     aiding_started: bool = False  # aided mode: the receiver has aided this run
+    smoothed: SmoothedRun | None = None  # --smooth, the second pass: the run's smoothed epochs
 
     def end(self) -> None:
         e = self.estimator
@@ -194,11 +196,18 @@ def needed_msgids(setup: Setup) -> set[int]:
 
 
 class StreamReplay:
-    """Replays one log into ``sinks``: :meth:`run` returns the summary's numbers (a dict)."""
+    """Replays one log into ``sinks``: :meth:`run` returns the summary's numbers (a dict).
+
+    ``--smooth`` (aided mode; :mod:`bridge.replay.smoothing`): with ``record_to`` the aided filter
+    records each run for the smoother; with ``smoothed_from`` (the smoothed records of the same
+    log) every estimate carries its smoothed attitude and σ, and the summary their numbers."""
 
     def __init__(self, log: logscan.StreamedLog, setup: Setup, params: EstimatorParams, model: GyroModel | None,
-                 cal: Calibration | None, scale: units.RawScale, sinks: list[Sink]) -> None:
+                 cal: Calibration | None, scale: units.RawScale, sinks: list[Sink], *,
+                 record_to: SmootherFiles | None = None, smoothed_from: SmootherFiles | None = None) -> None:
         self.log = log
+        self._record_to = record_to
+        self._smoothed_from = smoothed_from
         self.setup = setup
         self.params = params
         self.model = model
@@ -209,6 +218,9 @@ class StreamReplay:
         self._clock = timeline_batch.StreamClassifier()
         self._pairings = {"vehicle": compare.StreamPairing(setup.tolerance_usec),
                           "truth": compare.StreamPairing(setup.tolerance_usec)}
+        # the smoothed attitude's comparisons, beside the causal ones
+        self._smoothed_pairings = ({name: compare.StreamPairing(setup.tolerance_usec) for name in self._pairings}
+                                   if smoothed_from is not None else {})
         self._runs: list[_Run] = []
         self._counts = _Counts()
         self._truth_kind = setup.truth_kind
@@ -223,10 +235,12 @@ class StreamReplay:
         self._intervals = {name: Intervals() for name in ("gnss_lost", "magnetometer_disturbed",
                                                            "magnetometer_rejected")}
         self._sigma = SigmaMedians()
+        self._smoothed_sigma = SigmaMedians()
 
     def run(self) -> dict:
         s = self.setup
-        info = StreamInfo(self.log.path, self.log.format, s.sysid, s.source.name, s.use_mag, self._aided)
+        info = StreamInfo(self.log.path, self.log.format, s.sysid, s.source.name, s.use_mag, self._aided,
+                          self._smoothed_from is not None)
         for sink in self.sinks:
             sink.start(info)
         for chunk in self.log.chunks():
@@ -257,19 +271,23 @@ class StreamReplay:
         self._gnss = GnssFixes.concatenate([self._gnss, fixes]) if len(self._gnss) else fixes
 
     def _gnss_for(self, t_first: int, t_last: int, last_piece: bool) -> GnssFixes | None:
-        """The held fixes of one run's piece of samples [t_first, t_last]: those that arrived up to
-        its last sample (all that remain, for the chunk's last piece: later ones wait for the next
-        chunk's samples in the run's queue). A reset inside a chunk splits it into pieces whose
-        times do not overlap, so arrival times tell the runs apart; a fix from before a piece's
-        first sample that no earlier piece took belongs to the run that was cut (dropped)."""
+        """The held fixes of one run's piece of samples [t_first, t_last] (all that remain, for the
+        chunk's last piece: later ones wait for the next chunk's samples in the run's queue). A
+        reset inside a chunk splits it into pieces. When the receiver's times went back with it
+        (a reboot: arrival more than ``RESET_BACKSTEP_USEC`` before an earlier one), the fixes up
+        to that point are the ended run's; otherwise arrival times tell the runs apart: those that
+        arrived up to the piece's last sample. A fix from before a piece's first sample that no
+        earlier piece took belongs to the run that was cut (dropped)."""
         held = self._gnss
         if not self._aided or not len(held):
             return None
         if last_piece:
             self._gnss = GnssFixes.empty()
             return held
-        n = int(np.searchsorted(held.t_arrival_usec, t_last, side="left"))
-        first = int(np.searchsorted(held.t_arrival_usec[:n], t_first, side="left"))
+        arrival = held.t_arrival_usec
+        back = np.flatnonzero(arrival[1:] < np.maximum.accumulate(arrival)[:-1] - timeline.RESET_BACKSTEP_USEC)
+        n = int(back[0]) + 1 if back.size else int(np.searchsorted(arrival, t_last, side="left"))
+        first = int(np.searchsorted(arrival[:n], t_first, side="left"))
         self._gnss = held.take(slice(n, None))
         return held.take(slice(first, n))
 
@@ -318,17 +336,28 @@ class StreamReplay:
             q, rate, innov, bias, aligned = np.zeros((0, 4)), *(np.zeros((0, 3)),) * 3, np.zeros(0, bool)
             nav = ([np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 6)), np.zeros(0, np.int8),
                     np.zeros((0, 3))] if self._aided else [])
+            if self._smoothed_from is not None:
+                nav += [np.zeros((0, 4)), np.zeros((0, 3))]
         return EstimateChunk(t, rec, q, rate, gyro, accel, mag, bias, innov, aligned, *nav)
 
     def _start_run(self, t_usec: int, record: int) -> None:
         if self._runs:
             logger.debug("run %d starts at record %d (IMU time went back)", len(self._runs) + 1, record)
-            self._runs[-1].end()
+            self._end_run()
             for stretch in self._intervals.values():
                 stretch.end_run()
-        self._runs.append(_Run(AttitudeEstimator(self.params, self.model), t_usec, 0, t_usec))
-        for p in self._pairings.values():
+        estimator = AttitudeEstimator(self.params, self.model, record_smoother=self._record_to is not None)
+        self._runs.append(_Run(estimator, t_usec, 0, t_usec))
+        if self._smoothed_from is not None:
+            self._runs[-1].smoothed = self._smoothed_from.run(len(self._runs) - 1)
+        for p in (*self._pairings.values(), *self._smoothed_pairings.values()):
             p.start_run(record)
+
+    def _end_run(self) -> None:
+        run = self._runs[-1]
+        if self._record_to is not None and run.estimator is not None:
+            self._record_to.record(len(self._runs) - 1, *run.estimator.take_smoother_records(final=True))
+        run.end()
 
     def _run_piece(self, t, gyro, accel, mag, gnss: GnssFixes | None = None):
         run = self._runs[-1]
@@ -337,6 +366,8 @@ class StreamReplay:
         run.samples += t.size
         run.last_time_usec = int(t[-1])
         res = run.estimator.update_batch(t, gyro, accel, mag if self.params.use_mag else None, gnss)
+        if self._record_to is not None:
+            self._record_to.record(len(self._runs) - 1, *run.estimator.take_smoother_records())
         for p in self._pairings.values():
             p.estimates(t, res.q_nb, res.aligned)
         out = res.q_nb, res.rate_rad_s, res.innovation_rad_s, res.bias_per_sample_rad_s, res.aligned
@@ -353,7 +384,15 @@ class StreamReplay:
             innovation[at] = np.column_stack([ev.pos_innovation_m, ev.vel_innovation_m_s])
         sigma = uncertainty.euler_sigma(res.q_nb, res.attitude_cov)
         self._sigma.add(sigma)
-        return *out, res.vel_n_m_s, res.accel_bias_m_s2, verdict, innovation, res.status, sigma
+        nav = res.vel_n_m_s, res.accel_bias_m_s2, verdict, innovation, res.status, sigma
+        if run.smoothed is None:
+            return *out, *nav
+        q_s, cov_s = run.smoothed.samples(t, res.q_nb, res.attitude_cov)
+        sigma_s = uncertainty.euler_sigma(q_s, cov_s)
+        self._smoothed_sigma.add(sigma_s)
+        for p in self._smoothed_pairings.values():
+            p.estimates(t, q_s, res.aligned)
+        return *out, *nav, q_s, sigma_s
 
     def _stretches(self, run: _Run, t: NDArray[np.int64], status: NDArray[np.int8]) -> None:
         found = aided.lapses(status, run.aiding_started)
@@ -372,10 +411,12 @@ class StreamReplay:
             rec, t, q = part
             label = self.setup.kind_names.get(kind, kind)
             self._pairings[name].references(label, rec, t, q)
+            if self._smoothed_pairings:
+                self._smoothed_pairings[name].references(label, rec, t, q)
             ref = ReferenceChunk(label, rec, t, q)
             for sink in self.sinks:
                 sink.references(name, ref)
-        for pairing in self._pairings.values():
+        for pairing in (*self._pairings.values(), *self._smoothed_pairings.values()):
             pairing.chunk_done()
 
     def _numbers(self) -> dict:
@@ -383,15 +424,16 @@ class StreamReplay:
         c = self._counts
         stats = self._clock.stats
         if self._runs:
-            self._runs[-1].end()
+            self._end_run()
         runs = [_run_summary(r) for r in self._runs]
         has_heading = self.params.use_mag and all(r["has_heading"] for r in runs)
         interval = c.median_interval()
-        comparisons = {}
-        for name, pairing in self._pairings.items():
-            diff = pairing.finish(has_heading)
-            if diff is not None:
-                comparisons[name] = diff.as_dict()
+        comparisons = _finish(self._pairings, has_heading)
+        smoothed = None
+        if self._smoothed_from is not None:
+            smoothed = {"non_causal": True, "epochs": self._smoothed_from.epochs,
+                        "compare": _finish(self._smoothed_pairings, has_heading),
+                        "sigma_median_deg": self._smoothed_sigma.as_dict()}
         return {
             "samples_read": c.samples_read,
             "samples_used": sum(r.samples for r in self._runs),
@@ -408,6 +450,7 @@ class StreamReplay:
             "compare": comparisons,
             "has_heading": has_heading,
             "gnss": self._gnss_numbers() if self._aided else None,
+            "smoothed": smoothed,
         }
 
     def _gnss_numbers(self) -> dict:
@@ -439,6 +482,16 @@ def gnss_source(log_format: str, receivers: set[int]) -> str | None:
     names = _RECEIVER_MESSAGES.get(log_format, ("GNSS", "GNSS 2"))
     found = [names[min(r, 1)] for r in sorted(receivers) if names[min(r, 1)]]
     return " and ".join(dict.fromkeys(found)) or None
+
+
+def _finish(pairings: dict[str, compare.StreamPairing], has_heading: bool) -> dict:
+    """The comparisons of the pairings that found a reference."""
+    out = {}
+    for name, pairing in pairings.items():
+        diff = pairing.finish(has_heading)
+        if diff is not None:
+            out[name] = diff.as_dict()
+    return out
 
 
 def _run_summary(run: _Run) -> dict:

@@ -59,6 +59,17 @@ def with_vehicle_attitude(src: Path, dst: Path, every: int = 2) -> list[tuple[in
     return added
 
 
+def twice_in_a_row(src: Path, dst: Path) -> None:
+    """The log, then the same log again as after a reboot (its times start over; host time goes on)."""
+    records = [(r.t_usec, bytes(r.frame.buf)) for r in TlogReader(src)]
+    shift = records[-1][0] - records[0][0] + 1_000_000
+    with TlogWriter(dst) as out:
+        for t, buf in records:
+            out.write(t, buf)
+        for t, buf in records:
+            out.write(t + shift, buf)
+
+
 def _not_json(name: str):
     raise ValueError(f"{name} is not JSON")
 

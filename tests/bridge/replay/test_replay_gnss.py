@@ -14,7 +14,7 @@ from bridge import declination
 from bridge.logs.tlog import TlogReader, TlogWriter
 from bridge.sim import simulation
 from estimator.aided import AidedParams
-from tests.bridge.replay_helpers import read_csv, read_mcap
+from tests.bridge.replay_helpers import read_csv, read_mcap, twice_in_a_row
 
 GPS_RAW_INT = 24
 
@@ -149,3 +149,18 @@ def test_sigma_columns_mcap_field_and_summary_agree(sim_log, run_mavatt, tmp_pat
         assert med[axis] == pytest.approx(float(np.median(sigma[known, j])), rel=0.02)
     r = run_mavatt("replay", log, "--no-progress")
     assert f"median 1σ roll {med['roll']}°" in r.out
+
+
+def test_after_a_reboot_the_next_run_takes_its_own_fixes(sim_log, run_mavatt, tmp_path: Path) -> None:
+    """The receiver's times start over with the IMU's: the fixes after the jump back are the new run's
+    (not taken for the old run's alignment), and both runs are aided."""
+    log = sim_log("gnss_flight", *FLIGHT)
+    twice = tmp_path / "twice.tlog"
+    twice_in_a_row(log, twice)
+    one = summary(run_mavatt, log, tmp_path, "one")
+    two = summary(run_mavatt, twice, tmp_path, "two")
+    assert len(two["runs"]) == 2
+    g1, g2 = one["gnss"], two["gnss"]
+    assert g2["gnss_restarts"] == 2 and g2["fixes_used"] == 2 * g1["fixes_used"]
+    assert g2["during_alignment"] == 2 * g1["during_alignment"]
+    assert g2["sigma_median_deg"]["samples"] == 2 * g1["sigma_median_deg"]["samples"]

@@ -1,0 +1,123 @@
+"""replay --smooth: the smoothed attitude beside the causal one (CSV, MCAP, summary), each run on
+its own, the same however the smoother's files are read, and no temporary file left behind."""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bridge.cli import build_parser
+from bridge.replay import pipeline, smoothing
+from tests.bridge.replay_helpers import read_csv, read_mcap, twice_in_a_row
+
+FLIGHT = ("--scenario", "flight", "--duration", "40", "--rate-hz", "100", "--seed", "5", "--compass-autodec")
+CAUSAL_COLUMNS = 14  # time … rates, σ: what a replay without --smooth writes in aided mode
+
+
+@pytest.fixture
+def own_tmp(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A temporary directory of its own for the smoother's files, to see what is left in it."""
+    folder = tmp_path / "tmp"
+    folder.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(folder))
+    return folder
+
+
+def test_smoothed_columns_channel_and_summary_beside_unchanged_causal_ones(sim_log, run_mavatt, tmp_path: Path,
+                                                                          own_tmp: Path) -> None:
+    log = sim_log("smooth_flight", *FLIGHT)
+    plain, smooth = tmp_path / "plain", tmp_path / "smooth"
+    r = run_mavatt("replay", log, "--no-progress", "-o", f"{plain}.csv", "-o", f"{plain}.mcap")
+    assert r.rc == 0, r.err
+    r = run_mavatt("replay", log, "--no-progress", "--smooth", "-o", f"{smooth}.csv", "-o", f"{smooth}.mcap",
+                   "--summary-json", f"{smooth}.json")
+    assert r.rc == 0, r.err
+    assert "NON-CAUSAL" in r.out and "smoothed vs HIL_STATE_QUATERNION (truth)" in r.out
+    assert not list(own_tmp.iterdir())  # the smoother's files are gone
+    # CSV: the causal columns exactly as without --smooth, then the smoothed ones
+    plain_lines = Path(f"{plain}.csv").read_text().splitlines()
+    smooth_lines = Path(f"{smooth}.csv").read_text().splitlines()
+    header = smooth_lines[0].split(",")
+    assert header[:CAUSAL_COLUMNS] == plain_lines[0].split(",")
+    assert header[CAUSAL_COLUMNS:] == [f"smoothed_{n}" for n in ("qw", "qx", "qy", "qz", "roll_deg", "pitch_deg",
+                                                                  "yaw_deg", "sigma_roll_deg", "sigma_pitch_deg",
+                                                                  "sigma_yaw_deg")]
+    assert [line.split(",")[:CAUSAL_COLUMNS] for line in smooth_lines[1:]] == [line.split(",")
+                                                                             for line in plain_lines[1:]]
+    rows = read_csv(Path(f"{smooth}.csv"))
+    sigma, sigma_s = rows[:, 11:14], rows[:, 21:24]
+    known = np.isfinite(sigma[:, 0])
+    assert known.mean() > 0.7 and np.array_equal(np.isfinite(sigma_s[:, 0]), known)
+    assert np.all(sigma_s[known] <= sigma[known] * 1.01 + 1e-4)
+    assert np.median(sigma_s[known, 2]) < 0.8 * np.median(sigma[known, 2])
+    before = ~known  # before aiding starts the smoothed attitude is the causal one
+    np.testing.assert_array_equal(rows[before, 14:18], rows[before, 1:5])
+    # summary: the smoothed comparisons beat the causal ones against the truth
+    s = json.loads(Path(f"{smooth}.json").read_text())
+    sm = s["smoothed"]
+    assert sm["non_causal"] is True and sm["epochs"] > 1000 and sm["sigma_median_deg"]["samples"] == known.sum()
+    causal, smoothed = s["compare"]["truth"], sm["compare"]["truth"]
+    assert smoothed["samples"] == causal["samples"]
+    for axis in ("roll", "pitch", "yaw"):
+        assert smoothed[f"{axis}_rms_deg"] < causal[f"{axis}_rms_deg"]
+    # MCAP: the other channels as without --smooth, and /attitude/smoothed with the CSV's numbers
+    a, b = read_mcap(Path(f"{plain}.mcap")), read_mcap(Path(f"{smooth}.mcap"))
+    assert set(b) == set(a) | {"/attitude/smoothed"}
+    for topic in a:
+        assert a[topic] == b[topic]
+    msgs = b["/attitude/smoothed"]
+    assert len(msgs) == rows.shape[0] and {m[2] for m in msgs} == {"mavatt.SmoothedAttitude"}
+    assert all(m[1]["non_causal"] is True for m in msgs)
+    rot = np.array([[m[1]["rotation"][k] for k in "wxyz"] for m in msgs])
+    np.testing.assert_allclose(rot, rows[:, 14:18], atol=1e-9)
+    sig = [m[1]["sigma_deg"] for m in msgs]
+    assert [s is None for s in sig] == (~known).tolist()
+
+
+def replay(path: Path, *flags: str):
+    args = build_parser().parse_args(["replay", str(path), "--no-progress", *flags])
+    return pipeline.replay_file(str(path), args, None)
+
+
+def test_each_run_of_a_rebooted_log_is_smoothed_on_its_own(sim_log, tmp_path: Path) -> None:
+    """(The declination given: the second copy's first fixes are dated by the first boot's clock, so
+    the World Magnetic Model would be looked up at another fix than in the first copy.)"""
+    log = sim_log("smooth_flight", *FLIGHT)
+    twice = tmp_path / "twice.tlog"
+    twice_in_a_row(log, twice)
+    flags = ("--smooth", "--declination-deg", "12.67")
+    one, two = replay(log, *flags), replay(twice, *flags)
+    assert len(two.summary["runs"]) == 2
+    n = one.t_usec.size
+    assert two.t_usec.size == 2 * n
+    for half in (slice(0, n), slice(n, 2 * n)):
+        np.testing.assert_array_equal(two.smoothed_q_nb[half], one.smoothed_q_nb)
+        np.testing.assert_array_equal(two.smoothed_sigma_rad[half], one.smoothed_sigma_rad)
+
+
+def test_the_blocks_the_files_are_read_in_do_not_matter(sim_log, monkeypatch: pytest.MonkeyPatch) -> None:
+    log = sim_log("smooth_flight", *FLIGHT)
+    whole = replay(log, "--smooth")
+    monkeypatch.setattr(smoothing, "BLOCK_EPOCHS", 7)
+    blocks = replay(log, "--smooth")
+    np.testing.assert_array_equal(blocks.smoothed_q_nb, whole.smoothed_q_nb)
+    np.testing.assert_array_equal(blocks.smoothed_sigma_rad, whole.smoothed_sigma_rad)
+    np.testing.assert_array_equal(blocks.q_nb, whole.q_nb)
+
+
+def test_smooth_needs_the_aided_filter(sim_log, run_mavatt, tmp_path: Path, own_tmp: Path) -> None:
+    log = sim_log("smooth_flight", *FLIGHT)
+    r = run_mavatt("replay", log, "--no-progress", "--smooth", "--no-gnss")
+    assert r.rc != 0 and len(r.err_lines) == 1 and "--smooth" in r.err and "fused" in r.err
+    assert not list(own_tmp.iterdir())
+
+
+def test_no_temporary_file_is_left_when_an_output_fails(sim_log, run_mavatt, tmp_path: Path, own_tmp: Path) -> None:
+    log = sim_log("smooth_flight", *FLIGHT)
+    r = run_mavatt("replay", log, "--no-progress", "--smooth", "-o", tmp_path / "no" / "such" / "dir.csv")
+    assert r.rc != 0 and "cannot write" in r.err
+    assert not list(own_tmp.iterdir())
