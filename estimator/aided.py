@@ -7,21 +7,22 @@ predicts where the vehicle goes, and every fix corrects the whole state through 
 correlations a tilt error builds up (a tilt δθ makes the velocity drift at g·δθ).
 
 Nominal state: q_nb (body FRD → NED), v_n (m/s), p_n (m, north-east-down of the first fix),
-gyro bias b_g (rad/s), accelerometer bias b_a (m/s²). Error state (15,), in this order:
+gyro bias b_g (rad/s), accelerometer bias b_a (m/s²), the magnetometer's residual hard-iron
+offset b_m (body FRD, as a fraction of the reference field's norm). Error state (18,), in this order:
 
-    δx = [δθ (3, NED), δv (3), δp (3), δb_g (3), δb_a (3)],   R_true = (I + [δθ]×)·R_nb
+    δx = [δθ (3, NED), δv (3), δp (3), δb_g (3), δb_a (3), δb_m (3)],   R_true = (I + [δθ]×)·R_nb
 
 (a "global" attitude error, Groves 2013 §14.2; Solà 2017 §7). Continuous error dynamics:
 
     δθ' = −R_nb·δb_g − R_nb·n_g
     δv' = −[R_nb·f_b]×·δθ − R_nb·δb_a − R_nb·n_a
-    δp' = δv,   δb_g' = n_bg,   δb_a' = n_ba
+    δp' = δv,   δb_g' = n_bg,   δb_a' = n_ba,   δb_m' = n_bm
 
 The nominal state moves with every IMU sample (exact quaternion exponential, trapezoidal
 velocity and position); the covariance moves once per *epoch* (``cov_epoch_s``, and always
 before a measurement) on the accumulated Δt and NED velocity increment — as EKF3 predicts on
 accumulated delta angles and velocities — first order: Φ = I + F·T with
-F_vθ·T = −[Δv_n]×, and Q = diag(σ_g², σ_a², 0, σ_bg², σ_ba²)·T.
+F_vθ·T = −[Δv_n]×, and Q = diag(σ_g², σ_a², 0, σ_bg², σ_ba², σ_bm²)·T.
 
 Measurements, each as sequential scalar updates (diagonal R), Joseph form:
 
@@ -31,8 +32,13 @@ Measurements, each as sequential scalar updates (diagonal R), Joseph form:
   a tilt. H selects δp / δv (the error is taken as unchanged over the delay). A fix is gated
   component-wise at ``gnss_gate_sigmas``; a position rejected for ``gnss_reset_s`` in a row
   resets the position to the receiver's (a receiver that re-initialized).
-* **Magnetometer heading**: the field rotated into NED with the current attitude should point
-  at the declination: z = wrap(declination − atan2(m_n,y, m_n,x)), H = e_z on δθ. Used at
+* **Magnetometer heading**: the field, less the offset, rotated into NED with the current
+  attitude should point at the declination: m_n = R_nb·(m_b − |m_ref|·b_m),
+  z = wrap(declination − atan2(m_n,y, m_n,x)), H = e_z on δθ and, on δb_m, the heading's change
+  with the offset: −|m_ref|·(m_n,x·R_nb[1, :] − m_n,y·R_nb[0, :]) / (m_n,x² + m_n,y²). A calibrated
+  compass keeps an offset of a percent or two of the field, a heading error of a degree or more
+  that turns with the vehicle (it is fixed in the body); turns and the receiver's accelerations
+  tell it from the heading. Used at
   ``mag_rate_hz``, when the field's norm and dip match the reference (norm learned at the
   start, dip from the World Magnetic Model once a fix has placed the vehicle) and the
   innovation passes its gate.
@@ -60,9 +66,9 @@ from estimator import gnss as gnss_mod
 from estimator import quaternion as quat
 
 DEG = math.pi / 180.0
-N_STATES = 15
+N_STATES = 18
 HISTORY_MAX = 4096  # samples of state history at most (the compiled engine's ring)
-TH, VEL, POS, BG, BA = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
+TH, VEL, POS, BG, BA, BM = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), slice(15, 18)
 
 
 @dataclass(frozen=True)
@@ -79,6 +85,8 @@ class AidedParams:
     gyro_bias_sigma_rest_deg_s / _init_deg_s: 1σ of the start-up bias from a rest window / a prior.
     accel_bias_sigma_m_s2: 1σ of the accelerometer bias at the start; ``accel_bias_clip_m_s2``
         and ``gyro_bias_clip_deg_s`` bound the estimates.
+    mag_offset_sigma, mag_offset_walk_sqrt_s, mag_offset_clip: the magnetometer's residual offset
+        as a fraction of the field's norm: 1σ at the start, random walk, bound.
     gnss_pos_sigma_floor_m / _default_m, gnss_alt_sigma_floor_m / _default_m,
     gnss_vel_sigma_floor_m_s / _default_m_s: 1σ of a fix's horizontal position, altitude and
         velocity: the receiver's reported accuracy when it gives one, never below the floor;
@@ -105,7 +113,7 @@ class AidedParams:
 
     gyro_noise_rad_s_sqrt_hz: float = 1e-3
     accel_noise_m_s2_sqrt_hz: float = 0.08
-    gyro_bias_walk_rad_s_sqrt_s: float = 5e-5
+    gyro_bias_walk_rad_s_sqrt_s: float = 1.5e-4
     accel_bias_walk_m_s2_sqrt_s: float = 1e-3
     cov_epoch_s: float = 0.02
     tilt_sigma_init_deg: float = 2.0
@@ -116,6 +124,9 @@ class AidedParams:
     accel_bias_sigma_m_s2: float = 0.1
     gyro_bias_clip_deg_s: float = 5.0
     accel_bias_clip_m_s2: float = 2.0
+    mag_offset_sigma: float = 0.01
+    mag_offset_walk_sqrt_s: float = 1e-4
+    mag_offset_clip: float = 0.3
     gnss_pos_sigma_floor_m: float = 0.5
     gnss_pos_sigma_default_m: float = 2.0
     gnss_alt_sigma_floor_m: float = 1.0
@@ -175,7 +186,7 @@ ATTITUDE_COV = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 
 
 def attitude_cov(P: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The :data:`ATTITUDE_COV` row (6,) of a covariance P (15, 15)."""
+    """The :data:`ATTITUDE_COV` row (6,) of a covariance P (18, 18)."""
     return np.array([P[i, j] for i, j in ATTITUDE_COV])
 
 
@@ -332,6 +343,7 @@ class AidedFilter:
         self.pos = np.zeros(3)
         self.bg = np.array(s.gyro_bias_rad_s, dtype=float)
         self.ba = np.zeros(3)
+        self.bm = np.zeros(3)
         yaw_sigma = (p.yaw_sigma_init_deg if s.has_heading else p.yaw_sigma_no_heading_deg) * DEG
         bias_sigma = (p.gyro_bias_sigma_rest_deg_s if s.bias_from_rest else p.gyro_bias_sigma_init_deg_s) * DEG
         P = np.zeros((N_STATES, N_STATES))
@@ -339,6 +351,7 @@ class AidedFilter:
         P[2, 2] = yaw_sigma**2
         P[BG, BG] = np.eye(3) * bias_sigma**2 if s.bias_cov is None else s.bias_cov
         P[BA, BA] = np.eye(3) * p.accel_bias_sigma_m_s2**2
+        P[BM, BM] = np.eye(3) * p.mag_offset_sigma**2
         self.P = P
         self.t_usec = t_usec
         self.aided = False
@@ -424,6 +437,7 @@ class AidedFilter:
         Q[TH] = p.gyro_noise_rad_s_sqrt_hz**2 * T
         Q[BG] = p.gyro_bias_walk_rad_s_sqrt_s**2 * T
         Q[BA] = p.accel_bias_walk_m_s2_sqrt_s**2 * T
+        Q[BM] = p.mag_offset_walk_sqrt_s**2 * T
         if self.aided:
             F[VEL, TH] = -skew(self.epoch_dv)
             F[VEL, BA] = -R * T
@@ -439,7 +453,7 @@ class AidedFilter:
         """Scalar measurements y_i = h_i·δx + v_i, var(v_i) = r_i, one after another (Joseph
         form); each innovation is taken against the error state the earlier ones estimated, and
         the error state is folded into the nominal state once at the end. ``h_i`` is a row
-        (15,) or the index of the one state it measures."""
+        (18,) or the index of the one state it measures."""
         dx = np.zeros(N_STATES)
         eye = np.eye(N_STATES)
         for h, y, r in rows:
@@ -461,6 +475,7 @@ class AidedFilter:
         clip_g = p.gyro_bias_clip_deg_s * DEG
         self.bg = np.clip(self.bg + dx[BG], -clip_g, clip_g)
         self.ba = np.clip(self.ba + dx[BA], -p.accel_bias_clip_m_s2, p.accel_bias_clip_m_s2)
+        self.bm = np.clip(self.bm + dx[BM], -p.mag_offset_clip, p.mag_offset_clip)
         # The history moves with the state, so the next late fix compares against corrected values.
         for _, pos, vel in self.history:
             pos += dx[POS]
@@ -633,10 +648,10 @@ class AidedFilter:
         if self.last_mag_usec is not None and self.t_usec - self.last_mag_usec < 1e6 / p.mag_rate_hz - 1.0:
             return
         self.last_mag_usec = self.t_usec
-        m_n = quat.rotate(self.q, m_b)
-        norm, dip = field_norm_dip(m_n)
         if self.mag_norm_ref is None:
-            self.mag_norm_ref = norm
+            self.mag_norm_ref = float(np.linalg.norm(m_b))
+        m_n = quat.rotate(self.q, m_b - self.mag_norm_ref * self.bm)
+        norm, dip = field_norm_dip(m_n)
         dip_ref = self.expected_dip if self.expected_dip is not None else dip
         disturbed = abs(norm - self.mag_norm_ref) > p.mag_norm_th * self.mag_norm_ref or abs(dip - dip_ref) > (
             p.mag_dip_th_deg * DEG)
@@ -652,7 +667,11 @@ class AidedFilter:
             self.diag.mag_verdict = MagVerdict.USED
             return
         r = (p.mag_heading_sigma_deg * DEG) ** 2 + (turn_rad_s * p.mag_age_s) ** 2
-        s = self.P[2, 2] + r
+        R = quat.to_dcm(self.q)
+        h = np.zeros(N_STATES)
+        h[2] = 1.0
+        h[BM] = -self.mag_norm_ref * (m_n[0] * R[1] - m_n[1] * R[0]) / (m_n[0] ** 2 + m_n[1] ** 2)
+        s = float(h @ self.P @ h) + r
         self.diag.heading_innovation_rad = y
         if y * y > p.mag_gate_sigmas**2 * s:
             if self.mag_reject_since is None:
@@ -663,7 +682,7 @@ class AidedFilter:
                 return
             self.P[2, 2] = max(self.P[2, 2], y * y)  # heading reset: trust the field again
         self.mag_reject_since = None
-        self._update([(2, y, r)])
+        self._update([(h, y, r)])
         self.counts.mag_used += 1
         self.diag.mag_verdict = MagVerdict.USED
 

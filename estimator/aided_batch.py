@@ -11,7 +11,7 @@ the same numbers), and the algebra written for the structure of the problem:
 * each scalar update in the expanded Joseph form P ← P − k·phᵀ − ph·kᵀ + s·k·kᵀ
   (ph = P·h, s = hᵀ·ph + r, k = ph/s), O(n²), with ph a column of P when h selects one state.
 
-State: ``nom`` (16,) = q_nb (4), v_n (3), p_n (3), b_g (3), b_a (3); ``P`` (15, 15); ``sc``
+State: ``nom`` (19,) = q_nb (4), v_n (3), p_n (3), b_g (3), b_a (3), b_m (3); ``P`` (18, 18); ``sc``
 (the scalars, layout ``_S_*``); ``counts`` (``aided.AidedCounts`` in field order); the state
 history for late fixes, a ring of ``HISTORY`` rows (time, p_n, v_n).
 
@@ -32,6 +32,7 @@ from estimator.gnss import WGS84_A_M, WGS84_E2, GnssFixes
 from estimator.smoother import RN_CUT, RN_T, open_epoch, record_injection, record_update
 
 HISTORY = aided.HISTORY_MAX
+N = aided.N_STATES
 
 # scalars
 (_S_T, _S_AIDED, _S_EPOCH_DT, _S_DV, _S_LAST_ACCEPT, _S_POS_REJECT, _S_MAG_REJECT, _S_LAST_MAG, _S_DECL,
@@ -63,6 +64,7 @@ P_MAG_RATE, P_MAG_SIGMA, P_MAG_NORM, P_MAG_DIP, P_MAG_GATE, P_MAG_RESET = (
     _P["mag_rate_hz"], _P["mag_heading_sigma_deg"], _P["mag_norm_th"], _P["mag_dip_th_deg"], _P["mag_gate_sigmas"],
     _P["mag_reset_s"])
 P_TILT_SIGMA, P_TILT_CORR, P_MAG_AGE = _P["tilt_accel_sigma_m_s2"], _P["tilt_corr_s"], _P["mag_age_s"]
+P_BM_WALK, P_BM_CLIP = _P["mag_offset_walk_sqrt_s"], _P["mag_offset_clip"]
 V_USED, V_PARTIAL, V_GATED, V_NO_FIX, V_STALE, V_RESTART, V_REPEATED = (
     int(aided.FixVerdict.USED), int(aided.FixVerdict.PARTIAL), int(aided.FixVerdict.GATED),
     int(aided.FixVerdict.NO_FIX), int(aided.FixVerdict.STALE), int(aided.FixVerdict.RESTART),
@@ -156,32 +158,34 @@ def _predict(nom, P, sc, prm, R, work, ep, rn):  # pragma: no cover - compiled
     _dcm(nom[0:4], R)
     dv = sc[_S_DV:_S_DV + 3]
     phi_left(P, R, dv, T, aided)  # P ← Φ·P
-    for i in range(15):
-        for j in range(15):
+    for i in range(N):
+        for j in range(N):
             work[i, j] = P[j, i]
     phi_left(work, R, dv, T, aided)  # Φ·(Φ·P)ᵀ = Φ·P·Φᵀ
     qg = prm[P_GYRO_NOISE] ** 2 * T
     qbg = prm[P_BG_WALK] ** 2 * T
     qba = prm[P_BA_WALK] ** 2 * T
     qv = prm[P_ACCEL_NOISE] ** 2 * T if aided else 0.0
-    for i in range(15):
-        for j in range(15):
+    qbm = prm[P_BM_WALK] ** 2 * T
+    for i in range(N):
+        for j in range(N):
             P[i, j] = 0.5 * (work[i, j] + work[j, i])
     for i in range(3):
         P[i, i] += qg
         P[3 + i, 3 + i] += qv
         P[9 + i, 9 + i] += qbg
         P[12 + i, 12 + i] += qba
+        P[15 + i, 15 + i] += qbm
     sc[_S_EPOCH_DT] = 0.0
     sc[_S_DV] = sc[_S_DV + 1] = sc[_S_DV + 2] = 0.0
 
 
 @numba.njit(cache=True, nogil=True)
 def _scalar(P, dx, h, idx, y, r, ph, k, ep, up, rn):  # pragma: no cover - compiled
-    """One scalar measurement of the sequence (aided.AidedFilter._update): h a row (15,), or the
+    """One scalar measurement of the sequence (aided.AidedFilter._update): h a row (18,), or the
     state ``idx`` ≥ 0 alone. Updates the error state dx and P in place (expanded Joseph form);
     recorded for the smoother when ``ep`` has rows."""
-    n = 15
+    n = N
     if idx >= 0:
         for i in range(n):
             ph[i] = P[i, idx]
@@ -223,9 +227,11 @@ def _inject(nom, dx, prm, hist, hs, ep, rn):  # pragma: no cover - compiled
         nom[7 + i] += dx[6 + i]
     clip_g = prm[P_BG_CLIP] * DEG
     clip_a = prm[P_BA_CLIP]
+    clip_m = prm[P_BM_CLIP]
     for i in range(3):
         nom[10 + i] = min(max(nom[10 + i] + dx[9 + i], -clip_g), clip_g)
         nom[13 + i] = min(max(nom[13 + i] + dx[12 + i], -clip_a), clip_a)
+        nom[16 + i] = min(max(nom[16 + i] + dx[15 + i], -clip_m), clip_m)
     _shift_history(hist, hs, dx[6], dx[7], dx[8], dx[3], dx[4], dx[5])
 
 
@@ -247,7 +253,7 @@ def _decouple(P, first):  # pragma: no cover - compiled
     """Zero the rows and columns of states first..first+2 except their diagonal."""
     for i in range(first, first + 3):
         d = P[i, i]
-        for j in range(15):
+        for j in range(N):
             P[i, j] = 0.0
             P[j, i] = 0.0
         P[i, i] = d
@@ -362,7 +368,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
                 hist[r, 4 + i] += dvel
         for first in (3, 6):
             for i in range(first, first + 3):
-                for c in range(15):
+                for c in range(N):
                     P[i, c] = 0.0
                     P[c, i] = 0.0
         for i in range(3):
@@ -401,7 +407,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
             nom[7 + i] += y_pos[i]
         _shift_history(hist, hs, y_pos[0], y_pos[1], y_pos[2], 0.0, 0.0, 0.0)
         for i in range(6, 9):
-            for c in range(15):
+            for c in range(N):
                 P[i, c] = 0.0
                 P[c, i] = 0.0
         for i in range(3):
@@ -440,11 +446,12 @@ def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, hist, hs, dx, h, ph
     if sc[_S_LAST_MAG] == sc[_S_LAST_MAG] and t - sc[_S_LAST_MAG] < 1e6 / prm[P_MAG_RATE] - 1.0:
         return
     sc[_S_LAST_MAG] = t
-    n0, n1, n2 = _rotate(nom[0:4], m0, m1, m2)
+    if sc[_S_NORM_REF] != sc[_S_NORM_REF]:
+        sc[_S_NORM_REF] = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+    ref = sc[_S_NORM_REF]
+    n0, n1, n2 = _rotate(nom[0:4], m0 - ref * nom[16], m1 - ref * nom[17], m2 - ref * nom[18])
     norm = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
     dip = math.asin(max(-1.0, min(1.0, n2 / norm))) if norm > 0.0 else 0.0
-    if sc[_S_NORM_REF] != sc[_S_NORM_REF]:
-        sc[_S_NORM_REF] = norm
     dip_ref = sc[_S_DIP] if sc[_S_DIP] == sc[_S_DIP] else dip
     disturbed = (abs(norm - sc[_S_NORM_REF]) > prm[P_MAG_NORM] * sc[_S_NORM_REF]
                  or abs(dip - dip_ref) > prm[P_MAG_DIP] * DEG)
@@ -461,7 +468,19 @@ def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, hist, hs, dx, h, ph
         sc[_S_MAG_VERDICT] = MAG_USED
         return
     r = (prm[P_MAG_SIGMA] * DEG) ** 2 + (turn * prm[P_MAG_AGE]) ** 2
-    s = P[2, 2] + r
+    # H: e_z on δθ; on δb_m the heading's change with the offset
+    R = np.empty((3, 3))
+    _dcm(nom[0:4], R)
+    h2 = n0 * n0 + n1 * n1
+    h[:] = 0.0
+    h[2] = 1.0
+    for j in range(3):
+        h[15 + j] = -ref * (n0 * R[1, j] - n1 * R[0, j]) / h2
+    s = r
+    for i in range(N):
+        if h[i] != 0.0:
+            for j in range(N):
+                s += h[i] * P[i, j] * h[j]
     if y * y > prm[P_MAG_GATE] ** 2 * s:
         if sc[_S_MAG_REJECT] != sc[_S_MAG_REJECT]:
             sc[_S_MAG_REJECT] = t
@@ -472,7 +491,7 @@ def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, hist, hs, dx, h, ph
         P[2, 2] = max(P[2, 2], y * y)
     sc[_S_MAG_REJECT] = np.nan
     dx[:] = 0.0
-    _scalar(P, dx, h, 2, y, r, ph, kk, ep, up, rn)
+    _scalar(P, dx, h, -1, y, r, ph, kk, ep, up, rn)
     _inject(nom, dx, prm, hist, hs, ep, rn)
     counts[C_MAG_USED] += 1
     sc[_S_MAG_VERDICT] = MAG_USED
@@ -508,11 +527,11 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs,
     (aided.status) and the attitude error's covariance (aided.ATTITUDE_COV layout) after each sample;
     the smoother's records into ``ep``, ``up`` (when they have rows; :mod:`estimator.smoother`)."""
     R = np.empty((3, 3))
-    work = np.empty((15, 15))
-    dx = np.empty(15)
-    h = np.empty(15)
-    ph = np.empty(15)
-    kk = np.empty(15)
+    work = np.empty((N, N))
+    dx = np.empty(N)
+    h = np.empty(N)
+    ph = np.empty(N)
+    kk = np.empty(N)
     size = hist.shape[0]
     j = 0
     n_fix = f_t.size
@@ -604,7 +623,7 @@ class AidedState:
         ref.start(start, t_usec)
         self.use_mag = use_mag
         self.prm = np.array([float(getattr(params, name)) for name in _PARAMS])
-        self.nom = np.concatenate([ref.q, ref.v, ref.pos, ref.bg, ref.ba])
+        self.nom = np.concatenate([ref.q, ref.v, ref.pos, ref.bg, ref.ba, ref.bm])
         self.P = ref.P.copy()
         nan = math.nan
         sc = np.full(_N_SCALARS, nan)
@@ -649,7 +668,7 @@ class AidedState:
             row = np.zeros((1, smoother.EPOCH_WIDTH))
             row[0, smoother.EP_T] = self.sc[_S_T]
             row[0, smoother.EP_CUT] = self.rn[RN_CUT]
-            row[0, smoother.EP_P:smoother.EP_P + 45] = self.P[0:3].ravel()
+            row[0, smoother.EP_P:smoother.EP_P + 3 * N] = self.P[0:3].ravel()
             self._epochs.append(row)
         epochs = np.concatenate(self._epochs) if self._epochs else np.zeros((0, smoother.EPOCH_WIDTH))
         updates = np.concatenate(self._updates) if self._updates else np.zeros((0, smoother.UPDATE_WIDTH))

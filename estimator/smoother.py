@@ -5,8 +5,8 @@ after an instant tells as much about it; the smoothed estimate uses both. This i
 modified Bryson–Frazier form of the Rauch–Tung–Striebel smoother (Bierman 1977, ch. X; Särkkä,
 *Bayesian Filtering and Smoothing*, 2013, §8): the forward filter records, at each covariance
 prediction (an *epoch*), the transition Φ and each scalar measurement's gain k, innovation
-variance s and innovation ν; the backward pass carries an adjoint λ (15,) and its information
-Λ (15, 15), starting from zero after the last sample:
+variance s and innovation ν; the backward pass carries an adjoint λ (18,) and its information
+Λ (18, 18), starting from zero after the last sample:
 
     through a scalar update (h, k, s, ν), latest first:
         λ ← (I − k·hᵀ)ᵀ·λ − h·ν/s
@@ -34,8 +34,8 @@ Record layouts (float64 rows):
 * epoch (``EPOCH_WIDTH``): the sample time (µs), T (s; 0 for an epoch opened without a
   prediction), whether the filter was aided, a cut before it, its number of updates, R_nb (9,
   row-major), the epoch's NED velocity increment Δv (3), P's attitude rows *before* the
-  prediction (3 × 15; P⁺ of the epoch before), the attitude part of the injected correction (3);
-* update (``UPDATE_WIDTH``): the state index h selects (−1: the full row follows), s, ν, k (15), h (15).
+  prediction (3 × 18; P⁺ of the epoch before), the attitude part of the injected correction (3);
+* update (``UPDATE_WIDTH``): the state index h selects (−1: the full row follows), s, ν, k (18), h (18).
 
 The compiled recording (called from :mod:`estimator.aided_batch`) writes into preallocated
 buffers with a small counter array ``rn``: epochs and updates held, a cut pending, the current
@@ -50,11 +50,15 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-N = 15
-EP_T, EP_DT, EP_AIDED, EP_CUT, EP_N_UP, EP_R, EP_DV, EP_P, EP_DX = 0, 1, 2, 3, 4, 5, 14, 17, 62
-EPOCH_WIDTH = 65
-UP_IDX, UP_S, UP_NU, UP_K, UP_H = 0, 1, 2, 3, 18
-UPDATE_WIDTH = 33
+from estimator import aided
+
+N = aided.N_STATES
+EP_T, EP_DT, EP_AIDED, EP_CUT, EP_N_UP, EP_R, EP_DV, EP_P = 0, 1, 2, 3, 4, 5, 14, 17
+EP_DX = EP_P + 3 * N
+EPOCH_WIDTH = EP_DX + 3
+UP_IDX, UP_S, UP_NU, UP_K = 0, 1, 2, 3
+UP_H = UP_K + N
+UPDATE_WIDTH = UP_H + N
 RN_EPOCHS, RN_UPDATES, RN_CUT, RN_CURRENT, RN_T = 0, 1, 2, 3, 4
 RN_SIZE = 5
 # A smoothed epoch (``backward``'s output): time (µs), δθ after its updates (3), before them (3),
@@ -187,8 +191,8 @@ def _through_update(lam, Lam, row, a):  # pragma: no cover - compiled
 @numba.njit(cache=True, nogil=True)
 def backward(ep, up, lam, Lam, pnext, state, out):  # pragma: no cover - compiled
     """The backward pass over a block of epochs ``ep`` (E, EPOCH_WIDTH) in forward order, last
-    first, with exactly their updates ``up`` (U, UPDATE_WIDTH). λ (15,), Λ (15, 15) and
-    ``pnext`` (3, 15; P⁺'s attitude rows of the epoch after the block) carry from the block
+    first, with exactly their updates ``up`` (U, UPDATE_WIDTH). λ (18,), Λ (18, 18) and
+    ``pnext`` (3, 18; P⁺'s attitude rows of the epoch after the block) carry from the block
     after this one; ``state[0]`` is 0 before the run's last epoch has been seen (then P⁺ of it is
     its own recorded P: nothing follows it). Writes the smoothed epochs to ``out`` (E, SMOOTHED_WIDTH)."""
     R = np.empty((3, 3))

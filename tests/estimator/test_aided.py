@@ -138,12 +138,12 @@ def test_any_split_gives_the_same_bits(cuts: list[int]) -> None:
 def test_structured_covariance_prediction_is_phi_p_phi_t(seed: int, is_aided: bool, T: float) -> None:
     """The compiled Φ·(Φ·P)ᵀ on the sparse blocks equals the dense Φ·P·Φᵀ of the reference."""
     rng = np.random.default_rng(seed)
-    a = rng.normal(size=(15, 15))
+    a = rng.normal(size=(aided.N_STATES, aided.N_STATES))
     P = a @ a.T
     q = quat.normalize(rng.normal(size=4))
     dv = rng.normal(size=3)
     R = quat.to_dcm(q)
-    F = np.eye(15)
+    F = np.eye(aided.N_STATES)
     F[0:3, 9:12] = -R * T
     if is_aided:
         F[3:6, 0:3] = -aided.skew(dv)
@@ -343,7 +343,8 @@ def test_the_heading_measurement_is_noisier_while_the_vehicle_turns(roll_deg, gy
     f.start(aided.Start(q0, np.zeros(3), True, True, None, 0.0, True), 0)
     variances = []
     update = f._update
-    f._update = lambda rows: (variances.extend(r for h, _, r in rows if isinstance(h, int) and h == 2), update(rows))
+    heading = lambda h: not isinstance(h, int) and h[2] == 1.0 and not h[:2].any()  # noqa: E731 (on δθ: yaw alone)
+    f._update = lambda rows: (variances.extend(r for h, _, r in rows if heading(h)), update(rows))
     field_n = np.array([0.2, 0.0, 0.4])
     gyro = np.radians(gyro_body)
     g_b = quat.rotate(quat.conjugate(q0), [0.0, 0.0, -9.80665])

@@ -15,10 +15,11 @@ from estimator.attitude import AttitudeEstimator
 from tests.estimator.test_aided import flight, inclination_heading_rms_deg, params
 
 TH = aided.TH
+NS = aided.N_STATES
 
 
 def dense_phi(R, dv, T, is_aided) -> np.ndarray:
-    F = np.eye(15)
+    F = np.eye(NS)
     F[TH, aided.BG] = -R * T
     if is_aided:
         F[aided.VEL, TH] = -aided.skew(dv)
@@ -33,12 +34,12 @@ def test_transposed_transition_is_the_transpose(seed: int, T: float, is_aided: b
     rng = np.random.default_rng(seed)
     R = quat.to_dcm(quat.normalize(rng.normal(size=4)))
     dv = rng.normal(size=3)
-    M = rng.normal(size=(15, 7))
+    M = rng.normal(size=(NS, 7))
     out = M.copy()
     smoother.phi_t_left(out, R, dv, T, is_aided)
     np.testing.assert_allclose(out, dense_phi(R, dv, T, is_aided).T @ M, rtol=1e-12, atol=1e-12)
     # and the forward transition it is the transpose of
-    fwd = np.eye(15)
+    fwd = np.eye(NS)
     aided_batch.phi_left(fwd, R, dv, T, is_aided)
     np.testing.assert_allclose(fwd, dense_phi(R, dv, T, is_aided), atol=1e-15)
 
@@ -56,7 +57,7 @@ class LoggedFilter(aided.AidedFilter):
         if T <= 0.0:
             return super()._predict()
         entry = {"t": self.t_usec, "P_before": self.P.copy(),
-                 "Phi": dense_phi(quat.to_dcm(self.q), self.epoch_dv.copy(), T, self.aided), "dx": np.zeros(15)}
+                 "Phi": dense_phi(quat.to_dcm(self.q), self.epoch_dv.copy(), T, self.aided), "dx": np.zeros(NS)}
         super()._predict()
         entry["P_after"] = self.P.copy()
         self.log.append(entry)
@@ -72,7 +73,7 @@ def rts(log: list[dict], P_final: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     C = P⁺_k·Φᵀ·(P⁻_{k+1})⁻¹, δx_k = C·(δx_{k+1} + dx_{k+1}), P_k^s = P⁺_k + C·(P_{k+1}^s − P⁻_{k+1})·Cᵀ."""
     n = len(log)
     dth, cov = np.zeros((n, 3)), np.zeros((n, 3, 3))
-    x, Ps = np.zeros(15), P_final.copy()
+    x, Ps = np.zeros(NS), P_final.copy()
     dth[-1], cov[-1] = x[TH], Ps[TH, TH]
     for k in range(n - 2, -1, -1):
         nxt = log[k + 1]
@@ -131,35 +132,35 @@ def test_backward_pass_is_the_batch_least_squares_solution(seed: int) -> None:
     it, then the backward pass, against the minimum of the whole problem's quadratic cost."""
     rng = np.random.default_rng(seed)
     n_epochs = 12
-    P0 = np.diag(rng.uniform(0.5, 2.0, 15)) ** 2
-    Qd = np.diag(rng.uniform(0.01, 0.1, 15)) ** 2
-    x_true = [rng.multivariate_normal(np.zeros(15), P0)]
+    P0 = np.diag(rng.uniform(0.5, 2.0, NS)) ** 2
+    Qd = np.diag(rng.uniform(0.01, 0.1, NS)) ** 2
+    x_true = [rng.multivariate_normal(np.zeros(NS), P0)]
     phis, meas = [], []
     for _ in range(n_epochs):
         R = quat.to_dcm(quat.normalize(rng.normal(size=4)))
         dv, T, is_aided = rng.normal(size=3), float(rng.uniform(0.01, 0.5)), bool(rng.integers(2))
         phis.append((R, dv, T, is_aided))
-        x_true.append(dense_phi(R, dv, T, is_aided) @ x_true[-1] + rng.multivariate_normal(np.zeros(15), Qd))
+        x_true.append(dense_phi(R, dv, T, is_aided) @ x_true[-1] + rng.multivariate_normal(np.zeros(NS), Qd))
         rows = []
         for _ in range(int(rng.integers(0, 4))):
             if rng.integers(2):
-                idx, h = int(rng.integers(15)), None
+                idx, h = int(rng.integers(NS)), None
             else:
-                idx, h = -1, rng.normal(size=15)
-            hv = np.eye(15)[idx] if idx >= 0 else h
+                idx, h = -1, rng.normal(size=NS)
+            hv = np.eye(NS)[idx] if idx >= 0 else h
             r = float(rng.uniform(0.05, 1.0))
             rows.append((idx, hv, r, float(hv @ x_true[-1] + rng.normal() * np.sqrt(r))))
         meas.append(rows)
     # forward: Kalman filter on the total state, recorded in the smoother's layouts
     epochs, updates = [], []
-    x, P = np.zeros(15), P0.copy()
+    x, P = np.zeros(NS), P0.copy()
     filtered = []
     for (R, dv, T, is_aided), rows in zip(phis, meas, strict=True):
         row = np.zeros(smoother.EPOCH_WIDTH)
         row[smoother.EP_DT], row[smoother.EP_AIDED], row[smoother.EP_N_UP] = T, is_aided, len(rows)
         row[smoother.EP_R:smoother.EP_R + 9] = R.ravel()
         row[smoother.EP_DV:smoother.EP_DV + 3] = dv
-        row[smoother.EP_P:smoother.EP_P + 45] = P[0:3].ravel()
+        row[smoother.EP_P:smoother.EP_P + 3 * NS] = P[0:3].ravel()
         F = dense_phi(R, dv, T, is_aided)
         x, P = F @ x, F @ P @ F.T + Qd
         x_pred = x.copy()
@@ -169,9 +170,9 @@ def test_backward_pass_is_the_batch_least_squares_solution(seed: int) -> None:
             nu = z - float(hv @ x)
             u = np.zeros(smoother.UPDATE_WIDTH)
             u[smoother.UP_IDX], u[smoother.UP_S], u[smoother.UP_NU] = idx, s, nu
-            u[smoother.UP_K:smoother.UP_K + 15] = k
+            u[smoother.UP_K:smoother.UP_K + NS] = k
             if idx < 0:
-                u[smoother.UP_H:smoother.UP_H + 15] = hv
+                u[smoother.UP_H:smoother.UP_H + NS] = hv
             updates.append(u)
             x = x + k * nu
             P = P - np.outer(k, hv @ P)
@@ -179,20 +180,20 @@ def test_backward_pass_is_the_batch_least_squares_solution(seed: int) -> None:
         epochs.append(row)
         filtered.append(x.copy())
     final = np.zeros(smoother.EPOCH_WIDTH)
-    final[smoother.EP_P:smoother.EP_P + 45] = P[0:3].ravel()
+    final[smoother.EP_P:smoother.EP_P + 3 * NS] = P[0:3].ravel()
     epochs.append(final)
     sm = smoother.Backward().run(np.array(epochs), np.array(updates).reshape(-1, smoother.UPDATE_WIDTH))
     # batch: minimize |x0|²_P0⁻¹ + Σ|x_k+1 − Φ x_k|²_Q⁻¹ + Σ (z − h·x_k)²/r over all states, in one solve
-    n = 15 * (n_epochs + 1)
+    n = NS * (n_epochs + 1)
     H = np.zeros((n, n))
     b = np.zeros(n)
-    blk = lambda k: slice(15 * k, 15 * (k + 1))  # noqa: E731
+    blk = lambda k: slice(NS * k, NS * (k + 1))  # noqa: E731
     H[blk(0), blk(0)] += np.linalg.inv(P0)
     Qi = np.linalg.inv(Qd)
     for k, ((R, dv, T, is_aided), rows) in enumerate(zip(phis, meas, strict=True)):
         F = dense_phi(R, dv, T, is_aided)
-        A = np.zeros((15, n))
-        A[:, blk(k + 1)] = np.eye(15)
+        A = np.zeros((NS, n))
+        A[:, blk(k + 1)] = np.eye(NS)
         A[:, blk(k)] = -F
         H += A.T @ Qi @ A
         for _, hv, r, z in rows:
@@ -200,7 +201,7 @@ def test_backward_pass_is_the_batch_least_squares_solution(seed: int) -> None:
             a[blk(k + 1)] = hv
             H += np.outer(a, a) / r
             b += a * z / r
-    x_batch = np.linalg.solve(H, b).reshape(n_epochs + 1, 15)
+    x_batch = np.linalg.solve(H, b).reshape(n_epochs + 1, NS)
     cov_batch = np.linalg.inv(H)
     # smoothed epoch k (after its updates) is state k + 1 of the batch problem; δθ relative to the filtered
     for _ in range(n_epochs):
