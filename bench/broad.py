@@ -7,7 +7,8 @@ Each trial goes through mavatt's real path: the IMU data become a .tlog
 (HIGHRES_IMU floats, and RAW_IMU int16 milli-units as ArduPilot sends them),
 `mavatt replay -o out.csv` estimates, and the CSV is scored with the
 benchmark's metric (RMSE of the total error over the `movement` samples; 9-D
-as is, 6-D after removing one constant heading offset). The reference filters
+as is, 6-D after removing one constant heading offset). ``fused … smoothed``: ``replay --smooth`` (non-causal: the
+fused filter run forwards and backwards over the trial, blended). The reference filters
 run on the same trials: VQF (6-D and 9-D), x-io Fusion (`imufusion`, its
 example settings), Madgwick (β = 0.12) and Mahony (`ahrs`), plain gyro
 integration from the true start, and mavatt's `paper` mode.
@@ -113,15 +114,18 @@ def write_tlogs(trial: Trial, workdir: Path) -> dict[str, Path]:
 
 
 def replay_csv(tlog: Path, workdir: Path, t_usec: np.ndarray, *extra: str) -> np.ndarray:
-    """q_nb per trial sample (times ``t_usec``) from `mavatt replay ... -o out.csv`; NaN where no row."""
+    """q_nb per trial sample (times ``t_usec``) from `mavatt replay ... -o out.csv`; NaN where no row.
+    With --smooth, the smoothed q_nb (CSV smoothed_qw … smoothed_qz)."""
     csv = workdir / (tlog.stem + "_" + "_".join(e.strip("-") for e in extra) + ".csv")
     with contextlib.redirect_stdout(io.StringIO()):
         rc = cli.main(["replay", str(tlog), "-o", str(csv), "--no-progress", "--declination-deg", "0", *extra])
     if rc != 0:
         raise RuntimeError(f"mavatt replay {tlog} {extra} exited {rc}")
+    header = csv.open().readline().strip().split(",")
+    first = header.index("smoothed_qw") if "--smooth" in extra else 1
     rows = np.loadtxt(csv, delimiter=",", skiprows=1)
     q = np.full((t_usec.size, 4), np.nan)
-    q[np.searchsorted(t_usec, rows[:, 0].astype(np.int64))] = rows[:, 1:5]
+    q[np.searchsorted(t_usec, rows[:, 0].astype(np.int64))] = rows[:, first:first + 4]
     return q
 
 
@@ -194,8 +198,8 @@ def per_sample_cost(trial: Trial) -> tuple[float, float]:
     return ours, theirs
 
 
-COLUMNS = ("fused 9-D", "VQF 9-D", "fused 6-D", "VQF 6-D", "fused 9-D (RAW_IMU)", "x-io Fusion 9-D",
-           "Madgwick 9-D", "Mahony 9-D", "paper 9-D", "gyro integration")
+COLUMNS = ("fused 9-D", "fused 9-D smoothed", "VQF 9-D", "fused 6-D", "fused 6-D smoothed", "VQF 6-D",
+           "fused 9-D (RAW_IMU)", "x-io Fusion 9-D", "Madgwick 9-D", "Mahony 9-D", "paper 9-D", "gyro integration")
 
 
 def run(data_dir: Path, names: list[str] | None, skip_slow: bool) -> dict:
@@ -217,7 +221,11 @@ def run(data_dir: Path, names: list[str] | None, skip_slow: bool) -> dict:
             highres, raw = logs["highres_imu"], logs["raw_imu"]
             row: dict[str, tuple[float, float]] = {}
             row["fused 9-D"] = score(replay_csv(highres, work, t, "--mode", "fused"), truth, sel, True)
+            row["fused 9-D smoothed"] = score(replay_csv(highres, work, t, "--mode", "fused", "--smooth"), truth, sel,
+                                              True)
             row["fused 6-D"] = score(replay_csv(highres, work, t, "--mode", "fused", "--no-mag"), truth, sel, False)
+            row["fused 6-D smoothed"] = score(replay_csv(highres, work, t, "--mode", "fused", "--no-mag", "--smooth"),
+                                              truth, sel, False)
             row["fused 9-D (RAW_IMU)"] = score(replay_csv(raw, work, t, "--mode", "fused"), truth, sel, True)
             row["paper 9-D"] = score(replay_csv(highres, work, t, "--mode", "paper"), truth, sel, True)
             for name, (q, nine_d) in reference_filters(trial, skip_slow).items():

@@ -14,7 +14,8 @@ about the vertical (heading), RMS in degrees.
 * Simulated multicopter flights (``mavatt sim``'s flight with its receiver), several seeds:
   a sustained circle, a large turn-on gyro bias, far from zero declination.
 
-VQF 9-D runs on the same samples with the declination mavatt used (its heading is magnetic).
+Aided mode runs with ``--smooth``: its causal estimate and, beside it, the smoothed one (non-causal,
+from the whole flight). VQF 9-D runs on the same samples with the declination mavatt used (its heading is magnetic).
 On logs with GNSS, a plain textbook error-state filter (bench/textbook_eskf.py, Solà 2017) runs
 from the same alignment instant: with each fix applied when it arrived (causal, as aided mode)
 and, as its best case, at its own sample time (non-causal: no live filter can).
@@ -80,9 +81,11 @@ def vqf_9d(t_usec, gyro, accel, mag, declination_rad: float) -> np.ndarray:
 
 
 def replay_run(path: Path, mode: str):
+    """The replay in ``mode``; aided mode with --smooth (its causal outputs are the same)."""
     parser = argparse.ArgumentParser()
     replay.add_arguments(parser)
-    return pipeline.replay_file(str(path), parser.parse_args([str(path), "--mode", mode, "--no-progress"]), None)
+    flags = [str(path), "--mode", mode, "--no-progress"] + (["--smooth"] if mode == "aided" else [])
+    return pipeline.replay_file(str(path), parser.parse_args(flags), None)
 
 
 def airborne_mask(path: Path, t_usec: np.ndarray, sysid: int, everything: bool) -> np.ndarray:
@@ -133,6 +136,9 @@ def score_log(path: Path, modes: list[str], everything_airborne: bool = False) -
     i_est, i_ref = i_est[keep], i_ref[keep]
     for mode, res in runs.items():
         out[f"mavatt {mode}"] = inclination_heading_deg(res.q_nb[i_est], q_ref[i_ref])
+        if res.smoothed_q_nb is not None:
+            out[f"mavatt {mode} smoothed (non-causal)"] = inclination_heading_deg(res.smoothed_q_nb[i_est],
+                                                                                  q_ref[i_ref])
     dec = math.radians(runs[modes[0]].summary["declination_deg"])
     q_vqf = vqf_9d(first.t_usec, first.gyro_rad_s, first.accel_m_s2, first.mag_gauss, dec)
     out["VQF 9-D"] = inclination_heading_deg(q_vqf[i_est], q_ref[i_ref])

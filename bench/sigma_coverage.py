@@ -2,9 +2,10 @@
 
 For each log with a true attitude (ArduPilot SITL's telemetry and onboard logs from
 ../shared/data when present, and ``mavatt sim`` flights with a receiver, several seeds),
-replay it as a user would (``mavatt replay LOG --mode aided``) and, on the airborne samples
-where the filter carries a covariance, compare each sample's roll, pitch and yaw error with
-the σ the replay reports (CSV ``sigma_*_deg``). A σ that is honest for Gaussian errors has
+replay it as a user would (``mavatt replay LOG --mode aided --smooth``) and, on the airborne
+samples where the filter carries a covariance, compare each sample's roll, pitch and yaw error
+with the σ the replay reports (CSV ``sigma_*_deg``), for the causal estimate and for the smoothed
+one (``smoothed_sigma_*_deg``). A σ that is honest for Gaussian errors has
 about 95 % of the errors within 2σ; the issue's bar is 90–98 % per axis.
 
 Usage:  python bench/sigma_coverage.py [--seeds 3]
@@ -30,18 +31,24 @@ from estimator import uncertainty  # noqa: E402
 AXES = ("roll", "pitch", "yaw")
 
 
-def coverage(path: Path, everything_airborne: bool = False) -> dict:
-    """Per axis: the share of |error| ≤ 2σ, the error RMS and the median σ (deg), and the samples."""
-    res = flights.replay_run(path, "aided")
+def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
+    """Causal and smoothed, per axis: the share of |error| ≤ 2σ, the error RMS and the median σ
+    (deg), and the samples."""
+    res = flights.replay_run(path, "aided")  # with --smooth
     ref = res.truth
     i_est, i_ref = compare.pair_by_time(res.t_usec, np.asarray(ref.t_usec), 3000)
     keep = (res.aligned[i_est] & np.all(np.isfinite(res.sigma_rad[i_est]), axis=1)
             & flights.airborne_mask(path, res.t_usec[i_est], res.sysid, everything_airborne))
     i_est, i_ref = i_est[keep], i_ref[keep]
-    err = np.abs(uncertainty.euler_errors(res.q_nb[i_est], np.asarray(ref.q_nb)[i_ref]))
-    sigma = res.sigma_rad[i_est]
-    return {"inside": np.mean(err <= 2.0 * sigma, axis=0), "rms_deg": np.degrees(np.sqrt(np.mean(err**2, axis=0))),
-            "sigma_deg": np.degrees(np.median(sigma, axis=0)), "samples": int(keep.sum())}
+    out = {}
+    for name, q, sigma in (("causal", res.q_nb, res.sigma_rad), ("smoothed", res.smoothed_q_nb,
+                                                                  res.smoothed_sigma_rad)):
+        err = np.abs(uncertainty.euler_errors(q[i_est], np.asarray(ref.q_nb)[i_ref]))
+        sig = sigma[i_est]
+        out[name] = {"inside": np.mean(err <= 2.0 * sig, axis=0), "rms_deg": np.degrees(np.sqrt(np.mean(err**2,
+                                                                                                       axis=0))),
+                     "sigma_deg": np.degrees(np.median(sig, axis=0)), "samples": int(keep.sum())}
+    return out
 
 
 def main() -> int:
@@ -57,15 +64,16 @@ def main() -> int:
         for seed in range(args.seeds):
             path = flights.sim_flight_log(Path(tmp), seed, args.bias_deg_s)
             rows.append((f"sim flight 120 s + GNSS, seed {seed}", coverage(path, everything_airborne=True)))
-    print("Causal aided estimate, airborne: share of errors within 2σ (goal 90–98 %), "
-          "error RMS / median σ (deg).\n")
-    print("| flight | samples | " + " | ".join(f"{a} within 2σ" for a in AXES) + " | "
+    print("Aided estimate, airborne: share of errors within 2σ (goal 90–98 %), error RMS / median σ (deg);\n"
+          "causal, and smoothed (non-causal, replay --smooth).\n")
+    print("| flight | estimate | samples | " + " | ".join(f"{a} within 2σ" for a in AXES) + " | "
           + " | ".join(f"{a} RMS / σ" for a in AXES) + " |")
-    print("|---|---|" + "---|" * 6)
-    for label, r in rows:
-        cells = [f"{100 * v:.1f} %" for v in r["inside"]]
-        cells += [f"{e:.2f} / {s:.2f}" for e, s in zip(r["rms_deg"], r["sigma_deg"], strict=True)]
-        print(f"| {label} | {r['samples']} | " + " | ".join(cells) + " |")
+    print("|---|---|---|" + "---|" * 6)
+    for label, both in rows:
+        for name, r in both.items():
+            cells = [f"{100 * v:.1f} %" for v in r["inside"]]
+            cells += [f"{e:.2f} / {s:.2f}" for e, s in zip(r["rms_deg"], r["sigma_deg"], strict=True)]
+            print(f"| {label} | {name} | {r['samples']} | " + " | ".join(cells) + " |")
     return 0
 
 

@@ -297,6 +297,12 @@ class AttitudeEstimator:
             return aided.AidedCounts()
         return self._phase2.counts
 
+    @property
+    def fused_state(self) -> fusion_batch.FusionState | None:
+        """Fused mode, compiled engine: the fused filter's state now (None before the window ends)."""
+        phase2 = self._phase2
+        return phase2._fusion if isinstance(phase2, _CompiledPhase2) else None
+
     def take_smoother_records(self, final: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The smoother's epochs and updates recorded since the last call (none before the aided
         filter starts); ``final``: the run ends here (see :meth:`aided_batch.AidedState.take_records`)."""

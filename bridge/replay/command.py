@@ -140,7 +140,9 @@ def format_summary(s: dict) -> str:
     if sm is not None:
         sig = sm["sigma_median_deg"]
         lines.append("  smoothed   NON-CAUSAL: each sample from the whole run, before and after it (CSV smoothed_*, "
-                     f"MCAP /attitude/smoothed); {sm['epochs']} epochs"
+                     f"MCAP /attitude/smoothed); {sm['method']}, "
+                     + (f"{sm['epochs']} epochs" if sm["method"] != "forward-backward" else "the fused filter run back "
+                        f"over {sm['epochs']} samples")
                      + (f"; median 1σ roll {sig['roll']}°, pitch {sig['pitch']}°, yaw {sig['yaw']}°"
                         if sig["samples"] else ""))
         lines += _compare_lines(sm["compare"], "smoothed ")

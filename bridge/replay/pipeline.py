@@ -50,9 +50,8 @@ def _prepare(path: str, args: argparse.Namespace, cal: Calibration | None, progr
     setup = replay_stream.choose(log, args.imu, args.no_mag, scale)
     place = first_place(log.prefix.gnss.get(setup.sysid))
     mode = resolve_mode(args.mode, args.no_gnss, place is not None)
-    if getattr(args, "smooth", False) and mode != "aided":
-        raise ConfigError(f"{path}: --smooth smooths the GNSS-aided filter, and this replay runs {mode} mode"
-                          + (" (the log has no 3-D GNSS fix)" if args.mode == "auto" and place is None else ""))
+    if getattr(args, "smooth", False) and mode not in ("aided", "fused"):
+        raise ConfigError(f"{path}: --smooth smooths the aided and fused filters, not {mode} mode")
     log.decode_only(replay_stream.needed_msgids(setup) | (set(gnss_messages.GNSS_MSGIDS) if mode == "aided"
                                                             else set()))
     given = given_declination(args.declination_deg, cal, log.prefix.params, setup.sysid)
@@ -101,13 +100,15 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
     ``args.smooth``: the log is replayed twice (:mod:`bridge.replay.smoothing`): first to record
     the aided filter for the smoother, then into the sinks with the smoothed attitude."""
     sinks = [SinkThread(sinks)] if sinks else []
-    smoothing = SmootherFiles() if getattr(args, "smooth", False) else None
+    smooth = getattr(args, "smooth", False)
+    smoothing = None
     model = cal.gyro if cal is not None else None
     try:
-        if smoothing is not None:
+        if smooth:
             with _warnings_once():
                 first = _prepare(path, args, cal, _halves(progress, False, os.path.getsize(path)), decide_bytes,
                                  chunk_bytes)
+                smoothing = SmootherFiles(first.mode, first.params.max_dt_s)
                 replay_stream.StreamReplay(first.log, first.setup, first.params, model, cal, first.scale, [],
                                            record_to=smoothing).run()
             smoothing.smooth()

@@ -1,19 +1,27 @@
-"""``replay --smooth``: the smoother's records on disk, its backward pass, and the smoothed epochs read back.
+"""``replay --smooth``: the smoothers' records on disk, their backward passes, and what they give read back.
 
-The smoother (:mod:`estimator.smoother`) needs the whole forward pass before it can say anything
-about the first sample, and a long log's records do not fit in memory. So ``--smooth`` replays
-the log twice, in bounded memory both times:
+A smoother needs the whole forward pass before it can say anything about the first sample, and
+a long log's records do not fit in memory. So ``--smooth`` replays the log twice, in bounded
+memory both times:
 
-1. a forward pass without outputs, the aided filter recording each run's epochs and updates,
-   appended to two files per run (:meth:`SmootherFiles.record`);
+1. a forward pass without outputs, recording each run (:meth:`SmootherFiles.record`, per piece of
+   samples, and :meth:`SmootherFiles.end_run`) into files of its own:
+
+   * aided mode (:mod:`estimator.smoother`): the filter's epochs and updates;
+   * fused mode (:mod:`estimator.fusion_smoother`): the samples themselves (time, gyro, specific
+     force, field), and in memory the filter's final state, reversed;
+
 2. the backward pass (:meth:`SmootherFiles.smooth`), each run's files read from the end in
-   blocks of ``BLOCK_EPOCHS`` epochs, its smoothed epochs written in place into a third file;
-3. the ordinary replay again (the filter is deterministic: the same causal outputs, bit for
-   bit), each run's samples taking their smoothed attitude from the smoothed epochs read
-   forward (:class:`SmoothedRun`).
+   blocks (``BLOCK_EPOCHS`` epochs, ``BLOCK_SAMPLES`` samples), what it gives written in place
+   into one more file: the smoothed epochs (aided) or the backward filter's attitude per sample
+   (fused);
+3. the ordinary replay again (the filters are deterministic: the same causal outputs, bit for
+   bit), each run's samples taking their smoothed attitude from that file read forward
+   (:meth:`SmootherFiles.run`).
 
 Everything lives in one temporary directory, removed when the replay ends, also on errors.
-Disk: about 0.6 KB per epoch (50 epochs a second of flight: ~100 MB per flight hour).
+Disk: aided, about 0.7 KB per epoch (50 epochs a second: ~130 MB per flight hour); fused,
+112 bytes per sample.
 """
 
 from __future__ import annotations
@@ -25,14 +33,18 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridge.errors import MavattError
-from estimator import smoother
+from estimator import fusion_smoother, smoother
+from estimator.fusion_batch import FusionState
 
 BLOCK_EPOCHS = 16384  # epochs read (and smoothed) at a time by the backward pass
+BLOCK_SAMPLES = 65536  # fused mode: samples read (and filtered backwards) at a time
 _F8 = 8
+_SAMPLE_WIDTH = 10  # fused mode's record of a sample: time (µs), gyro (3), specific force (3), field (3)
 
 
 class _RunFiles:
-    """One run's three files and how many rows each holds."""
+    """One run's files and how many rows each holds (aided: epochs and updates; fused: samples,
+    and the backward filter's state at the run's end and its last attitude)."""
 
     def __init__(self, directory: str, run: int) -> None:
         base = os.path.join(directory, f"run{run}")
@@ -41,12 +53,19 @@ class _RunFiles:
         self.epochs = self.updates = 0
         for path in (self.epochs_path, self.updates_path):
             open(path, "wb").close()
+        self.backward: FusionState | None = None
+        self.last_q: NDArray[np.float64] | None = None
 
 
 class SmootherFiles:
-    """The smoother's temporary files for one replay: a context manager that removes them."""
+    """The smoothers' temporary files for one replay in ``mode`` ("aided" or "fused"): a context
+    manager that removes them. ``max_dt_s``: the estimator's longest step (fused mode)."""
 
-    def __init__(self) -> None:
+    def __init__(self, mode: str = "aided", max_dt_s: float = 0.1) -> None:
+        if mode not in ("aided", "fused"):
+            raise ValueError(f"no smoother for mode {mode!r}")
+        self.mode = mode
+        self.max_dt_s = max_dt_s
         try:
             self._dir = tempfile.TemporaryDirectory(prefix="mavatt-smooth-")
         except OSError as exc:
@@ -64,14 +83,38 @@ class SmootherFiles:
 
     @property
     def epochs(self) -> int:
-        """Epochs recorded, over every run."""
+        """Rows recorded over every run: epochs (aided), samples (fused)."""
         return sum(r.epochs for r in self._runs)
 
-    def record(self, run: int, epochs: NDArray[np.float64], updates: NDArray[np.float64]) -> None:
-        """Append run ``run``'s next records (runs numbered from 0 in order)."""
+    def _files(self, run: int) -> _RunFiles:
         while len(self._runs) <= run:
             self._runs.append(_RunFiles(self._dir.name, len(self._runs)))
-        files = self._runs[run]
+        return self._runs[run]
+
+    def record(self, run: int, estimator, t_usec: NDArray[np.int64], gyro: NDArray[np.float64],
+               accel: NDArray[np.float64], mag: NDArray[np.float64], q_nb: NDArray[np.float64]) -> None:
+        """Run ``run``'s next samples (runs numbered from 0 in order), just estimated by ``estimator``
+        (an :class:`estimator.attitude.AttitudeEstimator`): its outputs ``q_nb``."""
+        files = self._files(run)
+        if self.mode == "aided":
+            self._append(files, *estimator.take_smoother_records())
+            return
+        rows = np.column_stack([t_usec.astype(np.float64), gyro, accel, mag])
+        if rows.shape[0]:
+            _write(files.epochs_path, rows, append=True)
+            files.epochs += rows.shape[0]
+            files.last_q = q_nb[-1].copy()
+
+    def end_run(self, run: int, estimator) -> None:
+        """Run ``run`` has ended."""
+        files = self._files(run)
+        if self.mode == "aided":
+            self._append(files, *estimator.take_smoother_records(final=True))
+            return
+        state = estimator.fused_state
+        files.backward = fusion_smoother.reversed_state(state) if state is not None else None
+
+    def _append(self, files: _RunFiles, epochs: NDArray[np.float64], updates: NDArray[np.float64]) -> None:
         for path, rows in ((files.epochs_path, epochs), (files.updates_path, updates)):
             if rows.shape[0]:
                 _write(path, np.ascontiguousarray(rows, np.float64), append=True)
@@ -79,7 +122,11 @@ class SmootherFiles:
         files.updates += updates.shape[0]
 
     def smooth(self) -> None:
-        """The backward pass over every run, last epoch first, in blocks."""
+        """The backward pass over every run, from its end, in blocks."""
+        if self.mode == "fused":
+            for files in self._runs:
+                self._fused_backward(files)
+            return
         for files in self._runs:
             _preallocate(files.smoothed_path, files.epochs * smoother.SMOOTHED_WIDTH * _F8)
             back = smoother.Backward()
@@ -95,12 +142,33 @@ class SmootherFiles:
             if u_end != 0:
                 raise RuntimeError(f"smoother records of run {self._runs.index(files)} do not add up")
 
-    def run(self, run: int) -> SmoothedRun:
-        """Run ``run``'s smoothed epochs, to be read forward (none: a run the aided filter never reached)."""
-        if run >= len(self._runs):
-            return SmoothedRun(None, 0)
-        files = self._runs[run]
-        return SmoothedRun(files.smoothed_path, files.epochs)
+    def _fused_backward(self, files: _RunFiles) -> None:
+        """The fused filter backwards over one run's samples (estimator.fusion_smoother), its
+        attitude per sample written in place (the last sample's: the forward one)."""
+        n = files.epochs
+        if files.backward is None or n == 0:
+            files.epochs = 0  # the run ended inside the alignment window: nothing to smooth
+            return
+        _preallocate(files.smoothed_path, n * 4 * _F8)
+        _write_at(files.smoothed_path, files.last_q.reshape(1, 4), (n - 1) * 4 * _F8)
+        end = n
+        while end > 1:
+            start = max(1, end - BLOCK_SAMPLES)
+            rows = _read(files.epochs_path, _SAMPLE_WIDTH, start - 1, end)  # samples start−1 … end−1
+            dt = np.minimum(np.diff(rows[:, 0]) * 1e-6, self.max_dt_s)
+            q = fusion_smoother.run_backward(files.backward, rows[1:, 1:4], rows[:-1, 4:7], rows[:-1, 7:10], dt)
+            _write_at(files.smoothed_path, q, (start - 1) * 4 * _F8)
+            end = start
+
+    def run(self, run: int) -> SmoothedRun | SmoothedFusedRun:
+        """Run ``run``'s smoothed attitude, to be read forward (none: a run the smoothed filter never
+        reached)."""
+        files = self._runs[run] if run < len(self._runs) else None
+        if self.mode == "fused":
+            return SmoothedFusedRun(files.smoothed_path if files is not None else None,
+                                    files.epochs if files is not None else 0)
+        return SmoothedRun(files.smoothed_path if files is not None else None,
+                           files.epochs if files is not None else 0)
 
 
 class SmoothedRun:
@@ -127,6 +195,28 @@ class SmoothedRun:
         q_s, cov_s, reached = smoother.smoothed_samples(t_usec, q_nb, attitude_cov, self._held)
         self._held = self._held[reached:]
         return q_s, cov_s
+
+
+class SmoothedFusedRun:
+    """Fused mode: a run's backward attitude read forward, a block at a time, blended with the
+    forward one (:func:`estimator.fusion_smoother.blend`) as the run's samples come."""
+
+    def __init__(self, path: str | None, rows: int) -> None:
+        self._path = path
+        self._rows = rows
+        self._next = 0
+
+    def samples(self, t_usec: NDArray[np.int64], q_nb: NDArray[np.float64], attitude_cov: NDArray[np.float64]
+                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The smoothed attitude (N, 4) of the run's next samples, and NaN for its covariance (N, 6):
+        the fused filter has none."""
+        n = t_usec.size
+        nan = np.full((n, 6), np.nan)
+        if self._next + n > self._rows:  # a run the backward filter did not cover
+            return q_nb.copy(), nan
+        q_back = _read(self._path, 4, self._next, self._next + n)
+        self._next += n
+        return fusion_smoother.blend(q_nb, q_back), nan
 
 
 def _error(path: str, exc: OSError) -> MavattError:

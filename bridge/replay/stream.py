@@ -329,16 +329,23 @@ class StreamReplay:
             gnss = self._gnss_for(int(t[a]), int(t[b - 1]), k == last)
             pieces.append(self._run_piece(t[a:b], gyro[a:b], accel[a:b], mag[a:b], gnss))
         if len(pieces) == 1:
-            q, rate, innov, bias, aligned, *nav = pieces[0]
+            fields = pieces[0]
         elif pieces:
-            q, rate, innov, bias, aligned, *nav = (np.concatenate(p) for p in zip(*pieces, strict=True))
+            fields = {name: np.concatenate([p[name] for p in pieces]) for name in pieces[0]}
         else:
-            q, rate, innov, bias, aligned = np.zeros((0, 4)), *(np.zeros((0, 3)),) * 3, np.zeros(0, bool)
-            nav = ([np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 6)), np.zeros(0, np.int8),
-                    np.zeros((0, 3))] if self._aided else [])
-            if self._smoothed_from is not None:
-                nav += [np.zeros((0, 4)), np.zeros((0, 3))]
-        return EstimateChunk(t, rec, q, rate, gyro, accel, mag, bias, innov, aligned, *nav)
+            fields = self._empty_fields()
+        return EstimateChunk(t, rec, gyro_rad_s=gyro, accel_m_s2=accel, mag_gauss=mag, **fields)
+
+    def _empty_fields(self) -> dict[str, np.ndarray]:
+        """The estimate's fields of no sample (:meth:`_run_piece`'s, for a chunk without any)."""
+        v3, v4 = np.zeros((0, 3)), np.zeros((0, 4))
+        out = {"q_nb": v4, "rate_rad_s": v3, "innovation_rad_s": v3, "bias_rad_s": v3, "aligned": np.zeros(0, bool)}
+        if self._aided:
+            out.update(vel_n_m_s=v3, accel_bias_m_s2=v3, gnss_verdict=np.zeros(0, np.int64),
+                       gnss_innovation=np.zeros((0, 6)), aided_status=np.zeros(0, np.int8), sigma_rad=v3)
+        if self._smoothed_from is not None:
+            out.update(smoothed_q_nb=v4, smoothed_sigma_rad=v3)
+        return out
 
     def _start_run(self, t_usec: int, record: int) -> None:
         if self._runs:
@@ -346,7 +353,8 @@ class StreamReplay:
             self._end_run()
             for stretch in self._intervals.values():
                 stretch.end_run()
-        estimator = AttitudeEstimator(self.params, self.model, record_smoother=self._record_to is not None)
+        estimator = AttitudeEstimator(self.params, self.model,
+                                      record_smoother=self._record_to is not None and self._aided)
         self._runs.append(_Run(estimator, t_usec, 0, t_usec))
         if self._smoothed_from is not None:
             self._runs[-1].smoothed = self._smoothed_from.run(len(self._runs) - 1)
@@ -356,23 +364,37 @@ class StreamReplay:
     def _end_run(self) -> None:
         run = self._runs[-1]
         if self._record_to is not None and run.estimator is not None:
-            self._record_to.record(len(self._runs) - 1, *run.estimator.take_smoother_records(final=True))
+            self._record_to.end_run(len(self._runs) - 1, run.estimator)
         run.end()
 
-    def _run_piece(self, t, gyro, accel, mag, gnss: GnssFixes | None = None):
+    def _run_piece(self, t, gyro, accel, mag, gnss: GnssFixes | None = None) -> dict[str, np.ndarray]:
+        """One run's piece of samples through its estimator: the :class:`EstimateChunk` fields it gives."""
         run = self._runs[-1]
         steps = np.diff(t) if run.samples == 0 else np.diff(np.concatenate([[run.last_time_usec], t]))
         self._counts.add_intervals(steps)
         run.samples += t.size
         run.last_time_usec = int(t[-1])
+        used_mag = mag if self.params.use_mag else np.zeros_like(mag)
         res = run.estimator.update_batch(t, gyro, accel, mag if self.params.use_mag else None, gnss)
         if self._record_to is not None:
-            self._record_to.record(len(self._runs) - 1, *run.estimator.take_smoother_records())
+            self._record_to.record(len(self._runs) - 1, run.estimator, t, gyro, accel, used_mag, res.q_nb)
         for p in self._pairings.values():
             p.estimates(t, res.q_nb, res.aligned)
-        out = res.q_nb, res.rate_rad_s, res.innovation_rad_s, res.bias_per_sample_rad_s, res.aligned
-        if not self._aided:
-            return out
+        out = {"q_nb": res.q_nb, "rate_rad_s": res.rate_rad_s, "innovation_rad_s": res.innovation_rad_s,
+               "bias_rad_s": res.bias_per_sample_rad_s, "aligned": res.aligned}
+        if self._aided:
+            out.update(self._aided_fields(run, t, res))
+        if run.smoothed is not None:
+            cov = res.attitude_cov if self._aided else np.full((t.size, 6), np.nan)
+            q_s, cov_s = run.smoothed.samples(t, res.q_nb, cov)
+            sigma_s = uncertainty.euler_sigma(q_s, cov_s)
+            self._smoothed_sigma.add(sigma_s)
+            for p in self._smoothed_pairings.values():
+                p.estimates(t, q_s, res.aligned)
+            out.update(smoothed_q_nb=q_s, smoothed_sigma_rad=sigma_s)
+        return out
+
+    def _aided_fields(self, run: _Run, t: NDArray[np.int64], res) -> dict[str, np.ndarray]:
         self._stretches(run, t, res.status)
         # each fix taken at the first sample stamped after its arrival (the last one, if several)
         verdict = np.full(t.size, -1, np.int64)
@@ -384,15 +406,8 @@ class StreamReplay:
             innovation[at] = np.column_stack([ev.pos_innovation_m, ev.vel_innovation_m_s])
         sigma = uncertainty.euler_sigma(res.q_nb, res.attitude_cov)
         self._sigma.add(sigma)
-        nav = res.vel_n_m_s, res.accel_bias_m_s2, verdict, innovation, res.status, sigma
-        if run.smoothed is None:
-            return *out, *nav
-        q_s, cov_s = run.smoothed.samples(t, res.q_nb, res.attitude_cov)
-        sigma_s = uncertainty.euler_sigma(q_s, cov_s)
-        self._smoothed_sigma.add(sigma_s)
-        for p in self._smoothed_pairings.values():
-            p.estimates(t, q_s, res.aligned)
-        return *out, *nav, q_s, sigma_s
+        return {"vel_n_m_s": res.vel_n_m_s, "accel_bias_m_s2": res.accel_bias_m_s2, "gnss_verdict": verdict,
+                "gnss_innovation": innovation, "aided_status": res.status, "sigma_rad": sigma}
 
     def _stretches(self, run: _Run, t: NDArray[np.int64], status: NDArray[np.int8]) -> None:
         found = aided.lapses(status, run.aiding_started)
@@ -431,7 +446,8 @@ class StreamReplay:
         comparisons = _finish(self._pairings, has_heading)
         smoothed = None
         if self._smoothed_from is not None:
-            smoothed = {"non_causal": True, "epochs": self._smoothed_from.epochs,
+            smoothed = {"non_causal": True, "method": ("Rauch–Tung–Striebel" if self._aided else "forward-backward"),
+                        "epochs": self._smoothed_from.epochs,
                         "compare": _finish(self._smoothed_pairings, has_heading),
                         "sigma_median_deg": self._smoothed_sigma.as_dict()}
         return {

@@ -21,17 +21,24 @@ FIELD = np.array([0.2, 0.03, 0.45])  # gauss, NED
 FS = 200.0
 
 
+def random_rates(rng: np.random.Generator, t: np.ndarray, terms: int, max_hz: float, amplitude: float) -> np.ndarray:
+    """Body rates (N, 3) rad/s: per axis a sum of ``terms`` sinusoids of random frequency (0.05 Hz
+    to ``max_hz``) and phase."""
+    omega = np.zeros((t.size, 3))
+    for axis in range(3):
+        for _ in range(terms):
+            f, ph = rng.uniform(0.05, max_hz), rng.uniform(0, 2 * np.pi)
+            omega[:, axis] += amplitude * np.sin(2 * np.pi * f * t + ph)
+    return omega
+
+
 def broad_like(seed: int, duration_s: float = 90.0):
     """Raw gyro (with bias and noise), specific force, field (N, 3) and Δt (N,), and what happened."""
     rng = np.random.default_rng(seed)
     dt = np.full(int(duration_s * FS), 1.0 / FS) * rng.uniform(0.97, 1.03, int(duration_s * FS))
     dt[int(0.55 * dt.size)] = 0.08  # a gap
     t = np.cumsum(dt)
-    omega = np.zeros((t.size, 3))
-    for axis in range(3):
-        for _ in range(4):
-            f, ph = rng.uniform(0.05, 0.8), rng.uniform(0, 2 * np.pi)
-            omega[:, axis] += 0.5 * np.sin(2 * np.pi * f * t + ph)
+    omega = random_rates(rng, t, terms=4, max_hz=0.8, amplitude=0.5)
     moving = ((t > 5.0) & (t < 30.0)) | (t > 36.0)  # rest at the start and from 30 to 36 s
     omega[~moving] = 0.0
     q = integration.integrate(quat.from_euler(0.1, -0.05, 0.3), omega, dt)

@@ -109,10 +109,10 @@ def test_the_blocks_the_files_are_read_in_do_not_matter(sim_log, monkeypatch: py
     np.testing.assert_array_equal(blocks.q_nb, whole.q_nb)
 
 
-def test_smooth_needs_the_aided_filter(sim_log, run_mavatt, tmp_path: Path, own_tmp: Path) -> None:
+def test_smooth_needs_a_filter_it_can_smooth(sim_log, run_mavatt, tmp_path: Path, own_tmp: Path) -> None:
     log = sim_log("smooth_flight", *FLIGHT)
-    r = run_mavatt("replay", log, "--no-progress", "--smooth", "--no-gnss")
-    assert r.rc != 0 and len(r.err_lines) == 1 and "--smooth" in r.err and "fused" in r.err
+    r = run_mavatt("replay", log, "--no-progress", "--smooth", "--mode", "paper")
+    assert r.rc != 0 and len(r.err_lines) == 1 and "--smooth" in r.err and "paper" in r.err
     assert not list(own_tmp.iterdir())
 
 
@@ -121,3 +121,31 @@ def test_no_temporary_file_is_left_when_an_output_fails(sim_log, run_mavatt, tmp
     r = run_mavatt("replay", log, "--no-progress", "--smooth", "-o", tmp_path / "no" / "such" / "dir.csv")
     assert r.rc != 0 and "cannot write" in r.err
     assert not list(own_tmp.iterdir())
+
+
+def test_fused_mode_is_smoothed_forwards_and_backwards(sim_log, run_mavatt, tmp_path: Path, own_tmp: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without GNSS: the causal columns as a plain fused replay's, the smoothed ones (σ: nan, the
+    fused filter has no covariance) closer to the truth; the same however the samples are read back."""
+    log = sim_log("smooth_flight", *FLIGHT)
+    plain, smooth = tmp_path / "plain.csv", tmp_path / "smooth.csv"
+    assert run_mavatt("replay", log, "--no-progress", "--no-gnss", "-o", plain).rc == 0
+    r = run_mavatt("replay", log, "--no-progress", "--no-gnss", "--smooth", "-o", smooth,
+                   "--summary-json", tmp_path / "s.json")
+    assert r.rc == 0, r.err
+    assert "forward-backward" in r.out and not list(own_tmp.iterdir())
+    plain_lines, smooth_lines = plain.read_text().splitlines(), smooth.read_text().splitlines()
+    assert smooth_lines[0].split(",")[:11] == plain_lines[0].split(",")
+    assert [line.split(",")[:11] for line in smooth_lines[1:]] == [line.split(",") for line in plain_lines[1:]]
+    rows = read_csv(smooth)
+    assert rows.shape[1] == 21 and np.isnan(rows[:, 18:21]).all()
+    s = json.loads((tmp_path / "s.json").read_text())
+    causal, smoothed = s["compare"]["truth"], s["smoothed"]["compare"]["truth"]
+    assert s["smoothed"]["method"] == "forward-backward" and s["smoothed"]["epochs"] == rows.shape[0]
+    tilt = lambda d: np.hypot(d["roll_rms_deg"], d["pitch_rms_deg"])  # noqa: E731
+    assert tilt(smoothed) < tilt(causal)
+    whole = replay(log, "--no-gnss", "--smooth")
+    monkeypatch.setattr(smoothing, "BLOCK_SAMPLES", 7)
+    blocks = replay(log, "--no-gnss", "--smooth")
+    np.testing.assert_array_equal(blocks.smoothed_q_nb, whole.smoothed_q_nb)
+    np.testing.assert_allclose(whole.smoothed_q_nb, rows[:, 11:15], atol=1e-9)
