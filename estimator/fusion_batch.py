@@ -134,10 +134,8 @@ def _differs(n, d, ref_n, ref_d, norm_th, dip_th_rad):  # pragma: no cover - com
 
 @numba.njit(cache=True, nogil=True)
 def _kernel(gyro, accel, mag, use_mag, dt, prm, quat, scal, scal2, bias, p, lp_coef, lp_s1, lp_s2, lp_started,
-            acc_dist, q_out, bias_out, age_out):  # pragma: no cover - compiled
-    """The FusionFilter.update recursion over N samples (see the module docstring for the state);
-    with ``age_out`` (N,), also the heading's age after each sample (s since the field last
-    corrected it; ``scal2[2]``)."""
+            acc_dist, q_out, bias_out):  # pragma: no cover - compiled
+    """The FusionFilter.update recursion over N samples (see the module docstring for the state)."""
     tau_acc, tau_mag, rest_tau, rest_gyro_deg, rest_accel, rest_min = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
     sig_init_deg, forgetting, sig_motion_deg, sig_rest_deg = prm[6], prm[7], prm[8], prm[9]
     clip_deg, vert_forgetting, norm_th, dip_th_deg, ref_tau = prm[10], prm[11], prm[12], prm[13], prm[14]
@@ -148,7 +146,6 @@ def _kernel(gyro, accel, mag, use_mag, dt, prm, quat, scal, scal2, bias, p, lp_c
     start = np.empty(3)
     for k in range(dt.size):
         dt_s = dt[k]
-        corrected = False
         g0, g1, g2 = gyro[k, 0], gyro[k, 1], gyro[k, 2]
         a0, a1, a2 = accel[k, 0], accel[k, 1], accel[k, 2]
         # Rest detection.
@@ -292,10 +289,6 @@ def _kernel(gyro, accel, mag, use_mag, dt, prm, quat, scal, scal2, bias, p, lp_c
                                 scal[2] = 1.0
                             else:
                                 scal[0] += (1.0 - math.exp(-dt_s / tau_mag)) * error
-                            corrected = True
-        scal2[2] = 0.0 if corrected else scal2[2] + dt_s
-        if age_out.size:
-            age_out[k] = scal2[2]
 
         half = 0.5 * scal[0]
         qa = _qmul(quat[1, 0], quat[1, 1], quat[1, 2], quat[1, 3], quat[0, 0], quat[0, 1], quat[0, 2], quat[0, 3])
@@ -321,8 +314,6 @@ def _set_lp_state(lp: Butter2, coef: NDArray[np.float64], s1: NDArray[np.float64
 
 
 _NO_MAG = np.zeros((1, 3))  # what the kernel gets for the field when it does not read it
-_NO_AGE = np.zeros(0)  # ... and for the heading's age when not asked for it
-_NEVER = 1e9
 
 
 class FusionState:
@@ -342,9 +333,7 @@ class FusionState:
                               *(ref if ref is not None else (0.0, 0.0)), float(ref is not None),
                               *(cand if cand is not None else (0.0, 0.0)), float(cand is not None),
                               f.mag_candidate_time, f.mag_candidate_turn], dtype=np.float64)
-        # the heading's age (s since the field last corrected it; from the start: none yet, or the alignment's)
-        self.scal2 = np.array([f.mag_undisturbed_time, float(f.samples), 0.0 if f.heading_known else _NEVER],
-                              dtype=np.float64)
+        self.scal2 = np.array([f.mag_undisturbed_time, float(f.samples)], dtype=np.float64)
         self.bias = np.array(f.bias, dtype=np.float64)
         self.p = np.array(f.bias_p, dtype=np.float64)
         states = [_lp_state(lp) for lp in (f.rest_gyr_lp, f.rest_acc_lp, f.acc_lp)]
@@ -396,15 +385,14 @@ class FusionState:
         return q_out, bias_out
 
     def run_into(self, gyro: NDArray[np.float64], accel: NDArray[np.float64], mag: NDArray[np.float64] | None,
-                 dt: NDArray[np.float64], q_out: NDArray[np.float64], bias_out: NDArray[np.float64],
-                 age_out: NDArray[np.float64] = _NO_AGE) -> None:
-        """:meth:`run` writing into ``q_out`` (N, 4) and ``bias_out`` (N, 3) (and the heading's age
-        into ``age_out`` (N,), when given); no checks: every array C-contiguous float64 of the right
-        shape (the estimator's per-sample path). A field of zeros is no field."""
+                 dt: NDArray[np.float64], q_out: NDArray[np.float64], bias_out: NDArray[np.float64]) -> None:
+        """:meth:`run` writing into ``q_out`` (N, 4) and ``bias_out`` (N, 3); no checks: every
+        array C-contiguous float64 of the right shape (the estimator's per-sample path). A field
+        of zeros is no field."""
         use_mag = self.use_mag and mag is not None
         _kernel(gyro, accel, mag if use_mag else _NO_MAG, use_mag, dt, self.prm, self.quat, self.scal, self.scal2,
                 self.bias, self.p, self.lp_coef, self.lp_s1, self.lp_s2, self.lp_started, self.acc_dist, q_out,
-                bias_out, age_out)
+                bias_out)
 
     def time_reversed(self) -> FusionState:
         """A copy that runs on the same data backwards in time (gyro negated, samples reversed): the
@@ -414,11 +402,6 @@ class FusionState:
         back.lp_s1[_REST_GYR] = -back.lp_s1[_REST_GYR]
         back.lp_s2[_REST_GYR] = -back.lp_s2[_REST_GYR]
         return back
-
-    @property
-    def heading_age_s(self) -> float:
-        """Seconds since the field last corrected the heading (huge: never)."""
-        return float(self.scal2[2])
 
 
 def run(f: FusionFilter, gyro_rad_s: NDArray[np.float64], accel_m_s2: NDArray[np.float64],
