@@ -12,7 +12,8 @@ start-up and imports included), with its peak RSS from ``os.wait4``:
 * ``scan``: ``bridge.logs.logscan.scan`` only (read, frame, CRC-check, decode, all of it kept in
   memory as calib uses it; replay streams instead);
 * ``paper`` / ``fused`` / ``aided``: ``python -m bridge replay LOG -o out.csv --mode MODE --no-progress``
-  (aided: the GNSS-aided filter on the receiver's fixes; fused and paper do not read them).
+  (aided: the GNSS-aided filter on the receiver's fixes; fused and paper do not read them);
+  and ``fused`` / ``aided`` with ``--smooth`` (the log read twice, a backward pass between).
 
 A first ``fused`` run on the short log with an empty numba cache (``NUMBA_CACHE_DIR``) gives
 the one-time compile cost. Memory flat in the number of runs: the long log ``--runs`` times end
@@ -65,6 +66,9 @@ print(write_tlog(sys.argv[1], motion, meas, imu="raw_imu", armed=True, gnss=gnss
 """
 
 
+# the replays timed: each mode, and the smoothers (non-causal: the log read twice, a backward pass between)
+REPLAYS = (("--mode", "paper"), ("--mode", "fused"), ("--mode", "aided"), ("--mode", "fused", "--smooth"),
+           ("--mode", "aided", "--smooth"))
 SITL_TLOG = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "sitl" / "sitl_copter_flight.tlog"
 COUNT_RAW_IMU = """
 import sys
@@ -152,36 +156,36 @@ def main(argv: list[str] | None = None) -> int:
             rows.append((label, samples, size_mb, "pymavlink recv_match loop", base, base_rss, 1.0))
             t, rss = run_child([py, "-c", SCAN_ONLY, str(path)])
             rows.append((label, samples, size_mb, "logscan.scan (whole log in memory)", t, rss, base / t))
-            for mode in ("paper", "fused", "aided"):
-                t, rss = run_child(replay + [str(path), "-o", out_csv, "--mode", mode, "--no-progress"])
-                rows.append((label, samples, size_mb, f"mavatt replay -o csv --mode {mode}", t, rss, base / t))
+            for flags in REPLAYS:
+                t, rss = run_child(replay + [str(path), "-o", out_csv, *flags, "--no-progress"])
+                rows.append((label, samples, size_mb, "mavatt replay -o csv " + " ".join(flags), t, rss, base / t))
         memory = []
         if args.runs > 1:
             path, samples = logs["long"]
             many = Path(tmp) / f"{path.stem}_x{args.runs}.tlog"
             concatenate(path, args.runs, many)
             one = {what: rss for label, _, _, what, _, rss, _ in rows if label == "long"}
-            for mode in ("paper", "fused", "aided"):
-                what = f"mavatt replay -o csv --mode {mode}"
-                t, rss = run_child(replay + [str(many), "-o", out_csv, "--mode", mode, "--no-progress"])
+            for flags in REPLAYS:
+                what = "mavatt replay -o csv " + " ".join(flags)
+                t, rss = run_child(replay + [str(many), "-o", out_csv, *flags, "--no-progress"])
                 memory.append((what, samples * args.runs, t, one[what], rss))
             many.unlink()
     print(f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs; every row a child process, wall time "
           "from start to exit")
-    print(f"{'log':<6} {'IMU samples':>11} {'MB':>6}  {'what':<38} {'time s':>7} {'peak RSS MiB':>12} "
+    print(f"{'log':<6} {'IMU samples':>11} {'MB':>6}  {'what':<46} {'time s':>7} {'peak RSS MiB':>12} "
           f"{'× faster':>8}")
     for label, samples, size_mb, what, t, rss, ratio in rows:
-        print(f"{label:<6} {samples:>11} {size_mb:>6.0f}  {what:<38} {t:>7.2f} {rss:>12.0f} "
+        print(f"{label:<6} {samples:>11} {size_mb:>6.0f}  {what:<46} {t:>7.2f} {rss:>12.0f} "
               f"{ratio:>8.1f}")
     print(f"numba compile (first fused replay of the short log, empty cache): {cold:.2f} s; "
           f"same run with the cache: {warm:.2f} s; one-time cost {cold - warm:.2f} s")
     print_linear_fit(rows, imports)
     if memory:
         print(f"memory flat in the number of runs: the long log {args.runs}× end to end ({args.runs} runs)")
-        print(f"{'what':<38} {'IMU samples':>11} {'time s':>7} {'1 run MiB':>10} {f'{args.runs} runs MiB':>12} "
+        print(f"{'what':<46} {'IMU samples':>11} {'time s':>7} {'1 run MiB':>10} {f'{args.runs} runs MiB':>12} "
               f"{'ratio':>6}")
         for what, samples, t, one_rss, rss in memory:
-            print(f"{what:<38} {samples:>11} {t:>7.2f} {one_rss:>10.0f} {rss:>12.0f} {rss / one_rss:>6.2f}")
+            print(f"{what:<46} {samples:>11} {t:>7.2f} {one_rss:>10.0f} {rss:>12.0f} {rss / one_rss:>6.2f}")
     return 0
 
 
@@ -198,9 +202,9 @@ def print_linear_fit(rows: list[tuple], imports: float) -> None:
         fits[what] = (t_long - per_sample * n_long, per_sample)
     base = fits["pymavlink recv_match loop"][1]
     print(f"start-up (python + imports of bridge.replay.command, no work): {imports:.2f} s")
-    print(f"{'what':<38} {'fixed s':>8} {'µs/sample':>10} {'× per sample':>12}")
+    print(f"{'what':<46} {'fixed s':>8} {'µs/sample':>10} {'× per sample':>12}")
     for what, (fixed, per_sample) in fits.items():
-        print(f"{what:<38} {fixed:>8.2f} {per_sample * 1e6:>10.2f} {base / per_sample:>12.1f}")
+        print(f"{what:<46} {fixed:>8.2f} {per_sample * 1e6:>10.2f} {base / per_sample:>12.1f}")
 
 
 if __name__ == "__main__":

@@ -20,10 +20,12 @@ filter for as long; where the two headings part, the forward's (the causal estim
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from estimator import quaternion as quat
 from estimator.fusion_batch import FusionState
 
 AGREE_DEG = 2.0
@@ -54,10 +56,37 @@ def run_backward(state: FusionState, gyro: NDArray[np.float64], accel: NDArray[n
 def blend(q_forward: NDArray[np.float64], q_backward: NDArray[np.float64],
           agree_deg: float = AGREE_DEG) -> NDArray[np.float64]:
     """The smoothed attitude (N, 4) of the forward and backward estimates (N, 4) (see the module docstring)."""
-    e = quat.multiply(q_backward, quat.conjugate(q_forward))
-    e = e * np.where(e[:, :1] < 0.0, -1.0, 1.0)
-    rv = quat.log(e)
-    heading_deg = np.degrees(np.abs(rv[:, 2]))
-    w_heading = 0.5 * np.clip(2.0 - heading_deg / agree_deg, 0.0, 1.0)
-    half = rv * np.column_stack([np.full(len(rv), 0.5), np.full(len(rv), 0.5), w_heading])
-    return quat.normalize(quat.multiply(quat.exp(half), q_forward))
+    qf = np.ascontiguousarray(q_forward, dtype=np.float64)
+    qb = np.ascontiguousarray(q_backward, dtype=np.float64)
+    out = np.empty_like(qf)
+    _blend(qf, qb, math.radians(agree_deg), out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _blend(qf, qb, agree_rad, out):  # pragma: no cover - compiled
+    for k in range(qf.shape[0]):
+        fw, fx, fy, fz = qf[k, 0], qf[k, 1], qf[k, 2], qf[k, 3]
+        bw, bx, by, bz = qb[k, 0], qb[k, 1], qb[k, 2], qb[k, 3]
+        # e = q_b ⊗ q_f*, w ≥ 0: the rotation from the forward to the backward estimate, NED
+        ew = bw * fw + bx * fx + by * fy + bz * fz
+        ex = -bw * fx + bx * fw - by * fz + bz * fy
+        ey = -bw * fy + bx * fz + by * fw - bz * fx
+        ez = -bw * fz - bx * fy + by * fx + bz * fw
+        if ew < 0.0:
+            ew, ex, ey, ez = -ew, -ex, -ey, -ez
+        s = math.sqrt(ex * ex + ey * ey + ez * ez)
+        scale = 2.0 * math.atan2(s, ew) / s if s > 1e-12 else 2.0
+        rx, ry, rz = ex * scale, ey * scale, ez * scale  # its rotation vector
+        w_heading = 0.5 * min(max(2.0 - abs(rz) / agree_rad, 0.0), 1.0)
+        hx, hy, hz = 0.5 * rx, 0.5 * ry, w_heading * rz
+        angle = math.sqrt(hx * hx + hy * hy + hz * hz)
+        c = math.sin(0.5 * angle) / angle if angle > 0.0 else 0.5
+        pw, px, py, pz = math.cos(0.5 * angle), c * hx, c * hy, c * hz
+        # exp(half) ⊗ q_f, normalized
+        rw = pw * fw - px * fx - py * fy - pz * fz
+        rx2 = pw * fx + px * fw + py * fz - pz * fy
+        ry2 = pw * fy - px * fz + py * fw + pz * fx
+        rz2 = pw * fz + px * fy - py * fx + pz * fw
+        n = math.sqrt(rw * rw + rx2 * rx2 + ry2 * ry2 + rz2 * rz2)
+        out[k, 0], out[k, 1], out[k, 2], out[k, 3] = rw / n, rx2 / n, ry2 / n, rz2 / n

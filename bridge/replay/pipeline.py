@@ -111,6 +111,7 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
                 smoothing = SmootherFiles(first.mode, first.params.max_dt_s)
                 replay_stream.StreamReplay(first.log, first.setup, first.params, model, cal, first.scale, [],
                                            record_to=smoothing).run()
+                del first  # the first pass's log and its read-ahead buffers, before the second pass
             smoothing.smooth()
             progress = _halves(progress, True, os.path.getsize(path))
         prep = _prepare(path, args, cal, progress, decide_bytes, chunk_bytes)

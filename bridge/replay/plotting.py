@@ -87,6 +87,7 @@ class PlotSink:
         self._samples = Decimated()
         self._nav = Decimated()  # aided mode: t, velocity, accelerometer bias, status
         self._fixes = Decimated()  # aided mode: t, verdict, innovations of each fix taken
+        self._smoothed = Decimated()  # --smooth: t, the smoothed q_nb
         self._refs: dict[str, Decimated] = {}
 
     def start(self, info: StreamInfo) -> None:
@@ -96,6 +97,8 @@ class PlotSink:
         if len(chunk):
             sigma = chunk.sigma_rad if chunk.sigma_rad is not None else np.full((len(chunk), 3), np.nan)
             self._samples.add(chunk.t_usec, chunk.q_nb, chunk.gyro_rad_s, chunk.rate_rad_s, chunk.bias_rad_s, sigma)
+            if chunk.smoothed_q_nb is not None:
+                self._smoothed.add(chunk.t_usec, chunk.smoothed_q_nb)
             if chunk.aided:
                 self._nav.add(chunk.t_usec, chunk.vel_n_m_s, chunk.accel_bias_m_s2, chunk.aided_status)
                 taken = chunk.gnss_verdict >= 0
@@ -111,18 +114,20 @@ class PlotSink:
             return
         samples = self._samples.columns()
         refs = {name: self._refs[name].columns() if name in self._refs else None for name in ("vehicle", "truth")}
-        draw(self.path, samples, refs, summary, dpi=self.dpi, nav=self._nav.columns(), fixes=self._fixes.columns())
+        draw(self.path, samples, refs, summary, dpi=self.dpi, nav=self._nav.columns(), fixes=self._fixes.columns(),
+             smoothed=self._smoothed.columns())
 
 
 def draw(path: str, samples: tuple[np.ndarray, ...] | None, refs: dict[str, tuple[np.ndarray, ...] | None],
          summary: dict, *, dpi: int = 80, nav: tuple[np.ndarray, ...] | None = None,
-         fixes: tuple[np.ndarray, ...] | None = None) -> None:
+         fixes: tuple[np.ndarray, ...] | None = None, smoothed: tuple[np.ndarray, ...] | None = None) -> None:
     """Draw and save the figure. ``samples``: (t µs, q_nb, gyro, rate, bias rad/s, the attitude's
     1σ rad (NaN: none) — a ±2σ band around the estimate) rows or None;
     ``refs``: "vehicle" and "truth" (t µs, q_nb) rows or None; aided mode: ``nav`` (t µs, velocity
     NED m/s, accelerometer bias m/s², status (estimator.aided.status)) and ``fixes`` (t µs,
     verdict, innovations (6,)) rows: a fourth row of panels, and the lapses (GNSS aiding lost,
-    the magnetometer disturbed or rejected) shaded behind the attitude."""
+    the magnetometer disturbed or rejected) shaded behind the attitude; --smooth: ``smoothed`` (t µs,
+    q_nb) rows, drawn over the attitude and labelled non-causal."""
     plt = load_pyplot()
     if samples is None:
         samples = (np.zeros(0, np.int64), np.zeros((0, 4)), *(np.zeros((0, 3)),) * 4)
@@ -140,6 +145,10 @@ def draw(path: str, samples: tuple[np.ndarray, ...] | None, refs: dict[str, tupl
             two = 2.0 * np.rad2deg(sigma[:, j])
             a.fill_between(t_s, ours[:, j] - two, ours[:, j] + two, color="C0", alpha=0.25, lw=0,
                            label="±2σ (the filter's)")
+        if smoothed is not None:
+            s_t, s_q = smoothed
+            a.plot((s_t - t0) * 1e-6, np.rad2deg(quat.to_euler(s_q)[j]), lw=0.9, color="C3",
+                   label="mavatt smoothed (non-causal)")
         for label, track, color in tracks:
             if track is not None:
                 ref_t, ref_q = track
