@@ -35,7 +35,10 @@ TABLE_COLUMNS = (
     "file", "ok", "error", "imu", "sysid", "samples_read", "samples_used", "rate_hz", "duration_s",
     "rejected", "duplicates", "reordered", "gaps", "resets",
     "vehicle_roll_rms_deg", "vehicle_pitch_rms_deg", "vehicle_yaw_rms_deg", "vehicle_total_rms_deg",
-    "truth_roll_rms_deg", "truth_pitch_rms_deg", "truth_yaw_rms_deg", "truth_total_rms_deg", "elapsed_s",
+    "truth_roll_rms_deg", "truth_pitch_rms_deg", "truth_yaw_rms_deg", "truth_total_rms_deg",
+    # --smooth: the smoothed (non-causal) attitude's, empty without it
+    "smoothed_vehicle_total_rms_deg", "smoothed_truth_roll_rms_deg", "smoothed_truth_pitch_rms_deg",
+    "smoothed_truth_yaw_rms_deg", "smoothed_truth_total_rms_deg", "elapsed_s",
 )
 
 
@@ -275,9 +278,11 @@ def flat_row(row: dict) -> dict:
             "rejected": (s["rejected_saturated"] + s["rejected_non_finite"]) if s else None,
             "duplicates": s.get("duplicates"), "reordered": s.get("reordered"), "gaps": s.get("gaps"),
             "resets": s.get("resets"), "elapsed_s": row.get("elapsed_s")}
+    smoothed = (s.get("smoothed") or {}).get("compare", {})
     for ref in ("vehicle", "truth"):
         for axis in ("roll", "pitch", "yaw", "total"):
             flat[f"{ref}_{axis}_rms_deg"] = _rms(cmp.get(ref), axis)
+            flat[f"smoothed_{ref}_{axis}_rms_deg"] = _rms(smoothed.get(ref), axis)
     return {k: flat[k] for k in TABLE_COLUMNS}
 
 

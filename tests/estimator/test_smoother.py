@@ -241,3 +241,19 @@ def test_records_do_not_depend_on_how_the_run_is_split(cut: int) -> None:
         est.update_batch(m.t_usec[a:b], m.gyro_rad_s[a:b], m.accel_m_s2[a:b], m.mag_gauss[a:b], fx)
         parts.append(est.take_smoother_records(final=b == m.t_usec.size))
     np.testing.assert_array_equal(np.concatenate([p[0] for p in parts]), whole)
+
+
+def test_a_messy_receiver_cuts_the_backward_pass_and_it_still_helps() -> None:
+    """An outage (aiding lost, then restarted), a repeated fix, a lost one and a 50 m jump: the
+    backward pass starts again at each jump of the state and stays finite and sure of less."""
+    from tests.estimator.test_aided import messy_receiver
+
+    f = flight()
+    _, res, epochs, sm = compiled_smoothed(f, messy_receiver(f))
+    assert int((epochs[:, smoother.EP_CUT] != 0).sum()) >= 3  # the first restart, the outage, the restart after it
+    m = f.meas
+    q_s, cov_s, _ = smoother.smoothed_samples(m.t_usec, res.q_nb, res.attitude_cov, sm)
+    known = np.isfinite(res.attitude_cov[:, 0])
+    assert np.all(np.isfinite(q_s)) and np.allclose(np.linalg.norm(q_s, axis=1), 1.0)
+    assert np.all(np.isfinite(cov_s[known])) and np.all(cov_s[known, :3] > 0.0)
+    assert inclination_heading_rms_deg(f, q_s)[0] < inclination_heading_rms_deg(f, res.q_nb)[0]

@@ -149,3 +149,19 @@ def test_fused_mode_is_smoothed_forwards_and_backwards(sim_log, run_mavatt, tmp_
     blocks = replay(log, "--no-gnss", "--smooth")
     np.testing.assert_array_equal(blocks.smoothed_q_nb, whole.smoothed_q_nb)
     np.testing.assert_allclose(whole.smoothed_q_nb, rows[:, 11:15], atol=1e-9)
+
+
+def test_a_batch_table_holds_the_smoothed_comparisons(sim_log, run_mavatt, tmp_path: Path) -> None:
+    import csv
+
+    log = sim_log("smooth_flight", *FLIGHT)
+    table = tmp_path / "fleet.csv"
+    r = run_mavatt("replay", log, log, "--no-progress", "--smooth", "--summary-table", table)
+    assert r.rc == 0, r.err
+    rows = list(csv.DictReader(table.open()))
+    assert len(rows) == 2
+    for row in rows:
+        assert float(row["smoothed_truth_total_rms_deg"]) < float(row["truth_total_rms_deg"])
+    plain = tmp_path / "plain.csv"
+    assert run_mavatt("replay", log, log, "--no-progress", "--summary-table", plain).rc == 0
+    assert all(row["smoothed_truth_total_rms_deg"] == "" for row in csv.DictReader(plain.open()))
