@@ -109,6 +109,10 @@ class AidedParams:
     tilt_accel_sigma_m_s2, tilt_corr_s: unaided tilt measurement: 1σ of the specific force's
         deviation from gravity, correlated over ``tilt_corr_s``; plus its norm's distance
         from g (an acceleration) in quadrature.
+    heading_blind_s, heading_accel_m_s2: the heading is flagged unobservable while no heading
+        update has come for ``heading_blind_s`` and the receiver does not aid with a horizontal
+        acceleration (the last epoch's mean specific force, horizontal part) of at least
+        ``heading_accel_m_s2``: then nothing measures it, and its σ grows with the gyro's drift.
     """
 
     gyro_noise_rad_s_sqrt_hz: float = 1e-3
@@ -147,6 +151,8 @@ class AidedParams:
     mag_reset_s: float = 10.0
     tilt_accel_sigma_m_s2: float = 0.5
     tilt_corr_s: float = 1.0
+    heading_blind_s: float = 1.0
+    heading_accel_m_s2: float = 0.5
 
 
 @dataclass
@@ -175,9 +181,12 @@ class MagVerdict(IntEnum):
 
 
 # The per-sample status of aided mode (an int8): bit 0 set while the receiver aids velocity and
-# position; bits 1–2 the latest :class:`MagVerdict`.
+# position; bits 1–2 the latest :class:`MagVerdict`; bit 3 set while the heading is unobservable
+# (see ``AidedParams.heading_blind_s``).
 STATUS_GNSS_AIDING = 1
 STATUS_MAG_SHIFT = 1
+STATUS_MAG_MASK = 3
+STATUS_HEADING_BLIND = 8
 
 
 # The attitude error's covariance per sample, (N, 6): the entries (row, column) of P's δθ block
@@ -190,25 +199,31 @@ def attitude_cov(P: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.array([P[i, j] for i, j in ATTITUDE_COV])
 
 
-def status(gnss_aiding: bool, mag_verdict: int) -> int:
+def status(gnss_aiding: bool, mag_verdict: int, heading_blind: bool = False) -> int:
     """The status code of a sample (see ``STATUS_GNSS_AIDING``)."""
-    return int(gnss_aiding) | (int(mag_verdict) << STATUS_MAG_SHIFT)
+    return int(gnss_aiding) | (int(mag_verdict) << STATUS_MAG_SHIFT) | (STATUS_HEADING_BLIND if heading_blind else 0)
 
 
 def split_status(codes: ArrayLike) -> tuple[NDArray[np.bool_], NDArray[np.int64]]:
     """Status codes (any shape) → (the receiver aids, the :class:`MagVerdict`)."""
     c = np.asarray(codes, dtype=np.int64)
-    return (c & STATUS_GNSS_AIDING) != 0, c >> STATUS_MAG_SHIFT
+    return (c & STATUS_GNSS_AIDING) != 0, (c >> STATUS_MAG_SHIFT) & STATUS_MAG_MASK
+
+
+def heading_blind(codes: ArrayLike) -> NDArray[np.bool_]:
+    """Status codes (any shape) → whether the heading was unobservable there."""
+    return (np.asarray(codes, dtype=np.int64) & STATUS_HEADING_BLIND) != 0
 
 
 @dataclass(frozen=True)
 class Lapses:
     """Per sample of a run: the receiver not aiding after it had begun (``gnss_lost``), the
-    magnetometer check disturbed or rejected."""
+    magnetometer check disturbed or rejected, the heading unobservable."""
 
     gnss_lost: NDArray[np.bool_]
     magnetometer_disturbed: NDArray[np.bool_]
     magnetometer_rejected: NDArray[np.bool_]
+    heading_unobservable: NDArray[np.bool_]
     aiding_started: bool  # at the last sample: for the run's next samples
 
 
@@ -218,7 +233,7 @@ def lapses(codes: ArrayLike, aiding_started: bool = False) -> Lapses:
     aiding, verdict = split_status(codes)
     started = np.logical_or.accumulate(aiding) | aiding_started
     return Lapses(started & ~aiding, verdict == MagVerdict.DISTURBED, verdict == MagVerdict.REJECTED,
-                  bool(started[-1]) if started.size else aiding_started)
+                  heading_blind(codes), bool(started[-1]) if started.size else aiding_started)
 
 
 class FixVerdict(IntEnum):
@@ -287,10 +302,6 @@ class AidedDiagnostics:
     heading_innovation_rad: float = 0.0
     mag_disturbed: bool = False
     mag_verdict: int = 0  # MagVerdict
-
-    @property
-    def status(self) -> int:
-        return status(self.aided, self.mag_verdict)
 
 
 def skew(v: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -369,6 +380,8 @@ class AidedFilter:
         self.pos_reject_since: int | None = None
         self.mag_reject_since: int | None = None
         self.last_mag_usec: int | None = None
+        self.last_heading_usec = t_usec if s.has_heading else None  # the last heading update (or the alignment's)
+        self.horizontal_accel = 0.0  # the last epoch's mean specific force, horizontal part (m/s²)
         self.epoch_dt = 0.0
         self.epoch_dv = np.zeros(3)
         self.history: deque[tuple[int, NDArray[np.float64], NDArray[np.float64]]] = deque()
@@ -405,6 +418,17 @@ class AidedFilter:
                 turn = float(quat.rotate(self.q, gyro - self.bg)[2])
                 self._magnetometer(np.asarray(mag, dtype=float), turn)
 
+    @property
+    def status(self) -> int:
+        """The status code now (:func:`status`): aiding, the magnetometer's verdict, and whether
+        anything measures the heading (a heading update within ``heading_blind_s``, or the
+        receiver aiding through a horizontal acceleration of ``heading_accel_m_s2`` or more)."""
+        p = self.params
+        last = self.last_heading_usec
+        observed = ((last is not None and self.t_usec - last <= p.heading_blind_s * 1e6)
+                    or (self.aided and self.horizontal_accel >= p.heading_accel_m_s2))
+        return status(self.aided, self.diag.mag_verdict, not observed)
+
     def _go_unaided(self) -> None:
         self._predict()
         self.aided = False
@@ -419,6 +443,7 @@ class AidedFilter:
     def _end_epoch(self) -> None:
         dv = self.epoch_dv.copy()
         T = self.epoch_dt
+        self.horizontal_accel = math.hypot(dv[0], dv[1]) / T
         self._predict()
         if not self.aided and T > 0.0:
             self._tilt(dv / T, T)
@@ -664,6 +689,7 @@ class AidedFilter:
         if not self.heading_known:
             self.q = quat.normalize(quat.multiply(quat.exp(np.array([0.0, 0.0, y])), self.q))
             self.heading_known = True
+            self.last_heading_usec = self.t_usec
             self.diag.mag_verdict = MagVerdict.USED
             return
         r = (p.mag_heading_sigma_deg * DEG) ** 2 + (turn_rad_s * p.mag_age_s) ** 2
@@ -683,6 +709,7 @@ class AidedFilter:
             self.P[2, 2] = max(self.P[2, 2], y * y)  # heading reset: trust the field again
         self.mag_reject_since = None
         self._update([(h, y, r)])
+        self.last_heading_usec = self.t_usec
         self.counts.mag_used += 1
         self.diag.mag_verdict = MagVerdict.USED
 

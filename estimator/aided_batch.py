@@ -38,10 +38,12 @@ N = aided.N_STATES
 (_S_T, _S_AIDED, _S_EPOCH_DT, _S_DV, _S_LAST_ACCEPT, _S_POS_REJECT, _S_MAG_REJECT, _S_LAST_MAG, _S_DECL,
  _S_DECL_KNOWN, _S_DIP, _S_NORM_REF, _S_HEADING, _S_ORIGIN, _S_PLACE_DIP, _S_PLACE_DECL, _S_G, _S_FIELD_KNOWN,
  _S_LAST_FIX, _S_MAG_VERDICT) = (0, 1, 2, 3, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 18, 19, 20, 21, 22, 24)
-_N_SCALARS = 25  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
+_S_LAST_HEADING, _S_HORIZ = 25, 26  # the last heading update's time; the last epoch's horizontal specific force
+_N_SCALARS = 27  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
 MAG_USED, MAG_DISTURBED, MAG_REJECTED = (float(aided.MagVerdict.USED), float(aided.MagVerdict.DISTURBED),
                                          float(aided.MagVerdict.REJECTED))
-STATUS_GNSS_AIDING, STATUS_MAG_SHIFT = aided.STATUS_GNSS_AIDING, aided.STATUS_MAG_SHIFT
+STATUS_GNSS_AIDING, STATUS_MAG_SHIFT, STATUS_HEADING_BLIND = (aided.STATUS_GNSS_AIDING, aided.STATUS_MAG_SHIFT,
+                                                              aided.STATUS_HEADING_BLIND)
 _COV_ROW, _COV_COL = (np.array([i for i, _ in aided.ATTITUDE_COV], np.int64),
                       np.array([j for _, j in aided.ATTITUDE_COV], np.int64))
 _PARAMS = tuple(f.name for f in dataclasses.fields(aided.AidedParams))
@@ -65,6 +67,7 @@ P_MAG_RATE, P_MAG_SIGMA, P_MAG_NORM, P_MAG_DIP, P_MAG_GATE, P_MAG_RESET = (
     _P["mag_reset_s"])
 P_TILT_SIGMA, P_TILT_CORR, P_MAG_AGE = _P["tilt_accel_sigma_m_s2"], _P["tilt_corr_s"], _P["mag_age_s"]
 P_BM_WALK, P_BM_CLIP = _P["mag_offset_walk_sqrt_s"], _P["mag_offset_clip"]
+P_BLIND, P_HEADING_ACCEL = _P["heading_blind_s"], _P["heading_accel_m_s2"]
 V_USED, V_PARTIAL, V_GATED, V_NO_FIX, V_STALE, V_RESTART, V_REPEATED = (
     int(aided.FixVerdict.USED), int(aided.FixVerdict.PARTIAL), int(aided.FixVerdict.GATED),
     int(aided.FixVerdict.NO_FIX), int(aided.FixVerdict.STALE), int(aided.FixVerdict.RESTART),
@@ -465,6 +468,7 @@ def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, hist, hs, dx, h, ph
         _left_rotate(nom[0:4], 0.0, 0.0, y)
         rn[RN_CUT] = 1.0
         sc[_S_HEADING] = 1.0
+        sc[_S_LAST_HEADING] = t
         sc[_S_MAG_VERDICT] = MAG_USED
         return
     r = (prm[P_MAG_SIGMA] * DEG) ** 2 + (turn * prm[P_MAG_AGE]) ** 2
@@ -493,6 +497,7 @@ def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, hist, hs, dx, h, ph
     dx[:] = 0.0
     _scalar(P, dx, h, -1, y, r, ph, kk, ep, up, rn)
     _inject(nom, dx, prm, hist, hs, ep, rn)
+    sc[_S_LAST_HEADING] = t
     counts[C_MAG_USED] += 1
     sc[_S_MAG_VERDICT] = MAG_USED
 
@@ -589,6 +594,7 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs,
         if sc[_S_EPOCH_DT] >= prm[P_EPOCH]:
             T = sc[_S_EPOCH_DT]
             f0, f1, f2 = sc[_S_DV] / T, sc[_S_DV + 1] / T, sc[_S_DV + 2] / T
+            sc[_S_HORIZ] = math.hypot(f0, f1)
             _predict(nom, P, sc, prm, R, work, ep, rn)
             if sc[_S_AIDED] == 0.0:
                 _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk, ep, up, rn)
@@ -607,7 +613,11 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs,
             vel_out[k, i] = nom[4 + i]
             ba_out[k, i] = nom[13 + i]
         aiding = STATUS_GNSS_AIDING if sc[_S_AIDED] != 0.0 else 0
-        status_out[k] = aiding | (int(sc[_S_MAG_VERDICT]) << STATUS_MAG_SHIFT)
+        last = sc[_S_LAST_HEADING]
+        observed = ((last == last and sc[_S_T] - last <= prm[P_BLIND] * 1e6)
+                    or (aiding != 0 and sc[_S_HORIZ] >= prm[P_HEADING_ACCEL]))
+        status_out[k] = (aiding | (int(sc[_S_MAG_VERDICT]) << STATUS_MAG_SHIFT)
+                         | (0 if observed else STATUS_HEADING_BLIND))
         for i in range(6):
             cov_out[k, i] = P[_COV_ROW[i], _COV_COL[i]]
     return j
@@ -641,6 +651,8 @@ class AidedState:
         sc[_S_FIELD_KNOWN] = 0.0
         sc[_S_LAST_FIX:_S_LAST_FIX + 2] = -1.0
         sc[_S_MAG_VERDICT] = float(aided.MagVerdict.NONE)
+        sc[_S_LAST_HEADING] = nan if ref.last_heading_usec is None else float(ref.last_heading_usec)
+        sc[_S_HORIZ] = 0.0
         self.sc = sc
         self.counts_array = np.zeros(len(_COUNTS), np.int64)
         self.hist = np.zeros((HISTORY, 7))

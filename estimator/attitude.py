@@ -726,7 +726,7 @@ class _AidedPhase2:
             f.update(int(t[i]), gyro[i], accel[i], mag[i] if use_mag else None, float(dt[i]))
             while len(records) < len(fixes) and fixes.t_arrival_usec[len(records)] < t[i]:
                 records.append(f.fix(fixes, len(records)))
-            q[i], bias[i], vel[i], ba[i], st[i] = f.q, f.bg, f.v, f.ba, f.diag.status
+            q[i], bias[i], vel[i], ba[i], st[i] = f.q, f.bg, f.v, f.ba, f.status
             cov[i] = aided.attitude_cov(f.P)
         j = len(records)
         self._pending = [fixes.take(slice(j, None))] if j < len(fixes) else []

@@ -106,6 +106,10 @@ DIAGNOSTICS = {
                                        "before the first, and after an outage's timeout until the next)"},
         "magnetometer": {"type": "string", "enum": ["none", "used", "disturbed", "rejected"],
                          "description": "aided mode: the latest magnetometer check's verdict"},
+        "heading_observable": {"type": "boolean",
+                               "description": "aided mode: something measures the heading (a heading update "
+                                              "within the last second, or the receiver aiding through a "
+                                              "horizontal acceleration); false: its σ grows with the gyro's drift"},
         "sigma_deg": {"type": ["array", "null"], "items": {"type": "number"},
                       "description": "aided mode: the filter's 1σ of roll, pitch and yaw (deg); null before "
                                      "aiding starts"},
@@ -292,6 +296,7 @@ class McapRecorder:
             doc["vel_n_m_s"], doc["accel_bias_m_s2"] = json_triple(vel), json_triple(accel_bias)
             aiding, verdict = aided.split_status(status)
             doc["gnss_aiding"], doc["magnetometer"] = bool(aiding), MAG_VERDICTS[int(verdict)]
+            doc["heading_observable"] = not bool(aided.heading_blind(status))
             doc["sigma_deg"] = json_triple(sigma_deg)
         self._add(sysid, "/diagnostics", t_usec, doc)
 

@@ -117,9 +117,11 @@ def format_summary(s: dict) -> str:
                      f"{g['during_alignment']} during the alignment; {g['position_resets']} position resets, "
                      f"{g['gnss_restarts']} (re)starts of aiding")
         lost, disturbed, rejected = g["gnss_lost"], g["magnetometer_disturbed"], g["magnetometer_rejected"]
+        blind = g["heading_unobservable"]
         lines.append(f"  lapses     GNSS aiding lost {lost['intervals']}× ({lost['seconds']} s in all) after it began; "
                      f"magnetometer disturbed {disturbed['intervals']}× ({disturbed['seconds']} s), "
-                     f"rejected {rejected['intervals']}× ({rejected['seconds']} s)")
+                     f"rejected {rejected['intervals']}× ({rejected['seconds']} s); heading unobservable "
+                     f"{blind['intervals']}× ({blind['seconds']} s)")
         sig = g["sigma_median_deg"]
         if sig["samples"]:
             lines.append(f"  σ          median 1σ roll {sig['roll']}°, pitch {sig['pitch']}°, yaw {sig['yaw']}° "

@@ -30,7 +30,7 @@ from bridge.logs.outfile import OutputFile, finish_output
 from bridge.replay.chunks import EstimateChunk, ReferenceChunk, StreamInfo, concat_references
 from bridge.replay.mcap_bulk import BulkMcapWriter
 from estimator import quaternion as quat
-from estimator.aided import split_status
+from estimator.aided import heading_blind, split_status
 
 SAMPLE_TOPICS = ("/imu", "/attitude", "/attitude/euler", "/attitude/enu", "/diagnostics")
 VEHICLE_TOPIC = "/vehicle/attitude"
@@ -118,7 +118,8 @@ class SampleMessages:
         self.diagnostics = (head + f'"aligned": %s, "bias_rad_s": {triple}, "innovation_rad_s": {triple}, '
                             f'"rate_rad_s": {triple}}}')
         self.diagnostics_aided = (self.diagnostics[:-1] + ', "vel_n_m_s": %s, "accel_bias_m_s2": %s, '
-                                  '"gnss_aiding": %s, "magnetometer": "%s", "sigma_deg": %s}')
+                                  '"gnss_aiding": %s, "magnetometer": "%s", "heading_observable": %s, '
+                                  '"sigma_deg": %s}')
         self.gnss = head + '"verdict": "%s", "pos_innovation_m": %s, "vel_innovation_m_s": %s}'
         self.smoothed = (head + '"non_causal": true, "rotation": {"x": %s, "y": %s, "z": %s, "w": %s}, '
                          '"roll_deg": %s, "pitch_deg": %s, "yaw_deg": %s, "sigma_deg": %s}')
@@ -149,8 +150,9 @@ class SampleMessages:
             aiding, verdict = split_status(c.aided_status)
             aiding = ["true" if a else "false" for a in aiding.tolist()]
             magnetometer = [MAG_VERDICTS[v] for v in verdict.tolist()]
+            observable = ["false" if b else "true" for b in heading_blind(c.aided_status).tolist()]
             diagnostics = _fill(self.diagnostics_aided, sec, nsec, aligned, *d, _triples(c.vel_n_m_s, True),
-                                _triples(c.accel_bias_m_s2, True), aiding, magnetometer,
+                                _triples(c.accel_bias_m_s2, True), aiding, magnetometer, observable,
                                 _triples(np.rad2deg(c.sigma_rad), True))
         else:
             diagnostics = _fill(self.diagnostics, sec, nsec, aligned, *d)

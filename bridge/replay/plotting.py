@@ -193,11 +193,12 @@ def spans(t_s: np.ndarray, on: np.ndarray) -> list[tuple[float, float]]:
 
 
 def _shade_lapses(ax, t_s: np.ndarray, status: np.ndarray) -> None:
-    """Behind the attitude panels: where the receiver stopped aiding after it had begun, and
-    where the magnetometer was found disturbed or rejected."""
+    """Behind the attitude panels: where the receiver stopped aiding after it had begun, where the
+    magnetometer was found disturbed or rejected, and where nothing measured the heading."""
     found = aided.lapses(status)
     shaded = ((found.gnss_lost, "C1", "GNSS aiding lost"),
-              (found.magnetometer_disturbed | found.magnetometer_rejected, "0.5", "magnetometer disturbed or rejected"))
+              (found.magnetometer_disturbed | found.magnetometer_rejected, "0.5", "magnetometer disturbed or rejected"),
+              (found.heading_unobservable, "C4", "heading unobservable"))
     for on, color, label in shaded:
         for k, (a, b) in enumerate(spans(t_s, on)):
             for j, panel in enumerate(ax):

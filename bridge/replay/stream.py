@@ -233,7 +233,7 @@ class StreamReplay:
         # aided mode: stretches without the receiver's aiding once it had begun, and of the
         # magnetometer found disturbed or rejected
         self._intervals = {name: Intervals() for name in ("gnss_lost", "magnetometer_disturbed",
-                                                           "magnetometer_rejected")}
+                                                           "magnetometer_rejected", "heading_unobservable")}
         self._sigma = SigmaMedians()
         self._smoothed_sigma = SigmaMedians()
 

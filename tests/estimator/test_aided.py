@@ -274,8 +274,7 @@ def test_the_status_says_when_the_receiver_aids_and_what_the_magnetometer_check_
     kept = f.fixes.take(~((t_fix > 30.0) & (t_fix < 50.0)))
     est, res = run(f, params(f), kept)
     t = (f.meas.t_usec - f.fixes.t_arrival_usec[0]) * 1e-6
-    aiding = (res.status & aided.STATUS_GNSS_AIDING) != 0
-    verdict = res.status >> aided.STATUS_MAG_SHIFT
+    aiding, verdict = aided.split_status(res.status)
     t_aligned = t[np.argmax(res.aligned)]  # the fixes come from the start, the aiding once aligned
     assert not aiding[~res.aligned].any() and (verdict[~res.aligned] == aided.MagVerdict.NONE).all()
     assert aiding[(t > t_aligned + 0.5) & (t < 30.0)].all() and aiding[t > 52.0].all()
@@ -290,9 +289,31 @@ def test_the_status_says_when_the_receiver_aids_and_what_the_magnetometer_check_
     near = (t > 15.0) & (t < 20.0)
     mag[near] *= 1.6
     _, res = run(dataclasses.replace(f, meas=dataclasses.replace(f.meas, mag_gauss=mag)), params(f), kept)
-    verdict = res.status >> aided.STATUS_MAG_SHIFT
+    verdict = aided.split_status(res.status)[1]
     assert (verdict[(t > 15.5) & (t < 20.0)] == aided.MagVerdict.DISTURBED).mean() > 0.9
     assert (verdict[(t > 21.0) & (t < 30.0)] == aided.MagVerdict.USED).mean() > 0.9
+
+
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+def test_the_heading_is_flagged_unobservable_without_compass_or_acceleration(engine: str) -> None:
+    """Without the magnetometer only the receiver's accelerations measure the heading: flagged
+    unobservable while the vehicle moves steadily, not through the sustained turn; with it, never."""
+    f = flight()
+    _, res = run(f, params(f, use_mag=False), engine=engine)
+    blind = aided.heading_blind(res.status)
+    aiding = aided.split_status(res.status)[0]
+    t = (f.meas.t_usec - f.meas.t_usec[0]) * 1e-6
+    circle = (t > 40.0) & (t < 55.0)  # inside the 25 s circle, centred in the manoeuvres
+    assert not blind[circle & aiding].any()
+    hover = t > t[-1] - 3.0  # the flight ends hovering
+    assert blind[hover].all() and 0.05 < blind[aiding].mean() < 0.5
+    # while blind, the yaw's σ grows by the gyro's drift, and faster than through the turn
+    yaw_sigma = np.degrees(np.sqrt(res.attitude_cov[:, 2]))
+    rate = lambda on: (yaw_sigma[on][-1] - yaw_sigma[on][0]) / (t[on][-1] - t[on][0])  # noqa: E731
+    assert rate(hover) > 0.0 and rate(hover) > rate(circle)
+    _, with_mag = run(f, params(f), engine=engine)
+    after = t > t[np.argmax(with_mag.aligned)] + 1.0
+    assert not aided.heading_blind(with_mag.status)[after].any()
 
 
 def test_fixes_from_the_past_are_stale() -> None:

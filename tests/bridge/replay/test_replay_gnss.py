@@ -164,3 +164,21 @@ def test_after_a_reboot_the_next_run_takes_its_own_fixes(sim_log, run_mavatt, tm
     assert g2["gnss_restarts"] == 2 and g2["fixes_used"] == 2 * g1["fixes_used"]
     assert g2["during_alignment"] == 2 * g1["during_alignment"]
     assert g2["sigma_median_deg"]["samples"] == 2 * g1["sigma_median_deg"]["samples"]
+
+
+def test_where_nothing_measures_the_heading_the_summary_and_the_mcap_say_so(sim_log, run_mavatt,
+                                                                           tmp_path: Path) -> None:
+    """With the compass ignored, the heading is measured only by the receiver through
+    accelerations: the hovers are flagged (summary lapses, JSON, MCAP /diagnostics); with it, nothing."""
+    log = sim_log("gnss_flight", *FLIGHT)
+    out = tmp_path / "nomag.mcap"
+    s = summary(run_mavatt, log, tmp_path, "nomag", "--no-mag", "-o", out)
+    blind = s["gnss"]["heading_unobservable"]
+    assert blind["intervals"] >= 1 and blind["seconds"] > 1.0
+    diag = [doc for _, doc, _ in read_mcap(out)["/diagnostics"]]
+    flags = np.array([d["heading_observable"] for d in diag if d["gnss_aiding"]])
+    assert 0.0 < (~flags).mean() < 1.0
+    with_mag = summary(run_mavatt, log, tmp_path, "mag")
+    assert with_mag["gnss"]["heading_unobservable"] == {"intervals": 0, "seconds": 0.0}
+    r = run_mavatt("replay", log, "--no-progress", "--no-mag")
+    assert f"heading unobservable {blind['intervals']}× ({blind['seconds']} s)" in r.out
