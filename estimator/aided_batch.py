@@ -1,7 +1,7 @@
 """The aided filter (:mod:`estimator.aided`) over arrays, compiled with numba.
 
 :class:`estimator.aided.AidedFilter` is the reference: numpy, one sample at a time, dense
-15×15 algebra. :class:`AidedState` runs the same recursion in one compiled loop over a chunk,
+18×18 algebra. :class:`AidedState` runs the same recursion in one compiled loop over a chunk,
 with the state in small arrays that each call advances in place (any split of a run gives
 the same numbers), and the algebra written for the structure of the problem:
 
