@@ -98,7 +98,7 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
     overlapping the estimation. ``chunk_bytes``, ``decide_bytes``: see :class:`bridge.logs.logscan.StreamedLog`.
 
     ``args.smooth``: the log is replayed twice (:mod:`bridge.replay.smoothing`): first to record
-    the aided filter for the smoother, then into the sinks with the smoothed attitude."""
+    the filter for the smoother, then into the sinks with the smoothed attitude."""
     sinks = [SinkThread(sinks)] if sinks else []
     smooth = getattr(args, "smooth", False)
     smoothing = None

@@ -58,8 +58,8 @@ class _RunFiles:
 
 
 class SmootherFiles:
-    """The smoothers' temporary files for one replay in ``mode`` ("aided" or "fused"): a context
-    manager that removes them. ``max_dt_s``: the estimator's longest step (fused mode)."""
+    """The smoothers' temporary files for one replay in ``mode`` ("aided" or "fused"), removed by
+    :meth:`close`. ``max_dt_s``: the estimator's longest step (fused mode)."""
 
     def __init__(self, mode: str = "aided", max_dt_s: float = 0.1) -> None:
         if mode not in ("aided", "fused"):
@@ -71,12 +71,6 @@ class SmootherFiles:
         except OSError as exc:
             raise MavattError(f"cannot make the smoother's temporary directory: {exc.strerror or exc}") from exc
         self._runs: list[_RunFiles] = []
-
-    def __enter__(self) -> SmootherFiles:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def close(self) -> None:
         self._dir.cleanup()

@@ -31,7 +31,7 @@ from bridge.logs.imu_messages import RawStream
 from bridge.logs.timeline import Verdict
 from bridge.replay import compare
 from bridge.replay.chunks import EstimateChunk, ReferenceChunk, Sink, StreamInfo
-from bridge.replay.smoothing import SmoothedRun, SmootherFiles
+from bridge.replay.smoothing import SmoothedFusedRun, SmoothedRun, SmootherFiles
 from calib.model import Calibration
 from estimator import aided, uncertainty
 from estimator.attitude import AlignmentSummary, AttitudeEstimator, EstimatorParams, GyroModel
@@ -56,7 +56,7 @@ class _Run:
     gnss_fixes_during_alignment: int = 0
     declination_rad: float = 0.0
     aiding_started: bool = False  # aided mode: the receiver has aided this run
-    smoothed: SmoothedRun | None = None  # --smooth, the second pass: the run's smoothed epochs
+    smoothed: SmoothedRun | SmoothedFusedRun | None = None  # --smooth, the second pass: its smoothed attitude
 
     def end(self) -> None:
         e = self.estimator
@@ -198,8 +198,8 @@ def needed_msgids(setup: Setup) -> set[int]:
 class StreamReplay:
     """Replays one log into ``sinks``: :meth:`run` returns the summary's numbers (a dict).
 
-    ``--smooth`` (aided mode; :mod:`bridge.replay.smoothing`): with ``record_to`` the aided filter
-    records each run for the smoother; with ``smoothed_from`` (the smoothed records of the same
+    ``--smooth`` (aided and fused modes; :mod:`bridge.replay.smoothing`): with ``record_to`` each
+    run is recorded for the smoother; with ``smoothed_from`` (the smoothed records of the same
     log) every estimate carries its smoothed attitude and σ, and the summary their numbers."""
 
     def __init__(self, log: logscan.StreamedLog, setup: Setup, params: EstimatorParams, model: GyroModel | None,
