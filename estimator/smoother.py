@@ -65,8 +65,8 @@ RN_SIZE = 5
 # the smoothed attitude covariance (6, estimator.aided.ATTITUDE_COV layout).
 SM_T, SM_POST, SM_PRE, SM_COV = 0, 1, 4, 7
 SMOOTHED_WIDTH = 13
-_COV_I = np.array([0, 1, 2, 0, 0, 1], np.int64)
-_COV_J = np.array([0, 1, 2, 1, 2, 2], np.int64)
+_COV_I = np.array([i for i, _ in aided.ATTITUDE_COV], np.int64)
+_COV_J = np.array([j for _, j in aided.ATTITUDE_COV], np.int64)
 
 
 def recorder(epochs: int, updates: int) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
