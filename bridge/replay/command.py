@@ -65,10 +65,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-gnss", action="store_true",
                    help="ignore the GNSS receiver: --mode auto and aided run fused")
     p.add_argument("--smooth", action="store_true",
-                   help="also the smoothed attitude (aided mode): NON-CAUSAL, each sample estimated from the "
-                        "whole run, before and after it, by a backward pass over the aided filter (a "
-                        "Rauch–Tung–Striebel smoother); with its 1σ, as smoothed_* CSV columns, the MCAP "
-                        "channel /attitude/smoothed and a summary line. Reads the log twice")
+                   help="also the smoothed attitude (aided and fused modes): NON-CAUSAL, each sample estimated "
+                        "from the whole run, before and after it — aided: a Rauch–Tung–Striebel backward pass "
+                        "over the filter, with its 1σ; fused: the filter run back from the end, blended with "
+                        "the forward run — as smoothed_* CSV columns, the MCAP channel /attitude/smoothed, a "
+                        "plot line and summary lines. Reads the log twice; the causal outputs stay as they are")
     p.add_argument("--literal-tuning", choices=("static", "dynamic"), default="dynamic",
                    help="the paper's tuning for --mode paper-literal (default: dynamic)")
     p.add_argument("--imu", choices=imu_messages.IMU_CHOICES, default="auto",
