@@ -440,7 +440,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
 
 
 @numba.njit(cache=True, nogil=True)
-def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, hist, hs, dx, h, ph, kk, ep, up,
+def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, R, hist, hs, dx, h, ph, kk, ep, up,
                   rn):  # pragma: no cover - compiled
     """A heading update from the field (aided.AidedFilter._magnetometer)."""
     if not (math.isfinite(m0) and math.isfinite(m1) and math.isfinite(m2)) or (m0 == 0.0 and m1 == 0.0 and m2 == 0.0):
@@ -473,7 +473,6 @@ def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, hist, hs, dx, h, ph
         return
     r = (prm[P_MAG_SIGMA] * DEG) ** 2 + (turn * prm[P_MAG_AGE]) ** 2
     # H: e_z on δθ; on δb_m the heading's change with the offset
-    R = np.empty((3, 3))
     _dcm(nom[0:4], R)
     h2 = n0 * n0 + n1 * n1
     h[:] = 0.0
@@ -600,8 +599,8 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs,
                 _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk, ep, up, rn)
             if use_mag:
                 turn = _rotate(q, gyro[k, 0] - nom[10], gyro[k, 1] - nom[11], gyro[k, 2] - nom[12])[2]
-                _magnetometer(nom, P, sc, counts, prm, mag[k, 0], mag[k, 1], mag[k, 2], turn, hist, hs, dx, h, ph, kk,
-                             ep, up, rn)
+                _magnetometer(nom, P, sc, counts, prm, mag[k, 0], mag[k, 1], mag[k, 2], turn, R, hist, hs, dx, h, ph,
+                             kk, ep, up, rn)
         while j < n_fix and f_arr[j] < t[k]:
             _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc,
                  f_sacc, j, field_at, rec_out[j], R, work, dx, h, ph, kk, ep, up, rn)

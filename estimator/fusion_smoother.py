@@ -31,15 +31,10 @@ from estimator.fusion_batch import FusionState
 AGREE_DEG = 2.0
 
 
-def reversed_state(state: FusionState) -> FusionState:
-    """A copy of the forward filter's state that runs on time-reversed data (:meth:`FusionState.time_reversed`)."""
-    return state.time_reversed()
-
-
 def run_backward(state: FusionState, gyro: NDArray[np.float64], accel: NDArray[np.float64],
                  mag: NDArray[np.float64] | None, dt: NDArray[np.float64]) -> NDArray[np.float64]:
     """Samples a−1 … b−2 of a run from samples a … b−1 (forward order, M ≥ 1 rows each): the
-    backward filter ``state`` (:func:`reversed_state`, advanced in place) steps from the attitude
+    backward filter ``state`` (:meth:`FusionState.time_reversed`, advanced in place) steps from the attitude
     at sample i to the one at i−1 with the gyro and Δt of sample i and the specific force and field
     of sample i−1. ``gyro``, ``dt``: rows a … b−1; ``accel``, ``mag``: rows a−1 … b−2. Returns
     q_nb (M, 4) of samples a−1 … b−2, in forward order."""

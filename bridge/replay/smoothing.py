@@ -95,7 +95,7 @@ class SmootherFiles:
             return
         rows = np.column_stack([t_usec.astype(np.float64), gyro, accel, mag])
         if rows.shape[0]:
-            _write(files.epochs_path, rows, append=True)
+            _append_rows(files.epochs_path, rows)
             files.epochs += rows.shape[0]
             files.last_q = q_nb[-1].copy()
 
@@ -106,12 +106,12 @@ class SmootherFiles:
             self._append(files, *estimator.take_smoother_records(final=True))
             return
         state = estimator.fused_state
-        files.backward = fusion_smoother.reversed_state(state) if state is not None else None
+        files.backward = state.time_reversed() if state is not None else None
 
     def _append(self, files: _RunFiles, epochs: NDArray[np.float64], updates: NDArray[np.float64]) -> None:
         for path, rows in ((files.epochs_path, epochs), (files.updates_path, updates)):
             if rows.shape[0]:
-                _write(path, np.ascontiguousarray(rows, np.float64), append=True)
+                _append_rows(path, np.ascontiguousarray(rows, np.float64))
         files.epochs += epochs.shape[0]
         files.updates += updates.shape[0]
 
@@ -217,9 +217,9 @@ def _error(path: str, exc: OSError) -> MavattError:
     return MavattError(f"smoother's temporary file {path}: {exc.strerror or exc}")
 
 
-def _write(path: str, rows: NDArray[np.float64], append: bool) -> None:
+def _append_rows(path: str, rows: NDArray[np.float64]) -> None:
     try:
-        with open(path, "ab" if append else "wb") as f:
+        with open(path, "ab") as f:
             f.write(rows.tobytes())
     except OSError as exc:
         raise _error(path, exc) from exc

@@ -374,9 +374,9 @@ class StreamReplay:
         self._counts.add_intervals(steps)
         run.samples += t.size
         run.last_time_usec = int(t[-1])
-        used_mag = mag if self.params.use_mag else np.zeros_like(mag)
         res = run.estimator.update_batch(t, gyro, accel, mag if self.params.use_mag else None, gnss)
         if self._record_to is not None:
+            used_mag = mag if self.params.use_mag else np.zeros_like(mag)
             self._record_to.record(len(self._runs) - 1, run.estimator, t, gyro, accel, used_mag, res.q_nb)
         for p in self._pairings.values():
             p.estimates(t, res.q_nb, res.aligned)

@@ -45,7 +45,7 @@ def forward(seed: int):
 def backward(est, t, gyro, accel, mag, res, blocks=(None,)):
     """The backward filter's attitude per sample, run over the blocks given (sample indices,
     last block first; None: all at once)."""
-    state = fsm.reversed_state(est.fused_state)
+    state = est.fused_state.time_reversed()
     dt = np.r_[0.0, np.minimum(np.diff(t) * 1e-6, est.params.max_dt_s)]
     q = np.empty((t.size, 4))
     q[-1] = res.q_nb[-1]
@@ -59,7 +59,7 @@ def backward(est, t, gyro, accel, mag, res, blocks=(None,)):
 def test_the_reversed_state_runs_the_same_filter_backwards_and_leaves_the_forward_one() -> None:
     t, gyro, accel, mag, res, est, _ = forward(1)
     before = est.fused_state.bias.copy()
-    back = fsm.reversed_state(est.fused_state)
+    back = est.fused_state.time_reversed()
     np.testing.assert_array_equal(back.bias, -before)
     np.testing.assert_array_equal(est.fused_state.bias, before)  # a copy, not the forward filter's own
     np.testing.assert_array_equal(back.quat, est.fused_state.quat)
