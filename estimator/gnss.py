@@ -80,6 +80,14 @@ class GnssFixes:
             return GnssFixes.empty()
         return GnssFixes(*(np.concatenate([getattr(p, name) for p in parts]) for name in _FIELDS))
 
+    def lagged(self, delay_usec: int) -> GnssFixes:
+        """The fixes on the clock of an IMU that lags ``delay_usec`` behind its stamps
+        (:mod:`estimator.latency`): each sample time that much later, never past its arrival."""
+        if delay_usec == 0:
+            return self
+        t = np.minimum(self.t_usec + np.int64(delay_usec), self.t_arrival_usec)
+        return GnssFixes(t, *(getattr(self, name) for name in _FIELDS[1:]))
+
     def usable(self) -> NDArray[np.bool_]:
         """(N,) the 3-D fixes with finite, plausible coordinates (not the 0, 0 that some receivers
         report before a fix)."""

@@ -112,6 +112,7 @@ class VehicleRouting:
 
     sysid: int
     autopilot_compid: int | None = None
+    autopilot: tuple[int, int] | None = None  # (MAV_AUTOPILOT, MAV_TYPE) of its flight controller's HEARTBEAT
     last_heartbeat: float | None = None
     live: bool = False
     estimate_ready: bool = False
@@ -204,6 +205,7 @@ class Router:
         v = self.vehicle(frame.sysid)
         if v.autopilot_compid is None:
             v.autopilot_compid = frame.compid
+            v.autopilot = (payload_byte(frame, 5), payload_byte(frame, 4))
         elif frame.compid != v.autopilot_compid:
             return
         v.heartbeats += 1

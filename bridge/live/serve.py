@@ -66,11 +66,12 @@ from bridge.live.transports import (
 )
 from bridge.logs import attitude_message, gnss_messages, imu_messages, units
 from bridge.logs.codec import Frame, MavlinkCodec
+from bridge.logs.imu_delay import IMU_DELAY_PARAMS, NO_DELAY, ImuDelay, imu_delay
 from bridge.logs.mcap_writer import McapRecorder
 from bridge.logs.timeline import SampleClock, Verdict
 from bridge.logs.tlog import TlogReader, TlogWriter
 from calib.model import Calibration
-from estimator import aided
+from estimator import aided, latency
 from estimator import quaternion as quat
 from estimator.attitude import MODES, AttitudeEstimator, Estimate, EstimatorParams
 from estimator.gnss import GnssFixes
@@ -121,6 +122,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "autopilot's own where its automatic declination is off (ArduPilot COMPASS_DEC with "
                         "COMPASS_AUTODEC 0, PX4 EKF2_MAG_DECL without the lookup), else the World Magnetic Model "
                         "at the first GNSS fix, else 0)")
+    p.add_argument("--imu-delay-ms", type=float, metavar="MS",
+                   help="how late the vehicle's gyro and accelerometer are, from its low-pass before it sends them "
+                        "(default: from ArduPilot's INS_GYRO_FILTER and INS_ACCEL_FILTER when the vehicle sends "
+                        "them, else ArduPilot's defaults for an ArduPilot, else 0; 0 turns it off; see replay)")
     p.add_argument("--record", metavar="FILE.mcap", help="record the session as MCAP (SPEC channels)")
     p.add_argument("--tlog", metavar="FILE.tlog",
                    help="record the session as a tlog: the vehicle's frames, the uplink, and ours")
@@ -157,6 +162,7 @@ class ServeConfig:
     replace_attitude: bool = False
     use_mag: bool = True
     declination_deg: float | None = None
+    imu_delay_ms: float | None = None
     record: str | None = None
     tlog: str | None = None
     uplink: bool = True
@@ -202,12 +208,14 @@ class ServeConfig:
             raise ConfigError(f"--tlog {args.tlog}: the file must end in .tlog")
         if args.declination_deg is not None and not math.isfinite(args.declination_deg):
             raise ConfigError("--declination-deg must be a finite number")
+        imu_delay(args.imu_delay_ms, {}, {}, 0)  # refuses a delay out of range
         return cls(
             fc=fc, gcs=gcs, calibration=calibfile.load(args.calib) if args.calib else None, mode=args.mode,
             gnss=not args.no_gnss, literal_tuning=args.literal_tuning, imu=args.imu, imu_rate_hz=args.imu_rate,
             compid=args.compid,
             replace_attitude=args.replace_attitude, use_mag=not args.no_mag, declination_deg=args.declination_deg,
-            record=args.record, tlog=args.tlog, uplink=not args.no_uplink, speed=args.speed,
+            imu_delay_ms=args.imu_delay_ms, record=args.record, tlog=args.tlog, uplink=not args.no_uplink,
+            speed=args.speed,
             out_rate_hz=args.out_rate, status_interval_s=args.status_interval, spin_s=args.spin_ms / 1000.0)
 
 
@@ -348,7 +356,8 @@ class Vehicle:
     stats: VehicleStats = field(default_factory=VehicleStats)
     given: tuple[float, str] | None = None  # (deg, source) from the flag, the calibration or the parameters
     from_log: bool = False  # a played tlog: parameters and place decided from the whole log before it plays
-    autopilot_params: dict[tuple[int, str], float] = field(default_factory=dict)  # declination parameters seen
+    # the declination and IMU low-pass parameters seen
+    autopilot_params: dict[tuple[int, str], float] = field(default_factory=dict)
     place: tuple[float, float, float, int] | None = None  # first usable dated fix (lat°, lon°, alt m, UTC µs)
     wmm_deg: float | None = None  # the World Magnetic Model's declination there
     mag_factor: float | None = None  # HIGHRES_IMU magnetometer scale, decided once
@@ -363,6 +372,8 @@ class Vehicle:
     _yaw_fix: np.ndarray | None = None  # Rz(declination wanted − the estimator's)
     _gnss_done: dict[str, int] = field(default_factory=dict)  # the counts of the estimators before a reset
     _no_declination_said: bool = False
+    autopilot: tuple[int, int] | None = None  # (MAV_AUTOPILOT, MAV_TYPE) from its HEARTBEAT, once seen
+    imu_delay: ImuDelay = NO_DELAY  # how late its IMU samples are (bridge.logs.imu_delay)
 
     # ------------------------------------------------------------------ declination
     def declination_now(self) -> tuple[float, str]:
@@ -379,8 +390,9 @@ class Vehicle:
         return 0.0, NO_DECLINATION
 
     def set_param(self, name: str, value: float) -> None:
-        """A declination parameter from the autopilot (PARAM_VALUE): the precedence again."""
+        """A declination or IMU low-pass parameter from the autopilot (PARAM_VALUE): the precedence again."""
         self.autopilot_params[(self.sysid, name)] = value
+        self.refresh_imu_delay()
         cfg = self.config
         given = declination.given_declination(cfg.declination_deg, cfg.calibration, self.autopilot_params,
                                               self.sysid, "autopilot")
@@ -389,6 +401,19 @@ class Vehicle:
             deg, source = self.declination_now()
             logger.info("system %d: declination %.3f° (%s)", self.sysid, deg, source)
             self._refresh_yaw_fix()
+
+    def set_autopilot(self, autopilot: tuple[int, int]) -> None:
+        """Its flight controller's HEARTBEAT (autopilot, vehicle type): the IMU delay's defaults."""
+        self.autopilot = autopilot
+        self.refresh_imu_delay()
+
+    def refresh_imu_delay(self) -> None:
+        autopilots = {self.sysid: self.autopilot} if self.autopilot is not None else {}
+        delay = imu_delay(self.config.imu_delay_ms, self.autopilot_params, autopilots, self.sysid)
+        if delay != self.imu_delay:
+            self.imu_delay = delay
+            logger.info("system %d: IMU %.1f ms late (%s): our attitude carried forward over it", self.sysid,
+                        delay.gyro_s * 1e3, delay.source)
 
     def _learn_place(self, fixes: GnssFixes) -> None:
         """The first usable dated fix: the World Magnetic Model's declination there."""
@@ -420,8 +445,12 @@ class Vehicle:
         turn = wanted - est.current_declination_rad
         self._yaw_fix = None if turn == 0.0 else quat.from_euler(0.0, 0.0, turn)
 
-    def q_out(self, q_nb: np.ndarray) -> np.ndarray:
-        """The estimate's q_nb with a declination learned after the alignment applied (rotation about down)."""
+    def q_out(self, est: Estimate) -> np.ndarray:
+        """The estimate's q_nb carried forward over the IMU's delay, with a declination learned after
+        the alignment applied (rotation about down)."""
+        q_nb = est.q_nb
+        if self.imu_delay.gyro_s:
+            q_nb = latency.advance(q_nb, est.rate_rad_s, self.imu_delay.gyro_s)
         fix = self._yaw_fix
         return q_nb if fix is None else quat.multiply(fix, q_nb)
 
@@ -511,7 +540,7 @@ class Vehicle:
         self.imu_t_usec = s.t_usec
         gnss = None
         if held:  # only when a fix came since the last sample: nothing is built for the others
-            gnss = held[0] if len(held) == 1 else GnssFixes.concatenate(held)
+            gnss = (held[0] if len(held) == 1 else GnssFixes.concatenate(held)).lagged(self.imu_delay.accel_usec)
             self._held = []
             st.fixes_fed += len(gnss)
         mag = s.mag_gauss
@@ -767,6 +796,8 @@ class Service:
                         from_log=look is not None)
             if look is not None:
                 v.given = declination.given_declination(cfg.declination_deg, cfg.calibration, look.params, sysid)
+                v.autopilot_params.update(look.params)
+                v.refresh_imu_delay()
                 if look.place is not None and mode != "aided":  # replay's: the model at the log's first fix
                     dec = aided.declination_at(look.place, None)
                     v.wmm_deg = math.degrees(dec) if dec is not None else None
@@ -836,6 +867,10 @@ class Service:
             has_data = (chosen is not None and msgid == chosen.msgid) or any(imu_messages.sample_row(msg, src)[1][:6])
             self._send_requests(v, planner.on_imu(msgid, has_data, now))
             if planner.source is not None and msgid == planner.source.msgid:
+                if v.autopilot is None:
+                    seen = self.router.vehicles.get(frame.sysid)
+                    if seen is not None and seen.autopilot is not None:
+                        v.set_autopilot(seen.autopilot)
                 est = v.process(msg, now)
                 if est is not None:
                     self._emit(v, est)
@@ -857,7 +892,7 @@ class Service:
         if msgid == router.PARAM_VALUE:
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
             name = name.rstrip("\x00")
-            if name in declination.DECLINATION_PARAMS and math.isfinite(msg.param_value):
+            if name in (*declination.DECLINATION_PARAMS, *IMU_DELAY_PARAMS) and math.isfinite(msg.param_value):
                 v = self._vehicle(frame.sysid)
                 if not v.from_log:  # a played tlog's parameters were read before it played, as replay reads them
                     v.set_param(name, float(msg.param_value))
@@ -897,7 +932,7 @@ class Service:
             if v.last_emit_t is not None and t - v.last_emit_t < self._period_us * 0.999:
                 return
             v.last_emit_t = t
-        q = v.q_out(est.q_nb)
+        q = v.q_out(est)
         rate = est.rate_rad_s
         compid = self.config.compid
         pack = self.codec.pack
@@ -918,7 +953,7 @@ class Service:
         """The .mcap channels of one accepted sample (every sample, as replay's rows, sent or not)."""
         rec = self.mcap
         t, gyro, accel, mag = v.last_input
-        q = v.q_out(est.q_nb)
+        q = v.q_out(est)
         rec.imu(v.sysid, t, v.planner.source.name, gyro, accel, mag)
         rec.attitude(v.sysid, t, q)
         rec.attitude_euler(v.sysid, t, *(math.degrees(a) for a in quat.to_euler_scalar(*(float(c) for c in q))))
@@ -932,7 +967,7 @@ class Service:
         if est is None:
             self._to_gcs(frame.buf)
             return
-        q = v.q_out(est.q_nb)
+        q = v.q_out(est)
         rate = est.rate_rad_s
         t = est.t_usec
         if frame.msgid == router.ATTITUDE_QUATERNION:

@@ -39,6 +39,8 @@ class ReferenceTrack:
         self.t_usec.append(t_usec)
         self.q_nb.append(q)
 
+AUTOPILOT_ARDUPILOT, AUTOPILOT_PX4 = 3, 12  # MAV_AUTOPILOT
+
 
 @dataclass
 class LogContents:
@@ -54,6 +56,9 @@ class LogContents:
     # SYSTEM_TIME placed them on the boot clock.
     gnss: dict[int, GnssFixes] = field(default_factory=dict)
     gnss_unplaced: int = 0
+    # Per system id, its flight controller's (MAV_AUTOPILOT, MAV_TYPE) as its HEARTBEAT gives them
+    # (a DataFlash log is ArduPilot's, a ULog PX4's; the type is 0 when the log does not say).
+    autopilots: dict[int, tuple[int, int]] = field(default_factory=dict)
 
     def systems_with_imu(self) -> list[int]:
         """System ids with IMU data, the one with most samples first."""
@@ -88,3 +93,6 @@ class DecodedChunk:
     bytes_read: int
     gnss: dict[int, GnssFixes] = field(default_factory=dict)
     gnss_unplaced: int = 0
+    # Per system id, its flight controller's (MAV_AUTOPILOT, MAV_TYPE) as its HEARTBEAT gives them
+    # (a DataFlash log is ArduPilot's, a ULog PX4's; the type is 0 when the log does not say).
+    autopilots: dict[int, tuple[int, int]] = field(default_factory=dict)

@@ -56,7 +56,7 @@ from numpy.typing import NDArray
 
 from bridge.errors import InputError
 from bridge.logs import gnss_messages, units
-from bridge.logs.contents import LogContents, ReferenceTrack
+from bridge.logs.contents import AUTOPILOT_ARDUPILOT, LogContents, ReferenceTrack
 from bridge.logs.imu_messages import ONBOARD_BY_NAME, RawStream
 from bridge.logs.tlog import TlogStats
 from estimator.gnss import GnssFixes
@@ -583,7 +583,8 @@ def contents(reader: DataFlashReader, window: Window, choices: Choices, streams:
         tracks[(choices.sysid, "ATTITUDE")] = tracks[(choices.sysid, choices.vehicle_kind)]
     return LogContents(reader.path, tlog_stats(reader.stats), 0, reader.stats.counts, raw, tracks,
                        {(choices.sysid, k): v for k, v in choices.params.items()},
-                       {choices.sysid: gnss} if gnss is not None and len(gnss) else {})
+                       {choices.sysid: gnss} if gnss is not None and len(gnss) else {},
+                       autopilots={choices.sysid: (AUTOPILOT_ARDUPILOT, 0)})
 
 
 def scan(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None):

@@ -45,8 +45,9 @@ from estimator.gnss import GnssFixes
 
 logger = logging.getLogger(__name__)
 
-ATTITUDE, SIMSTATE, SIM_STATE, HIL_STATE_QUATERNION, PARAM_VALUE = 30, 164, 108, 115, 22
-DECODED = set(BY_MSGID) | {ATTITUDE, SIMSTATE, SIM_STATE, HIL_STATE_QUATERNION, PARAM_VALUE} | GNSS_MSGIDS
+HEARTBEAT, ATTITUDE, SIMSTATE, SIM_STATE, HIL_STATE_QUATERNION, PARAM_VALUE = 0, 30, 164, 108, 115, 22
+DECODED = set(BY_MSGID) | {HEARTBEAT, ATTITUDE, SIMSTATE, SIM_STATE, HIL_STATE_QUATERNION, PARAM_VALUE} | GNSS_MSGIDS
+MAV_AUTOPILOT_INVALID = 8  # a HEARTBEAT from a component that is no flight controller (gimbal, camera, GCS)
 TRUTH_MSGIDS = {"HIL_STATE_QUATERNION": HIL_STATE_QUATERNION, "SIM_STATE": SIM_STATE, "SIMSTATE": SIMSTATE}
 
 
@@ -72,6 +73,7 @@ def scan_per_frame(path: str | os.PathLike[str], progress: Callable[[int], None]
     streams: dict[tuple[int, str], RawStream] = {}
     references: dict[tuple[int, str], ReferenceTrack] = {}
     params: dict[tuple[int, str], float] = {}
+    autopilots: dict[int, tuple[int, int]] = {}
     last_imu_time: dict[int, int] = defaultdict(int)
     gnss = gnss_messages.PerMessageGnss()
 
@@ -118,6 +120,9 @@ def scan_per_frame(path: str | os.PathLike[str], progress: Callable[[int], None]
         elif frame.msgid == PARAM_VALUE:
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
             params[(sysid, name.rstrip("\x00"))] = float(msg.param_value)
+        elif frame.msgid == HEARTBEAT:
+            if msg.autopilot != MAV_AUTOPILOT_INVALID:
+                autopilots.setdefault(sysid, (int(msg.autopilot), int(msg.type)))
         elif frame.msgid == SYSTEM_TIME:
             gnss.system_time(sysid, int(msg.time_unix_usec), int(msg.time_boot_ms))
         else:  # GPS_RAW_INT, GPS2_RAW
@@ -129,7 +134,7 @@ def scan_per_frame(path: str | os.PathLike[str], progress: Callable[[int], None]
     named = Counter({message_name(k): v for k, v in counts.items()})
     fixes, unplaced = gnss.result()
     return LogContents(os.fspath(path), reader.stats, codec.stats.decode_errors, named, streams, references, params,
-                       fixes, unplaced)
+                       fixes, unplaced, autopilots)
 
 
 _DECODED_IDS = np.array(sorted(DECODED), dtype=np.int64)
@@ -175,6 +180,7 @@ class ChunkScan:
     stats: TlogStats = field(default_factory=TlogStats)
     counts: Counter = field(default_factory=Counter)
     params: dict[tuple[int, str], float] = field(default_factory=dict)
+    autopilots: dict[int, tuple[int, int]] = field(default_factory=dict)
     codec: MavlinkCodec = field(default_factory=MavlinkCodec)
     # msgids decoded in full (None: all of DECODED); of the other IMU messages only the time is
     # decoded, for the timing of SIM_STATE/SIMSTATE and GNSS fixes. Set between chunks (a replay
@@ -229,7 +235,9 @@ class ChunkScan:
         self._gnss(chunk, groups, imu_sorted, previous_imu_time, out)
 
         for msgid, sysid, sel in groups:
-            if (msgid in BY_MSGID or msgid == PARAM_VALUE or msgid in GNSS_MSGIDS
+            if msgid == HEARTBEAT:
+                self._heartbeats(chunk, sysid, sel)
+            if (msgid in BY_MSGID or msgid in (PARAM_VALUE, HEARTBEAT) or msgid in GNSS_MSGIDS
                     or (only is not None and msgid not in only)):
                 continue
             arr = fastscan.payloads(chunk, sel, msgid)
@@ -256,6 +264,15 @@ class ChunkScan:
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
             self.params[(int(chunk.sysid[k]), name.rstrip("\x00"))] = float(msg.param_value)
         return out
+
+    def _heartbeats(self, chunk: fastscan.Chunk, sysid: int, sel: np.ndarray) -> None:
+        """The system's autopilot and vehicle type, from its first flight controller's HEARTBEAT."""
+        if sysid in self.autopilots:
+            return
+        arr = fastscan.payloads(chunk, sel, HEARTBEAT)
+        own = np.flatnonzero(arr["autopilot"] != MAV_AUTOPILOT_INVALID)
+        if own.size:
+            self.autopilots[sysid] = (int(arr["autopilot"][own[0]]), int(arr["type"][own[0]]))
 
     def _gnss(self, chunk: fastscan.Chunk, groups: list[tuple[int, int, np.ndarray]],
               imu_sorted: dict[int, tuple[np.ndarray, np.ndarray]], previous_imu_time: dict[int, int],
@@ -327,7 +344,7 @@ class ChunkScan:
         named = Counter({message_name(k): v for k, v in self.counts.items()})
         gnss = {sysid: GnssFixes.concatenate(parts) for sysid, parts in gnss_parts.items()}
         return LogContents(self.path, self.stats, self.codec.stats.decode_errors, named, streams, references,
-                           dict(self.params), gnss, sum(c.gnss_unplaced for c in chunks))
+                           dict(self.params), gnss, sum(c.gnss_unplaced for c in chunks), dict(self.autopilots))
 
 
 def scan_bulk(path: str | os.PathLike[str], progress: Callable[[int], None] | None = None,
@@ -530,7 +547,7 @@ class StreamedLog:
         PARAM_VALUE; SYSTEM_TIME always) in full — a tlog's; the other logs are decoded as they
         are. GNSS fixes come only when ``msgids`` holds GPS_RAW_INT/GPS2_RAW (:data:`GNSS_MSGIDS`)."""
         if self._scan is not None:
-            self._scan.decode_only = frozenset(msgids | {PARAM_VALUE})
+            self._scan.decode_only = frozenset(msgids | {PARAM_VALUE, HEARTBEAT})
 
     def forget_prefix(self) -> None:
         """Drop :attr:`prefix` (its decoded samples) once the choices are made."""

@@ -43,7 +43,7 @@ from numpy.typing import NDArray
 
 from bridge.errors import InputError
 from bridge.logs import units
-from bridge.logs.contents import LogContents, ReferenceTrack
+from bridge.logs.contents import AUTOPILOT_PX4, LogContents, ReferenceTrack
 from bridge.logs.dataflash import hold_latest
 from bridge.logs.imu_messages import ONBOARD_BY_NAME, RawStream
 from bridge.logs.tlog import TlogStats
@@ -219,7 +219,8 @@ def scan(path: str | os.PathLike[str], progress: Callable[[int], None] | None = 
     numeric = {(sysid, k): float(v) for k, v in params.items() if isinstance(v, int | float)}
     fixes = gnss_fixes(topics, params.get("EKF2_GPS_DELAY"))
     gnss = {sysid: fixes} if fixes is not None and len(fixes) else {}
-    return LogContents(path, stats, 0, counts, streams, references, numeric, gnss)
+    return LogContents(path, stats, 0, counts, streams, references, numeric, gnss,
+                       autopilots={sysid: (AUTOPILOT_PX4, 0)})
 
 
 def gnss_fixes(topics: dict, receiver_delay_ms: float | None = None) -> GnssFixes | None:

@@ -80,6 +80,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "the autopilot's own where its automatic declination is off (ArduPilot COMPASS_DEC "
                         "with COMPASS_AUTODEC 0, PX4 EKF2_MAG_DECL without the lookup), else the World "
                         "Magnetic Model at the first GNSS fix, else 0)")
+    p.add_argument("--imu-delay-ms", type=float, metavar="MS",
+                   help="how late the logged gyro and accelerometer are, from the autopilot's low-pass before "
+                        "it logs them; the estimate is carried forward over it and fixes are compared with the "
+                        "state that saw their instant (default: from ArduPilot's INS_GYRO_FILTER and "
+                        "INS_ACCEL_FILTER in the log, else ArduPilot's defaults for an ArduPilot log, else 0; "
+                        "0 turns it off)")
     p.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     g = p.add_argument_group("batches of logs")
@@ -108,6 +114,10 @@ def format_summary(s: dict) -> str:
         f"  mode       {s['mode']}{' (auto)' if s.get('mode_requested') == 'auto' else ''}; magnetometer "
         f"{s['magnetometer']}; declination {s['declination_deg']}° ({s['declination_source']})",
     ]
+    lag = s.get("imu_delay")
+    if lag is not None and lag["gyro_ms"]:
+        lines.append(f"  IMU delay  gyro {lag['gyro_ms']} ms, accelerometer {lag['accel_ms']} ms behind their stamps "
+                     f"({lag['source']}): the attitude carried forward over it")
     g = s.get("gnss")
     if g is not None:
         rate = f"{g['rate_hz']} Hz" if g["rate_hz"] is not None else "no rate"

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from bridge.declination import NO_DECLINATION, WMM_AT_FIX, first_place, given_declination, resolve_mode
 from bridge.errors import ConfigError, InputError
 from bridge.logs import gnss_messages, logscan, units
+from bridge.logs.imu_delay import ImuDelay, imu_delay
 from bridge.replay import stream as replay_stream
 from bridge.replay.chunks import Collected, Collector, Sink, close_all
 from bridge.replay.sink_thread import SinkThread
@@ -41,6 +42,7 @@ class _Prepared:
     params: EstimatorParams
     declination_deg: float
     declination_source: str
+    imu_delay: ImuDelay
 
 
 def _prepare(path: str, args: argparse.Namespace, cal: Calibration | None, progress, decide_bytes: int | None,
@@ -67,8 +69,9 @@ def _prepare(path: str, args: argparse.Namespace, cal: Calibration | None, progr
         declination_known = True
     params = EstimatorParams(mode=mode, literal_tuning=args.literal_tuning, use_mag=setup.use_mag,
                              declination_rad=math.radians(declination_deg), declination_known=declination_known)
+    delay = imu_delay(getattr(args, "imu_delay_ms", None), log.prefix.params, log.prefix.autopilots, setup.sysid)
     log.forget_prefix()
-    return _Prepared(log, setup, mode, scale, params, declination_deg, declination_source)
+    return _Prepared(log, setup, mode, scale, params, declination_deg, declination_source, delay)
 
 
 def _halves(progress, second: bool, size: int):
@@ -110,7 +113,7 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
                                  chunk_bytes)
                 smoothing = SmootherFiles(first.mode, first.params.max_dt_s)
                 replay_stream.StreamReplay(first.log, first.setup, first.params, model, cal, first.scale, [],
-                                           record_to=smoothing).run()
+                                           record_to=smoothing, imu_delay=first.imu_delay).run()
                 del first  # the first pass's log and its read-ahead buffers, before the second pass
             smoothing.smooth()
             progress = _halves(progress, True, os.path.getsize(path))
@@ -118,7 +121,7 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
         log, setup, mode = prep.log, prep.setup, prep.mode
         declination_deg, declination_source = prep.declination_deg, prep.declination_source
         numbers = replay_stream.StreamReplay(log, setup, prep.params, model, cal, prep.scale, sinks,
-                                             smoothed_from=smoothing).run()
+                                             smoothed_from=smoothing, imu_delay=prep.imu_delay).run()
         if numbers["samples_used"] == 0:
             raise InputError(f"{path}: no usable {setup.source.name.upper()} sample "
                              f"({numbers['rejected_saturated']} saturated, {numbers['rejected_non_finite']} "
@@ -159,6 +162,8 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
                          else ("used" if setup.use_mag else "not used")),
         "declination_deg": round(declination_deg, 4),
         "declination_source": declination_source,
+        "imu_delay": {"gyro_ms": round(prep.imu_delay.gyro_s * 1e3, 2),
+                      "accel_ms": round(prep.imu_delay.accel_s * 1e3, 2), "source": prep.imu_delay.source},
         "calibration": args.calib,
         "gnss": gnss,
         "smoothed": numbers["smoothed"],

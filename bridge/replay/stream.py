@@ -27,13 +27,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridge.logs import contents, imu_messages, logscan, timeline, timeline_batch, units
+from bridge.logs.imu_delay import NO_DELAY, ImuDelay
 from bridge.logs.imu_messages import RawStream
 from bridge.logs.timeline import Verdict
 from bridge.replay import compare
 from bridge.replay.chunks import EstimateChunk, ReferenceChunk, Sink, StreamInfo
 from bridge.replay.smoothing import SmoothedFusedRun, SmoothedRun, SmootherFiles
 from calib.model import Calibration
-from estimator import aided, uncertainty
+from estimator import aided, latency, uncertainty
 from estimator.attitude import AlignmentSummary, AttitudeEstimator, EstimatorParams, GyroModel
 from estimator.gnss import GnssFixes
 
@@ -200,12 +201,17 @@ class StreamReplay:
 
     ``--smooth`` (aided and fused modes; :mod:`bridge.replay.smoothing`): with ``record_to`` each
     run is recorded for the smoother; with ``smoothed_from`` (the smoothed records of the same
-    log) every estimate carries its smoothed attitude and σ, and the summary their numbers."""
+    log) every estimate carries its smoothed attitude and σ, and the summary their numbers.
+    ``imu_delay``: how late the IMU samples are (:mod:`bridge.logs.imu_delay`): the estimators
+    run on the IMU's own clock (fixes compared with the state that many µs after their sample
+    time), and every attitude they give, causal and smoothed, is carried forward to its stamp."""
 
     def __init__(self, log: logscan.StreamedLog, setup: Setup, params: EstimatorParams, model: GyroModel | None,
                  cal: Calibration | None, scale: units.RawScale, sinks: list[Sink], *,
-                 record_to: SmootherFiles | None = None, smoothed_from: SmootherFiles | None = None) -> None:
+                 record_to: SmootherFiles | None = None, smoothed_from: SmootherFiles | None = None,
+                 imu_delay: ImuDelay = NO_DELAY) -> None:
         self.log = log
+        self._imu_delay = imu_delay
         self._record_to = record_to
         self._smoothed_from = smoothed_from
         self.setup = setup
@@ -374,19 +380,24 @@ class StreamReplay:
         self._counts.add_intervals(steps)
         run.samples += t.size
         run.last_time_usec = int(t[-1])
+        delay = self._imu_delay
+        if gnss is not None:
+            gnss = gnss.lagged(delay.accel_usec)
         res = run.estimator.update_batch(t, gyro, accel, mag if self.params.use_mag else None, gnss)
         if self._record_to is not None:
             used_mag = mag if self.params.use_mag else np.zeros_like(mag)
             self._record_to.record(len(self._runs) - 1, run.estimator, t, gyro, accel, used_mag, res.q_nb)
+        q = latency.advance(res.q_nb, res.rate_rad_s, delay.gyro_s)
         for p in self._pairings.values():
-            p.estimates(t, res.q_nb, res.aligned)
-        out = {"q_nb": res.q_nb, "rate_rad_s": res.rate_rad_s, "innovation_rad_s": res.innovation_rad_s,
+            p.estimates(t, q, res.aligned)
+        out = {"q_nb": q, "rate_rad_s": res.rate_rad_s, "innovation_rad_s": res.innovation_rad_s,
                "bias_rad_s": res.bias_per_sample_rad_s, "aligned": res.aligned}
         if self._aided:
             out.update(self._aided_fields(run, t, res))
         if run.smoothed is not None:
             cov = res.attitude_cov if self._aided else np.full((t.size, 6), np.nan)
             q_s, cov_s = run.smoothed.samples(t, res.q_nb, cov)
+            q_s = latency.advance(q_s, res.rate_rad_s, delay.gyro_s)
             sigma_s = uncertainty.euler_sigma(q_s, cov_s)
             self._smoothed_sigma.add(sigma_s)
             for p in self._smoothed_pairings.values():

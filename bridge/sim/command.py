@@ -18,7 +18,8 @@ turntable (a lab rig indoors, as in the paper: no sky, no fix); --no-gnss / --gn
 The log holds, from --sysid/--compid, in time order: HEARTBEAT at 1 Hz (quadrotor,
 ArduPilot; armed in flight), one PARAM_VALUE COMPASS_DEC (the simulated field's
 declination, rad; with --compass-autodec 0, and COMPASS_AUTODEC 1, as ArduPilot's defaults
-log it) after the first HEARTBEAT, with a receiver SYSTEM_TIME after every
+log it) and INS_GYRO_FILTER, INS_ACCEL_FILTER (the low-pass the IMU went through, Hz;
+0 with --ideal) after the first HEARTBEAT, with a receiver SYSTEM_TIME after every
 HEARTBEAT (time_unix_usec 0 until the first fix has arrived, as ArduPilot before its clock
 is set), then per sample the IMU message (--imu: RAW_IMU filled as ArduPilot does, mG /
 mrad/s / mG; HIGHRES_IMU in SI with mag in gauss; SCALED_IMU) followed by
@@ -263,12 +264,15 @@ def _truth_messages(motion: Motion, home: Place = simulation.SITL_HOME) -> list[
     ]
 
 
-def _compass_params(declination_rad: float, compass_autodec: bool) -> list[mav.MAVLink_message]:
-    """PARAM_VALUE COMPASS_DEC (rad) alone, or COMPASS_DEC 0 and COMPASS_AUTODEC 1 (ArduPilot's default)."""
-    if not compass_autodec:
-        return [mav.MAVLink_param_value_message(b"COMPASS_DEC", declination_rad, mav.MAV_PARAM_TYPE_REAL32, 1, 0)]
-    return [mav.MAVLink_param_value_message(b"COMPASS_DEC", 0.0, mav.MAV_PARAM_TYPE_REAL32, 2, 0),
-            mav.MAVLink_param_value_message(b"COMPASS_AUTODEC", 1.0, mav.MAV_PARAM_TYPE_INT8, 2, 1)]
+def _params(declination_rad: float, compass_autodec: bool, lowpass_hz: float) -> list[mav.MAVLink_message]:
+    """PARAM_VALUE COMPASS_DEC (rad) alone, or COMPASS_DEC 0 and COMPASS_AUTODEC 1 (ArduPilot's
+    default); then INS_GYRO_FILTER and INS_ACCEL_FILTER, the low-pass the IMU went through (Hz, 0: none)."""
+    values = ([("COMPASS_DEC", declination_rad, mav.MAV_PARAM_TYPE_REAL32)] if not compass_autodec else
+              [("COMPASS_DEC", 0.0, mav.MAV_PARAM_TYPE_REAL32), ("COMPASS_AUTODEC", 1.0, mav.MAV_PARAM_TYPE_INT8)])
+    values += [("INS_GYRO_FILTER", lowpass_hz, mav.MAV_PARAM_TYPE_INT16),
+               ("INS_ACCEL_FILTER", lowpass_hz, mav.MAV_PARAM_TYPE_INT16)]
+    return [mav.MAVLink_param_value_message(name.encode(), value, kind, len(values), k)
+            for k, (name, value, kind) in enumerate(values)]
 
 
 def _declination_rad(mag_b_gauss: np.ndarray, q_nb: np.ndarray) -> float:
@@ -349,7 +353,7 @@ def write_tlog(
         mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
         _BASE_MODE | (mav.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0), 0,
         mav.MAV_STATE_ACTIVE if armed else mav.MAV_STATE_STANDBY, 3)
-    params = _compass_params(_declination_rad(motion.mag_b_gauss, motion.q_nb), compass_autodec)
+    params = _params(_declination_rad(motion.mag_b_gauss, motion.q_nb), compass_autodec, meas.lowpass_hz)
     codec = MavlinkCodec()
 
     def pack(msg: mav.MAVLink_message) -> bytes:

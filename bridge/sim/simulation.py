@@ -20,6 +20,7 @@ before the first sample (``start_usec``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -172,7 +173,7 @@ class ImuErrorModel:
     mag: MagErrorParams = field(default_factory=MagErrorParams)
     # The autopilot's low-pass on gyro and accel before it reports them (ArduPilot's
     # INS_GYRO_FILTER / INS_ACCEL_FILTER, 20 Hz by default): a 2nd-order Butterworth at the
-    # output rate; 0 (or at/above Nyquist) turns it off. It also makes the quantized sensor
+    # sensor's rate (:func:`autopilot_lowpass`); 0 turns it off. It also makes the quantized sensor
     # values continuous again before RAW_IMU truncates them to whole milli-units, as on
     # a real vehicle.
     lowpass_hz: float = 20.0
@@ -614,7 +615,8 @@ class ImuMeasurements:
 
     Besides the readings, the realized random error terms (before saturation and
     quantization) for tests: ``gyro_ar_drift_rad_s`` (the AR drift d),
-    ``gyro_white_rad_s``, ``accel_white_m_s2``, ``mag_noise_gauss``.
+    ``gyro_white_rad_s``, ``accel_white_m_s2``, ``mag_noise_gauss``; and ``lowpass_hz``, the cutoff
+    of the autopilot's low-pass the gyro and accelerometer went through (0: none).
     """
 
     t_usec: np.ndarray
@@ -625,6 +627,7 @@ class ImuMeasurements:
     gyro_white_rad_s: FloatArray
     accel_white_m_s2: FloatArray
     mag_noise_gauss: FloatArray
+    lowpass_hz: float = 0.0
 
     def __len__(self) -> int:
         return len(self.t_usec)
@@ -678,13 +681,29 @@ def _adc(x: FloatArray, full_scale: float, lsb: float) -> FloatArray:
     return np.round(y / lsb) * lsb if lsb > 0.0 else y
 
 
-def _lowpass(x: np.ndarray, cutoff_hz: float, rate_hz: float) -> np.ndarray:
-    """2nd-order Butterworth low-pass along axis 0, started in steady state (no transient)."""
-    if cutoff_hz <= 0 or cutoff_hz >= rate_hz / 2:
+SENSOR_RATE_HZ = 1000.0  # the rate an autopilot samples and low-passes its IMU at, before it reports
+
+
+def autopilot_lowpass(x: np.ndarray, cutoff_hz: float, rate_hz: float) -> np.ndarray:
+    """2nd-order Butterworth low-pass along axis 0, as an autopilot runs it: at the sensor's rate
+    (``SENSOR_RATE_HZ``, at least; the samples linearly interpolated up to it), then taken at the
+    output samples; started in steady state (no transient). Its delay is then the filter's own
+    (:func:`estimator.latency.butterworth_delay_s`: 11.3 ms at 20 Hz), whatever the output rate; a
+    filter run at a 50 Hz output rate would delay by less than half that."""
+    if cutoff_hz <= 0:
         return x
-    b, a = signal.butter(2, cutoff_hz / (rate_hz / 2))
-    zi = signal.lfilter_zi(b, a)[:, None] * x[:1]
-    return signal.lfilter(b, a, x, axis=0, zi=zi)[0]
+    up = max(1, math.ceil(SENSOR_RATE_HZ / rate_hz))
+    fine_rate = up * rate_hz
+    if cutoff_hz >= fine_rate / 2:
+        return x
+    # fine[j·up] = x[j]; between them the straight line (from the samples up to it: causal)
+    frac = np.arange(up) / up
+    fine = x[:-1, None, :] * (1.0 - frac)[None, :, None] + x[1:, None, :] * frac[None, :, None]
+    fine = fine.reshape(-1, x.shape[1])
+    fine = np.concatenate([fine, x[-1:]])
+    b, a = signal.butter(2, cutoff_hz / (fine_rate / 2))
+    zi = signal.lfilter_zi(b, a)[:, None] * fine[:1]
+    return signal.lfilter(b, a, fine, axis=0, zi=zi)[0][::up]
 
 
 def measure(motion: Motion, model: ImuErrorModel, seed: int) -> ImuMeasurements:
@@ -725,13 +744,14 @@ def measure(motion: Motion, model: ImuErrorModel, seed: int) -> ImuMeasurements:
 
     return ImuMeasurements(
         t_usec=t.copy(),
-        gyro_rad_s=_lowpass(_adc(gyro, g.full_scale_rad_s, g.lsb_rad_s), model.lowpass_hz, rate_hz),
-        accel_m_s2=_lowpass(_adc(accel, a.full_scale_m_s2, a.lsb_m_s2), model.lowpass_hz, rate_hz),
+        gyro_rad_s=autopilot_lowpass(_adc(gyro, g.full_scale_rad_s, g.lsb_rad_s), model.lowpass_hz, rate_hz),
+        accel_m_s2=autopilot_lowpass(_adc(accel, a.full_scale_m_s2, a.lsb_m_s2), model.lowpass_hz, rate_hz),
         mag_gauss=_adc(mag, np.inf, m.lsb_gauss),
         gyro_ar_drift_rad_s=drift,
         gyro_white_rad_s=gyro_white,
         accel_white_m_s2=accel_white,
         mag_noise_gauss=mag_noise,
+        lowpass_hz=float(model.lowpass_hz) if model.lowpass_hz > 0 else 0.0,
     )
 
 

@@ -1,4 +1,4 @@
-"""Tests of estimator.gnss's WGS-84 conversions: local NED ↔ geodetic round trips."""
+"""Tests of estimator.gnss: the WGS-84 conversions (local NED ↔ geodetic round trips) and the fixes."""
 
 from __future__ import annotations
 
@@ -53,3 +53,14 @@ def test_from_local_ned_near_the_origin_is_the_flat_earth_answer() -> None:
     assert alt[3] == pytest.approx(CMAC[2] + 10.0, abs=1e-9)
     # 100 m along the tangent plane is d²/2R ≈ 0.8 mm above the ellipsoid's surface.
     np.testing.assert_allclose(alt[1:3] - CMAC[2], 100.0**2 / (2.0 * np.array([m, n])), rtol=0.01)
+
+
+def test_lagged_fixes_move_their_sample_time_never_past_their_arrival() -> None:
+    t = np.array([1_000_000, 2_000_000, 3_000_000], np.int64)
+    fixes = gnss.GnssFixes(t, t + np.array([200_000, 5_000, 0]), np.full(3, 3), np.zeros(3), np.zeros(3), np.zeros(3),
+                      np.zeros((3, 3)), np.ones(3), np.ones(3), np.ones(3), np.zeros(3, np.int64), t + 7)
+    moved = fixes.lagged(11_254)
+    assert moved.t_usec.tolist() == [1_011_254, 2_005_000, 3_000_000]
+    for name in ("t_arrival_usec", "lat_deg", "vel_ned_m_s", "utc_usec"):
+        np.testing.assert_array_equal(getattr(moved, name), getattr(fixes, name))
+    assert fixes.lagged(0) is fixes

@@ -186,15 +186,20 @@ def test_each_fix_goes_to_the_estimator_with_the_next_imu_sample(recording) -> N
     fed = {k: g for k, (_, g) in enumerate(first.calls) if g is not None}
     assert sorted(fed) == [51, 101, 201]  # each with the sample after it arrived; no array for the others
     assert [c[0] for c in first.calls] == t
+    # An ArduPilot that sends no INS_GYRO_FILTER: its IMU is late by its default 20 Hz low-pass, and
+    # each fix is compared with the state that saw its instant (bridge.logs.imu_delay).
+    lag = v.imu_delay.accel_usec
+    assert lag == 11254 and "default" in v.imu_delay.source
     g = fed[51]
-    assert len(g) == 1 and int(g.t_arrival_usec[0]) == t[50] and int(g.t_usec[0]) == t[50] - 200_000
+    assert len(g) == 1 and int(g.t_arrival_usec[0]) == t[50] and int(g.t_usec[0]) == t[50] - 200_000 + lag
     assert int(g.receiver[0]) == 0 and int(g.utc_usec[0]) == UNIX_AT_BOOT_USEC + t[50] - 200_000  # SYSTEM_TIME
     assert g.lat_deg[0] == pytest.approx(LAT_E7 / 1e7) and g.alt_m[0] == pytest.approx(584.0)
     g2 = fed[101]
-    assert int(g2.receiver[0]) == 1 and int(g2.t_usec[0]) == t[100] - 150_000 and int(g2.t_arrival_usec[0]) == t[100]
+    assert int(g2.receiver[0]) == 1 and int(g2.t_arrival_usec[0]) == t[100]
+    assert int(g2.t_usec[0]) == t[100] - 150_000 + lag
     g3 = fed[201]
     assert len(g3) == 2 and g3.t_arrival_usec.tolist() == [t[200], t[200]]
-    assert g3.t_usec.tolist() == [t[200] - 300_000, t[200] - 100_000]
+    assert g3.t_usec.tolist() == [t[200] - 300_000 + lag, t[200] - 100_000 + lag]
     after = [(k, g) for k, (_, g) in enumerate(second.calls) if g is not None]
     assert [k for k, _ in after] == [31] and int(after[0][1].t_arrival_usec[0]) == int(reboot[30].time_usec)
     s = v.stats

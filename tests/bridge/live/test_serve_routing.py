@@ -17,6 +17,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from bridge.live.transports import TcpClient, TcpServer, UdpIn, UdpOut
 from bridge.logs import imu_messages
+from bridge.logs.contents import AUTOPILOT_ARDUPILOT
+from bridge.logs.imu_delay import imu_delay
+from estimator import latency
 from estimator.attitude import EstimatorParams, estimate_batch
 from tests.bridge.live.test_serve_peers import (
     Autopilot,
@@ -34,11 +37,15 @@ RAW = imu_messages.BY_NAME["raw_imu"]
 
 
 def batch_estimate(msgs: list[mav.MAVLink_message]) -> np.ndarray:
-    """What replay computes for these RAW_IMU messages (one run, no calibration, mag used)."""
+    """What replay computes for these RAW_IMU messages of an ArduPilot quadrotor (one run, no
+    calibration, mag used, carried forward over the default low-pass's delay)."""
     rows = [imu_messages.sample_row(m, RAW) for m in msgs]
     stream = imu_messages.RawStream(1, RAW, [r[0] for r in rows], [r[1] for r in rows], list(range(len(rows))))
     s = imu_messages.to_si(stream)
-    return estimate_batch(s.t_usec, s.gyro_rad_s, s.accel_m_s2, s.mag_gauss, EstimatorParams()).q_nb
+    res = estimate_batch(s.t_usec, s.gyro_rad_s, s.accel_m_s2, s.mag_gauss, EstimatorParams())
+    delay = imu_delay(None, {}, {1: (AUTOPILOT_ARDUPILOT, mav.MAV_TYPE_QUADROTOR)}, 1)
+    assert delay.gyro_s > 0.0
+    return latency.advance(res.q_nb, res.rate_rad_s, delay.gyro_s)
 
 
 async def stream_imu(ap: Autopilot, msgs: list, every: int = 20, pause_s: float = 0.001) -> list[bytes]:

@@ -47,6 +47,7 @@ def assert_same(a: contents.LogContents, b: contents.LogContents) -> None:
         assert list(ra.t_usec) == list(rb.t_usec)
         np.testing.assert_array_equal(np.asarray(ra.q_nb).reshape(-1, 4), np.asarray(rb.q_nb).reshape(-1, 4))
     assert list(a.params.items()) == list(b.params.items())
+    assert a.autopilots == b.autopilots
     assert list(a.gnss) == list(b.gnss) and a.gnss_unplaced == b.gnss_unplaced
     for sysid in a.gnss:
         for name in GnssFixes.__dataclass_fields__:
@@ -57,6 +58,7 @@ def assert_same(a: contents.LogContents, b: contents.LogContents) -> None:
 
 def mixed_frames(n: int, seed: int) -> list[bytes]:
     """Frames of every decoded type from two systems, in MAVLink 2, 1 and signed 2, with PARAM_VALUE,
+    HEARTBEATs of a component that is no autopilot before the flight controller's,
     an unknown msgid, and payloads that end in zeros (truncated on the wire); GNSS fixes in boot
     and UNIX time, SYSTEM_TIME with and without a UNIX time, unknown speed/course, MAVLink 1
     frames of the GPS messages' base fields only."""
@@ -90,7 +92,7 @@ def mixed_frames(n: int, seed: int) -> list[bytes]:
             8: v20.MAVLink_simstate_message(*f[:3], 0, 0, 0, 0, 0, 0, 5, 6),
             9: v20.MAVLink_param_value_message(b"COMPASS_DEC" if k % 24 == 9 else b"P%d" % (k % 5),
                                                f[0], 9, 10, k % 10),
-            10: v20.MAVLink_heartbeat_message(2, 3, 81, k, 4, 3),
+            10: v20.MAVLink_heartbeat_message(2, (8, 3, 12)[(k // 15) % 3], 81, k, 4, 3),  # a gimbal's first
             11: v20.MAVLink_scaled_imu3_message(t // 1000, *a, 0),
             12: v20.MAVLink_gps_raw_int_message(gps_t, k % 7, *position, 121, 200, vel, cog, 10, 0, *accuracy, 0, 0),
             13: v20.MAVLink_gps2_raw_message(gps_t, 3, -353632700, 1491652300, 583_500, 90, 150, vel, cog, 12, 3, 40,

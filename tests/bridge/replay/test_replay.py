@@ -168,14 +168,15 @@ def test_annotated_tlog_holds_the_input_and_our_attitude_after_each_sample(fligh
 SUMMARY_KEYS = {"input", "mode", "imu", "sysid", "records", "bytes_skipped", "bad_frames", "truncated_tail",
                 "samples_read", "samples_used", "rate_hz", "duration_s", "rejected_saturated",
                 "rejected_non_finite", "duplicates", "reordered", "resets", "gaps", "longest_gap_s",
-                "magnetometer", "declination_deg", "declination_source", "calibration", "runs", "compare"}
+                "magnetometer", "declination_deg", "declination_source", "imu_delay", "calibration", "runs",
+                "compare"}
 
 
 def test_summary_json_and_stdout(flight: Replayed) -> None:
     s = flight.summary
     assert SUMMARY_KEYS <= set(s)
     assert (s["mode"], s["imu"], s["sysid"]) == ("paper", "raw_imu", 1)
-    assert s["records"] == 2500 * 2 + 25 + 1  # IMU + truth per sample, 1 Hz heartbeats, COMPASS_DEC
+    assert s["records"] == 2500 * 2 + 25 + 3  # IMU + truth per sample, 1 Hz heartbeats, COMPASS_DEC, INS_*_FILTER
     assert (s["samples_read"], s["samples_used"], s["rate_hz"]) == (2500, 2500, 100.0)
     assert s["duration_s"] == pytest.approx(24.99)
     assert (s["bytes_skipped"], s["bad_frames"], s["truncated_tail"]) == (0, 0, False)

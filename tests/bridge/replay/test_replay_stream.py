@@ -1,8 +1,9 @@
 """The streamed replay (bridge.replay.stream) against the whole log at once.
 
 The reference here is the straightforward batch: scan the whole log, convert, apply the time
-rules, run each run through ``estimate_batch`` and pair each reference with the nearest
-estimate of its run. The streamed replay, cut into chunks of any size, must give its numbers.
+rules, run each run through ``estimate_batch``, carry its attitudes forward over the IMU's
+low-pass delay and pair each reference with the nearest estimate of its run. The streamed
+replay, cut into chunks of any size, must give its numbers.
 """
 
 from __future__ import annotations
@@ -16,8 +17,10 @@ from hypothesis import strategies as st
 
 from bridge import cli
 from bridge.logs import logscan
+from bridge.logs.imu_delay import imu_delay
 from bridge.replay import compare, pipeline
 from bridge.replay.stream import Intervals
+from estimator import latency
 from estimator.attitude import EstimatorParams, estimate_batch
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -37,12 +40,14 @@ def whole_log(path: Path, mode: str) -> tuple[np.ndarray, dict]:
     params = EstimatorParams(mode=mode, use_mag=s.has_mag, declination_rad=decl)
     rec = np.asarray(vi.stream.record_index)
     t_all = s.t_usec
+    delay_s = imu_delay(None, log.params, log.autopilots, vi.sysid).gyro_s
+    assert delay_s > 0.0  # the sample is an ArduPilot vehicle's: its IMU is low-passed
     q_parts, t_parts, aligned_parts, rec_first = [], [], [], []
     for run in vi.runs:
         idx = vi.valid[run]
         res = estimate_batch(t_all[idx], s.gyro_rad_s[idx], s.accel_m_s2[idx], s.mag_gauss[idx] if s.has_mag else None,
                              params)
-        q_parts.append(res.q_nb)
+        q_parts.append(latency.advance(res.q_nb, res.rate_rad_s, delay_s))
         t_parts.append(t_all[idx])
         aligned_parts.append(res.aligned)
         rec_first.append(int(rec[idx[0]]))

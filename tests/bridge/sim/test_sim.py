@@ -69,12 +69,12 @@ def test_raw_imu_tlog_holds_the_expected_messages_in_order(tmp_path: Path,
     counts = Counter(msg.get_type() for _, msg in records)
     n_fixes = len(sim.gnss_for(args, sim.motion_for(args)))
     assert 14 <= n_fixes <= 17  # 5 Hz over 3.5 s, less the first phase and the last delay
-    assert counts == {"HEARTBEAT": 4, "PARAM_VALUE": 1, "SYSTEM_TIME": 4, "RAW_IMU": 175,
+    assert counts == {"HEARTBEAT": 4, "PARAM_VALUE": 3, "SYSTEM_TIME": 4, "RAW_IMU": 175,
                       "HIL_STATE_QUATERNION": 175, "GPS_RAW_INT": n_fixes}
     times = [t for t, _ in records]
     assert times == sorted(times)
     kinds = [msg.get_type() for _, msg in records]
-    assert kinds[:5] == ["HEARTBEAT", "PARAM_VALUE", "SYSTEM_TIME", "RAW_IMU", "HIL_STATE_QUATERNION"]
+    assert kinds[:7] == ["HEARTBEAT", *["PARAM_VALUE"] * 3, "SYSTEM_TIME", "RAW_IMU", "HIL_STATE_QUATERNION"]
     samples = [(t, m) for t, m in records if m.get_type() in ("RAW_IMU", "HIL_STATE_QUATERNION")]
     for (t_imu, imu), (t_truth, truth) in zip(samples[::2], samples[1::2], strict=True):
         assert imu.get_type() == "RAW_IMU" and truth.get_type() == "HIL_STATE_QUATERNION"
@@ -83,8 +83,12 @@ def test_raw_imu_tlog_holds_the_expected_messages_in_order(tmp_path: Path,
     heartbeats = [m for _, m in records if m.get_type() == "HEARTBEAT"]
     assert all(h.type == 2 and h.autopilot == 3 and h.base_mode & 128 for h in heartbeats)
     # The declination parameter is the simulated field's: the WMM's at SITL's home on 2026-01-01.
-    param = next(m for _, m in records if m.get_type() == "PARAM_VALUE")
-    assert param.param_id == "COMPASS_DEC"
+    params = {m.param_id: m for _, m in records if m.get_type() == "PARAM_VALUE"}
+    assert list(params) == ["COMPASS_DEC", "INS_GYRO_FILTER", "INS_ACCEL_FILTER"]
+    assert [(m.param_count, m.param_index) for m in params.values()] == [(3, 0), (3, 1), (3, 2)]
+    # the low-pass the simulated IMU went through (MPU-9250 model: ArduPilot's 20 Hz)
+    assert params["INS_GYRO_FILTER"].param_value == params["INS_ACCEL_FILTER"].param_value == 20.0
+    param = params["COMPASS_DEC"]
     assert np.degrees(param.param_value) == pytest.approx(simulation.earth_field_at().declination_deg, abs=1e-4)
     assert np.degrees(param.param_value) == pytest.approx(12.672, abs=1e-3)
     assert args.seed == 0
@@ -156,7 +160,7 @@ def test_pymavlink_reads_the_log(tmp_path: Path) -> None:
     counts: Counter[str] = Counter()
     while (msg := conn.recv_match()) is not None:
         counts[msg.get_type()] += 1
-    assert counts == {"HEARTBEAT": 3, "PARAM_VALUE": 1, "SYSTEM_TIME": 3, "RAW_IMU": 100,
+    assert counts == {"HEARTBEAT": 3, "PARAM_VALUE": 3, "SYSTEM_TIME": 3, "RAW_IMU": 100,
                       "HIL_STATE_QUATERNION": 100, "GPS_RAW_INT": counts["GPS_RAW_INT"]}
     assert 10 <= counts["GPS_RAW_INT"] <= 12  # at rest with a fix: 5 Hz over 2.5 s
 
@@ -461,9 +465,9 @@ def test_compass_autodec_leaves_the_declination_to_the_wmm_at_the_fix(tmp_path: 
     path, _ = write(tmp_path, "--scenario", "stationary", "--duration", "12", "--rate-hz", "50",
                     "--compass-autodec")
     params = {m.param_id: m for _, m in read(path) if m.get_type() == "PARAM_VALUE"}
-    assert set(params) == {"COMPASS_DEC", "COMPASS_AUTODEC"}
+    assert set(params) == {"COMPASS_DEC", "COMPASS_AUTODEC", "INS_GYRO_FILTER", "INS_ACCEL_FILTER"}
     assert params["COMPASS_DEC"].param_value == 0.0 and params["COMPASS_AUTODEC"].param_value == 1.0
-    assert {(m.param_count, m.param_index) for m in params.values()} == {(2, 0), (2, 1)}
+    assert {(m.param_count, m.param_index) for m in params.values()} == {(4, 0), (4, 1), (4, 2), (4, 3)}
     summary = tmp_path / "s.json"
     capsys.readouterr()
     assert cli_main(["replay", str(path), "--summary-json", str(summary), "--no-progress"]) == 0

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from bridge.logs.units import GRAVITY_M_S2
 from bridge.sim import simulation as sim
-from estimator import geomag, gnss
+from estimator import geomag, gnss, latency
 from estimator import quaternion as quat
 
 G = GRAVITY_M_S2
@@ -553,3 +553,16 @@ def test_gauss_markov_is_stationary_from_the_start() -> None:
     np.testing.assert_allclose(x[0].std(), 2.0, rtol=0.06)  # 4000 draws: σ of the estimate 1.1 %
     np.testing.assert_allclose(x[-1].std(), 2.0, rtol=0.06)
     assert np.mean(x[0] * x[1]) / 4.0 == pytest.approx(np.exp(-0.1), abs=0.05)
+
+
+@pytest.mark.parametrize("rate_hz", [50.0, 200.0, 400.0])
+def test_autopilot_lowpass_delays_by_the_filters_own_delay_at_any_output_rate(rate_hz: float) -> None:
+    """A turn at a constant rate comes out late by the 20 Hz filter's delay (11.3 ms), as from an
+    autopilot that filters at its sensor rate and reports at ``rate_hz``, not 4.6 ms (the same
+    filter run at a 50 Hz output rate)."""
+    t = np.arange(0.0, 3.0, 1.0 / rate_hz)
+    ramp = np.column_stack([0.5 * t, -0.2 * t, np.zeros_like(t)])
+    out = sim.autopilot_lowpass(ramp, 20.0, rate_hz)
+    late = t > 1.0
+    delay = (ramp[late, 0] - out[late, 0]) / 0.5
+    np.testing.assert_allclose(delay, latency.butterworth_delay_s(20.0), rtol=0.02)
