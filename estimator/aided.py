@@ -97,8 +97,14 @@ class AidedParams:
     gnss_timeout_s: without an accepted fix this long, the filter goes unaided.
     max_fix_age_s: the state history kept for late fixes; an older fix is dropped as stale.
     mag_rate_hz: heading updates per second at most.
-    mag_heading_sigma_deg: 1σ of one heading measurement, and in quadrature the turn rate about
-        the vertical times ``mag_age_s``, the spread of the field's age against the IMU sample it
+    mag_heading_sigma_deg, mag_heading_sigma_min_deg, mag_noise_window_s: 1σ of one heading
+        measurement: learned from the heading innovations ν as the filter goes (covariance
+        matching, Mehra 1970; Mohamed & Schwarz 1999): R̂ = ⟨ν² − H·P·Hᵀ⟩, the mean over about
+        ``mag_noise_window_s`` of updates (an exponential window; each ν² at most
+        ``mag_gate_sigmas`` times the largest σ, squared), bounded to [min, max]², starting at the
+        largest. A clean compass earns its weight; a disturbed one (its innovations large, gated
+        ones too) keeps the cautious 10°. In quadrature the turn rate about the vertical times
+        ``mag_age_s``, the spread of the field's age against the IMU sample it
         comes with: a compass sampled slower than the IMU is read as a field held over several
         samples (10 Hz: up to 0.1 s old), a telemetry stream may send it later still, and a turn
         rotates the vehicle away from the attitude it was measured at.
@@ -144,6 +150,8 @@ class AidedParams:
     max_fix_age_s: float = 0.6
     mag_rate_hz: float = 10.0
     mag_heading_sigma_deg: float = 10.0
+    mag_heading_sigma_min_deg: float = 2.0
+    mag_noise_window_s: float = 20.0
     mag_age_s: float = 0.2
     mag_norm_th: float = 0.15
     mag_dip_th_deg: float = 8.0
@@ -379,6 +387,7 @@ class AidedFilter:
         self.last_accept_usec = t_usec
         self.pos_reject_since: int | None = None
         self.mag_reject_since: int | None = None
+        self.mag_noise_var = (self.params.mag_heading_sigma_deg * DEG) ** 2  # R̂, the learned heading noise (rad²)
         self.last_mag_usec: int | None = None
         self.last_heading_usec = t_usec if s.has_heading else None  # the last heading update (or the alignment's)
         self.horizontal_accel = 0.0  # the last epoch's mean specific force, horizontal part (m/s²)
@@ -692,12 +701,15 @@ class AidedFilter:
             self.last_heading_usec = self.t_usec
             self.diag.mag_verdict = MagVerdict.USED
             return
-        r = (p.mag_heading_sigma_deg * DEG) ** 2 + (turn_rad_s * p.mag_age_s) ** 2
+        age_var = (turn_rad_s * p.mag_age_s) ** 2
+        r = self.mag_noise_var + age_var
         R = quat.to_dcm(self.q)
         h = np.zeros(N_STATES)
         h[2] = 1.0
         h[BM] = -self.mag_norm_ref * (m_n[0] * R[1] - m_n[1] * R[0]) / (m_n[0] ** 2 + m_n[1] ** 2)
-        s = float(h @ self.P @ h) + r
+        hph = float(h @ self.P @ h)
+        s = hph + r
+        self.mag_noise_var = learned_heading_noise(self.mag_noise_var, y, hph + age_var, p)
         self.diag.heading_innovation_rad = y
         if y * y > p.mag_gate_sigmas**2 * s:
             if self.mag_reject_since is None:
@@ -712,6 +724,15 @@ class AidedFilter:
         self.last_heading_usec = self.t_usec
         self.counts.mag_used += 1
         self.diag.mag_verdict = MagVerdict.USED
+
+
+def learned_heading_noise(var: float, innovation: float, predicted_var: float, p: AidedParams) -> float:
+    """The heading noise R̂ (rad²) after one more innovation (see ``AidedParams``): the exponential
+    mean of ν² less its predicted part (H·P·Hᵀ and the field's age), bounded."""
+    top = (p.mag_heading_sigma_deg * DEG) ** 2
+    alpha = 1.0 / max(p.mag_noise_window_s * p.mag_rate_hz, 1.0)
+    excess = min(innovation * innovation, p.mag_gate_sigmas**2 * top) - predicted_var
+    return min(max(var + alpha * (excess - var), (p.mag_heading_sigma_min_deg * DEG) ** 2), top)
 
 
 def earth_field_at(place: tuple[float, float, float, int], fallback_decimal_year: float | None):

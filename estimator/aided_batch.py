@@ -39,7 +39,8 @@ N = aided.N_STATES
  _S_DECL_KNOWN, _S_DIP, _S_NORM_REF, _S_HEADING, _S_ORIGIN, _S_PLACE_DIP, _S_PLACE_DECL, _S_G, _S_FIELD_KNOWN,
  _S_LAST_FIX, _S_MAG_VERDICT) = (0, 1, 2, 3, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 18, 19, 20, 21, 22, 24)
 _S_LAST_HEADING, _S_HORIZ = 25, 26  # the last heading update's time; the last epoch's horizontal specific force
-_N_SCALARS = 27  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
+_S_MAG_VAR = 27  # the learned heading noise (aided.learned_heading_noise)
+_N_SCALARS = 28  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
 MAG_USED, MAG_DISTURBED, MAG_REJECTED = (float(aided.MagVerdict.USED), float(aided.MagVerdict.DISTURBED),
                                          float(aided.MagVerdict.REJECTED))
 STATUS_GNSS_AIDING, STATUS_MAG_SHIFT, STATUS_HEADING_BLIND = (aided.STATUS_GNSS_AIDING, aided.STATUS_MAG_SHIFT,
@@ -65,6 +66,7 @@ P_GATE, P_RESET, P_TIMEOUT, P_AGE = (_P["gnss_gate_sigmas"], _P["gnss_reset_s"],
 P_MAG_RATE, P_MAG_SIGMA, P_MAG_NORM, P_MAG_DIP, P_MAG_GATE, P_MAG_RESET = (
     _P["mag_rate_hz"], _P["mag_heading_sigma_deg"], _P["mag_norm_th"], _P["mag_dip_th_deg"], _P["mag_gate_sigmas"],
     _P["mag_reset_s"])
+P_MAG_SIGMA_MIN, P_MAG_WINDOW = _P["mag_heading_sigma_min_deg"], _P["mag_noise_window_s"]
 P_TILT_SIGMA, P_TILT_CORR, P_MAG_AGE = _P["tilt_accel_sigma_m_s2"], _P["tilt_corr_s"], _P["mag_age_s"]
 P_BM_WALK, P_BM_CLIP = _P["mag_offset_walk_sqrt_s"], _P["mag_offset_clip"]
 P_BLIND, P_HEADING_ACCEL = _P["heading_blind_s"], _P["heading_accel_m_s2"]
@@ -471,7 +473,8 @@ def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, R, hist, hs, dx, h,
         sc[_S_LAST_HEADING] = t
         sc[_S_MAG_VERDICT] = MAG_USED
         return
-    r = (prm[P_MAG_SIGMA] * DEG) ** 2 + (turn * prm[P_MAG_AGE]) ** 2
+    age_var = (turn * prm[P_MAG_AGE]) ** 2
+    r = sc[_S_MAG_VAR] + age_var
     # H: e_z on δθ; on δb_m the heading's change with the offset
     _dcm(nom[0:4], R)
     h2 = n0 * n0 + n1 * n1
@@ -479,11 +482,17 @@ def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, R, hist, hs, dx, h,
     h[2] = 1.0
     for j in range(3):
         h[15 + j] = -ref * (n0 * R[1, j] - n1 * R[0, j]) / h2
-    s = r
+    hph = 0.0
     for i in range(N):
         if h[i] != 0.0:
             for j in range(N):
-                s += h[i] * P[i, j] * h[j]
+                hph += h[i] * P[i, j] * h[j]
+    s = hph + r
+    # the learned heading noise (aided.learned_heading_noise)
+    top = (prm[P_MAG_SIGMA] * DEG) ** 2
+    excess = min(y * y, prm[P_MAG_GATE] ** 2 * top) - (hph + age_var)
+    var = sc[_S_MAG_VAR] + (excess - sc[_S_MAG_VAR]) / max(prm[P_MAG_WINDOW] * prm[P_MAG_RATE], 1.0)
+    sc[_S_MAG_VAR] = min(max(var, (prm[P_MAG_SIGMA_MIN] * DEG) ** 2), top)
     if y * y > prm[P_MAG_GATE] ** 2 * s:
         if sc[_S_MAG_REJECT] != sc[_S_MAG_REJECT]:
             sc[_S_MAG_REJECT] = t
@@ -652,6 +661,7 @@ class AidedState:
         sc[_S_MAG_VERDICT] = float(aided.MagVerdict.NONE)
         sc[_S_LAST_HEADING] = nan if ref.last_heading_usec is None else float(ref.last_heading_usec)
         sc[_S_HORIZ] = 0.0
+        sc[_S_MAG_VAR] = ref.mag_noise_var
         self.sc = sc
         self.counts_array = np.zeros(len(_COUNTS), np.int64)
         self.hist = np.zeros((HISTORY, 7))

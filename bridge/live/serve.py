@@ -66,6 +66,7 @@ from bridge.live.transports import (
 )
 from bridge.logs import attitude_message, gnss_messages, imu_messages, units
 from bridge.logs.codec import Frame, MavlinkCodec
+from bridge.logs.contents import AUTOPILOT_ARDUPILOT
 from bridge.logs.imu_delay import IMU_DELAY_PARAMS, NO_DELAY, ImuDelay, imu_delay
 from bridge.logs.mcap_writer import McapRecorder
 from bridge.logs.timeline import SampleClock, Verdict
@@ -991,12 +992,14 @@ class Service:
                     self._send_requests(v, v.planner.start(now))
                     if v.gnss_planner is not None:
                         self._send_requests(v, v.gnss_planner.start(now))
-                    if v.given is None and self._fc_writable:
-                        # The switches before the values they govern: each value is judged with its switch known.
-                        ve = self.router.vehicle(change.sysid)
-                        for name in declination.DECLINATION_PARAMS:
-                            self._send_up(mav.MAVLink_param_request_read_message(
-                                change.sysid, ve.autopilot_compid or 1, name.encode(), -1), change.sysid)
+                    ve = self.router.vehicle(change.sysid)
+                    # The switches before the values they govern: each value is judged with its switch known.
+                    names = list(declination.DECLINATION_PARAMS) if v.given is None else []
+                    if self.config.imu_delay_ms is None and ve.autopilot and ve.autopilot[0] == AUTOPILOT_ARDUPILOT:
+                        names += IMU_DELAY_PARAMS  # its low-pass cutoffs, for the IMU's delay
+                    for name in names if self._fc_writable else ():
+                        self._send_up(mav.MAVLink_param_request_read_message(
+                            change.sysid, ve.autopilot_compid or 1, name.encode(), -1), change.sysid)
             else:
                 logger.warning("system %d: no HEARTBEAT for %.1f s: silent under its system id until it returns",
                                change.sysid, change.silent_s)

@@ -357,8 +357,9 @@ def test_a_receiver_without_fix_costs_nothing_while_fused() -> None:
     (90.0, (0.0, 0.0, 50.0), 0.0),  # on its side: body z is horizontal, no turn
 ])
 def test_the_heading_measurement_is_noisier_while_the_vehicle_turns(roll_deg, gyro_body, turn_deg_s) -> None:
-    """The heading update's variance is σ² + (turn rate about the vertical × mag_age_s)²."""
-    p = aided.AidedParams()
+    """The heading update's variance is σ² + (turn rate about the vertical × mag_age_s)² (σ held:
+    its lower bound at the upper, nothing to learn)."""
+    p = aided.AidedParams(mag_heading_sigma_min_deg=aided.AidedParams().mag_heading_sigma_deg)
     q0 = quat.from_euler(math.radians(roll_deg), 0.0, 0.0)
     f = aided.AidedFilter(p)
     f.start(aided.Start(q0, np.zeros(3), True, True, None, 0.0, True), 0)
@@ -374,3 +375,27 @@ def test_the_heading_measurement_is_noisier_while_the_vehicle_turns(roll_deg, gy
     assert variances
     expected = math.radians(p.mag_heading_sigma_deg) ** 2 + (math.radians(turn_deg_s) * p.mag_age_s) ** 2
     np.testing.assert_allclose(variances, expected, rtol=1e-6, atol=1e-12)
+
+
+@pytest.mark.parametrize(("noise_deg", "expected_deg"), [(0.2, 2.0), (5.0, 5.0), (40.0, 10.0)])
+def test_the_heading_noise_is_learned_from_the_innovations(noise_deg, expected_deg) -> None:
+    """Covariance matching: innovations of a compass good to 0.2° bring R̂ down to its floor (2°),
+    of one good to 5° to 5°; a disturbed one (40°, most of it gated) keeps the cautious 10°."""
+    p = aided.AidedParams()
+    rng = np.random.default_rng(1)
+    predicted = math.radians(0.5) ** 2  # H·P·Hᵀ of a filter that knows its heading to 0.5°
+    var = math.radians(p.mag_heading_sigma_deg) ** 2
+    for nu in rng.normal(0.0, math.sqrt(math.radians(noise_deg) ** 2 + predicted), 6000):  # 10 min at 10 Hz
+        var = aided.learned_heading_noise(var, float(nu), predicted, p)
+    assert math.degrees(math.sqrt(var)) == pytest.approx(expected_deg, rel=0.15)
+
+
+def test_a_clean_compass_earns_its_weight_in_the_filter() -> None:
+    """Level, at rest, a field that matches the attitude: the filter's own R̂ falls to the floor."""
+    p = aided.AidedParams()
+    f = aided.AidedFilter(p)
+    f.start(aided.Start(np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), True, True, None, 0.0, True), 0)
+    field_b = np.array([0.2, 0.0, 0.4])
+    for k in range(1, 12001):  # 120 s at 100 Hz: 1200 heading updates, six windows
+        f.update(k * 10_000, np.zeros(3), np.array([0.0, 0.0, -9.80665]), field_b, 0.01)
+    assert math.degrees(math.sqrt(f.mag_noise_var)) == pytest.approx(p.mag_heading_sigma_min_deg, rel=1e-6)

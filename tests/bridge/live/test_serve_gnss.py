@@ -21,7 +21,7 @@ from bridge.logs import gnss_messages
 from bridge.sim import command as sim
 from bridge.sim import live as sim_live
 from bridge.sim import simulation
-from estimator import aided
+from estimator import aided, latency
 from estimator import quaternion as quat
 from estimator.attitude import AttitudeEstimator
 from estimator.gnss import GnssFixes
@@ -95,9 +95,10 @@ def test_serve_asks_for_gps_raw_int_at_5_hz_and_system_time_at_1_hz_and_keeps_it
         assert (gps[0].param2, st[0].param2) == (200_000, 1_000_000)
         assert {(m.get_srcSystem(), m.get_srcComponent(), m.target_system, m.target_component)
                 for m in gps + st} == {(1, 200, 1, 1)}
-        # the declination's parameters, each switch before its value
-        params = await vehicle.wait_for(lambda m: m.get_type() == "PARAM_REQUEST_READ", count=4)
-        assert [m.param_id for m in params] == ["COMPASS_AUTODEC", "COMPASS_DEC", "EKF2_DECL_TYPE", "EKF2_MAG_DECL"]
+        # the declination's parameters, each switch before its value; an ArduPilot's IMU low-pass
+        params = await vehicle.wait_for(lambda m: m.get_type() == "PARAM_REQUEST_READ", count=6)
+        assert [m.param_id for m in params] == ["COMPASS_AUTODEC", "COMPASS_DEC", "EKF2_DECL_TYPE", "EKF2_MAG_DECL",
+                                                "INS_GYRO_FILTER", "INS_ACCEL_FILTER"]
         # QGroundControl asks ArduPilot for EXTENDED_STATUS (GPS_RAW_INT's stream) at 2 Hz: ours follows it.
         gcs.remote = service.gcs[0].local_address
         n_before = len(vehicle.received)
@@ -409,3 +410,35 @@ def test_a_played_tlog_with_a_receiver_runs_as_replay_decides(tmp_path) -> None:
     # too: both apply a fix after the first IMU sample that follows it (on the link, in the log).
     np.testing.assert_allclose(q, rows[:, 1:5], rtol=0, atol=1e-6)
     assert first_fix_ms < 2_000 < t_ms[-1]  # the receiver was on all along
+
+
+def test_the_imu_delay_follows_the_autopilots_low_pass_and_the_flag() -> None:
+    """An ArduPilot that answers INS_GYRO_FILTER 40 Hz: its IMU is half as late as the default's;
+    --imu-delay-ms wins (and nothing is asked)."""
+    async def one(**cfg) -> tuple[serve.Vehicle, list]:
+        service, vehicle, gcs = await start_service(imu="raw_imu", **cfg)
+        ap = Autopilot(vehicle)
+
+        def answer(m: mav.MAVLink_message) -> None:  # INS_ACCEL_FILTER unanswered: its default stays
+            if m.get_type() == "PARAM_REQUEST_READ" and m.param_id == "INS_GYRO_FILTER":
+                ap.send(mav.MAVLink_param_value_message(b"INS_GYRO_FILTER", 40.0, 4, 2, 0))
+
+        vehicle.on_message(answer)
+        ap.heartbeat()
+        await vehicle.wait_for(smi_for(27))
+        for k, m in enumerate(raw_imu_messages(100)):
+            ap.send(m)
+            if k % 20 == 19:
+                ap.heartbeat()
+                await asyncio.sleep(0.001)
+        await wait_until(lambda: 1 in service.vehicles and service.vehicles[1].stats.used == 100)
+        await service.close()
+        asked = [m.param_id for m in vehicle.received if m.get_type() == "PARAM_REQUEST_READ"]
+        return service.vehicles[1], asked
+
+    v, asked = run(one())
+    assert "INS_GYRO_FILTER" in asked
+    assert v.imu_delay.gyro_s == pytest.approx(latency.butterworth_delay_s(40.0))
+    assert v.imu_delay.accel_s == pytest.approx(latency.butterworth_delay_s(20.0))  # INS_ACCEL_FILTER: the default
+    v, asked = run(one(imu_delay_ms=5.0))
+    assert "INS_GYRO_FILTER" not in asked and v.imu_delay.gyro_s == pytest.approx(0.005)
