@@ -23,10 +23,9 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-
-from estimator import quaternion as quat
 
 
 def butterworth_delay_s(cutoff_hz: float, order: int = 2) -> float:
@@ -45,9 +44,28 @@ def butterworth_delay_s(cutoff_hz: float, order: int = 2) -> float:
 def advance(q_nb: ArrayLike, rate_b_rad_s: ArrayLike, delay_s: float) -> NDArray[np.float64]:
     """Attitudes (N, 4) carried ``delay_s`` forward at the body rates (N, 3) rad/s:
     q ⊗ exp(ω·τ) (exact for a constant rate). Rows with a non-finite rate keep their attitude."""
-    q = np.asarray(q_nb, dtype=np.float64)
+    q = np.ascontiguousarray(q_nb, dtype=np.float64)
     if delay_s == 0.0:
         return q.copy()
-    w = np.asarray(rate_b_rad_s, dtype=np.float64)
-    step = np.where(np.isfinite(w), w, 0.0) * delay_s
-    return quat.multiply(q, quat.exp(step))
+    w = np.ascontiguousarray(rate_b_rad_s, dtype=np.float64)
+    out = np.empty_like(q)
+    _advance(q.reshape(-1, 4), w.reshape(-1, 3), float(delay_s), out.reshape(-1, 4))
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _advance(q, w, tau, out):  # pragma: no cover - compiled
+    """out[k] ← q[k] ⊗ exp(w[k]·τ), the rotation vector's quaternion (cos |θ|/2, sin |θ|/2 · θ/|θ|)."""
+    for k in range(q.shape[0]):
+        a, b, c, d = q[k, 0], q[k, 1], q[k, 2], q[k, 3]
+        x, y, z = w[k, 0] * tau, w[k, 1] * tau, w[k, 2] * tau
+        angle = math.sqrt(x * x + y * y + z * z)
+        if not math.isfinite(angle) or angle == 0.0:
+            out[k, 0], out[k, 1], out[k, 2], out[k, 3] = a, b, c, d
+            continue
+        s = math.sin(0.5 * angle) / angle
+        e0, e1, e2, e3 = math.cos(0.5 * angle), s * x, s * y, s * z
+        out[k, 0] = a * e0 - b * e1 - c * e2 - d * e3
+        out[k, 1] = a * e1 + b * e0 + c * e3 - d * e2
+        out[k, 2] = a * e2 - b * e3 + c * e0 + d * e1
+        out[k, 3] = a * e3 + b * e2 - c * e1 + d * e0
