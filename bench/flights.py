@@ -40,6 +40,7 @@ sys.path.insert(0, str(ROOT))
 import textbook_eskf  # noqa: E402
 
 from bridge.logs import logscan  # noqa: E402
+from bridge.logs.delays import sensor_delays  # noqa: E402
 from bridge.replay import command as replay  # noqa: E402
 from bridge.replay import compare, pipeline  # noqa: E402
 from bridge.sim import command as sim  # noqa: E402
@@ -142,8 +143,12 @@ def score_log(path: Path, modes: list[str], everything_airborne: bool = False) -
     dec = math.radians(runs[modes[0]].summary["declination_deg"])
     q_vqf = vqf_9d(first.t_usec, first.gyro_rad_s, first.accel_m_s2, first.mag_gauss, dec)
     out["VQF 9-D"] = inclination_heading_deg(q_vqf[i_est], q_ref[i_ref])
-    fixes = logscan.scan_any(path).gnss.get(first.sysid)
+    scan = logscan.scan_any(path)
+    fixes = scan.gnss.get(first.sysid)
     if fixes is not None:
+        # the receiver's own sample times: an ArduPilot stamps a fix when its driver has it
+        lag = sensor_delays(None, None, scan.params, scan.autopilots, first.sysid).receiver_s
+        fixes = fixes.lagged(-round(lag * 1e6))
         start = int(np.flatnonzero(first.aligned)[0])
         for column, fix_time in (("textbook ESKF", "arrival"), ("textbook ESKF, fixes at sample time", "sample")):
             q_tb = textbook_eskf.run(first.t_usec, first.gyro_rad_s, first.accel_m_s2, first.mag_gauss, fixes, start,

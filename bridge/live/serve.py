@@ -67,7 +67,14 @@ from bridge.live.transports import (
 from bridge.logs import attitude_message, gnss_messages, imu_messages, units
 from bridge.logs.codec import Frame, MavlinkCodec
 from bridge.logs.contents import AUTOPILOT_ARDUPILOT
-from bridge.logs.imu_delay import IMU_DELAY_PARAMS, NO_DELAY, ImuDelay, imu_delay
+from bridge.logs.delays import (
+    DELAY_PARAMS,
+    IMU_FILTER_PARAMS,
+    NO_DELAY,
+    RECEIVER_DELAY_PARAMS,
+    SensorDelays,
+    sensor_delays,
+)
 from bridge.logs.mcap_writer import McapRecorder
 from bridge.logs.timeline import SampleClock, Verdict
 from bridge.logs.tlog import TlogReader, TlogWriter
@@ -127,6 +134,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="how late the vehicle's gyro and accelerometer are, from its low-pass before it sends them "
                         "(default: from ArduPilot's INS_GYRO_FILTER and INS_ACCEL_FILTER when the vehicle sends "
                         "them, else ArduPilot's defaults for an ArduPilot, else 0; 0 turns it off; see replay)")
+    p.add_argument("--gnss-delay-ms", type=float, metavar="MS",
+                   help="how much older a receiver fix is than its stamp (default: an ArduPilot's GPS1_DELAY_MS "
+                        "when set, else its u-blox driver's 120 ms; else 0; see replay)")
     p.add_argument("--record", metavar="FILE.mcap", help="record the session as MCAP (SPEC channels)")
     p.add_argument("--tlog", metavar="FILE.tlog",
                    help="record the session as a tlog: the vehicle's frames, the uplink, and ours")
@@ -164,6 +174,7 @@ class ServeConfig:
     use_mag: bool = True
     declination_deg: float | None = None
     imu_delay_ms: float | None = None
+    gnss_delay_ms: float | None = None
     record: str | None = None
     tlog: str | None = None
     uplink: bool = True
@@ -209,14 +220,14 @@ class ServeConfig:
             raise ConfigError(f"--tlog {args.tlog}: the file must end in .tlog")
         if args.declination_deg is not None and not math.isfinite(args.declination_deg):
             raise ConfigError("--declination-deg must be a finite number")
-        imu_delay(args.imu_delay_ms, {}, {}, 0)  # refuses a delay out of range
+        sensor_delays(args.imu_delay_ms, args.gnss_delay_ms, {}, {}, 0)  # refuses a delay out of range
         return cls(
             fc=fc, gcs=gcs, calibration=calibfile.load(args.calib) if args.calib else None, mode=args.mode,
             gnss=not args.no_gnss, literal_tuning=args.literal_tuning, imu=args.imu, imu_rate_hz=args.imu_rate,
             compid=args.compid,
             replace_attitude=args.replace_attitude, use_mag=not args.no_mag, declination_deg=args.declination_deg,
-            imu_delay_ms=args.imu_delay_ms, record=args.record, tlog=args.tlog, uplink=not args.no_uplink,
-            speed=args.speed,
+            imu_delay_ms=args.imu_delay_ms, gnss_delay_ms=args.gnss_delay_ms, record=args.record, tlog=args.tlog,
+            uplink=not args.no_uplink, speed=args.speed,
             out_rate_hz=args.out_rate, status_interval_s=args.status_interval, spin_s=args.spin_ms / 1000.0)
 
 
@@ -374,7 +385,7 @@ class Vehicle:
     _gnss_done: dict[str, int] = field(default_factory=dict)  # the counts of the estimators before a reset
     _no_declination_said: bool = False
     autopilot: tuple[int, int] | None = None  # (MAV_AUTOPILOT, MAV_TYPE) from its HEARTBEAT, once seen
-    imu_delay: ImuDelay = NO_DELAY  # how late its IMU samples are (bridge.logs.imu_delay)
+    delays: SensorDelays = NO_DELAY  # how late its IMU samples and fixes are (bridge.logs.delays)
 
     # ------------------------------------------------------------------ declination
     def declination_now(self) -> tuple[float, str]:
@@ -393,7 +404,7 @@ class Vehicle:
     def set_param(self, name: str, value: float) -> None:
         """A declination or IMU low-pass parameter from the autopilot (PARAM_VALUE): the precedence again."""
         self.autopilot_params[(self.sysid, name)] = value
-        self.refresh_imu_delay()
+        self.refresh_delays()
         cfg = self.config
         given = declination.given_declination(cfg.declination_deg, cfg.calibration, self.autopilot_params,
                                               self.sysid, "autopilot")
@@ -406,15 +417,17 @@ class Vehicle:
     def set_autopilot(self, autopilot: tuple[int, int]) -> None:
         """Its flight controller's HEARTBEAT (autopilot, vehicle type): the IMU delay's defaults."""
         self.autopilot = autopilot
-        self.refresh_imu_delay()
+        self.refresh_delays()
 
-    def refresh_imu_delay(self) -> None:
+    def refresh_delays(self) -> None:
         autopilots = {self.sysid: self.autopilot} if self.autopilot is not None else {}
-        delay = imu_delay(self.config.imu_delay_ms, self.autopilot_params, autopilots, self.sysid)
-        if delay != self.imu_delay:
-            self.imu_delay = delay
-            logger.info("system %d: IMU %.1f ms late (%s): our attitude carried forward over it", self.sysid,
-                        delay.gyro_s * 1e3, delay.source)
+        cfg = self.config
+        delays = sensor_delays(cfg.imu_delay_ms, cfg.gnss_delay_ms, self.autopilot_params, autopilots, self.sysid)
+        if delays != self.delays:
+            self.delays = delays
+            logger.info("system %d: IMU %.1f ms late (%s): our attitude carried forward over it; receiver fixes "
+                        "%.0f ms older than their stamps (%s)", self.sysid, delays.gyro_s * 1e3, delays.source,
+                        delays.receiver_s * 1e3, delays.receiver_source)
 
     def _learn_place(self, fixes: GnssFixes) -> None:
         """The first usable dated fix: the World Magnetic Model's declination there."""
@@ -450,8 +463,8 @@ class Vehicle:
         """The estimate's q_nb carried forward over the IMU's delay, with a declination learned after
         the alignment applied (rotation about down)."""
         q_nb = est.q_nb
-        if self.imu_delay.gyro_s:
-            q_nb = latency.advance(q_nb, est.rate_rad_s, self.imu_delay.gyro_s)
+        if self.delays.gyro_s:
+            q_nb = latency.advance(q_nb, est.rate_rad_s, self.delays.gyro_s)
         fix = self._yaw_fix
         return q_nb if fix is None else quat.multiply(fix, q_nb)
 
@@ -541,7 +554,7 @@ class Vehicle:
         self.imu_t_usec = s.t_usec
         gnss = None
         if held:  # only when a fix came since the last sample: nothing is built for the others
-            gnss = (held[0] if len(held) == 1 else GnssFixes.concatenate(held)).lagged(self.imu_delay.accel_usec)
+            gnss = (held[0] if len(held) == 1 else GnssFixes.concatenate(held)).lagged(self.delays.fix_shift_usec)
             self._held = []
             st.fixes_fed += len(gnss)
         mag = s.mag_gauss
@@ -798,7 +811,7 @@ class Service:
             if look is not None:
                 v.given = declination.given_declination(cfg.declination_deg, cfg.calibration, look.params, sysid)
                 v.autopilot_params.update(look.params)
-                v.refresh_imu_delay()
+                v.refresh_delays()
                 if look.place is not None and mode != "aided":  # replay's: the model at the log's first fix
                     dec = aided.declination_at(look.place, None)
                     v.wmm_deg = math.degrees(dec) if dec is not None else None
@@ -893,7 +906,7 @@ class Service:
         if msgid == router.PARAM_VALUE:
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
             name = name.rstrip("\x00")
-            if name in (*declination.DECLINATION_PARAMS, *IMU_DELAY_PARAMS) and math.isfinite(msg.param_value):
+            if name in (*declination.DECLINATION_PARAMS, *DELAY_PARAMS) and math.isfinite(msg.param_value):
                 v = self._vehicle(frame.sysid)
                 if not v.from_log:  # a played tlog's parameters were read before it played, as replay reads them
                     v.set_param(name, float(msg.param_value))
@@ -995,8 +1008,11 @@ class Service:
                     ve = self.router.vehicle(change.sysid)
                     # The switches before the values they govern: each value is judged with its switch known.
                     names = list(declination.DECLINATION_PARAMS) if v.given is None else []
-                    if self.config.imu_delay_ms is None and ve.autopilot and ve.autopilot[0] == AUTOPILOT_ARDUPILOT:
-                        names += IMU_DELAY_PARAMS  # its low-pass cutoffs, for the IMU's delay
+                    if ve.autopilot and ve.autopilot[0] == AUTOPILOT_ARDUPILOT:  # the IMU's and the receiver's delays
+                        if self.config.imu_delay_ms is None:
+                            names += IMU_FILTER_PARAMS
+                        if self.config.gnss_delay_ms is None:
+                            names += RECEIVER_DELAY_PARAMS
                     for name in names if self._fc_writable else ():
                         self._send_up(mav.MAVLink_param_request_read_message(
                             change.sysid, ve.autopilot_compid or 1, name.encode(), -1), change.sysid)

@@ -86,6 +86,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "state that saw their instant (default: from ArduPilot's INS_GYRO_FILTER and "
                         "INS_ACCEL_FILTER in the log, else ArduPilot's defaults for an ArduPilot log, else 0; "
                         "0 turns it off)")
+    p.add_argument("--gnss-delay-ms", type=float, metavar="MS",
+                   help="how much older a receiver fix is than its stamp (aided mode; default: ArduPilot's "
+                        "GPS1_DELAY_MS when set, else its u-blox driver's 120 ms for an ArduPilot log, whose "
+                        "fixes are stamped when the autopilot receives them; else 0)")
     p.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     g = p.add_argument_group("batches of logs")
@@ -114,10 +118,15 @@ def format_summary(s: dict) -> str:
         f"  mode       {s['mode']}{' (auto)' if s.get('mode_requested') == 'auto' else ''}; magnetometer "
         f"{s['magnetometer']}; declination {s['declination_deg']}° ({s['declination_source']})",
     ]
-    lag = s.get("imu_delay")
-    if lag is not None and lag["gyro_ms"]:
-        lines.append(f"  IMU delay  gyro {lag['gyro_ms']} ms, accelerometer {lag['accel_ms']} ms behind their stamps "
-                     f"({lag['source']}): the attitude carried forward over it")
+    d = s.get("delays")
+    if d is not None and (d["gyro_ms"] or d.get("receiver_ms")):
+        parts = []
+        if d["gyro_ms"]:
+            parts.append(f"gyro {d['gyro_ms']} ms, accelerometer {d['accel_ms']} ms behind their stamps "
+                         f"({d['source']}): the attitude carried forward over it")
+        if d.get("receiver_ms"):
+            parts.append(f"receiver fixes {d['receiver_ms']} ms older than theirs ({d['receiver_source']})")
+        lines.append("  delays     " + "; ".join(parts))
     g = s.get("gnss")
     if g is not None:
         rate = f"{g['rate_hz']} Hz" if g["rate_hz"] is not None else "no rate"

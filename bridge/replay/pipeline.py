@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from bridge.declination import NO_DECLINATION, WMM_AT_FIX, first_place, given_declination, resolve_mode
 from bridge.errors import ConfigError, InputError
 from bridge.logs import gnss_messages, logscan, units
-from bridge.logs.imu_delay import ImuDelay, imu_delay
+from bridge.logs.delays import SensorDelays, sensor_delays
 from bridge.replay import stream as replay_stream
 from bridge.replay.chunks import Collected, Collector, Sink, close_all
 from bridge.replay.sink_thread import SinkThread
@@ -42,7 +42,7 @@ class _Prepared:
     params: EstimatorParams
     declination_deg: float
     declination_source: str
-    imu_delay: ImuDelay
+    delays: SensorDelays
 
 
 def _prepare(path: str, args: argparse.Namespace, cal: Calibration | None, progress, decide_bytes: int | None,
@@ -69,9 +69,10 @@ def _prepare(path: str, args: argparse.Namespace, cal: Calibration | None, progr
         declination_known = True
     params = EstimatorParams(mode=mode, literal_tuning=args.literal_tuning, use_mag=setup.use_mag,
                              declination_rad=math.radians(declination_deg), declination_known=declination_known)
-    delay = imu_delay(getattr(args, "imu_delay_ms", None), log.prefix.params, log.prefix.autopilots, setup.sysid)
+    delays = sensor_delays(getattr(args, "imu_delay_ms", None), getattr(args, "gnss_delay_ms", None),
+                           log.prefix.params, log.prefix.autopilots, setup.sysid)
     log.forget_prefix()
-    return _Prepared(log, setup, mode, scale, params, declination_deg, declination_source, delay)
+    return _Prepared(log, setup, mode, scale, params, declination_deg, declination_source, delays)
 
 
 def _halves(progress, second: bool, size: int):
@@ -113,7 +114,7 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
                                  chunk_bytes)
                 smoothing = SmootherFiles(first.mode, first.params.max_dt_s)
                 replay_stream.StreamReplay(first.log, first.setup, first.params, model, cal, first.scale, [],
-                                           record_to=smoothing, imu_delay=first.imu_delay).run()
+                                           record_to=smoothing, delays=first.delays).run()
                 del first  # the first pass's log and its read-ahead buffers, before the second pass
             smoothing.smooth()
             progress = _halves(progress, True, os.path.getsize(path))
@@ -121,7 +122,7 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
         log, setup, mode = prep.log, prep.setup, prep.mode
         declination_deg, declination_source = prep.declination_deg, prep.declination_source
         numbers = replay_stream.StreamReplay(log, setup, prep.params, model, cal, prep.scale, sinks,
-                                             smoothed_from=smoothing, imu_delay=prep.imu_delay).run()
+                                             smoothed_from=smoothing, delays=prep.delays).run()
         if numbers["samples_used"] == 0:
             raise InputError(f"{path}: no usable {setup.source.name.upper()} sample "
                              f"({numbers['rejected_saturated']} saturated, {numbers['rejected_non_finite']} "
@@ -162,8 +163,7 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
                          else ("used" if setup.use_mag else "not used")),
         "declination_deg": round(declination_deg, 4),
         "declination_source": declination_source,
-        "imu_delay": {"gyro_ms": round(prep.imu_delay.gyro_s * 1e3, 2),
-                      "accel_ms": round(prep.imu_delay.accel_s * 1e3, 2), "source": prep.imu_delay.source},
+        "delays": _delays(prep.delays, mode),
         "calibration": args.calib,
         "gnss": gnss,
         "smoothed": numbers["smoothed"],
@@ -172,6 +172,14 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
     })
     close_all(sinks, summary)
     return summary
+
+
+def _delays(d: SensorDelays, mode: str) -> dict:
+    """The summary's ``delays``: the IMU's, and the receiver's where aided mode reads its fixes."""
+    out = {"gyro_ms": round(d.gyro_s * 1e3, 2), "accel_ms": round(d.accel_s * 1e3, 2), "source": d.source}
+    if mode == "aided":
+        out.update(receiver_ms=round(d.receiver_s * 1e3, 2), receiver_source=d.receiver_source)
+    return out
 
 
 def replay_file(path: str, args: argparse.Namespace, cal: Calibration | None, progress=None,

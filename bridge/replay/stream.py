@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridge.logs import contents, imu_messages, logscan, timeline, timeline_batch, units
-from bridge.logs.imu_delay import NO_DELAY, ImuDelay
+from bridge.logs.delays import NO_DELAY, SensorDelays
 from bridge.logs.imu_messages import RawStream
 from bridge.logs.timeline import Verdict
 from bridge.replay import compare
@@ -202,16 +202,16 @@ class StreamReplay:
     ``--smooth`` (aided and fused modes; :mod:`bridge.replay.smoothing`): with ``record_to`` each
     run is recorded for the smoother; with ``smoothed_from`` (the smoothed records of the same
     log) every estimate carries its smoothed attitude and σ, and the summary their numbers.
-    ``imu_delay``: how late the IMU samples are (:mod:`bridge.logs.imu_delay`): the estimators
-    run on the IMU's own clock (fixes compared with the state that many µs after their sample
-    time), and every attitude they give, causal and smoothed, is carried forward to its stamp."""
+    ``delays``: how late the IMU samples and the receiver's fixes are (:mod:`bridge.logs.delays`):
+    the estimators run on the IMU's own clock (each fix compared with the state that saw its
+    instant), and every attitude they give, causal and smoothed, is carried forward to its stamp."""
 
     def __init__(self, log: logscan.StreamedLog, setup: Setup, params: EstimatorParams, model: GyroModel | None,
                  cal: Calibration | None, scale: units.RawScale, sinks: list[Sink], *,
                  record_to: SmootherFiles | None = None, smoothed_from: SmootherFiles | None = None,
-                 imu_delay: ImuDelay = NO_DELAY) -> None:
+                 delays: SensorDelays = NO_DELAY) -> None:
         self.log = log
-        self._imu_delay = imu_delay
+        self._delays = delays
         self._record_to = record_to
         self._smoothed_from = smoothed_from
         self.setup = setup
@@ -380,9 +380,9 @@ class StreamReplay:
         self._counts.add_intervals(steps)
         run.samples += t.size
         run.last_time_usec = int(t[-1])
-        delay = self._imu_delay
+        delay = self._delays
         if gnss is not None:
-            gnss = gnss.lagged(delay.accel_usec)
+            gnss = gnss.lagged(delay.fix_shift_usec)
         res = run.estimator.update_batch(t, gyro, accel, mag if self.params.use_mag else None, gnss)
         if self._record_to is not None:
             used_mag = mag if self.params.use_mag else np.zeros_like(mag)

@@ -18,14 +18,16 @@ turntable (a lab rig indoors, as in the paper: no sky, no fix); --no-gnss / --gn
 The log holds, from --sysid/--compid, in time order: HEARTBEAT at 1 Hz (quadrotor,
 ArduPilot; armed in flight), one PARAM_VALUE COMPASS_DEC (the simulated field's
 declination, rad; with --compass-autodec 0, and COMPASS_AUTODEC 1, as ArduPilot's defaults
-log it) and INS_GYRO_FILTER, INS_ACCEL_FILTER (the low-pass the IMU went through, Hz;
-0 with --ideal) after the first HEARTBEAT, with a receiver SYSTEM_TIME after every
+log it), INS_GYRO_FILTER, INS_ACCEL_FILTER (the low-pass the IMU went through, Hz;
+0 with --ideal) and, with a receiver, GPS1_DELAY_MS (its lag, ms) after the first
+HEARTBEAT, with a receiver SYSTEM_TIME after every
 HEARTBEAT (time_unix_usec 0 until the first fix has arrived, as ArduPilot before its clock
 is set), then per sample the IMU message (--imu: RAW_IMU filled as ArduPilot does, mG /
 mrad/s / mG; HIGHRES_IMU in SI with mag in gauss; SCALED_IMU) followed by
 HIL_STATE_QUATERNION with the true attitude, rates, position, velocity and specific force;
-each GPS_RAW_INT after the last IMU sample before its arrival, stamped (time_usec) with its
-sample time on the boot clock, as ArduPilot sends it, so it is late by the delay. Record
+each GPS_RAW_INT after the last IMU sample before its arrival, stamped (time_usec) as
+ArduPilot stamps it, when its driver had the fix: the sample time on the boot clock plus the
+receiver's lag (120 ms, GPS1_DELAY_MS), so the message arrives the rest of the delay later. Record
 times are a fixed epoch (2026-01-01 UTC) plus vehicle time (a fix: its arrival time), so a
 given command always writes the same bytes.
 
@@ -264,13 +266,17 @@ def _truth_messages(motion: Motion, home: Place = simulation.SITL_HOME) -> list[
     ]
 
 
-def _params(declination_rad: float, compass_autodec: bool, lowpass_hz: float) -> list[mav.MAVLink_message]:
+def _params(declination_rad: float, compass_autodec: bool, lowpass_hz: float,
+            gnss: GnssMeasurements | None) -> list[mav.MAVLink_message]:
     """PARAM_VALUE COMPASS_DEC (rad) alone, or COMPASS_DEC 0 and COMPASS_AUTODEC 1 (ArduPilot's
-    default); then INS_GYRO_FILTER and INS_ACCEL_FILTER, the low-pass the IMU went through (Hz, 0: none)."""
+    default); then INS_GYRO_FILTER and INS_ACCEL_FILTER, the low-pass the IMU went through (Hz, 0:
+    none); with a receiver GPS1_DELAY_MS, its lag (ms) behind the stamps of its GPS_RAW_INT."""
     values = ([("COMPASS_DEC", declination_rad, mav.MAV_PARAM_TYPE_REAL32)] if not compass_autodec else
               [("COMPASS_DEC", 0.0, mav.MAV_PARAM_TYPE_REAL32), ("COMPASS_AUTODEC", 1.0, mav.MAV_PARAM_TYPE_INT8)])
     values += [("INS_GYRO_FILTER", lowpass_hz, mav.MAV_PARAM_TYPE_INT16),
                ("INS_ACCEL_FILTER", lowpass_hz, mav.MAV_PARAM_TYPE_INT16)]
+    if gnss is not None:
+        values.append(("GPS1_DELAY_MS", round(gnss.params.receiver_lag_s() * 1e3), mav.MAV_PARAM_TYPE_INT16))
     return [mav.MAVLink_param_value_message(name.encode(), value, kind, len(values), k)
             for k, (name, value, kind) in enumerate(values)]
 
@@ -283,7 +289,8 @@ def _declination_rad(mag_b_gauss: np.ndarray, q_nb: np.ndarray) -> float:
 
 def gnss_messages(gnss: GnssMeasurements) -> list[mav.MAVLink_message]:
     """GPS_RAW_INT of every fix, filled as ArduPilot's AP_GPS::send_mavlink_gps_raw does:
-    ``time_usec`` the fix's sample time on the boot clock (whole ms), lat/lon degE7, alt mm MSL
+    ``time_usec`` when the driver had it on the boot clock (whole ms): the fix's sample time plus
+    the receiver's lag (:meth:`GnssReceiverParams.receiver_lag_s`), lat/lon degE7, alt mm MSL
     (and the same as ``alt_ellipsoid``: the simulated world has no geoid), eph/epv HDOP/VDOP
     ×100, ground speed cm/s, course over ground cdeg in 0..35999 (from the velocity, however
     slow), satellites, h_acc/v_acc mm and vel_acc mm/s (1σ), no heading accuracy or GPS yaw."""
@@ -298,11 +305,12 @@ def gnss_messages(gnss: GnssMeasurements) -> list[mav.MAVLink_message]:
     epv = np.clip(np.round(gnss.vdop * 100.0), 0, UINT16_MAX - 1).astype(np.int64).tolist()
     h_acc, v_acc, vel_acc = (np.round(a * 1000.0).astype(np.int64).tolist()
                              for a in (f.h_acc_m, f.v_acc_m, f.speed_acc_m_s))
+    stamp = ((f.t_usec + round(gnss.params.receiver_lag_s() * 1e6)) // 1000 * 1000).tolist()
     return [
         mav.MAVLink_gps_raw_int_message(
             t, fix, lat[i], lon[i], alt_mm[i], eph[i], epv[i], speed[i], cog[i], sats,
             alt_mm[i], h_acc[i], v_acc[i], vel_acc[i], 0, 0)
-        for i, (t, fix, sats) in enumerate(zip(f.t_usec.tolist(), f.fix_type.tolist(),
+        for i, (t, fix, sats) in enumerate(zip(stamp, f.fix_type.tolist(),
                                                gnss.satellites.tolist(), strict=True))
     ]
 
@@ -353,7 +361,7 @@ def write_tlog(
         mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
         _BASE_MODE | (mav.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0), 0,
         mav.MAV_STATE_ACTIVE if armed else mav.MAV_STATE_STANDBY, 3)
-    params = _params(_declination_rad(motion.mag_b_gauss, motion.q_nb), compass_autodec, meas.lowpass_hz)
+    params = _params(_declination_rad(motion.mag_b_gauss, motion.q_nb), compass_autodec, meas.lowpass_hz, gnss)
     codec = MavlinkCodec()
 
     def pack(msg: mav.MAVLink_message) -> bytes:

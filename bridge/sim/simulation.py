@@ -756,6 +756,7 @@ def measure(motion: Motion, model: ImuErrorModel, seed: int) -> ImuMeasurements:
 
 
 # --------------------------------------------------------------------------- GNSS receiver
+RECEIVER_LAG_S = 0.12  # a u-blox M8 and later, as ArduPilot's driver takes it (AP_GPS_UBLOX get_lag)
 _GNSS_SPAWN_KEY = 0x474E5353  # "GNSS": the receiver's noise, independent of measure()'s streams
 
 
@@ -768,9 +769,13 @@ class GnssReceiverParams:
     * ``rate_hz``: fixes per second (5, a u-blox M8/M9 as ArduPilot configures it).
     * ``delay_s``, ``delay_jitter_s``: a fix's message arrives ``delay_s`` ± ``jitter`` (uniform)
       after its sample time (the receiver computes, then sends at 115200 baud, then the
-      autopilot's driver parses it: 0.1–0.3 s; ArduPilot's GPS_DELAY_MS default for a u-blox is
-      120 ms, the telemetry link adds more). Jitter at most the delay and below half a period,
-      so fixes never arrive before they are measured nor out of order.
+      autopilot's driver parses it: 0.1–0.3 s; the telemetry link adds more). Jitter at most the
+      delay and below half a period, so fixes never arrive before they are measured nor out of
+      order.
+    * :meth:`receiver_lag_s`: of that delay, the part before the autopilot's driver has the fix:
+      ArduPilot stamps its GPS_RAW_INT with that moment, not the sample time, and its EKF takes
+      the fix as 120 ms older for a u-blox M8 and later (AP_GPS_UBLOX ``get_lag``): 120 ms, or
+      less when the whole delay (less its jitter) is shorter.
 
     Errors (position in the local NED frame, m; velocity m/s):
 
@@ -803,6 +808,10 @@ class GnssReceiverParams:
     satellites: int = 16
     hdop: float = 0.8
     vdop: float = 1.3
+
+    def receiver_lag_s(self) -> float:
+        """From a fix's sample time to the autopilot's driver having it (see the class docstring)."""
+        return min(RECEIVER_LAG_S, self.delay_s - self.delay_jitter_s)
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.rate_hz) and 0.0 < self.rate_hz <= 100.0):

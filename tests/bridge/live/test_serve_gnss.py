@@ -95,10 +95,10 @@ def test_serve_asks_for_gps_raw_int_at_5_hz_and_system_time_at_1_hz_and_keeps_it
         assert (gps[0].param2, st[0].param2) == (200_000, 1_000_000)
         assert {(m.get_srcSystem(), m.get_srcComponent(), m.target_system, m.target_component)
                 for m in gps + st} == {(1, 200, 1, 1)}
-        # the declination's parameters, each switch before its value; an ArduPilot's IMU low-pass
-        params = await vehicle.wait_for(lambda m: m.get_type() == "PARAM_REQUEST_READ", count=6)
+        # the declination's parameters, each switch before its value; an ArduPilot's IMU low-pass and GPS lag
+        params = await vehicle.wait_for(lambda m: m.get_type() == "PARAM_REQUEST_READ", count=8)
         assert [m.param_id for m in params] == ["COMPASS_AUTODEC", "COMPASS_DEC", "EKF2_DECL_TYPE", "EKF2_MAG_DECL",
-                                                "INS_GYRO_FILTER", "INS_ACCEL_FILTER"]
+                                                "INS_GYRO_FILTER", "INS_ACCEL_FILTER", "GPS1_DELAY_MS", "GPS_DELAY_MS"]
         # QGroundControl asks ArduPilot for EXTENDED_STATUS (GPS_RAW_INT's stream) at 2 Hz: ours follows it.
         gcs.remote = service.gcs[0].local_address
         n_before = len(vehicle.received)
@@ -187,10 +187,11 @@ def test_each_fix_goes_to_the_estimator_with_the_next_imu_sample(recording) -> N
     fed = {k: g for k, (_, g) in enumerate(first.calls) if g is not None}
     assert sorted(fed) == [51, 101, 201]  # each with the sample after it arrived; no array for the others
     assert [c[0] for c in first.calls] == t
-    # An ArduPilot that sends no INS_GYRO_FILTER: its IMU is late by its default 20 Hz low-pass, and
-    # each fix is compared with the state that saw its instant (bridge.logs.imu_delay).
-    lag = v.imu_delay.accel_usec
-    assert lag == 11254 and "default" in v.imu_delay.source
+    # An ArduPilot that sends no INS_GYRO_FILTER or GPS1_DELAY_MS: its IMU is late by its default
+    # 20 Hz low-pass, its fixes older than their stamps by its u-blox driver's 120 ms; each fix is
+    # compared with the state that saw its instant (bridge.logs.delays).
+    lag = v.delays.fix_shift_usec
+    assert lag == 11254 - 120_000 and "default" in v.delays.source and "u-blox" in v.delays.receiver_source
     g = fed[51]
     assert len(g) == 1 and int(g.t_arrival_usec[0]) == t[50] and int(g.t_usec[0]) == t[50] - 200_000 + lag
     assert int(g.receiver[0]) == 0 and int(g.utc_usec[0]) == UNIX_AT_BOOT_USEC + t[50] - 200_000  # SYSTEM_TIME
@@ -412,16 +413,17 @@ def test_a_played_tlog_with_a_receiver_runs_as_replay_decides(tmp_path) -> None:
     assert first_fix_ms < 2_000 < t_ms[-1]  # the receiver was on all along
 
 
-def test_the_imu_delay_follows_the_autopilots_low_pass_and_the_flag() -> None:
-    """An ArduPilot that answers INS_GYRO_FILTER 40 Hz: its IMU is half as late as the default's;
-    --imu-delay-ms wins (and nothing is asked)."""
+def test_the_delays_follow_the_autopilots_parameters_and_the_flags() -> None:
+    """An ArduPilot that answers INS_GYRO_FILTER 40 Hz and GPS1_DELAY_MS 80: its IMU is half as late
+    as the default's, its fixes 80 ms old; the flags win (and nothing is asked)."""
     async def one(**cfg) -> tuple[serve.Vehicle, list]:
         service, vehicle, gcs = await start_service(imu="raw_imu", **cfg)
         ap = Autopilot(vehicle)
 
         def answer(m: mav.MAVLink_message) -> None:  # INS_ACCEL_FILTER unanswered: its default stays
-            if m.get_type() == "PARAM_REQUEST_READ" and m.param_id == "INS_GYRO_FILTER":
-                ap.send(mav.MAVLink_param_value_message(b"INS_GYRO_FILTER", 40.0, 4, 2, 0))
+            values = {"INS_GYRO_FILTER": 40.0, "GPS1_DELAY_MS": 80.0}
+            if m.get_type() == "PARAM_REQUEST_READ" and m.param_id in values:
+                ap.send(mav.MAVLink_param_value_message(m.param_id.encode(), values[m.param_id], 4, 2, 0))
 
         vehicle.on_message(answer)
         ap.heartbeat()
@@ -437,8 +439,10 @@ def test_the_imu_delay_follows_the_autopilots_low_pass_and_the_flag() -> None:
         return service.vehicles[1], asked
 
     v, asked = run(one())
-    assert "INS_GYRO_FILTER" in asked
-    assert v.imu_delay.gyro_s == pytest.approx(latency.butterworth_delay_s(40.0))
-    assert v.imu_delay.accel_s == pytest.approx(latency.butterworth_delay_s(20.0))  # INS_ACCEL_FILTER: the default
-    v, asked = run(one(imu_delay_ms=5.0))
-    assert "INS_GYRO_FILTER" not in asked and v.imu_delay.gyro_s == pytest.approx(0.005)
+    assert {"INS_GYRO_FILTER", "INS_ACCEL_FILTER", "GPS1_DELAY_MS", "GPS_DELAY_MS"} <= set(asked)
+    assert v.delays.gyro_s == pytest.approx(latency.butterworth_delay_s(40.0))
+    assert v.delays.accel_s == pytest.approx(latency.butterworth_delay_s(20.0))  # INS_ACCEL_FILTER: the default
+    assert v.delays.receiver_s == pytest.approx(0.080)
+    v, asked = run(one(imu_delay_ms=5.0, gnss_delay_ms=0.0))
+    assert not {"INS_GYRO_FILTER", "GPS1_DELAY_MS"} & set(asked)
+    assert v.delays.gyro_s == pytest.approx(0.005) and v.delays.receiver_s == 0.0

@@ -18,7 +18,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 from bridge.live.transports import TcpClient, TcpServer, UdpIn, UdpOut
 from bridge.logs import imu_messages
 from bridge.logs.contents import AUTOPILOT_ARDUPILOT
-from bridge.logs.imu_delay import imu_delay
+from bridge.logs.delays import sensor_delays
 from estimator import latency
 from estimator.attitude import EstimatorParams, estimate_batch
 from tests.bridge.live.test_serve_peers import (
@@ -43,7 +43,7 @@ def batch_estimate(msgs: list[mav.MAVLink_message]) -> np.ndarray:
     stream = imu_messages.RawStream(1, RAW, [r[0] for r in rows], [r[1] for r in rows], list(range(len(rows))))
     s = imu_messages.to_si(stream)
     res = estimate_batch(s.t_usec, s.gyro_rad_s, s.accel_m_s2, s.mag_gauss, EstimatorParams())
-    delay = imu_delay(None, {}, {1: (AUTOPILOT_ARDUPILOT, mav.MAV_TYPE_QUADROTOR)}, 1)
+    delay = sensor_delays(None, None, {}, {1: (AUTOPILOT_ARDUPILOT, mav.MAV_TYPE_QUADROTOR)}, 1)
     assert delay.gyro_s > 0.0
     return latency.advance(res.q_nb, res.rate_rad_s, delay.gyro_s)
 
@@ -294,9 +294,10 @@ def test_a_ground_stations_low_stream_request_is_followed_by_ours() -> None:
         n_before = len(vehicle.received)
         gcs.send(mav.MAVLink_request_data_stream_message(1, 1, 1, 2, 1))  # QGroundControl: raw sensors at 2 Hz
         await vehicle.wait_for(imu_smi, count=2)
-        tail = [(m.get_type(), m.get_srcSystem(), m.get_srcComponent()) for m in vehicle.received[n_before:]]
+        later = [m for m in vehicle.received[n_before:] if m.get_type() != "PARAM_REQUEST_READ"]  # the delays'
+        tail = [(m.get_type(), m.get_srcSystem(), m.get_srcComponent()) for m in later]
         assert tail[:2] == [("REQUEST_DATA_STREAM", 255, 190), ("COMMAND_LONG", 1, 200)]
-        smi = vehicle.received[n_before + 1]
+        smi = later[1]
         assert (smi.param1, smi.param2, smi.target_system, smi.target_component) == (27, 10_000, 1, 1)
         gcs.send(mav.MAVLink_request_data_stream_message(1, 1, 1, 200, 1))  # raising it: left alone
         await vehicle.wait_for(lambda m: m.get_type() == "REQUEST_DATA_STREAM" and m.req_message_rate == 200)

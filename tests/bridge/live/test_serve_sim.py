@@ -84,8 +84,8 @@ def test_live_vehicle_sends_each_fix_when_it_arrives_and_system_time() -> None:
     gps = [m for m in out if m.get_type() == "GPS_RAW_INT"]
     assert abs(len(gps) - 150) <= 3 and v.stats.fixes_sent == len(gps) == len(v.gnss.t_usec)
     assert set(np.diff([m.time_usec for m in gps]).tolist()) == {200_000}
-    lag_s = (np.array(sent_at) - [m.time_usec for m in gps]) * 1e-6
-    assert lag_s.min() >= 0.18 and lag_s.max() <= 0.22 + 0.01  # with the first sensor sample after it arrived
+    lag_s = (np.array(sent_at) - [m.time_usec for m in gps]) * 1e-6  # stamped 0.12 s after its sample (the driver)
+    assert lag_s.min() >= 0.06 and lag_s.max() <= 0.10 + 0.01  # with the first sensor sample after it arrived
     sys_time = [m for m in out if m.get_type() == "SYSTEM_TIME"]
     assert len(sys_time) == 30 and sys_time[0].time_unix_usec == 0  # before the first fix: no clock yet
     assert all(m.time_unix_usec == sim.EPOCH_USEC + m.time_boot_ms * 1000 for m in sys_time[1:])

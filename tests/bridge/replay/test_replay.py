@@ -168,7 +168,7 @@ def test_annotated_tlog_holds_the_input_and_our_attitude_after_each_sample(fligh
 SUMMARY_KEYS = {"input", "mode", "imu", "sysid", "records", "bytes_skipped", "bad_frames", "truncated_tail",
                 "samples_read", "samples_used", "rate_hz", "duration_s", "rejected_saturated",
                 "rejected_non_finite", "duplicates", "reordered", "resets", "gaps", "longest_gap_s",
-                "magnetometer", "declination_deg", "declination_source", "imu_delay", "calibration", "runs",
+                "magnetometer", "declination_deg", "declination_source", "delays", "calibration", "runs",
                 "compare"}
 
 

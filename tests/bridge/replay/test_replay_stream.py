@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from bridge import cli
 from bridge.logs import logscan
-from bridge.logs.imu_delay import imu_delay
+from bridge.logs.delays import sensor_delays
 from bridge.replay import compare, pipeline
 from bridge.replay.stream import Intervals
 from estimator import latency
@@ -40,7 +40,7 @@ def whole_log(path: Path, mode: str) -> tuple[np.ndarray, dict]:
     params = EstimatorParams(mode=mode, use_mag=s.has_mag, declination_rad=decl)
     rec = np.asarray(vi.stream.record_index)
     t_all = s.t_usec
-    delay_s = imu_delay(None, log.params, log.autopilots, vi.sysid).gyro_s
+    delay_s = sensor_delays(None, None, log.params, log.autopilots, vi.sysid).gyro_s
     assert delay_s > 0.0  # the sample is an ArduPilot vehicle's: its IMU is low-passed
     q_parts, t_parts, aligned_parts, rec_first = [], [], [], []
     for run in vi.runs:

@@ -229,7 +229,7 @@ def test_csv_is_savetxt_of_the_table_however_cut(tmp_path: Path, flight) -> None
     expected.write(outputs.CSV_HEADER + "\n")
     np.savetxt(expected, table, fmt=outputs.CSV_FORMAT, delimiter=",")
     expected = expected.getvalue().encode()
-    for k, bounds in enumerate(splits(6422)):
+    for k, bounds in enumerate(splits(6423)):
         out = tmp_path / f"{k}.csv"
         feed(outputs.CsvSink(out), info, cut(est, refs, bounds))
         assert out.read_bytes() == expected, bounds
@@ -281,7 +281,7 @@ def test_annotated_tlog_rejects_samples_beyond_the_input(tmp_path: Path, flight)
     late = EstimateChunk(**{**late.__dict__, "record_index": late.record_index + 10_000})
     sink = outputs.AnnotatedTlogSink(tmp_path / "out.tlog")
     sink.start(info)
-    with pytest.raises(MavattError, match=r"^cannot write .*out\.tlog: .* ends at record 6422"):
+    with pytest.raises(MavattError, match=r"^cannot write .*out\.tlog: .* ends at record 6423"):
         sink.estimates(late)
     sink.close(None)
     assert not (tmp_path / "out.tlog").exists()
@@ -363,7 +363,7 @@ def test_mcap_is_the_recorders_messages_however_cut(tmp_path: Path, flight, monk
     expected = mcap_messages(ref)
     assert len(expected["/imu"]) == len(est) and len(expected["/vehicle/attitude"]) == 1500
     first = None
-    for k, bounds in enumerate(splits(6422)[:3]):
+    for k, bounds in enumerate(splits(6423)[:3]):
         monkeypatch.setattr(mcap_out, "FORMAT_BLOCK", [8192, 257, 40][k])  # formatted in blocks
         out = tmp_path / f"{k}.mcap"
         sink = McapSink(out)
@@ -413,7 +413,7 @@ def test_aided_mcap_is_the_recorders_messages_however_cut(tmp_path: Path, flight
     n_fix = int((est.gnss_verdict >= 0).sum())
     assert len(expected["/gnss"]) == n_fix > 50
     first = None
-    for k, bounds in enumerate(splits(6422)[:3]):
+    for k, bounds in enumerate(splits(6423)[:3]):
         monkeypatch.setattr(mcap_out, "FORMAT_BLOCK", [8192, 257, 40][k])
         out = tmp_path / f"{k}.mcap"
         sink = McapSink(out)
@@ -456,7 +456,7 @@ def test_plot_sink_writes_a_png(tmp_path: Path, flight, monkeypatch) -> None:
     info, est, refs = flight
     png = tmp_path / "replay.png"
     sink = plotting.PlotSink(png)
-    feed(sink, info, cut(est, refs, splits(6422)[2]))
+    feed(sink, info, cut(est, refs, splits(6423)[2]))
     assert sink._samples.step > 1 and sink._samples.columns()[0].size <= 300
     data = png.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
@@ -477,7 +477,7 @@ def test_plot_sink_draws_the_aided_panels(tmp_path: Path, flight, monkeypatch) -
 
     monkeypatch.setattr(plotting, "draw", spy)
     png = tmp_path / "aided.png"
-    feed(plotting.PlotSink(png), info, cut(est, refs, splits(6422)[1]))
+    feed(plotting.PlotSink(png), info, cut(est, refs, splits(6423)[1]))
     t_nav, vel, ba, status = drawn["nav"]
     assert t_nav.size == len(est) and np.isnan(vel[0]).all() and np.isfinite(vel[-1]).all()
     np.testing.assert_array_equal(status, est.aided_status)

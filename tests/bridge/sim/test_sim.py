@@ -69,12 +69,12 @@ def test_raw_imu_tlog_holds_the_expected_messages_in_order(tmp_path: Path,
     counts = Counter(msg.get_type() for _, msg in records)
     n_fixes = len(sim.gnss_for(args, sim.motion_for(args)))
     assert 14 <= n_fixes <= 17  # 5 Hz over 3.5 s, less the first phase and the last delay
-    assert counts == {"HEARTBEAT": 4, "PARAM_VALUE": 3, "SYSTEM_TIME": 4, "RAW_IMU": 175,
+    assert counts == {"HEARTBEAT": 4, "PARAM_VALUE": 4, "SYSTEM_TIME": 4, "RAW_IMU": 175,
                       "HIL_STATE_QUATERNION": 175, "GPS_RAW_INT": n_fixes}
     times = [t for t, _ in records]
     assert times == sorted(times)
     kinds = [msg.get_type() for _, msg in records]
-    assert kinds[:7] == ["HEARTBEAT", *["PARAM_VALUE"] * 3, "SYSTEM_TIME", "RAW_IMU", "HIL_STATE_QUATERNION"]
+    assert kinds[:8] == ["HEARTBEAT", *["PARAM_VALUE"] * 4, "SYSTEM_TIME", "RAW_IMU", "HIL_STATE_QUATERNION"]
     samples = [(t, m) for t, m in records if m.get_type() in ("RAW_IMU", "HIL_STATE_QUATERNION")]
     for (t_imu, imu), (t_truth, truth) in zip(samples[::2], samples[1::2], strict=True):
         assert imu.get_type() == "RAW_IMU" and truth.get_type() == "HIL_STATE_QUATERNION"
@@ -84,10 +84,11 @@ def test_raw_imu_tlog_holds_the_expected_messages_in_order(tmp_path: Path,
     assert all(h.type == 2 and h.autopilot == 3 and h.base_mode & 128 for h in heartbeats)
     # The declination parameter is the simulated field's: the WMM's at SITL's home on 2026-01-01.
     params = {m.param_id: m for _, m in records if m.get_type() == "PARAM_VALUE"}
-    assert list(params) == ["COMPASS_DEC", "INS_GYRO_FILTER", "INS_ACCEL_FILTER"]
-    assert [(m.param_count, m.param_index) for m in params.values()] == [(3, 0), (3, 1), (3, 2)]
-    # the low-pass the simulated IMU went through (MPU-9250 model: ArduPilot's 20 Hz)
+    assert list(params) == ["COMPASS_DEC", "INS_GYRO_FILTER", "INS_ACCEL_FILTER", "GPS1_DELAY_MS"]
+    assert [(m.param_count, m.param_index) for m in params.values()] == [(4, k) for k in range(4)]
+    # the low-pass the simulated IMU went through (MPU-9250 model: ArduPilot's 20 Hz); the receiver's lag
     assert params["INS_GYRO_FILTER"].param_value == params["INS_ACCEL_FILTER"].param_value == 20.0
+    assert params["GPS1_DELAY_MS"].param_value == 120.0
     param = params["COMPASS_DEC"]
     assert np.degrees(param.param_value) == pytest.approx(simulation.earth_field_at().declination_deg, abs=1e-4)
     assert np.degrees(param.param_value) == pytest.approx(12.672, abs=1e-3)
@@ -160,7 +161,7 @@ def test_pymavlink_reads_the_log(tmp_path: Path) -> None:
     counts: Counter[str] = Counter()
     while (msg := conn.recv_match()) is not None:
         counts[msg.get_type()] += 1
-    assert counts == {"HEARTBEAT": 3, "PARAM_VALUE": 3, "SYSTEM_TIME": 3, "RAW_IMU": 100,
+    assert counts == {"HEARTBEAT": 3, "PARAM_VALUE": 4, "SYSTEM_TIME": 3, "RAW_IMU": 100,
                       "HIL_STATE_QUATERNION": 100, "GPS_RAW_INT": counts["GPS_RAW_INT"]}
     assert 10 <= counts["GPS_RAW_INT"] <= 12  # at rest with a fix: 5 Hz over 2.5 s
 
@@ -282,7 +283,8 @@ def test_flight_tlog_has_gps_raw_int_at_5_hz_late_by_the_delay(flight_log: tuple
     assert all(m.fix_type >= 3 and m.satellites_visible >= 6 for m in gps)
     t_gps = np.array([m.time_usec for m in gps])
     assert set(np.diff(t_gps).tolist()) == {200_000}  # ArduPilot's boot-clock fix times, whole ms
-    # Each fix follows the IMU sample of its arrival: 0.2 s ± 20 ms after its own time (less < one 5 ms IMU period).
+    # Stamped as ArduPilot stamps it, when its driver had the fix (120 ms after its sample); it follows the
+    # IMU sample of its arrival, 0.2 s ± 20 ms after its sample (less < one 5 ms IMU period): 80 ms after its stamp.
     lag_us = []
     last_imu = None
     for m in msgs:
@@ -291,8 +293,8 @@ def test_flight_tlog_has_gps_raw_int_at_5_hz_late_by_the_delay(flight_log: tuple
         elif m.get_type() == "GPS_RAW_INT":
             lag_us.append(last_imu - m.time_usec)
     lag_s = np.array(lag_us) * 1e-6
-    assert lag_s.min() >= 0.18 - 0.005 and lag_s.max() <= 0.22
-    assert abs(lag_s.mean() - 0.2 + 0.0025) < 0.004  # the IMU sample before the arrival: 2.5 ms earlier on average
+    assert lag_s.min() >= 0.06 - 0.005 and lag_s.max() <= 0.10
+    assert abs(lag_s.mean() - 0.08 + 0.0025) < 0.004  # the IMU sample before the arrival: 2.5 ms earlier on average
     # The record's own time is the arrival, between its neighbours'.
     records = read(path)
     fix_records = [(t, m) for t, m in records if m.get_type() == "GPS_RAW_INT"]
@@ -300,7 +302,7 @@ def test_flight_tlog_has_gps_raw_int_at_5_hz_late_by_the_delay(flight_log: tuple
     np.testing.assert_array_equal([t for t, _ in fix_records], sim.EPOCH_USEC + g.arrival_usec)
     # The fields are the receiver's fixes in MAVLink units.
     f = g.fixes
-    np.testing.assert_array_equal(t_gps, f.t_usec)
+    np.testing.assert_array_equal(t_gps, f.t_usec + 120_000)
     np.testing.assert_array_equal([m.lat for m in gps], np.round(f.lat_deg * 1e7))
     np.testing.assert_array_equal([m.lon for m in gps], np.round(f.lon_deg * 1e7))
     np.testing.assert_array_equal([m.alt for m in gps], np.round(f.alt_m * 1e3))
@@ -316,8 +318,9 @@ def test_flight_tlog_has_gps_raw_int_at_5_hz_late_by_the_delay(flight_log: tuple
 
 
 def test_flight_tlog_fixes_follow_the_true_track(flight_log: tuple[Path, argparse.Namespace]) -> None:
-    """GPS_RAW_INT against HIL_STATE_QUATERNION at the fix's sample time: within the error model
-    (σ 0.61 m horizontal, 1.22 m vertical, 0.07 m/s per axis; 6σ)."""
+    """GPS_RAW_INT against HIL_STATE_QUATERNION at the fix's sample time (its stamp less the
+    receiver's lag, GPS1_DELAY_MS): within the error model (σ 0.61 m horizontal, 1.22 m vertical,
+    0.07 m/s per axis; 6σ)."""
     path, _ = flight_log
     msgs = pymavlink_messages(path)
     truth = [m for m in msgs if m.get_type() == "HIL_STATE_QUATERNION"]
@@ -330,7 +333,7 @@ def test_flight_tlog_fixes_follow_the_true_track(flight_log: tuple[Path, argpars
 
     # The truth at the fix's sample time, between two 5 ms samples (< 8 m/s: 2 cm at most).
     t_truth = np.array([m.time_usec for m in truth], dtype=float)
-    t_fix = np.array([m.time_usec for m in gps], dtype=float)
+    t_fix = np.array([m.time_usec for m in gps], dtype=float) - 120_000
     truth_ned, truth_vel = ned(truth), np.array([[m.vx, m.vy] for m in truth]) / 100.0
     true_ned = np.stack([np.interp(t_fix, t_truth, truth_ned[:, j]) for j in range(3)], axis=1)
     true_vel = np.stack([np.interp(t_fix, t_truth, truth_vel[:, j]) for j in range(2)], axis=1)
@@ -407,7 +410,10 @@ def test_gnss_rate_and_delay_flags(tmp_path: Path, capsys: pytest.CaptureFixture
             lag.append(last_imu - m.time_usec)
             times.append(m.time_usec)
     assert 18 <= len(times) <= 20 and set(np.diff(times).tolist()) == {500_000}
-    assert min(lag) >= 80_000 - 10_000 and max(lag) <= 120_000  # 0.1 s ± 20 ms, less an IMU period
+    # 0.1 s ± 20 ms after the sample, less an IMU period; stamped 80 ms after it (the delay less its jitter)
+    assert min(lag) >= 20_000 - 30_000 and max(lag) <= 40_000
+    delay = next(m for m in pymavlink_messages(path) if m.get_type() == "PARAM_VALUE" and m.param_id == "GPS1_DELAY_MS")
+    assert delay.param_value == 80.0
 
 
 def test_write_tlog_without_a_receiver_is_unchanged_and_checks_its_receiver(tmp_path: Path) -> None:
@@ -437,14 +443,15 @@ def test_help_documents_the_gnss_flags() -> None:
 
 def test_the_log_readers_see_the_simulated_fixes(flight_log: tuple[Path, argparse.Namespace]) -> None:
     """bridge.logs.logscan reads back the receiver's fixes (GnssFixes) up to MAVLink's rounding: the
-    same sample and arrival times, degE7, mm, cm/s; dated through SYSTEM_TIME once it is."""
+    same arrival times, degE7, mm, cm/s; stamped, and dated through SYSTEM_TIME once it is, 120 ms
+    after the sample time (the receiver's lag: the replay takes it off, bridge.logs.delays)."""
     from bridge.logs import logscan
 
     path, args = flight_log
     want = sim.gnss_for(args, sim.motion_for(args)).fixes
     got = logscan.scan(path).gnss[1]
     assert len(got) == len(want)
-    np.testing.assert_array_equal(got.t_usec, want.t_usec)
+    np.testing.assert_array_equal(got.t_usec, want.t_usec + 120_000)
     np.testing.assert_array_equal(got.t_arrival_usec, want.t_arrival_usec)
     np.testing.assert_array_equal(got.fix_type, want.fix_type)
     np.testing.assert_allclose(got.lat_deg, want.lat_deg, atol=0.6e-7)
@@ -454,7 +461,7 @@ def test_the_log_readers_see_the_simulated_fixes(flight_log: tuple[Path, argpars
     np.testing.assert_allclose(got.h_acc_m, want.h_acc_m, atol=0.6e-3)
     dated = got.utc_usec != 0
     assert dated.sum() >= len(got) - 5  # the first fixes come before the first dated SYSTEM_TIME
-    np.testing.assert_array_equal(got.utc_usec[dated], want.utc_usec[dated])
+    np.testing.assert_array_equal(got.utc_usec[dated], want.utc_usec[dated] + 120_000)
 
 
 def test_compass_autodec_leaves_the_declination_to_the_wmm_at_the_fix(tmp_path: Path,
@@ -465,9 +472,9 @@ def test_compass_autodec_leaves_the_declination_to_the_wmm_at_the_fix(tmp_path: 
     path, _ = write(tmp_path, "--scenario", "stationary", "--duration", "12", "--rate-hz", "50",
                     "--compass-autodec")
     params = {m.param_id: m for _, m in read(path) if m.get_type() == "PARAM_VALUE"}
-    assert set(params) == {"COMPASS_DEC", "COMPASS_AUTODEC", "INS_GYRO_FILTER", "INS_ACCEL_FILTER"}
+    assert set(params) == {"COMPASS_DEC", "COMPASS_AUTODEC", "INS_GYRO_FILTER", "INS_ACCEL_FILTER", "GPS1_DELAY_MS"}
     assert params["COMPASS_DEC"].param_value == 0.0 and params["COMPASS_AUTODEC"].param_value == 1.0
-    assert {(m.param_count, m.param_index) for m in params.values()} == {(4, 0), (4, 1), (4, 2), (4, 3)}
+    assert {(m.param_count, m.param_index) for m in params.values()} == {(5, k) for k in range(5)}
     summary = tmp_path / "s.json"
     capsys.readouterr()
     assert cli_main(["replay", str(path), "--summary-json", str(summary), "--no-progress"]) == 0

@@ -1,5 +1,5 @@
-"""How late a log's IMU is (bridge.logs.imu_delay): the rules, the autopilot from the log's
-HEARTBEAT, and the replay that compensates it against the simulator's truth."""
+"""How late a log's IMU and fixes are (bridge.logs.delays): the rules, the autopilot from the
+log's HEARTBEAT, and the replay that compensates them against the simulator's truth."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from bridge.errors import ConfigError
 from bridge.logs import logscan
 from bridge.logs.codec import MavlinkCodec
 from bridge.logs.contents import AUTOPILOT_ARDUPILOT, AUTOPILOT_PX4
-from bridge.logs.imu_delay import imu_delay
+from bridge.logs.delays import sensor_delays
 from bridge.logs.tlog import TlogWriter
 from tests.bridge.replay_helpers import main_quiet
 
@@ -25,31 +25,45 @@ BUTTERWORTH_20_HZ_S = math.sqrt(2) / (2 * math.pi * 20.0)
 
 
 def test_the_logged_cutoffs_decide():
-    d = imu_delay(None, {(1, "INS_GYRO_FILTER"): 40.0, (1, "INS_ACCEL_FILTER"): 10.0}, {}, 1)
+    d = sensor_delays(None, None, {(1, "INS_GYRO_FILTER"): 40.0, (1, "INS_ACCEL_FILTER"): 10.0}, {}, 1)
     assert d.gyro_s == pytest.approx(BUTTERWORTH_20_HZ_S / 2) and d.accel_s == pytest.approx(BUTTERWORTH_20_HZ_S * 2)
     assert d.source == "INS_GYRO_FILTER 40 Hz"
-    off = imu_delay(None, {(1, "INS_GYRO_FILTER"): 0.0, (1, "INS_ACCEL_FILTER"): 0.0}, ARDUCOPTER, 1)
+    off = sensor_delays(None, None, {(1, "INS_GYRO_FILTER"): 0.0, (1, "INS_ACCEL_FILTER"): 0.0}, ARDUCOPTER, 1)
     assert off.gyro_s == off.accel_s == 0.0  # ArduPilot's 0: no filter
-    assert imu_delay(None, {(2, "INS_GYRO_FILTER"): 40.0}, {}, 1).gyro_s == 0.0  # another system's
+    assert sensor_delays(None, None, {(2, "INS_GYRO_FILTER"): 40.0}, {}, 1).gyro_s == 0.0  # another system's
 
 
 def test_an_ardupilot_without_them_has_its_defaults_by_vehicle():
-    copter = imu_delay(None, {}, ARDUCOPTER, 1)
+    copter = sensor_delays(None, None, {}, ARDUCOPTER, 1)
     assert copter.gyro_s == pytest.approx(BUTTERWORTH_20_HZ_S) and copter.accel_s == pytest.approx(BUTTERWORTH_20_HZ_S)
-    assert "default" in copter.source and copter.accel_usec == 11254
-    rover = imu_delay(None, {}, {1: (AUTOPILOT_ARDUPILOT, mav.MAV_TYPE_GROUND_ROVER)}, 1)
+    assert "default" in copter.source and copter.fix_shift_usec == 11254 - 120_000
+    rover = sensor_delays(None, None, {}, {1: (AUTOPILOT_ARDUPILOT, mav.MAV_TYPE_GROUND_ROVER)}, 1)
     assert rover.gyro_s == pytest.approx(BUTTERWORTH_20_HZ_S * 5)  # 4 Hz
     assert rover.accel_s == pytest.approx(BUTTERWORTH_20_HZ_S * 2)  # 10 Hz
 
 
 def test_px4_and_unknown_sources_are_taken_as_unfiltered_and_the_flag_wins():
-    assert imu_delay(None, {}, {1: (AUTOPILOT_PX4, 0)}, 1).gyro_s == 0.0
-    assert imu_delay(None, {}, {}, 1).source == "none"
-    d = imu_delay(7.5, {(1, "INS_GYRO_FILTER"): 20.0}, ARDUCOPTER, 1)
+    assert sensor_delays(None, None, {}, {1: (AUTOPILOT_PX4, 0)}, 1).gyro_s == 0.0
+    assert sensor_delays(None, None, {}, {}, 1).source == "none"
+    d = sensor_delays(7.5, 30.0, {(1, "INS_GYRO_FILTER"): 20.0, (1, "GPS1_DELAY_MS"): 200.0}, ARDUCOPTER, 1)
     assert d.gyro_s == d.accel_s == pytest.approx(0.0075) and d.source == "--imu-delay-ms"
+    assert d.receiver_s == pytest.approx(0.030) and d.receiver_source == "--gnss-delay-ms"
     for bad in (-1.0, math.nan, 501.0):
         with pytest.raises(ConfigError, match="--imu-delay-ms"):
-            imu_delay(bad, {}, {}, 1)
+            sensor_delays(bad, None, {}, {}, 1)
+        with pytest.raises(ConfigError, match="--gnss-delay-ms"):
+            sensor_delays(None, bad, {}, {}, 1)
+
+
+def test_an_ardupilots_fixes_are_older_than_their_stamps():
+    """Stamped when the driver has them: GPS1_DELAY_MS (or GPS_DELAY_MS) when set, else 120 ms;
+    the fix moves by the accelerometer's delay less that lag onto the IMU's clock."""
+    default = sensor_delays(None, None, {(1, "GPS1_DELAY_MS"): 0.0}, ARDUCOPTER, 1)  # 0: the driver's own
+    assert default.receiver_s == pytest.approx(0.120) and "u-blox" in default.receiver_source
+    assert default.fix_shift_usec == 11254 - 120_000
+    older = sensor_delays(None, None, {(1, "GPS_DELAY_MS"): 220.0}, ARDUCOPTER, 1)
+    assert older.receiver_s == pytest.approx(0.220) and older.receiver_source == "GPS_DELAY_MS 220 ms"
+    assert sensor_delays(None, None, {}, {1: (AUTOPILOT_PX4, 0)}, 1).receiver_s == 0.0  # the ULog reader's job
 
 
 def test_the_autopilot_is_the_flight_controllers_heartbeat_in_both_scans(tmp_path: Path):
@@ -68,19 +82,21 @@ def test_the_autopilot_is_the_flight_controllers_heartbeat_in_both_scans(tmp_pat
 
 
 def test_replay_compensates_the_delay_and_is_closer_to_the_truth(tmp_path: Path):
-    """The sample flight went through the simulated ArduPilot's 20 Hz low-pass (its log says
-    INS_GYRO_FILTER 20): compensated, the attitude is much closer to the truth than without."""
+    """The sample flight went through the simulated ArduPilot's 20 Hz low-pass and its fixes are
+    stamped 120 ms after their instant (its log says INS_GYRO_FILTER 20, GPS1_DELAY_MS 120):
+    compensated, the attitude is much closer to the truth than without."""
     errors = {}
-    for label, flags in (("compensated", ()), ("off", ("--imu-delay-ms", "0"))):
+    for label, flags in (("compensated", ()), ("off", ("--imu-delay-ms", "0", "--gnss-delay-ms", "0"))):
         out = tmp_path / f"{label}.json"
         rc, text = main_quiet("replay", SAMPLE_FLIGHT, "--no-progress", "--summary-json", out, *flags)
         assert rc == 0
         s = json.loads(out.read_text())
         errors[label] = s["compare"]["truth"]
         if label == "compensated":
-            assert s["imu_delay"] == {"gyro_ms": 11.25, "accel_ms": 11.25, "source": "INS_GYRO_FILTER 20 Hz"}
-            assert "IMU delay  gyro 11.25 ms" in text
+            assert s["delays"] == {"gyro_ms": 11.25, "accel_ms": 11.25, "source": "INS_GYRO_FILTER 20 Hz",
+                                   "receiver_ms": 120.0, "receiver_source": "GPS1_DELAY_MS 120 ms"}
+            assert "delays     gyro 11.25 ms" in text and "receiver fixes 120.0 ms older" in text
         else:
-            assert s["imu_delay"]["gyro_ms"] == 0.0 and "IMU delay" not in text
+            assert s["delays"]["gyro_ms"] == s["delays"]["receiver_ms"] == 0.0 and "delays " not in text
     for axis in ("roll_rms_deg", "pitch_rms_deg"):
         assert errors["compensated"][axis] < 0.8 * errors["off"][axis], axis
