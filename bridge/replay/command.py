@@ -122,10 +122,10 @@ def format_summary(s: dict) -> str:
     if d is not None and (d["gyro_ms"] or d.get("receiver_ms")):
         parts = []
         if d["gyro_ms"]:
-            parts.append(f"gyro {d['gyro_ms']} ms, accelerometer {d['accel_ms']} ms behind their stamps "
-                         f"({d['source']}): the attitude carried forward over it")
+            parts.append(f"gyro {d['gyro_ms']} ms, accelerometer {d['accel_ms']} ms late ({d['source']}): the "
+                         "attitude carried forward over it")
         if d.get("receiver_ms"):
-            parts.append(f"receiver fixes {d['receiver_ms']} ms older than theirs ({d['receiver_source']})")
+            parts.append(f"receiver fixes {d['receiver_ms']} ms older than their stamps ({d['receiver_source']})")
         lines.append("  delays     " + "; ".join(parts))
     g = s.get("gnss")
     if g is not None:

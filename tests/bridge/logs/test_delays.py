@@ -95,7 +95,8 @@ def test_replay_compensates_the_delay_and_is_closer_to_the_truth(tmp_path: Path)
         if label == "compensated":
             assert s["delays"] == {"gyro_ms": 11.25, "accel_ms": 11.25, "source": "INS_GYRO_FILTER 20 Hz",
                                    "receiver_ms": 120.0, "receiver_source": "GPS1_DELAY_MS 120 ms"}
-            assert "delays     gyro 11.25 ms" in text and "receiver fixes 120.0 ms older" in text
+            assert "delays     gyro 11.25 ms, accelerometer 11.25 ms late" in text
+            assert "receiver fixes 120.0 ms older than their stamps (GPS1_DELAY_MS 120 ms)" in text
         else:
             assert s["delays"]["gyro_ms"] == s["delays"]["receiver_ms"] == 0.0 and "delays " not in text
     for axis in ("roll_rms_deg", "pitch_rms_deg"):
