@@ -6,7 +6,9 @@ replay it as a user would (``mavatt replay LOG --mode aided --smooth``) and, on 
 samples where the filter carries a covariance, compare each sample's roll, pitch and yaw error
 with the σ the replay reports (CSV ``sigma_*_deg``), for the causal estimate and for the smoothed
 one (``smoothed_sigma_*_deg``). A σ that is honest for Gaussian errors has
-about 95 % of the errors within 2σ; the issue's bar is 90–98 % per axis.
+about 95 % of the errors within 2σ; the issue's bar is 90–98 % per axis. Beside it, the
+filter's own check that needs no truth (the summary's ``consistency`` line): the mean ν²/S of
+its GNSS velocity innovations, 1 when its noise model fits the log.
 
 Usage:  python bench/sigma_coverage.py [--seeds 3]
 """
@@ -40,7 +42,7 @@ def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
     keep = (res.aligned[i_est] & np.all(np.isfinite(res.sigma_rad[i_est]), axis=1)
             & flights.airborne_mask(path, res.t_usec[i_est], res.sysid, everything_airborne))
     i_est, i_ref = i_est[keep], i_ref[keep]
-    out = {}
+    out = {"velocity_nis": res.summary["gnss"]["velocity_nis"]["mean"]}
     for name, q, sigma in (("causal", res.q_nb, res.sigma_rad), ("smoothed", res.smoothed_q_nb,
                                                                   res.smoothed_sigma_rad)):
         err = np.abs(uncertainty.euler_errors(q[i_est], np.asarray(ref.q_nb)[i_ref]))
@@ -67,12 +69,14 @@ def main() -> int:
     print("Aided estimate, airborne: share of errors within 2σ (goal 90–98 %), error RMS / median σ (deg);\n"
           "causal, and smoothed (non-causal, replay --smooth).\n")
     print("| flight | estimate | samples | " + " | ".join(f"{a} within 2σ" for a in AXES) + " | "
-          + " | ".join(f"{a} RMS / σ" for a in AXES) + " |")
-    print("|---|---|---|" + "---|" * 6)
+          + " | ".join(f"{a} RMS / σ" for a in AXES) + " | velocity ν²/S |")
+    print("|---|---|---|" + "---|" * 7)
     for label, both in rows:
+        nis = both.pop("velocity_nis")
         for name, r in both.items():
             cells = [f"{100 * v:.1f} %" for v in r["inside"]]
             cells += [f"{e:.2f} / {s:.2f}" for e, s in zip(r["rms_deg"], r["sigma_deg"], strict=True)]
+            cells.append(f"{nis}" if name == "causal" else "")
             print(f"| {label} | {name} | {r['samples']} | " + " | ".join(cells) + " |")
     return 0
 

@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from enum import IntEnum
 
 import numpy as np
@@ -257,20 +257,24 @@ class FixVerdict(IntEnum):
     REPEATED = 7  # the same receiver's previous fix again
 
 
-FIX_RECORD = 7  # verdict, position innovation (3, m), velocity innovation (3, m/s): one fix's row
+# One fix's row: verdict, position innovation (3, m), velocity innovation (3, m/s), and the variance
+# the filter predicted for the velocity innovation (3, m²/s²): H·P·Hᵀ + R before the update.
+FIX_RECORD = 10
 
 
 @dataclass(frozen=True)
 class GnssEvents:
     """The fixes an update took, one row each: sample and arrival time (µs), verdict
     (:class:`FixVerdict`), innovations against the state at the fix's time — position (K, 3) m
-    and velocity (K, 3) m/s, NED, NaN where not formed."""
+    and velocity (K, 3) m/s, NED, NaN where not formed — and the variance the filter predicted
+    for each velocity innovation (K, 3) m²/s² (see :func:`velocity_nis`)."""
 
     t_usec: NDArray[np.int64]
     t_arrival_usec: NDArray[np.int64]
     verdict: NDArray[np.int64]
     pos_innovation_m: NDArray[np.float64]
     vel_innovation_m_s: NDArray[np.float64]
+    vel_innovation_var: NDArray[np.float64]
 
     def __len__(self) -> int:
         return int(self.t_usec.size)
@@ -279,25 +283,41 @@ class GnssEvents:
     def of(fixes: gnss_mod.GnssFixes, records: NDArray[np.float64]) -> GnssEvents:
         """From the fixes taken and their records (K, FIX_RECORD)."""
         return GnssEvents(fixes.t_usec.astype(np.int64), fixes.t_arrival_usec.astype(np.int64),
-                          records[:, 0].astype(np.int64), records[:, 1:4].copy(), records[:, 4:7].copy())
+                          records[:, 0].astype(np.int64), records[:, 1:4].copy(), records[:, 4:7].copy(),
+                          records[:, 7:10].copy())
 
     @staticmethod
     def concatenate(parts: list[GnssEvents]) -> GnssEvents:
         if not parts:
             i, f = np.zeros(0, np.int64), np.zeros((0, 3))
-            return GnssEvents(i, i, i, f, f)
-        return GnssEvents(*(np.concatenate([getattr(p, n) for p in parts]) for n in
-                            ("t_usec", "t_arrival_usec", "verdict", "pos_innovation_m", "vel_innovation_m_s")))
+            return GnssEvents(i, i, i, f, f, f)
+        return GnssEvents(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(GnssEvents)))
 
 
-def fix_record(verdict: FixVerdict, y_pos=None, y_vel=None) -> NDArray[np.float64]:
+def fix_record(verdict: FixVerdict, y_pos=None, y_vel=None, s_vel=None) -> NDArray[np.float64]:
     rec = np.full(FIX_RECORD, np.nan)
     rec[0] = verdict
     if y_pos is not None:
         rec[1:4] = y_pos
     if y_vel is not None:
         rec[4:7] = y_vel
+    if s_vel is not None:
+        rec[7:10] = s_vel
     return rec
+
+
+def velocity_nis(events: GnssEvents) -> tuple[float, int]:
+    """The filter's own consistency check: the sum of the normalized innovation squares ν²/S of the
+    velocity components of the fixes it used, and their number (Bar-Shalom, Li & Kirubarajan,
+    *Estimation with Applications to Tracking and Navigation*, §5.4: each term is χ²(1) when the
+    noise the filter assumes is the noise there is, so the mean is 1). A mean well below 1 says
+    the filter expected more error than it met — its σ is conservative on this log — and above
+    1 that it is overconfident. Against the state at the fix's time, with the variance before
+    the update."""
+    used = events.verdict == FixVerdict.USED
+    nis = events.vel_innovation_m_s[used] ** 2 / events.vel_innovation_var[used]
+    nis = nis[np.isfinite(nis)]
+    return float(nis.sum()), int(nis.size)
 
 
 @dataclass
@@ -601,7 +621,7 @@ class AidedFilter:
             self.pos_reject_since = None
         elif self.pos_reject_since is None:
             self.pos_reject_since = now
-        record = fix_record(FixVerdict.USED, y_pos, y_vel)
+        record = fix_record(FixVerdict.USED, y_pos, y_vel, s_vel)
         if not pos_ok and now - self.pos_reject_since >= p.gnss_reset_s * 1e6:
             self._reset_position(y_pos, (sig_h, sig_h, sig_v))
             self.pos_reject_since = None

@@ -403,6 +403,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
     for i in range(3):
         rec[1 + i] = y_pos[i]
         rec[4 + i] = y_vel[i]
+        rec[7 + i] = P[3 + i, 3 + i] + r_vel[i]
     if pos_ok:
         sc[_S_POS_REJECT] = np.nan
     elif sc[_S_POS_REJECT] != sc[_S_POS_REJECT]:

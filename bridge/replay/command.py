@@ -146,6 +146,12 @@ def format_summary(s: dict) -> str:
         if sig["samples"]:
             lines.append(f"  σ          median 1σ roll {sig['roll']}°, pitch {sig['pitch']}°, yaw {sig['yaw']}° "
                          f"({sig['samples']} samples with the filter's covariance; CSV sigma_*_deg)")
+        nis = g["velocity_nis"]
+        if nis["terms"]:
+            verdict = ("σ conservative on this log" if nis["mean"] < 0.5 else
+                       "σ too small on this log" if nis["mean"] > 2.0 else "σ fits within a factor 2 in variance")
+            lines.append(f"  consistency GNSS velocity ν²/S mean {nis['mean']} over {nis['terms']} terms (1 when the "
+                         f"filter's noise model fits the log): {verdict}")
     for k, run in enumerate(s["runs"]):
         label = f"  run {k + 1}    " if len(s["runs"]) > 1 else "  alignment  "
         if not run["aligned"]:

@@ -242,6 +242,7 @@ class StreamReplay:
                                                            "magnetometer_rejected", "heading_unobservable")}
         self._sigma = SigmaMedians()
         self._smoothed_sigma = SigmaMedians()
+        self._velocity_nis = [0.0, 0]  # aided.velocity_nis summed over the chunks: Σ ν²/S, terms
 
     def run(self) -> dict:
         s = self.setup
@@ -412,6 +413,9 @@ class StreamReplay:
         innovation = np.full((t.size, 6), np.nan)
         ev = res.gnss_events
         if len(ev):
+            total, n = aided.velocity_nis(ev)
+            self._velocity_nis[0] += total
+            self._velocity_nis[1] += n
             at = np.minimum(np.searchsorted(t, ev.t_arrival_usec, side="right"), t.size - 1)
             verdict[at] = ev.verdict
             innovation[at] = np.column_stack([ev.pos_innovation_m, ev.vel_innovation_m_s])
@@ -491,11 +495,13 @@ class StreamReplay:
         rate = ((self._gnss_usable - 1) / ((span[1] - span[0]) * 1e-6)
                 if span and self._gnss_usable > 1 and span[1] > span[0] else None)
         declinations = [r.declination_rad for r in self._runs]
+        nis, terms = self._velocity_nis
         return {"source": gnss_source(self.log.format, self._receivers), "fixes_read": self._gnss_received,
                 "fixes_3d": self._gnss_usable,
                 "rate_hz": round(rate, 2) if rate is not None else None, **totals,
                 **{name: stretch.as_dict() for name, stretch in self._intervals.items()},
                 "sigma_median_deg": self._sigma.as_dict(),
+                "velocity_nis": {"mean": round(nis / terms, 3) if terms else None, "terms": terms},
                 "declination_deg": round(math.degrees(declinations[-1]), 4) if declinations else None}
 
 

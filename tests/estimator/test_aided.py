@@ -101,6 +101,7 @@ def test_compiled_engine_matches_the_reference() -> None:
     np.testing.assert_array_equal(ev_c.verdict, ev_r.verdict)
     np.testing.assert_allclose(ev_c.pos_innovation_m, ev_r.pos_innovation_m, rtol=0, atol=1e-7)
     np.testing.assert_allclose(ev_c.vel_innovation_m_s, ev_r.vel_innovation_m_s, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(ev_c.vel_innovation_var, ev_r.vel_innovation_var, rtol=1e-9, atol=0)
     assert est_c.gnss_counts == est_r.gnss_counts
     assert est_c.gnss_counts.fixes_used > 100
 
@@ -181,6 +182,24 @@ def test_velocity_accel_bias_and_innovations_are_reported() -> None:
     assert used.sum() == c.fixes_used - 1 and (ev.verdict == aided.FixVerdict.RESTART).sum() == 1
     assert np.sqrt(np.nanmean(ev.pos_innovation_m[used, :2] ** 2)) < 1.0
     assert np.sqrt(np.nanmean(ev.vel_innovation_m_s[used, :2] ** 2)) < 0.3
+
+
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+def test_velocity_nis_is_one_when_the_receiver_noise_is_what_it_reports(engine: str) -> None:
+    """A receiver whose velocity noise (1 m/s, far above what the IMU adds between fixes) is
+    what it reports: the mean of ν²/S is 1, as for χ²(1) terms. One ten times quieter than the
+    filter's floor: far below 1, the filter's σ conservative there."""
+    f = flight()
+    means = []
+    for std in (1.0, 0.015):
+        receiver = simu.GnssReceiverParams(horiz_vel_std_m_s=std, vert_vel_std_m_s=std)
+        fixes = simu.measure_gnss(f.motion, receiver, seed=5).fixes
+        _, res = run(f, params(f), fixes, engine=engine)
+        total, n = aided.velocity_nis(res.gnss_events)
+        assert n > 1000
+        means.append(total / n)
+    assert 0.8 < means[0] < 1.2
+    assert means[1] < 0.3
 
 
 def test_aided_holds_the_vertical_through_a_sustained_turn_where_fused_cannot() -> None:

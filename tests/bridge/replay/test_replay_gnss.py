@@ -125,7 +125,8 @@ def test_the_summary_names_the_receiver_messages(fmt: str, receivers: set, name:
 
 def test_sigma_columns_mcap_field_and_summary_agree(sim_log, run_mavatt, tmp_path: Path) -> None:
     """Aided mode's 1σ: three CSV columns after the usual ones ("nan" before aiding starts), the
-    same numbers in MCAP /diagnostics, their median in the summary; the truth mostly within 2σ."""
+    same numbers in MCAP /diagnostics, their median in the summary; the truth mostly within 2σ;
+    the velocity innovations' ν²/S in the summary."""
     log = sim_log("gnss_flight", *FLIGHT)
     csv, mcap = tmp_path / "out.csv", tmp_path / "out.mcap"
     s = summary(run_mavatt, log, tmp_path, "sigma", "-o", csv, "-o", mcap)
@@ -149,6 +150,12 @@ def test_sigma_columns_mcap_field_and_summary_agree(sim_log, run_mavatt, tmp_pat
         assert med[axis] == pytest.approx(float(np.median(sigma[known, j])), rel=0.02)
     r = run_mavatt("replay", log, "--no-progress")
     assert f"median 1σ roll {med['roll']}°" in r.out
+    # the self-check: two terms (north, east: GPS_RAW_INT has no vertical speed) per fix used
+    # after the start; the simulated receiver's 0.07 m/s is under the filter's 0.15 m/s floor
+    g, nis = s["gnss"], s["gnss"]["velocity_nis"]
+    assert nis["terms"] == 2 * (g["fixes_used"] - g["gnss_restarts"])
+    assert 0.05 < nis["mean"] < 0.5
+    assert f"ν²/S mean {nis['mean']} over {nis['terms']} terms" in r.out and "σ conservative on this log" in r.out
 
 
 def test_after_a_reboot_the_next_run_takes_its_own_fixes(sim_log, run_mavatt, tmp_path: Path) -> None:
