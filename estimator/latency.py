@@ -13,7 +13,7 @@ sensor's 1–8 kHz) has the same τ. Every estimate built on such samples descri
 earlier than the samples' stamps: a 30 °/s turn puts it 0.34° behind the truth, more than the
 rest of an aided filter's error.
 
-The two corrections (:mod:`bridge.logs.imu_delay` decides τ from the log): a receiver's fix, whose
+The two corrections (:mod:`bridge.logs.delays` decides τ from the log): a receiver's fix, whose
 sample time is the true one, is compared with the filter's state τ_accel later (the state that
 saw the motion of the fix's instant); and the attitude of the sample stamped t is carried
 forward to t with the body rate, q(t) = q(t − τ) ⊗ exp(ω·τ).

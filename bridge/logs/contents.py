@@ -93,6 +93,3 @@ class DecodedChunk:
     bytes_read: int
     gnss: dict[int, GnssFixes] = field(default_factory=dict)
     gnss_unplaced: int = 0
-    # Per system id, its flight controller's (MAV_AUTOPILOT, MAV_TYPE) as its HEARTBEAT gives them
-    # (a DataFlash log is ArduPilot's, a ULog PX4's; the type is 0 when the log does not say).
-    autopilots: dict[int, tuple[int, int]] = field(default_factory=dict)
