@@ -626,6 +626,16 @@ class Vehicle:
             return "aligned"
         return "aligning"
 
+    def delays_state(self) -> str:
+        """For the status line: how late the IMU and the receiver's fixes are taken to be, and why."""
+        d = self.delays
+        if not (d.gyro_s or d.receiver_s):
+            return "no sensor delay"
+        parts = [f"IMU {d.gyro_s * 1e3:.1f} ms late ({d.source})"] if d.gyro_s else []
+        if d.receiver_s:
+            parts.append(f"fixes {d.receiver_s * 1e3:.0f} ms old ({d.receiver_source})")
+        return ", ".join(parts)
+
     def gnss_state(self) -> str:
         """For the status line: the receiver stream, the fixes and what the estimator made of them."""
         st = self.stats
@@ -1131,7 +1141,7 @@ class Service:
             deg, source = v.declination_now()
             parts.append(f"sys {sysid} {live} {v.planner.describe()} {v.alignment_state()} "
                          f"sent {v.stats.emitted}; mode {v.params.mode}; {v.gnss_state()}; "
-                         f"declination {deg:.2f}° ({source})")
+                         f"declination {deg:.2f}° ({source}); {v.delays_state()}")
         return "status: " + "; ".join(parts)
 
     def summary(self) -> str:
@@ -1145,7 +1155,7 @@ class Service:
                          f"{s.resets} resets), {s.emitted} attitudes sent, {s.replaced} replaced, "
                          f"{s.suppressed} held back while silent; mode {v.params.mode}{requested}; "
                          f"declination {deg:.3f}° ({source})")
-            lines.append(f"system {sysid}: {v.gnss_state()}")
+            lines.append(f"system {sysid}: {v.gnss_state()}; {v.delays_state()}")
         c = self.counters()
         lines.append(f"frames: {c['fc_rx_frames']} from the vehicle, {c['gcs_rx_frames']} from ground stations; "
                      f"{c['out_frames']} sent to ground stations ({c['out_dropped']} dropped), {c['up_frames']} up")

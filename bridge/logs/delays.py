@@ -95,7 +95,7 @@ def _imu(delay_ms: float | None, params: dict[tuple[int, str], float], ardupilot
     rover = vehicle_type in (MAV_TYPE_GROUND_ROVER, MAV_TYPE_SURFACE_BOAT)
     default_gyro_hz, default_accel_hz = ARDUPILOT_ROVER_DEFAULT_HZ if rover else ARDUPILOT_DEFAULT_HZ
     if gyro_hz is None:
-        source = f"ArduPilot's default INS_GYRO_FILTER {default_gyro_hz:g} Hz (not in the log)"
+        source = f"ArduPilot's default INS_GYRO_FILTER {default_gyro_hz:g} Hz, assumed"
         gyro_hz = default_gyro_hz
     else:
         source = f"INS_GYRO_FILTER {gyro_hz:g} Hz"

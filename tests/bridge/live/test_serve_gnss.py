@@ -415,8 +415,9 @@ def test_a_played_tlog_with_a_receiver_runs_as_replay_decides(tmp_path) -> None:
 
 def test_the_delays_follow_the_autopilots_parameters_and_the_flags() -> None:
     """An ArduPilot that answers INS_GYRO_FILTER 40 Hz and GPS1_DELAY_MS 80: its IMU is half as late
-    as the default's, its fixes 80 ms old; the flags win (and nothing is asked)."""
-    async def one(**cfg) -> tuple[serve.Vehicle, list]:
+    as the default's, its fixes 80 ms old; the flags win (and nothing is asked). The status line
+    and the closing summary say so."""
+    async def one(**cfg) -> tuple[serve.Vehicle, list, str]:
         service, vehicle, gcs = await start_service(imu="raw_imu", **cfg)
         ap = Autopilot(vehicle)
 
@@ -436,13 +437,16 @@ def test_the_delays_follow_the_autopilots_parameters_and_the_flags() -> None:
         await wait_until(lambda: 1 in service.vehicles and service.vehicles[1].stats.used == 100)
         await service.close()
         asked = [m.param_id for m in vehicle.received if m.get_type() == "PARAM_REQUEST_READ"]
-        return service.vehicles[1], asked
+        return service.vehicles[1], asked, service.status_line(0.0) + "\n" + service.summary()
 
-    v, asked = run(one())
+    v, asked, said = run(one())
     assert {"INS_GYRO_FILTER", "INS_ACCEL_FILTER", "GPS1_DELAY_MS", "GPS_DELAY_MS"} <= set(asked)
     assert v.delays.gyro_s == pytest.approx(latency.butterworth_delay_s(40.0))
     assert v.delays.accel_s == pytest.approx(latency.butterworth_delay_s(20.0))  # INS_ACCEL_FILTER: the default
     assert v.delays.receiver_s == pytest.approx(0.080)
-    v, asked = run(one(imu_delay_ms=5.0, gnss_delay_ms=0.0))
+    state = "IMU 5.6 ms late (INS_GYRO_FILTER 40 Hz), fixes 80 ms old (GPS1_DELAY_MS 80 ms)"
+    assert v.delays_state() == state and said.count(state) == 2
+    v, asked, said = run(one(imu_delay_ms=5.0, gnss_delay_ms=0.0))
     assert not {"INS_GYRO_FILTER", "GPS1_DELAY_MS"} & set(asked)
     assert v.delays.gyro_s == pytest.approx(0.005) and v.delays.receiver_s == 0.0
+    assert said.count("IMU 5.0 ms late (--imu-delay-ms)") == 2 and "fixes" not in v.delays_state()
