@@ -256,9 +256,10 @@ class StreamReplay:
             part = chunk.streams.get((s.sysid, s.source.name))
             if part is not None:
                 est = self._estimate(*part)
-                for sink in self.sinks:
+                for sink in self.sinks if est is not None else ():
                     sink.estimates(est)
-            self._references(chunk)
+            if self._record_to is None:  # the recording pass has no outputs and its numbers go unread
+                self._references(chunk)
         return self._numbers()
 
     def _take_gnss(self, fixes: GnssFixes | None) -> None:
@@ -299,8 +300,9 @@ class StreamReplay:
         return held.take(slice(first, n))
 
     def _estimate(self, t_usec: NDArray[np.int64], values: NDArray[np.float64],
-                  record_index: NDArray[np.int64]) -> EstimateChunk:
-        """The chunk's samples of the chosen stream, through the time rules and the estimators."""
+                  record_index: NDArray[np.int64]) -> EstimateChunk | None:
+        """The chunk's samples of the chosen stream, through the time rules and the estimators
+        (None while recording for the smoother: nothing to give)."""
         samples = imu_messages.to_si(RawStream(self.setup.sysid, self.setup.source, t_usec, values,
                                                record_index), self.scale, self.setup.magnetometer_factor)
         c = self._counts
@@ -335,6 +337,8 @@ class StreamReplay:
                 self._start_run(int(t[a]), int(rec[a]))
             gnss = self._gnss_for(int(t[a]), int(t[b - 1]), k == last)
             pieces.append(self._run_piece(t[a:b], gyro[a:b], accel[a:b], mag[a:b], gnss))
+        if self._record_to is not None:
+            return None
         if len(pieces) == 1:
             fields = pieces[0]
         elif pieces:
@@ -374,8 +378,9 @@ class StreamReplay:
             self._record_to.end_run(len(self._runs) - 1, run.estimator)
         run.end()
 
-    def _run_piece(self, t, gyro, accel, mag, gnss: GnssFixes | None = None) -> dict[str, np.ndarray]:
-        """One run's piece of samples through its estimator: the :class:`EstimateChunk` fields it gives."""
+    def _run_piece(self, t, gyro, accel, mag, gnss: GnssFixes | None = None) -> dict[str, np.ndarray] | None:
+        """One run's piece of samples through its estimator: the :class:`EstimateChunk` fields it
+        gives; while recording for the smoother, only the record."""
         run = self._runs[-1]
         steps = np.diff(t) if run.samples == 0 else np.diff(np.concatenate([[run.last_time_usec], t]))
         self._counts.add_intervals(steps)
@@ -388,6 +393,7 @@ class StreamReplay:
         if self._record_to is not None:
             used_mag = mag if self.params.use_mag else np.zeros_like(mag)
             self._record_to.record(len(self._runs) - 1, run.estimator, t, gyro, accel, used_mag, res.q_nb)
+            return None
         q = latency.advance(res.q_nb, res.rate_rad_s, delay.gyro_s)
         for p in self._pairings.values():
             p.estimates(t, q, res.aligned)
