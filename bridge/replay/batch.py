@@ -38,7 +38,9 @@ TABLE_COLUMNS = (
     "truth_roll_rms_deg", "truth_pitch_rms_deg", "truth_yaw_rms_deg", "truth_total_rms_deg",
     # --smooth: the smoothed (non-causal) attitude's, empty without it
     "smoothed_vehicle_total_rms_deg", "smoothed_truth_roll_rms_deg", "smoothed_truth_pitch_rms_deg",
-    "smoothed_truth_yaw_rms_deg", "smoothed_truth_total_rms_deg", "elapsed_s",
+    "smoothed_truth_yaw_rms_deg", "smoothed_truth_total_rms_deg",
+    # aided mode: the filter's self-check (mean ν²/S of its GNSS velocity innovations; 1 when its σ fits)
+    "gnss_velocity_nis", "elapsed_s",
 )
 
 
@@ -278,6 +280,7 @@ def flat_row(row: dict) -> dict:
             "rejected": (s["rejected_saturated"] + s["rejected_non_finite"]) if s else None,
             "duplicates": s.get("duplicates"), "reordered": s.get("reordered"), "gaps": s.get("gaps"),
             "resets": s.get("resets"), "elapsed_s": row.get("elapsed_s")}
+    flat["gnss_velocity_nis"] = ((s.get("gnss") or {}).get("velocity_nis") or {}).get("mean")
     smoothed = (s.get("smoothed") or {}).get("compare", {})
     for ref in ("vehicle", "truth"):
         for axis in ("roll", "pitch", "yaw", "total"):

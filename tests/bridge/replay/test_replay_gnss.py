@@ -3,6 +3,7 @@ declination comes in SPEC §5's order, the summary counts the fixes."""
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 from pathlib import Path
@@ -156,6 +157,19 @@ def test_sigma_columns_mcap_field_and_summary_agree(sim_log, run_mavatt, tmp_pat
     assert nis["terms"] == 2 * (g["fixes_used"] - g["gnss_restarts"])
     assert 0.05 < nis["mean"] < 0.5
     assert f"ν²/S mean {nis['mean']} over {nis['terms']} terms" in r.out and "σ conservative on this log" in r.out
+
+
+def test_the_summary_table_carries_the_self_check(sim_log, run_mavatt, tmp_path: Path) -> None:
+    """A fleet's table (--summary-table) has each log's ν²/S, as its own summary says it."""
+    log = sim_log("gnss_flight", *FLIGHT)
+    table = tmp_path / "fleet.csv"
+    js = tmp_path / "fleet.json"
+    r = run_mavatt("replay", log, log, "--summary-table", table, "--summary-json", js, "--no-progress")
+    assert r.rc == 0, r.err
+    with open(table, newline="") as f:
+        cells = [row["gnss_velocity_nis"] for row in csv.DictReader(f)]
+    means = [row["summary"]["gnss"]["velocity_nis"]["mean"] for row in json.loads(js.read_text())["logs"]]
+    assert [float(c) for c in cells] == means and 0.05 < means[0] < 0.5
 
 
 def test_after_a_reboot_the_next_run_takes_its_own_fixes(sim_log, run_mavatt, tmp_path: Path) -> None:
