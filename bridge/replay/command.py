@@ -172,7 +172,10 @@ def format_summary(s: dict) -> str:
                      + (f"{sm['epochs']} epochs" if sm["method"] != "forward-backward" else "the fused filter run back "
                         f"over {sm['epochs']} samples")
                      + (f"; median 1σ roll {sig['roll']}°, pitch {sig['pitch']}°, yaw {sig['yaw']}°"
-                        if sig["samples"] else ""))
+                        if sig["samples"] else "")
+                     + ("; the receiver never aided, so the smoothed attitude is the causal one (--mode fused "
+                        "smooths without a receiver)" if sm["method"] != "forward-backward" and not sm["epochs"]
+                        else ""))
         lines += _compare_lines(sm["compare"], "smoothed ")
     return "\n".join(lines)
 

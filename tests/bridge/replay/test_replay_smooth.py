@@ -116,6 +116,17 @@ def test_smooth_needs_a_filter_it_can_smooth(sim_log, run_mavatt, tmp_path: Path
     assert not list(own_tmp.iterdir())
 
 
+def test_aided_smoothing_without_a_receiver_says_it_smoothed_nothing(sim_log, run_mavatt) -> None:
+    """Aided mode on a log without fixes runs as fused and has no epoch to smooth: the summary says
+    so rather than show the causal figures again as smoothed ones."""
+    log = sim_log("smooth_no_gnss", *FLIGHT, "--no-gnss")
+    r = run_mavatt("replay", log, "--no-progress", "--smooth", "--mode", "aided")
+    assert r.rc == 0, r.err
+    assert "0 epochs; the receiver never aided, so the smoothed attitude is the causal one" in r.out
+    r = run_mavatt("replay", log, "--no-progress", "--smooth", "--mode", "fused")
+    assert r.rc == 0 and "NON-CAUSAL" in r.out and "never aided" not in r.out
+
+
 def test_no_temporary_file_is_left_when_an_output_fails(sim_log, run_mavatt, tmp_path: Path, own_tmp: Path) -> None:
     log = sim_log("smooth_flight", *FLIGHT)
     r = run_mavatt("replay", log, "--no-progress", "--smooth", "-o", tmp_path / "no" / "such" / "dir.csv")
