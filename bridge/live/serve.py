@@ -891,10 +891,6 @@ class Service:
             has_data = (chosen is not None and msgid == chosen.msgid) or any(imu_messages.sample_row(msg, src)[1][:6])
             self._send_requests(v, planner.on_imu(msgid, has_data, now))
             if planner.source is not None and msgid == planner.source.msgid:
-                if v.autopilot is None:
-                    seen = self.router.vehicles.get(frame.sysid)
-                    if seen is not None and seen.autopilot is not None:
-                        v.set_autopilot(seen.autopilot)
                 est = v.process(msg, now)
                 if est is not None:
                     self._emit(v, est)
@@ -1016,6 +1012,8 @@ class Service:
                     if v.gnss_planner is not None:
                         self._send_requests(v, v.gnss_planner.start(now))
                     ve = self.router.vehicle(change.sysid)
+                    if ve.autopilot is not None and v.autopilot is None:  # the IMU delay's defaults
+                        v.set_autopilot(ve.autopilot)
                     # The switches before the values they govern: each value is judged with its switch known.
                     names = list(declination.DECLINATION_PARAMS) if v.given is None else []
                     if ve.autopilot and ve.autopilot[0] == AUTOPILOT_ARDUPILOT:  # the IMU's and the receiver's delays

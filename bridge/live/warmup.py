@@ -5,7 +5,7 @@ from numba's cache (later runs; a few hundred ms): either way on the first sampl
 link, which would then wait. :func:`warm_up` makes both happen before: an estimator with the
 service's parameters takes 2 s of rest (the alignment), then 4 s of a slow turn with a receiver
 fix every 0.2 s, through the same per-sample path as a live vehicle's samples, and is dropped;
-each estimate is carried forward over an IMU delay as the service's output is.
+its last estimate is carried forward over an IMU delay as the service's output is.
 """
 
 from __future__ import annotations
@@ -56,5 +56,5 @@ def warm_up(params: EstimatorParams, model: GyroModel | None = None) -> Attitude
         gyro = bias + np.array([0.0, 0.0, TURN_RAD_S if k >= n_rest else 0.0])
         gnss = _fix(t_usec) if k % FIX_EVERY == FIX_EVERY - 1 else None
         out = est.update(t_usec, gyro, accel, mag if params.use_mag else None, gnss)
-        latency.advance(out.q_nb, out.rate_rad_s, 0.01)
+    latency.advance(out.q_nb, out.rate_rad_s, 0.01)
     return est

@@ -256,7 +256,7 @@ class StreamReplay:
             part = chunk.streams.get((s.sysid, s.source.name))
             if part is not None:
                 est = self._estimate(*part)
-                for sink in self.sinks if est is not None else ():
+                for sink in self.sinks:  # none while recording for the smoother (est None)
                     sink.estimates(est)
             if self._record_to is None:  # the recording pass has no outputs and its numbers go unread
                 self._references(chunk)

@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import linalg, signal
 
+from bridge.logs.delays import ARDUPILOT_RECEIVER_DEFAULT_MS
 from bridge.logs.units import GRAVITY_M_S2
 from estimator import geomag
 from estimator import quaternion as quat
@@ -756,7 +757,7 @@ def measure(motion: Motion, model: ImuErrorModel, seed: int) -> ImuMeasurements:
 
 
 # --------------------------------------------------------------------------- GNSS receiver
-RECEIVER_LAG_S = 0.12  # a u-blox M8 and later, as ArduPilot's driver takes it (AP_GPS_UBLOX get_lag)
+RECEIVER_LAG_S = ARDUPILOT_RECEIVER_DEFAULT_MS * 1e-3  # a u-blox M8 and later, as ArduPilot's driver takes it
 _GNSS_SPAWN_KEY = 0x474E5353  # "GNSS": the receiver's noise, independent of measure()'s streams
 
 
