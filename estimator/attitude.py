@@ -339,7 +339,8 @@ class AttitudeEstimator:
         return Estimate(t_usec, one.q[0].copy(), one.rate[0].copy(), one.bias[0].copy(), one.innov[0].copy(), aligned)
 
     def update_batch(self, t_usec: ArrayLike, gyro_rad_s: ArrayLike, accel_m_s2: ArrayLike,
-                     mag_gauss: ArrayLike | None = None, gnss: GnssFixes | None = None) -> BatchResult:
+                     mag_gauss: ArrayLike | None = None, gnss: GnssFixes | None = None,
+                     fused: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None) -> BatchResult:
         """The next N ≥ 0 samples of the run: t (N,) µs increasing, gyro/accel/mag (N, 3) SI (the
         field in any unit, zeros for none). Returns their outputs; ``bias_rad_s`` is the latest
         bias, ``summary`` None while the window lasts. Any split of a run into chunks gives the
@@ -348,7 +349,12 @@ class AttitudeEstimator:
         ``gnss``: receiver fixes in arrival order (aided mode; ignored otherwise), those that
         arrived up to this chunk's last sample (later ones wait for the samples of their time).
         Each is applied after the first sample stamped after its arrival: a fix that arrived
-        after the sample stamped t (its arrival time is t) is news for the next one, as on a live link."""
+        after the sample stamped t (its arrival time is t) is news for the next one, as on a live link.
+
+        ``fused``: fused mode, compiled engine: the attitude (N, 4) and bias (N, 3) an estimator of
+        the same parameters gave for these very samples of the run before (``q_nb`` and
+        ``bias_per_sample_rad_s``; the filter is deterministic), taken instead of running the fused
+        filter again (a smoother's second pass); the rate filter still runs."""
         self._receive(gnss)
         t = np.asarray(t_usec, dtype=np.int64).reshape(-1)
         n = t.size
@@ -361,7 +367,7 @@ class AttitudeEstimator:
         rate = np.empty((n, 3))
         innov = np.empty((n, 3))
         bias = np.empty((n, 3))
-        k = self._run(t, gyro, accel, mag, q, rate, innov, bias)
+        k = self._run(t, gyro, accel, mag, q, rate, innov, bias, fused)
         result = BatchResult(q, rate, innov, np.arange(n) >= k, self.bias_rad_s, self.summary, bias)
         if self.params.mode == "aided":
             result.vel_n_m_s = np.full((n, 3), np.nan)
@@ -379,14 +385,21 @@ class AttitudeEstimator:
 
     def _run(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
              mag: NDArray[np.float64], q: NDArray[np.float64], rate: NDArray[np.float64],
-             innov: NDArray[np.float64], bias: NDArray[np.float64]) -> int:
+             innov: NDArray[np.float64], bias: NDArray[np.float64],
+             fused: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None) -> int:
         """A chunk (C-contiguous rows) → its outputs, written in place; returns how many of its
-        rows were in the alignment window (they come first)."""
+        rows were in the alignment window (they come first). ``fused``: see :meth:`update_batch`."""
         k = self._window(t, gyro, accel, mag, q, rate, innov, bias) if self._phase2 is None and t.size else 0
         if k < t.size:  # phase 2 (the window ended before or inside this chunk)
             dt = np.minimum(np.diff(t[k:], prepend=self._t_prev) * 1e-6, self.params.max_dt_s)
             self._t_prev = int(t[-1])
-            self._phase2.run_into(t[k:], gyro[k:], accel[k:], mag[k:], dt, q[k:], rate[k:], innov[k:], bias[k:])
+            if fused is not None:
+                if not isinstance(self._phase2, _CompiledPhase2) or self._phase2._fusion is None:
+                    raise ValueError("given fused outputs need fused mode on the compiled engine")
+                q[k:], bias[k:] = fused[0][k:], fused[1][k:]
+                self._phase2.rates_into(gyro[k:], dt, rate[k:], innov[k:], bias[k:])
+            else:
+                self._phase2.run_into(t[k:], gyro[k:], accel[k:], mag[k:], dt, q[k:], rate[k:], innov[k:], bias[k:])
         return k
 
     def _receive(self, gnss: GnssFixes | None) -> None:
@@ -516,10 +529,20 @@ class _CompiledPhase2:
         self._fusion = fusion_batch.FusionState(_start_fusion(p, summary, mag_mean)) if p.mode == "fused" else None
         self._q = np.array(summary.alignment.q_nb, dtype=np.float64)
         self._bias = summary.bias_rad_s.copy()
+        self._given_bias: NDArray[np.float64] | None = None  # the last bias of fused outputs given instead
 
     @property
     def bias_rad_s(self) -> NDArray[np.float64]:
+        if self._given_bias is not None:
+            return self._given_bias
         return self._fusion.bias if self._fusion is not None else self._bias
+
+    def rates_into(self, gyro: NDArray[np.float64], dt: NDArray[np.float64], rate: NDArray[np.float64],
+                   innov: NDArray[np.float64], bias: NDArray[np.float64]) -> None:
+        """Fused mode with its attitude and ``bias`` (M, 3) given (not run): the rate filter only."""
+        self._kalman.run_into(gyro - bias, dt, rate, innov)
+        if dt.size:
+            self._given_bias = bias[-1].copy()
 
     def run_into(self, t: NDArray[np.int64], gyro: NDArray[np.float64], accel: NDArray[np.float64],
                  mag: NDArray[np.float64], dt: NDArray[np.float64], q: NDArray[np.float64], rate: NDArray[np.float64],

@@ -9,7 +9,7 @@ memory both times:
 
    * aided mode (:mod:`estimator.smoother`): the filter's epochs and updates;
    * fused mode (:mod:`estimator.fusion_smoother`): the samples themselves (time, gyro, specific
-     force, field), and in memory the filter's final state, reversed;
+     force, field), the filter's attitude and bias at each, and in memory its final state, reversed;
 
 2. the backward pass (:meth:`SmootherFiles.smooth`), each run's files read from the end in
    blocks (``BLOCK_EPOCHS`` epochs, ``BLOCK_SAMPLES`` samples), what it gives written in place
@@ -17,11 +17,12 @@ memory both times:
    (fused);
 3. the ordinary replay again (the filters are deterministic: the same causal outputs, bit for
    bit), each run's samples taking their smoothed attitude from that file read forward
-   (:meth:`SmootherFiles.run`).
+   (:meth:`SmootherFiles.run`). Fused mode does not run its filter a second time: the attitude
+   and bias it recorded are given to the estimator instead (``update_batch(fused=…)``).
 
 Everything lives in one temporary directory, removed when the replay ends, also on errors.
 Disk: aided, about 0.7 KB per epoch (50 epochs a second: ~130 MB per flight hour); fused,
-112 bytes per sample.
+132 bytes per sample.
 """
 
 from __future__ import annotations
@@ -39,19 +40,23 @@ from estimator.fusion_batch import FusionState
 BLOCK_EPOCHS = 16384  # epochs read (and smoothed) at a time by the backward pass
 BLOCK_SAMPLES = 65536  # fused mode: samples read (and filtered backwards) at a time
 _F8 = 8
-_SAMPLE_WIDTH = 10  # fused mode's record of a sample: time (µs), gyro (3), specific force (3), field (3)
+# Fused mode's record of a sample for the backward filter: time (µs), gyro, specific force, field
+# (float32 readings: what the backward filter is not told to the 10⁻⁷ cannot move its attitude
+# by more than that; the forward outputs the second pass gives instead stay float64, bit for bit)
+_SAMPLE = np.dtype([("t", "<f8"), ("gyro", "<f4", 3), ("accel", "<f4", 3), ("mag", "<f4", 3)])
+_FORWARD_WIDTH = 7  # and of the forward filter's output there: attitude (4), gyro bias (3)
 
 
 class _RunFiles:
-    """One run's files and how many rows each holds (aided: epochs and updates; fused: samples,
-    and the backward filter's state at the run's end and its last attitude)."""
+    """One run's files and how many rows each holds (aided: epochs and updates; fused: samples and
+    the forward filter's outputs, the backward filter's state at the run's end and its last attitude)."""
 
     def __init__(self, directory: str, run: int) -> None:
         base = os.path.join(directory, f"run{run}")
-        self.epochs_path, self.updates_path, self.smoothed_path = (f"{base}.{kind}" for kind in
-                                                                   ("epochs", "updates", "smoothed"))
-        self.epochs = self.updates = 0
-        for path in (self.epochs_path, self.updates_path):
+        self.epochs_path, self.updates_path, self.forward_path, self.smoothed_path = (
+            f"{base}.{kind}" for kind in ("epochs", "updates", "forward", "smoothed"))
+        self.epochs = self.updates = self.forward = 0
+        for path in (self.epochs_path, self.updates_path, self.forward_path):
             open(path, "wb").close()
         self.backward: FusionState | None = None
         self.last_q: NDArray[np.float64] | None = None
@@ -86,17 +91,22 @@ class SmootherFiles:
         return self._runs[run]
 
     def record(self, run: int, estimator, t_usec: NDArray[np.int64], gyro: NDArray[np.float64],
-               accel: NDArray[np.float64], mag: NDArray[np.float64], q_nb: NDArray[np.float64]) -> None:
+               accel: NDArray[np.float64], mag: NDArray[np.float64], q_nb: NDArray[np.float64],
+               bias_rad_s: NDArray[np.float64]) -> None:
         """Run ``run``'s next samples (runs numbered from 0 in order), just estimated by ``estimator``
-        (an :class:`estimator.attitude.AttitudeEstimator`): its outputs ``q_nb``."""
+        (an :class:`estimator.attitude.AttitudeEstimator`): its outputs ``q_nb`` and ``bias_rad_s``
+        (N, 3) per sample."""
         files = self._files(run)
         if self.mode == "aided":
             self._append(files, *estimator.take_smoother_records())
             return
-        rows = np.column_stack([t_usec.astype(np.float64), gyro, accel, mag])
-        if rows.shape[0]:
-            _append_rows(files.epochs_path, rows)
-            files.epochs += rows.shape[0]
+        if t_usec.size:
+            rec = np.empty(t_usec.size, _SAMPLE)
+            rec["t"], rec["gyro"], rec["accel"], rec["mag"] = t_usec, gyro, accel, mag
+            _append_rows(files.epochs_path, rec)
+            _append_rows(files.forward_path, np.column_stack([q_nb, bias_rad_s]))
+            files.epochs += t_usec.size
+            files.forward += t_usec.size
             files.last_q = q_nb[-1].copy()
 
     def end_run(self, run: int, estimator) -> None:
@@ -148,9 +158,10 @@ class SmootherFiles:
         end = n
         while end > 1:
             start = max(1, end - BLOCK_SAMPLES)
-            rows = _read(files.epochs_path, _SAMPLE_WIDTH, start - 1, end)  # samples start−1 … end−1
-            dt = np.minimum(np.diff(rows[:, 0]) * 1e-6, self.max_dt_s)
-            q = fusion_smoother.run_backward(files.backward, rows[1:, 1:4], rows[:-1, 4:7], rows[:-1, 7:10], dt)
+            rec = _read(files.epochs_path, _SAMPLE, start - 1, end)  # samples start−1 … end−1
+            gyro, accel, mag = (rec[name].astype(np.float64) for name in ("gyro", "accel", "mag"))
+            dt = np.minimum(np.diff(rec["t"]) * 1e-6, self.max_dt_s)
+            q = fusion_smoother.run_backward(files.backward, gyro[1:], accel[:-1], mag[:-1], dt)
             _write_at(files.smoothed_path, q, (start - 1) * 4 * _F8)
             end = start
 
@@ -159,8 +170,9 @@ class SmootherFiles:
         reached)."""
         files = self._runs[run] if run < len(self._runs) else None
         if self.mode == "fused":
-            return SmoothedFusedRun(files.smoothed_path if files is not None else None,
-                                    files.epochs if files is not None else 0)
+            if files is None:
+                return SmoothedFusedRun(None, 0, None, 0)
+            return SmoothedFusedRun(files.smoothed_path, files.epochs, files.forward_path, files.forward)
         return SmoothedRun(files.smoothed_path if files is not None else None,
                            files.epochs if files is not None else 0)
 
@@ -193,12 +205,25 @@ class SmoothedRun:
 
 class SmoothedFusedRun:
     """Fused mode: a run's backward attitude read forward, a block at a time, blended with the
-    forward one (:func:`estimator.fusion_smoother.blend`) as the run's samples come."""
+    forward one (:func:`estimator.fusion_smoother.blend`) as the run's samples come; and, before
+    that, the forward filter's recorded outputs for them (:meth:`forward`)."""
 
-    def __init__(self, path: str | None, rows: int) -> None:
+    def __init__(self, path: str | None, rows: int, forward_path: str | None, forward_rows: int) -> None:
         self._path = path
         self._rows = rows
         self._next = 0
+        self._forward_path = forward_path
+        self._forward_rows = forward_rows
+        self._forward_next = 0
+
+    def forward(self, n: int) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """The forward filter's attitude (n, 4) and bias (n, 3) for the run's next n samples as the
+        recording pass gave them; None past what it recorded."""
+        if self._forward_path is None or self._forward_next + n > self._forward_rows:
+            return None
+        rows = _read(self._forward_path, _FORWARD_WIDTH, self._forward_next, self._forward_next + n)
+        self._forward_next += n
+        return np.ascontiguousarray(rows[:, :4]), np.ascontiguousarray(rows[:, 4:])
 
     def samples(self, t_usec: NDArray[np.int64], q_nb: NDArray[np.float64], attitude_cov: NDArray[np.float64]
                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -242,15 +267,16 @@ def _write_at(path: str, rows: NDArray[np.float64], offset: int) -> None:
         raise _error(path, exc) from exc
 
 
-def _read(path: str, width: int, start: int, stop: int) -> NDArray[np.float64]:
-    """Rows [start, stop) of a file of float64 rows ``width`` wide."""
-    n = stop - start
+def _read(path: str, row: int | np.dtype, start: int, stop: int) -> NDArray:
+    """Rows [start, stop) of a file of rows ``row``: that many float64, or a record type."""
+    row = np.dtype((np.float64, row)) if isinstance(row, int) else row
+    n, size = stop - start, row.itemsize
     try:
         with open(path, "rb") as f:
-            f.seek(start * width * _F8)
-            data = f.read(n * width * _F8)
+            f.seek(start * size)
+            data = f.read(n * size)
     except OSError as exc:
         raise _error(path, exc) from exc
-    if len(data) != n * width * _F8:
-        raise _error(path, OSError(f"short read ({len(data)} of {n * width * _F8} bytes)"))
-    return np.frombuffer(data, np.float64).reshape(n, width).copy()
+    if len(data) != n * size:
+        raise _error(path, OSError(f"short read ({len(data)} of {n * size} bytes)"))
+    return np.frombuffer(data, row).copy()

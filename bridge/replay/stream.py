@@ -389,10 +389,13 @@ class StreamReplay:
         delay = self._delays
         if gnss is not None:
             gnss = gnss.lagged(delay.fix_shift_usec)
-        res = run.estimator.update_batch(t, gyro, accel, mag if self.params.use_mag else None, gnss)
+        # fused --smooth's second pass: the filter's outputs as the first pass recorded them
+        fused = run.smoothed.forward(t.size) if isinstance(run.smoothed, SmoothedFusedRun) else None
+        res = run.estimator.update_batch(t, gyro, accel, mag if self.params.use_mag else None, gnss, fused)
         if self._record_to is not None:
             used_mag = mag if self.params.use_mag else np.zeros_like(mag)
-            self._record_to.record(len(self._runs) - 1, run.estimator, t, gyro, accel, used_mag, res.q_nb)
+            self._record_to.record(len(self._runs) - 1, run.estimator, t, gyro, accel, used_mag, res.q_nb,
+                                   res.bias_per_sample_rad_s)
             return None
         q = latency.advance(res.q_nb, res.rate_rad_s, delay.gyro_s)
         for p in self._pairings.values():

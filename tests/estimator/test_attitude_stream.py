@@ -113,6 +113,38 @@ def test_any_split_gives_the_same_numbers_bit_for_bit(mode, end, with_mag, cuts)
         assert r.summary is (est.summary if ended else None)
 
 
+@settings(max_examples=20, deadline=None)
+@given(st.sampled_from(ENDS), st.booleans(), st.lists(st.integers(0, N), max_size=6))
+def test_given_fused_outputs_stand_in_for_the_fused_filter(end, with_mag, cuts):
+    """A smoother's second pass: the fused filter's earlier outputs, given in any split, give every
+    output as running it does (the rate filter runs on the given bias), and they are taken, not
+    recomputed: a given attitude turned by 90° comes out turned."""
+    ref = whole("fused", end, with_mag)
+    t, gyro, accel, mag = inputs(end, with_mag)
+    bounds = [0, *sorted(cuts), t.size]
+    est = AttitudeEstimator(EstimatorParams(mode="fused"))
+    parts = [est.update_batch(t[a:b], gyro[a:b], accel[a:b], None if mag is None else mag[a:b],
+                              fused=(ref.q_nb[a:b], ref.bias_per_sample_rad_s[a:b]))
+             for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    for name, value in concat(parts).items():
+        np.testing.assert_array_equal(value, getattr(ref, name), err_msg=name)
+    np.testing.assert_array_equal(parts[-1].bias_rad_s, ref.bias_rad_s)
+    turned = quat.multiply(ref.q_nb, quat.from_euler(np.pi / 2, 0.0, 0.0))
+    out = AttitudeEstimator(EstimatorParams(mode="fused")).update_batch(
+        *inputs(end, with_mag), fused=(turned, ref.bias_per_sample_rad_s))
+    np.testing.assert_array_equal(out.q_nb[ref.aligned], turned[ref.aligned])
+    np.testing.assert_array_equal(out.q_nb[~ref.aligned], ref.q_nb[~ref.aligned])
+
+
+@pytest.mark.parametrize("mode", ["paper", "aided"])
+def test_fused_outputs_are_given_to_fused_mode_only(mode):
+    t, gyro, accel, mag = inputs("motion", True)
+    ref = whole("fused", "motion", True)
+    with pytest.raises(ValueError, match="fused mode"):
+        AttitudeEstimator(EstimatorParams(mode=mode)).update_batch(t, gyro, accel, mag,
+                                                                   fused=(ref.q_nb, ref.bias_per_sample_rad_s))
+
+
 @pytest.mark.parametrize("mode", MODES)
 def test_one_sample_chunks_give_the_same_numbers_bit_for_bit(mode):
     ref = whole(mode, "motion", True)

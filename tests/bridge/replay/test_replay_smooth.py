@@ -12,6 +12,7 @@ import pytest
 
 from bridge.cli import build_parser
 from bridge.replay import pipeline, smoothing
+from estimator import attitude
 from tests.bridge.replay_helpers import read_csv, read_mcap, twice_in_a_row
 
 FLIGHT = ("--scenario", "flight", "--duration", "40", "--rate-hz", "100", "--seed", "5", "--compass-autodec")
@@ -160,6 +161,23 @@ def test_fused_mode_is_smoothed_forwards_and_backwards(sim_log, run_mavatt, tmp_
     blocks = replay(log, "--no-gnss", "--smooth")
     np.testing.assert_array_equal(blocks.smoothed_q_nb, whole.smoothed_q_nb)
     np.testing.assert_allclose(whole.smoothed_q_nb, rows[:, 11:15], atol=1e-9)
+
+
+def test_fused_smoothing_runs_the_forward_filter_once(sim_log, tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """The second pass takes the fused filter's outputs from the recording pass: over a rebooted
+    log (two runs) the forward filter runs no more often than in a plain replay, and the causal
+    attitude is the plain replay's."""
+    log = tmp_path / "twice.tlog"
+    twice_in_a_row(sim_log("smooth_flight", *FLIGHT), log)
+    calls = []
+    forward = attitude._CompiledPhase2.run_into
+    monkeypatch.setattr(attitude._CompiledPhase2, "run_into", lambda self, *a: calls.append(1) or forward(self, *a))
+    plain = replay(log, "--no-gnss")
+    n_plain, calls[:] = len(calls), []
+    smooth = replay(log, "--no-gnss", "--smooth")
+    assert n_plain > 0 and len(calls) == n_plain
+    np.testing.assert_array_equal(smooth.q_nb, plain.q_nb)
 
 
 def test_a_batch_table_holds_the_smoothed_comparisons(sim_log, run_mavatt, tmp_path: Path) -> None:
