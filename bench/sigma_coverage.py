@@ -6,7 +6,9 @@ replay it as a user would (``mavatt replay LOG --mode aided --smooth``) and, on 
 samples where the filter carries a covariance, compare each sample's roll, pitch and yaw error
 with the σ the replay reports (CSV ``sigma_*_deg``), for the causal estimate and for the smoothed
 one (``smoothed_sigma_*_deg``). A σ that is honest for Gaussian errors has
-about 95 % of the errors within 2σ; the issue's bar is 90–98 % per axis. Beside it, the
+about 95 % of the errors within 2σ; the issue's bar is 90–98 % per axis. The σ scale says by
+how much: the factor that would put 95 % of the errors within 2σ (the 95th percentile of
+|error|/σ, halved), 1 for an honest σ, 0.25 for one four times too wide. Beside it, the
 filter's own check that needs no truth (the summary's ``consistency`` line): the mean ν²/S of
 its GNSS velocity innovations, 1 when its noise model fits the log.
 
@@ -34,8 +36,8 @@ AXES = ("roll", "pitch", "yaw")
 
 
 def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
-    """Causal and smoothed, per axis: the share of |error| ≤ 2σ, the error RMS and the median σ
-    (deg), and the samples."""
+    """Causal and smoothed, per axis: the share of |error| ≤ 2σ, the σ scale, the error RMS and
+    the median σ (deg), and the samples."""
     res = flights.replay_run(path, "aided")  # with --smooth
     ref = res.truth
     i_est, i_ref = compare.pair_by_time(res.t_usec, np.asarray(ref.t_usec), 3000)
@@ -47,7 +49,8 @@ def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
                                                                   res.smoothed_sigma_rad)):
         err = np.abs(uncertainty.euler_errors(q[i_est], np.asarray(ref.q_nb)[i_ref]))
         sig = sigma[i_est]
-        out[name] = {"inside": np.mean(err <= 2.0 * sig, axis=0), "rms_deg": np.degrees(np.sqrt(np.mean(err**2,
+        out[name] = {"inside": np.mean(err <= 2.0 * sig, axis=0), "scale": np.quantile(err / sig, 0.95, axis=0) / 2,
+                     "rms_deg": np.degrees(np.sqrt(np.mean(err**2,
                                                                                                        axis=0))),
                      "sigma_deg": np.degrees(np.median(sig, axis=0)), "samples": int(keep.sum())}
     return out
@@ -68,13 +71,13 @@ def main() -> int:
             rows.append((f"sim flight 120 s + GNSS, seed {seed}", coverage(path, everything_airborne=True)))
     print("Aided estimate, airborne: share of errors within 2σ (goal 90–98 %), error RMS / median σ (deg);\n"
           "causal, and smoothed (non-causal, replay --smooth).\n")
-    print("| flight | estimate | samples | " + " | ".join(f"{a} within 2σ" for a in AXES) + " | "
+    print("| flight | estimate | samples | " + " | ".join(f"{a} within 2σ" for a in AXES) + " | σ scale r / p / y | "
           + " | ".join(f"{a} RMS / σ" for a in AXES) + " | velocity ν²/S |")
-    print("|---|---|---|" + "---|" * 7)
+    print("|---|---|---|" + "---|" * 8)
     for label, both in rows:
         nis = both.pop("velocity_nis")
         for name, r in both.items():
-            cells = [f"{100 * v:.1f} %" for v in r["inside"]]
+            cells = [f"{100 * v:.1f} %" for v in r["inside"]] + [" / ".join(f"{v:.2f}" for v in r["scale"])]
             cells += [f"{e:.2f} / {s:.2f}" for e, s in zip(r["rms_deg"], r["sigma_deg"], strict=True)]
             cells.append(f"{nis}" if name == "causal" else "")
             print(f"| {label} | {name} | {r['samples']} | " + " | ".join(cells) + " |")
