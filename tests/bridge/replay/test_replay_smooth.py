@@ -12,7 +12,7 @@ import pytest
 
 from bridge.cli import build_parser
 from bridge.replay import pipeline, smoothing
-from estimator import attitude
+from estimator import fusion_batch, fusion_smoother
 from tests.bridge.replay_helpers import read_csv, read_mcap, twice_in_a_row
 
 FLIGHT = ("--scenario", "flight", "--duration", "40", "--rate-hz", "100", "--seed", "5", "--compass-autodec")
@@ -166,17 +166,21 @@ def test_fused_mode_is_smoothed_forwards_and_backwards(sim_log, run_mavatt, tmp_
 def test_fused_smoothing_runs_the_forward_filter_once(sim_log, tmp_path: Path,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     """The second pass takes the fused filter's outputs from the recording pass: over a rebooted
-    log (two runs) the forward filter runs no more often than in a plain replay, and the causal
-    attitude is the plain replay's."""
+    log (two runs) the fused filter steps forwards over as many samples as in a plain replay (and
+    backwards over each run), and the causal attitude is the plain replay's."""
     log = tmp_path / "twice.tlog"
     twice_in_a_row(sim_log("smooth_flight", *FLIGHT), log)
-    calls = []
-    forward = attitude._CompiledPhase2.run_into
-    monkeypatch.setattr(attitude._CompiledPhase2, "run_into", lambda self, *a: calls.append(1) or forward(self, *a))
+    steps, backward = [], []
+    run_into, run_backward = fusion_batch.FusionState.run_into, fusion_smoother.run_backward
+    monkeypatch.setattr(fusion_batch.FusionState, "run_into",
+                        lambda self, gyro, *rest: steps.append(len(gyro)) or run_into(self, gyro, *rest))
+    monkeypatch.setattr(fusion_smoother, "run_backward",
+                        lambda state, gyro, *rest: backward.append(len(gyro)) or run_backward(state, gyro, *rest))
     plain = replay(log, "--no-gnss")
-    n_plain, calls[:] = len(calls), []
+    forward, steps[:] = sum(steps), []
     smooth = replay(log, "--no-gnss", "--smooth")
-    assert n_plain > 0 and len(calls) == n_plain
+    assert forward > 0 and sum(backward) > 0
+    assert sum(steps) - sum(backward) == forward
     np.testing.assert_array_equal(smooth.q_nb, plain.q_nb)
 
 
