@@ -33,7 +33,7 @@ import tempfile
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge.errors import MavattError
+from bridge.errors import InputError, MavattError
 from estimator import fusion_smoother, smoother
 from estimator.fusion_batch import FusionState
 
@@ -61,6 +61,7 @@ class _RunFiles:
             open(path, "wb").close()
         self.backward: FusionState | None = None
         self.last_q: NDArray[np.float64] | None = None
+        self.last_t_usec: int | None = None  # the run's last sample the recording pass saw
 
 
 class SmootherFiles:
@@ -98,6 +99,8 @@ class SmootherFiles:
         (an :class:`estimator.attitude.AttitudeEstimator`): its outputs ``q_nb`` and ``bias_rad_s``
         (N, 3) per sample."""
         files = self._files(run)
+        if t_usec.size:
+            files.last_t_usec = int(t_usec[-1])
         if self.mode == "aided":
             self._append(files, *estimator.take_smoother_records())
             return
@@ -174,16 +177,26 @@ class SmootherFiles:
             if files is None:
                 return SmoothedFusedRun(None, 0, None, 0)
             return SmoothedFusedRun(files.smoothed_path, files.epochs, files.forward_path, files.forward)
-        return SmoothedRun(files.smoothed_path if files is not None else None,
-                           files.epochs if files is not None else 0)
+        if files is None:
+            return SmoothedRun(None, 0, None)
+        return SmoothedRun(files.smoothed_path, files.epochs, files.last_t_usec)
+
+
+def _grown() -> InputError:
+    """A run of the second pass has samples the first did not see."""
+    return InputError("the log grew between --smooth's two passes (is it still being written?); "
+                      "replay it again once it is complete")
 
 
 class SmoothedRun:
-    """A run's smoothed epochs read forward as its samples come (:meth:`samples`), a block at a time."""
+    """A run's smoothed epochs read forward as its samples come (:meth:`samples`), a block at a time.
+    ``last_t_usec``: the run's last sample in the recording pass (None: a run it did not see); a
+    later one is an InputError, as the smoother knows nothing of it."""
 
-    def __init__(self, path: str | None, rows: int) -> None:
+    def __init__(self, path: str | None, rows: int, last_t_usec: int | None) -> None:
         self._path = path
         self._rows = rows
+        self._last_t_usec = last_t_usec
         self._next = 0  # the next row of the file to read
         self._held = np.zeros((0, smoother.SMOOTHED_WIDTH))
 
@@ -192,6 +205,8 @@ class SmoothedRun:
         """The smoothed attitude (N, 4) and covariance (N, 6) of the run's next samples (see
         :func:`estimator.smoother.smoothed_samples`)."""
         if t_usec.size:
+            if self._last_t_usec is not None and int(t_usec[-1]) > self._last_t_usec:
+                raise _grown()
             last = float(t_usec[-1])
             # hold every epoch up to the last sample and the first one after it
             while self._next < self._rows and (not self._held.shape[0] or self._held[-1, smoother.SM_T] <= last):
@@ -219,9 +234,13 @@ class SmoothedFusedRun:
 
     def forward(self, n: int) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """The forward filter's attitude (n, 4) and bias (n, 3) for the run's next n samples as the
-        recording pass gave them; None past what it recorded."""
-        if self._forward_path is None or self._forward_next + n > self._forward_rows:
+        recording pass gave them; None for a run it did not see. InputError when the run has more
+        samples than it recorded: the log grew between the passes (a log still being written),
+        and the filter cannot take over from outputs it did not compute."""
+        if self._forward_path is None:
             return None
+        if self._forward_next + n > self._forward_rows:
+            raise _grown()
         rows = _read(self._forward_path, _FORWARD_WIDTH, self._forward_next, self._forward_next + n)
         self._forward_next += n
         return np.ascontiguousarray(rows[:, :4]), np.ascontiguousarray(rows[:, 4:])

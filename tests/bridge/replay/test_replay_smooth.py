@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 
 from bridge.cli import build_parser
+from bridge.errors import InputError
+from bridge.logs.tlog import TlogReader
 from bridge.replay import pipeline, smoothing
 from estimator import fusion_batch, fusion_smoother
 from tests.bridge.replay_helpers import read_csv, read_mcap, twice_in_a_row
@@ -182,6 +184,32 @@ def test_fused_smoothing_runs_the_forward_filter_once(sim_log, tmp_path: Path,
     assert forward > 0 and sum(backward) > 0
     assert sum(steps) - sum(backward) == forward
     np.testing.assert_array_equal(smooth.q_nb, plain.q_nb)
+
+
+@pytest.mark.parametrize("mode", ["aided", "fused"])
+def test_a_log_that_grows_between_the_passes_is_an_error_not_a_wrong_answer(mode, sim_log, tmp_path: Path,
+                                                                          own_tmp: Path,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """A log still being written: the second pass meets samples the first did not record — the
+    smoother knows nothing of them, and fused mode has no filter state to go on from — so it
+    stops with a clear error; nothing is left behind."""
+    whole = sim_log("smooth_flight", *FLIGHT)
+    frames = [len(r.frame.buf) for r in TlogReader(whole)]
+    cut = sum(8 + size for size in frames[:len(frames) * 3 // 5])  # a record: 8-byte time stamp, frame
+    data = whole.read_bytes()
+    log = tmp_path / "growing.tlog"
+    log.write_bytes(data[:cut])
+
+    def smooth_then_grow(self) -> None:
+        smooth(self)
+        with open(log, "ab") as f:
+            f.write(data[cut:])
+
+    smooth = smoothing.SmootherFiles.smooth
+    monkeypatch.setattr(smoothing.SmootherFiles, "smooth", smooth_then_grow)
+    with pytest.raises(InputError, match="grew between --smooth's two passes"):
+        replay(log, "--mode", mode, "--smooth")
+    assert not list(own_tmp.iterdir())
 
 
 def test_a_batch_table_holds_the_smoothed_comparisons(sim_log, run_mavatt, tmp_path: Path) -> None:
