@@ -10,7 +10,9 @@ about 95 % of the errors within 2σ; the issue's bar is 90–98 % per axis. The 
 how much: the factor that would put 95 % of the errors within 2σ (the 95th percentile of
 |error|/σ, halved), 1 for an honest σ, 0.25 for one four times too wide. Beside it, the
 filter's own check that needs no truth (the summary's ``consistency`` line): the mean ν²/S of
-its GNSS velocity innovations, 1 when its noise model fits the log.
+its GNSS velocity innovations, 1 when its noise model fits the log. It is also given for the
+PX4 logs with a receiver and no truth (a real CubeOrange, PX4's SITL): what a tuning does on
+a real vehicle shows there first — above 1, the filter is surer than its innovations allow.
 
 With ``--aided NAME=VALUE`` (repeatable) the aided filter runs with that
 :class:`estimator.aided.AidedParams` field in place of its default — a what-if for tuning
@@ -39,6 +41,8 @@ from bridge.replay import compare, pipeline  # noqa: E402
 from estimator import aided, attitude, uncertainty  # noqa: E402
 
 AXES = ("roll", "pitch", "yaw")
+NO_TRUTH = (("PX4 CubeOrange hover .ulg", flights.DATA / "px4" / "px4_cubeorange_takeoff_hover.ulg"),
+            ("PX4 SITL .ulg", flights.DATA / "px4" / "px4_sitl_events.ulg"))
 
 
 def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
@@ -110,6 +114,11 @@ def main() -> int:
             cells += [f"{e:.2f} / {s:.2f}" for e, s in zip(r["rms_deg"], r["sigma_deg"], strict=True)]
             cells.append(f"{nis}" if name == "causal" else "")
             print(f"| {label} | {name} | {r['samples']} | " + " | ".join(cells) + " |")
+    untrue = [(name, path) for name, path in NO_TRUTH if path.exists()]
+    if untrue:
+        print("\nNo truth, the filter's own check only (causal):\n\n| flight | velocity ν²/S |\n|---|---|")
+        for name, path in untrue:
+            print(f"| {name} | {flights.replay_run(path, 'aided').summary['gnss']['velocity_nis']['mean']} |")
     return 0
 
 
