@@ -117,6 +117,33 @@ def test_hand_made_fields_units_and_times(hand_log: Path, scan) -> None:
     assert len(g) == 1 and g.t_arrival_usec[0] == 0 and g.utc_usec[0] == 0 and not g.usable()[0]
 
 
+@pytest.mark.parametrize("scan", [logscan.scan_bulk, logscan.scan_per_frame])
+def test_a_system_time_from_before_a_reboot_places_nothing(tmp_path: Path, scan) -> None:
+    """After a reboot the boot clock starts again: until the new boot's first SYSTEM_TIME the last
+    boot's (sent at boot time 600 s) would put a UNIX fix 601 s off and date a boot-time fix by
+    the wrong clock. The UNIX fix is dropped and counted, the boot-time one has no UTC."""
+    rebooted = UNIX_MINUS_BOOT + 601_000_000  # the second boot began 601 s after the first
+    b = LogBuilder(sysid=1)
+    b.raw_imu(600_000_000)
+    b.add(mav.MAVLink_system_time_message(UNIX_MINUS_BOOT + 600_000_000, 600_000))
+    b.add(gps_raw_int(UNIX_MINUS_BOOT + 599_900_000))
+    b.raw_imu(1_000_000)  # rebooted
+    b.add(gps_raw_int(rebooted + 950_000))
+    b.add(gps_raw_int(980_000))
+    b.add(mav.MAVLink_system_time_message(rebooted + 1_100_000, 1100))
+    b.raw_imu(1_200_000)
+    b.add(gps_raw_int(rebooted + 1_150_000))
+    b.add(gps_raw_int(1_160_000))
+    path = tmp_path / "rebooted.tlog"
+    b.write(path)
+    log = scan(path)
+    f = log.gnss[1]
+    assert log.gnss_unplaced == 1
+    np.testing.assert_array_equal(f.t_usec, [599_900_000, 980_000, 1_150_000, 1_160_000])
+    np.testing.assert_array_equal(f.utc_usec, [UNIX_MINUS_BOOT + 599_900_000, 0, rebooted + 1_150_000,
+                                               rebooted + 1_160_000])
+
+
 def test_bulk_equals_per_frame_at_every_chunk_size(hand_log: Path) -> None:
     reference = logscan.scan_per_frame(hand_log)
     for chunk in (1, 17, 60, 333, 1 << 20):
