@@ -20,13 +20,17 @@ On logs with GNSS, a plain textbook error-state filter (bench/textbook_eskf.py, 
 from the same alignment instant: with each fix applied when it arrived (causal, as aided mode)
 and, as its best case, at its own sample time (non-causal: no live filter can).
 
-Usage:  python bench/flights.py [--seeds 3] [--bias-deg-s 1.5] [--modes aided,fused]
+``--aided NAME=VALUE`` (repeatable; here and in bench/sigma_coverage.py): the aided filter with
+that :class:`estimator.aided.AidedParams` field in place of its default, a tuning what-if.
+
+Usage:  python bench/flights.py [--seeds 3] [--bias-deg-s 1.5] [--modes aided,fused] [--aided NAME=VALUE ...]
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import math
 import sys
 import tempfile
@@ -45,6 +49,7 @@ from bridge.replay import command as replay  # noqa: E402
 from bridge.replay import compare, pipeline  # noqa: E402
 from bridge.sim import command as sim  # noqa: E402
 from bridge.sim import simulation as simu  # noqa: E402
+from estimator import aided, attitude  # noqa: E402
 from estimator import quaternion as quat  # noqa: E402
 from estimator.gnss import to_local_ned  # noqa: E402
 
@@ -177,12 +182,44 @@ def sim_flight_log(tmp: Path, seed: int, bias_deg_s: float) -> Path:
     return path
 
 
+def aided_params(pairs: list[str]) -> aided.AidedParams:
+    """AidedParams with the NAME=VALUE ``pairs`` in place of the defaults; SystemExit naming the
+    fields on a pair that is not one."""
+    names = [f.name for f in dataclasses.fields(aided.AidedParams)]
+    values = {}
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        try:
+            if not sep or name not in names:
+                raise ValueError
+            values[name] = float(value)
+        except ValueError:
+            raise SystemExit(f"--aided {pair!r}: expected NAME=VALUE with a number, "
+                             f"NAME one of {', '.join(names)}") from None
+    return aided.AidedParams(**values)
+
+
+def add_tuning_argument(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--aided", action="append", default=[], metavar="NAME=VALUE",
+                    help="an AidedParams field in place of its default (repeatable): a tuning what-if")
+
+
+def apply_tuning(pairs: list[str]) -> None:
+    """Every replay of this process with the aided filter tuned by ``pairs`` (see :func:`aided_params`)."""
+    if pairs:
+        tuning = aided_params(pairs)
+        pipeline.EstimatorParams = functools.partial(attitude.EstimatorParams, aided=tuning)
+        print("aided filter tuned: " + ", ".join(pairs) + " (the defaults otherwise)\n")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--bias-deg-s", type=float, default=1.5, help="simulated turn-on gyro bias per axis")
     ap.add_argument("--modes", default="aided,fused", help="mavatt modes to score (comma-separated)")
+    add_tuning_argument(ap)
     args = ap.parse_args()
+    apply_tuning(args.aided)
     modes = args.modes.split(",")
     rows = []
     for label, path in REAL_LOGS:

@@ -24,8 +24,6 @@ Usage:  python bench/sigma_coverage.py [--seeds 3] [--aided NAME=VALUE ...]
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import functools
 import sys
 import tempfile
 from pathlib import Path
@@ -37,8 +35,8 @@ sys.path.insert(0, str(ROOT))
 
 import flights  # noqa: E402
 
-from bridge.replay import compare, pipeline  # noqa: E402
-from estimator import aided, attitude, uncertainty  # noqa: E402
+from bridge.replay import compare  # noqa: E402
+from estimator import uncertainty  # noqa: E402
 
 AXES = ("roll", "pitch", "yaw")
 NO_TRUTH = (("PX4 CubeOrange hover .ulg", flights.DATA / "px4" / "px4_cubeorange_takeoff_hover.ulg"),
@@ -66,34 +64,13 @@ def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
     return out
 
 
-def aided_params(pairs: list[str]) -> aided.AidedParams:
-    """AidedParams with the NAME=VALUE ``pairs`` in place of the defaults; SystemExit naming the
-    fields on a pair that is not one."""
-    names = [f.name for f in dataclasses.fields(aided.AidedParams)]
-    values = {}
-    for pair in pairs:
-        name, sep, value = pair.partition("=")
-        try:
-            if not sep or name not in names:
-                raise ValueError
-            values[name] = float(value)
-        except ValueError:
-            raise SystemExit(f"--aided {pair!r}: expected NAME=VALUE with a number, "
-                             f"NAME one of {', '.join(names)}") from None
-    return aided.AidedParams(**values)
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--bias-deg-s", type=float, default=1.5, help="simulated turn-on gyro bias per axis")
-    ap.add_argument("--aided", action="append", default=[], metavar="NAME=VALUE",
-                    help="an AidedParams field in place of its default (repeatable)")
+    flights.add_tuning_argument(ap)
     args = ap.parse_args()
-    if args.aided:
-        tuning = aided_params(args.aided)
-        pipeline.EstimatorParams = functools.partial(attitude.EstimatorParams, aided=tuning)
-        print("aided filter tuned: " + ", ".join(args.aided) + " (the defaults otherwise)\n")
+    flights.apply_tuning(args.aided)
     rows = []
     for label, path in flights.REAL_LOGS:
         if path.exists() and "SITL" in label:
