@@ -205,7 +205,9 @@ def add_tuning_argument(ap: argparse.ArgumentParser) -> None:
 
 
 def apply_tuning(pairs: list[str]) -> None:
-    """Every replay of this process with the aided filter tuned by ``pairs`` (see :func:`aided_params`)."""
+    """Every replay of this process with the aided filter tuned by ``pairs`` (see :func:`aided_params`):
+    the pipeline's EstimatorParams replaced, for this benchmark process only, by one that brings the
+    tuning (the replay itself stays a user's)."""
     if pairs:
         tuning = aided_params(pairs)
         pipeline.EstimatorParams = functools.partial(attitude.EstimatorParams, aided=tuning)

@@ -95,7 +95,8 @@ def main() -> int:
     if untrue:
         print("\nNo truth, the filter's own check only (causal):\n\n| flight | velocity ν²/S |\n|---|---|")
         for name, path in untrue:
-            print(f"| {name} | {flights.replay_run(path, 'aided').summary['gnss']['velocity_nis']['mean']} |")
+            gnss = flights.replay_run(path, "aided").summary["gnss"]
+            print(f"| {name} | {gnss['velocity_nis']['mean'] if gnss else 'no receiver'} |")
     return 0
 
 

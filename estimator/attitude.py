@@ -354,7 +354,8 @@ class AttitudeEstimator:
         ``fused``: fused mode, compiled engine: the attitude (N, 4) and bias (N, 3) an estimator of
         the same parameters gave for these very samples of the run before (``q_nb`` and
         ``bias_per_sample_rad_s``; the filter is deterministic), taken instead of running the fused
-        filter again (a smoother's second pass); the rate filter still runs."""
+        filter again (a smoother's second pass); the rate filter still runs. Given for one chunk,
+        they must be given for every later one: the fused filter's state has not moved."""
         self._receive(gnss)
         t = np.asarray(t_usec, dtype=np.int64).reshape(-1)
         n = t.size
@@ -363,6 +364,11 @@ class AttitudeEstimator:
         mag = np.zeros((n, 3)) if mag_gauss is None else np.ascontiguousarray(mag_gauss, dtype=np.float64)
         if gyro.shape != (n, 3) or accel.shape != (n, 3) or mag.shape != (n, 3):
             raise ValueError("gyro, accel and mag must be (N, 3) for N time stamps")
+        if fused is not None:
+            if self.params.mode != "fused" or self.engine != "compiled":
+                raise ValueError("given fused outputs need fused mode on the compiled engine")
+            if np.shape(fused[0]) != (n, 4) or np.shape(fused[1]) != (n, 3):
+                raise ValueError("given fused outputs must be an attitude (N, 4) and a bias (N, 3)")
         q = np.empty((n, 4))
         rate = np.empty((n, 3))
         innov = np.empty((n, 3))
@@ -394,8 +400,6 @@ class AttitudeEstimator:
             dt = np.minimum(np.diff(t[k:], prepend=self._t_prev) * 1e-6, self.params.max_dt_s)
             self._t_prev = int(t[-1])
             if fused is not None:
-                if not isinstance(self._phase2, _CompiledPhase2) or self._phase2._fusion is None:
-                    raise ValueError("given fused outputs need fused mode on the compiled engine")
                 q[k:], bias[k:] = fused[0][k:], fused[1][k:]
                 self._phase2.rates_into(gyro[k:], dt, rate[k:], innov[k:], bias[k:])
             else:
@@ -548,6 +552,8 @@ class _CompiledPhase2:
                  mag: NDArray[np.float64], dt: NDArray[np.float64], q: NDArray[np.float64], rate: NDArray[np.float64],
                  innov: NDArray[np.float64], bias: NDArray[np.float64]) -> None:
         """M samples (C-contiguous rows) → q_nb (M, 4), filtered rate, innovation, bias (M, 3), in place."""
+        if self._given_bias is not None:
+            raise ValueError("this estimator's fused outputs were given before: its filter has no state to go on from")
         if self._fusion is not None:
             # Fused: the drift-corrected attitude; the rate filter smooths the output rates.
             self._fusion.run_into(gyro, accel, mag, dt, q, bias)

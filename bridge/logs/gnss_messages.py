@@ -16,10 +16,10 @@ one whose ``time_unix_usec`` is 0 (the autopilot does not know the time yet), ca
 placed: it is dropped and counted. ArduPilot sends boot time (its last fix time), PX4 the
 receiver's UTC. ``utc_usec`` is the UNIX time when the message has it, else the boot time
 mapped through the latest SYSTEM_TIME with a nonzero ``time_unix_usec``, else 0. A SYSTEM_TIME
-sent later on the boot clock than a fix arrived (by more than :data:`SAME_BOOT_SLACK_USEC`)
-is from before a reboot — the boot clock started again since — and maps nothing for that fix:
-until the new boot's first SYSTEM_TIME, its UNIX fixes are dropped and counted, its boot-time
-fixes have no UTC.
+sent later on the boot clock than a fix arrived (by more than :data:`SAME_BOOT_SLACK_USEC`;
+an arrival of 0, before any IMU message, is not judged) is from before a reboot — the boot
+clock started again since — and maps nothing for that fix: until the new boot's first
+SYSTEM_TIME, its UNIX fixes are dropped and counted, its boot-time fixes have no UTC.
 
 The readers gather the fields of each record and the SYSTEM_TIME in force before it, then
 call :func:`fixes` once over the arrays: the per-frame reference scan and the bulk chunk scan
@@ -43,9 +43,10 @@ GPS_RAW_INT, GPS2_RAW, SYSTEM_TIME = 24, 124, 2
 GNSS_MSGIDS = frozenset({GPS_RAW_INT, GPS2_RAW, SYSTEM_TIME})
 RECEIVER = {GPS_RAW_INT: 0, GPS2_RAW: 1}
 UNIX_USEC_MIN = 10**15
-# A SYSTEM_TIME may be sent a little after the last IMU message a fix's arrival is dated by; one
-# sent later still on the boot clock than that is from an earlier boot.
-SAME_BOOT_SLACK_USEC = 1_000_000
+# A SYSTEM_TIME may be sent after the last IMU message a fix's arrival is dated by (a slow or
+# paused IMU stream); one sent much later on the boot clock than that is from an earlier boot,
+# which will have run for minutes rather than seconds.
+SAME_BOOT_SLACK_USEC = 10_000_000
 UNKNOWN_U16 = 0xFFFF
 
 # The fields read (GPS_RAW_INT and GPS2_RAW name them alike), with their wire types.
@@ -77,9 +78,11 @@ def fixes(cols: dict[str, np.ndarray], receiver: NDArray[np.int64], arrival_usec
     latest IMU message of the system before each record. st_*: the latest SYSTEM_TIME before each
     record (``st_seen`` False: none yet); nz_*: the latest with a nonzero ``time_unix_usec``.
     """
-    latest = np.asarray(arrival_usec, np.int64) + SAME_BOOT_SLACK_USEC  # a SYSTEM_TIME of this boot is no later
-    st_seen = st_seen & (st_boot_ms.astype(np.int64) * 1000 <= latest)
-    nz_seen = nz_seen & (nz_boot_ms.astype(np.int64) * 1000 <= latest)
+    arrival = np.asarray(arrival_usec, np.int64)
+    unknown = arrival == 0  # before any IMU message: nothing to judge a SYSTEM_TIME's boot by
+    latest = arrival + SAME_BOOT_SLACK_USEC  # a SYSTEM_TIME of this boot was sent no later
+    st_seen = st_seen & (unknown | (st_boot_ms.astype(np.int64) * 1000 <= latest))
+    nz_seen = nz_seen & (unknown | (nz_boot_ms.astype(np.int64) * 1000 <= latest))
     time_usec = cols["time_usec"]
     t = time_usec.astype(np.int64)  # a UNIX time past 2²⁶³ wraps: garbage passes through as data
     is_unix = time_usec >= np.uint64(UNIX_USEC_MIN)

@@ -23,7 +23,7 @@ from bridge.logs.delays import SensorDelays, sensor_delays
 from bridge.replay import stream as replay_stream
 from bridge.replay.chunks import Collected, Collector, Sink, close_all
 from bridge.replay.sink_thread import SinkThread
-from bridge.replay.smoothing import SmootherFiles
+from bridge.replay.smoothing import SmootherFiles, grown_log_error
 from calib.model import Calibration
 from estimator import aided
 from estimator.attitude import EstimatorParams
@@ -109,15 +109,17 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
     model = cal.gyro if cal is not None else None
     try:
         if smooth:
+            size = os.path.getsize(path)
             with _warnings_once():
-                first = _prepare(path, args, cal, _halves(progress, False, os.path.getsize(path)), decide_bytes,
-                                 chunk_bytes)
+                first = _prepare(path, args, cal, _halves(progress, False, size), decide_bytes, chunk_bytes)
                 smoothing = SmootherFiles(first.mode, first.params.max_dt_s)
                 replay_stream.StreamReplay(first.log, first.setup, first.params, model, cal, first.scale, [],
                                            record_to=smoothing, delays=first.delays).run()
                 del first  # the first pass's log and its read-ahead buffers, before the second pass
             smoothing.smooth()
-            progress = _halves(progress, True, os.path.getsize(path))
+            if os.path.getsize(path) != size:  # still being written: the second pass would read another log
+                raise grown_log_error()
+            progress = _halves(progress, True, size)
         prep = _prepare(path, args, cal, progress, decide_bytes, chunk_bytes)
         log, setup, mode = prep.log, prep.setup, prep.mode
         declination_deg, declination_source = prep.declination_deg, prep.declination_source

@@ -170,19 +170,17 @@ class SmootherFiles:
             end = start
 
     def run(self, run: int) -> SmoothedRun | SmoothedFusedRun:
-        """Run ``run``'s smoothed attitude, to be read forward (none: a run the smoothed filter never
-        reached)."""
-        files = self._runs[run] if run < len(self._runs) else None
+        """Run ``run``'s smoothed attitude, to be read forward. Every run the second pass meets was
+        recorded by the first: one more is an InputError (the log grew, by a reboot)."""
+        if run >= len(self._runs):
+            raise grown_log_error()
+        files = self._runs[run]
         if self.mode == "fused":
-            if files is None:
-                return SmoothedFusedRun(None, 0, None, 0)
             return SmoothedFusedRun(files.smoothed_path, files.epochs, files.forward_path, files.forward)
-        if files is None:
-            return SmoothedRun(None, 0, None)
         return SmoothedRun(files.smoothed_path, files.epochs, files.last_t_usec)
 
 
-def _grown() -> InputError:
+def grown_log_error() -> InputError:
     """A run of the second pass has samples the first did not see."""
     return InputError("the log grew between --smooth's two passes (is it still being written?); "
                       "replay it again once it is complete")
@@ -190,10 +188,10 @@ def _grown() -> InputError:
 
 class SmoothedRun:
     """A run's smoothed epochs read forward as its samples come (:meth:`samples`), a block at a time.
-    ``last_t_usec``: the run's last sample in the recording pass (None: a run it did not see); a
-    later one is an InputError, as the smoother knows nothing of it."""
+    ``last_t_usec``: the run's last sample in the recording pass; a later one is an InputError,
+    as the smoother knows nothing of it."""
 
-    def __init__(self, path: str | None, rows: int, last_t_usec: int | None) -> None:
+    def __init__(self, path: str, rows: int, last_t_usec: int | None) -> None:
         self._path = path
         self._rows = rows
         self._last_t_usec = last_t_usec
@@ -206,7 +204,7 @@ class SmoothedRun:
         :func:`estimator.smoother.smoothed_samples`)."""
         if t_usec.size:
             if self._last_t_usec is not None and int(t_usec[-1]) > self._last_t_usec:
-                raise _grown()
+                raise grown_log_error()
             last = float(t_usec[-1])
             # hold every epoch up to the last sample and the first one after it
             while self._next < self._rows and (not self._held.shape[0] or self._held[-1, smoother.SM_T] <= last):
@@ -224,7 +222,7 @@ class SmoothedFusedRun:
     forward one (:func:`estimator.fusion_smoother.blend`) as the run's samples come; and, before
     that, the forward filter's recorded outputs for them (:meth:`forward`)."""
 
-    def __init__(self, path: str | None, rows: int, forward_path: str | None, forward_rows: int) -> None:
+    def __init__(self, path: str, rows: int, forward_path: str, forward_rows: int) -> None:
         self._path = path
         self._rows = rows
         self._next = 0
@@ -234,13 +232,11 @@ class SmoothedFusedRun:
 
     def forward(self, n: int) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """The forward filter's attitude (n, 4) and bias (n, 3) for the run's next n samples as the
-        recording pass gave them; None for a run it did not see. InputError when the run has more
-        samples than it recorded: the log grew between the passes (a log still being written),
-        and the filter cannot take over from outputs it did not compute."""
-        if self._forward_path is None:
-            return None
+        recording pass gave them. InputError when the run has more samples than it recorded: the
+        log grew between the passes (a log still being written), and the filter cannot take over
+        from outputs it did not compute."""
         if self._forward_next + n > self._forward_rows:
-            raise _grown()
+            raise grown_log_error()
         rows = _read(self._forward_path, _FORWARD_WIDTH, self._forward_next, self._forward_next + n)
         self._forward_next += n
         return np.ascontiguousarray(rows[:, :4]), np.ascontiguousarray(rows[:, 4:])

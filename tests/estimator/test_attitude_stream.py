@@ -145,6 +145,23 @@ def test_fused_outputs_are_given_to_fused_mode_only(mode):
                                                                    fused=(ref.q_nb, ref.bias_per_sample_rad_s))
 
 
+def test_once_fused_outputs_are_given_they_must_be_given_on():
+    """Wrong shapes are refused before anything moves; after given outputs the fused filter has not
+    moved, so running it (a chunk or a sample without them) is an error, not a wrong attitude."""
+    t, gyro, accel, mag = inputs("motion", True)
+    ref = whole("fused", "motion", True)
+    est = AttitudeEstimator(EstimatorParams(mode="fused"))
+    with pytest.raises(ValueError, match="attitude"):
+        est.update_batch(t, gyro, accel, mag, fused=(ref.q_nb[:-1], ref.bias_per_sample_rad_s))
+    assert est.summary is None
+    est.update_batch(t[:2000], gyro[:2000], accel[:2000], mag[:2000],
+                     fused=(ref.q_nb[:2000], ref.bias_per_sample_rad_s[:2000]))
+    with pytest.raises(ValueError, match="given before"):
+        est.update_batch(t[2000:], gyro[2000:], accel[2000:], mag[2000:])
+    with pytest.raises(ValueError, match="given before"):
+        est.update(int(t[2000]), gyro[2000], accel[2000], mag[2000])
+
+
 @pytest.mark.parametrize("mode", MODES)
 def test_one_sample_chunks_give_the_same_numbers_bit_for_bit(mode):
     ref = whole(mode, "motion", True)

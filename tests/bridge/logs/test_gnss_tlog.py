@@ -144,6 +144,18 @@ def test_a_system_time_from_before_a_reboot_places_nothing(tmp_path: Path, scan)
                                                rebooted + 1_160_000])
 
 
+def test_a_system_time_is_kept_without_a_reboot_to_doubt_it() -> None:
+    """No IMU message yet (arrival 0: serve's look-ahead, a log's first fixes), or an IMU stream
+    paused for 9 s: the latest SYSTEM_TIME (sent at boot time 600 s) places the UNIX fix."""
+    gnss = gnss_messages.PerMessageGnss()
+    gnss.system_time(1, UNIX_MINUS_BOOT + 600_000_000, 600_000)
+    for arrival in (0, 591_000_000):
+        fix = gnss.one(1, gps_raw_int(UNIX_MINUS_BOOT + 599_900_000), 0, arrival)
+        assert fix is not None and fix.t_usec[0] == 599_900_000
+        assert gnss.one(1, gps_raw_int(599_950_000), 0, arrival).utc_usec[0] == UNIX_MINUS_BOOT + 599_950_000
+    assert gnss.one(1, gps_raw_int(UNIX_MINUS_BOOT + 599_900_000), 0, 589_000_000) is None  # 11 s: an earlier boot
+
+
 def test_bulk_equals_per_frame_at_every_chunk_size(hand_log: Path) -> None:
     reference = logscan.scan_per_frame(hand_log)
     for chunk in (1, 17, 60, 333, 1 << 20):

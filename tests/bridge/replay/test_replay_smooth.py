@@ -15,6 +15,7 @@ from bridge.errors import InputError
 from bridge.logs.tlog import TlogReader
 from bridge.replay import pipeline, smoothing
 from estimator import fusion_batch, fusion_smoother
+from estimator.attitude import AttitudeEstimator, EstimatorParams
 from tests.bridge.replay_helpers import read_csv, read_mcap, twice_in_a_row
 
 FLIGHT = ("--scenario", "flight", "--duration", "40", "--rate-hz", "100", "--seed", "5", "--compass-autodec")
@@ -190,8 +191,8 @@ def test_fused_smoothing_runs_the_forward_filter_once(sim_log, tmp_path: Path,
 def test_a_log_that_grows_between_the_passes_is_an_error_not_a_wrong_answer(mode, sim_log, tmp_path: Path,
                                                                           own_tmp: Path,
                                                                           monkeypatch: pytest.MonkeyPatch) -> None:
-    """A log still being written: the second pass meets samples the first did not record — the
-    smoother knows nothing of them, and fused mode has no filter state to go on from — so it
+    """A log still being written: the second pass would meet samples the first did not record —
+    the smoother knows nothing of them, and fused mode has no filter state to go on from — so it
     stops with a clear error; nothing is left behind."""
     whole = sim_log("smooth_flight", *FLIGHT)
     frames = [len(r.frame.buf) for r in TlogReader(whole)]
@@ -200,16 +201,44 @@ def test_a_log_that_grows_between_the_passes_is_an_error_not_a_wrong_answer(mode
     log = tmp_path / "growing.tlog"
     log.write_bytes(data[:cut])
 
-    def smooth_then_grow(self) -> None:
-        smooth(self)
+    def grow() -> None:
         with open(log, "ab") as f:
             f.write(data[cut:])
 
     smooth = smoothing.SmootherFiles.smooth
-    monkeypatch.setattr(smoothing.SmootherFiles, "smooth", smooth_then_grow)
+    monkeypatch.setattr(smoothing.SmootherFiles, "smooth", lambda self: (smooth(self), grow()))
     with pytest.raises(InputError, match="grew between --smooth's two passes"):
         replay(log, "--mode", mode, "--smooth")
     assert not list(own_tmp.iterdir())
+
+
+@pytest.mark.parametrize("mode", ["aided", "fused"])
+def test_the_second_pass_refuses_samples_and_runs_the_first_did_not_record(mode) -> None:
+    """Growth the size check cannot see (the log grew while the second pass read it): a sample
+    later than the run's last recorded one, or a run more than were recorded, is an InputError."""
+    t = 1_000_000 + 10_000 * np.arange(400)
+    gyro, accel, mag = np.zeros((400, 3)), np.tile([0.0, 0.0, -9.80665], (400, 1)), np.tile([0.2, 0.0, -0.5], (400, 1))
+    est = AttitudeEstimator(EstimatorParams(mode=mode), record_smoother=mode == "aided")
+    res = est.update_batch(t, gyro, accel, mag)
+    files = smoothing.SmootherFiles(mode)
+    try:
+        files.record(0, est, t, gyro, accel, mag, res.q_nb, res.bias_per_sample_rad_s)
+        files.end_run(0, est)
+        files.smooth()
+        run = files.run(0)
+        cov = np.full((1, 6), np.nan)
+        if mode == "fused":
+            assert run.forward(t.size) is not None
+            with pytest.raises(InputError, match="grew"):
+                run.forward(1)
+        else:
+            run.samples(t[-1:], res.q_nb[-1:], cov)
+            with pytest.raises(InputError, match="grew"):
+                run.samples(t[-1:] + 10_000, res.q_nb[-1:], cov)
+        with pytest.raises(InputError, match="grew"):
+            files.run(1)
+    finally:
+        files.close()
 
 
 def test_a_batch_table_holds_the_smoothed_comparisons(sim_log, run_mavatt, tmp_path: Path) -> None:
