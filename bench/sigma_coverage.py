@@ -58,8 +58,7 @@ def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
         err = np.abs(uncertainty.euler_errors(q[i_est], np.asarray(ref.q_nb)[i_ref]))
         sig = sigma[i_est]
         out[name] = {"inside": np.mean(err <= 2.0 * sig, axis=0), "scale": np.quantile(err / sig, 0.95, axis=0) / 2,
-                     "rms_deg": np.degrees(np.sqrt(np.mean(err**2,
-                                                                                                       axis=0))),
+                     "rms_deg": np.degrees(np.sqrt(np.mean(err**2, axis=0))),
                      "sigma_deg": np.degrees(np.median(sig, axis=0)), "samples": int(keep.sum())}
     return out
 

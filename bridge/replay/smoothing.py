@@ -230,7 +230,7 @@ class SmoothedFusedRun:
         self._forward_rows = forward_rows
         self._forward_next = 0
 
-    def forward(self, n: int) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    def forward(self, n: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The forward filter's attitude (n, 4) and bias (n, 3) for the run's next n samples as the
         recording pass gave them. InputError when the run has more samples than it recorded: the
         log grew between the passes (a log still being written), and the filter cannot take over
