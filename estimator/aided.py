@@ -22,14 +22,16 @@ The nominal state moves with every IMU sample (exact quaternion exponential, tra
 velocity and position); the covariance moves once per *epoch* (``cov_epoch_s``, and always
 before a measurement) on the accumulated Δt and NED velocity increment — as EKF3 predicts on
 accumulated delta angles and velocities — first order: Φ = I + F·T with
-F_vθ·T = −[Δv_n]×, and Q = diag(σ_g², σ_a², 0, σ_bg², σ_ba², σ_bm²)·T.
+F_vθ·T = −[Δv_n]×, and Q = diag(λ·σ_g², λ·σ_a², 0, σ_bg², σ_ba², σ_bm²)·T, λ the IMU noise scale
+learned from the velocity innovations (``AidedParams.imu_noise_scale_min``).
 
 Measurements, each as sequential scalar updates (diagonal R), Joseph form:
 
 * **GNSS position and velocity**: z = fix − state *at the fix's sample time* (a short history
   of the nominal state is kept, ``max_fix_age_s``): a receiver's solution is 0.1–0.3 s old
   when it arrives, and comparing it with the current state would read every acceleration as
-  a tilt. H selects δp / δv (the error is taken as unchanged over the delay). A fix is gated
+  a tilt. H selects δp / δv (the error is taken as unchanged over the delay). The velocity's
+  R is learned from successive fixes (``AidedParams.gnss_vel_noise_window_s``). A fix is gated
   component-wise at ``gnss_gate_sigmas``; a position rejected for ``gnss_reset_s`` in a row
   resets the position to the receiver's (a receiver that re-initialized).
 * **Magnetometer heading**: the field, less the offset, rotated into NED with the current
@@ -115,6 +117,27 @@ class AidedParams:
     tilt_accel_sigma_m_s2, tilt_corr_s: unaided tilt measurement: 1σ of the specific force's
         deviation from gravity, correlated over ``tilt_corr_s``; plus its norm's distance
         from g (an acceleration) in quadrature.
+    gnss_vel_noise_window_s: the receiver's velocity noise as the filter uses it is learned from
+        the log, horizontal and vertical apart: R̂ = ½·⟨(ν_k − ε_{k−1})²⟩, the mean over about
+        ``gnss_vel_noise_window_s`` (an exponential window) of half the squared difference between
+        a fix's velocity innovation ν_k and the previous fix's post-update residual ε_{k−1} (the
+        same receiver's, both used). That difference is the change of the measured velocity
+        between two fixes less the change the IMU predicted: twice the receiver's white noise, plus
+        the little the inertial prediction errs over one interval, so a receiver whose error
+        wanders slowly is not mistaken for a noisy one. R̂ starts from the configured variance
+        (the reported accuracy, floor, default above) and never goes below the floor's (horizontal
+        ``gnss_vel_sigma_floor_m_s``², vertical with ``gnss_vel_d_extra_sigma_m_s`` added): below it
+        the tilt follows a receiver's slow errors (ArduPilot SITL's onboard log: pitch 0.05° →
+        0.09° RMS with a 0.02 m/s floor). It catches a receiver noisier than it reports, and one
+        that reports nothing (the default's 0.3 m/s). Each term at most ``gnss_gate_sigmas``² times
+        R̂.
+    imu_noise_scale_min, imu_noise_window_s: the IMU's white noise densities above are a cautious
+        ceiling (a vibrating vehicle); both are scaled by one factor λ ∈ [``imu_noise_scale_min``, 1]
+        (on the variances) learned from the velocity innovations' normalized squares ν²/S
+        (covariance matching, Mehra 1970, on one scale): λ ← λ·(1 + a·(⟨ν²/S⟩ − 1)), a = Δt /
+        ``imu_noise_window_s`` per fix, each ν²/S at most ``gnss_gate_sigmas``². A mean ν²/S below 1
+        says the filter expected more error than it met, and λ falls until it does not or reaches
+        its bound; gated fixes count too, so a filter that has become too sure opens again.
     heading_blind_s, heading_accel_m_s2: the heading is flagged unobservable while no heading
         update has come for ``heading_blind_s`` and the receiver does not aid with a horizontal
         acceleration (the last epoch's mean specific force, horizontal part) of at least
@@ -159,8 +182,27 @@ class AidedParams:
     mag_reset_s: float = 10.0
     tilt_accel_sigma_m_s2: float = 0.5
     tilt_corr_s: float = 1.0
+    gnss_vel_noise_window_s: float = 5.0
+    imu_noise_scale_min: float = 0.01
+    imu_noise_window_s: float = 10.0
     heading_blind_s: float = 1.0
     heading_accel_m_s2: float = 0.5
+
+
+@dataclass(frozen=True)
+class LearnedNoise:
+    """The noise the filter has learned from the log so far (see ``AidedParams``): the IMU noise
+    scale λ (on the variances), and the receiver's velocity noise 1σ (m/s), horizontal and
+    vertical, NaN before two successive fixes have been used."""
+
+    imu_noise_scale: float
+    vel_sigma_m_s: float
+    vel_d_sigma_m_s: float
+
+    @staticmethod
+    def of(scale: float, vel_var: ArrayLike) -> LearnedNoise:
+        h, v = np.sqrt(np.asarray(vel_var, dtype=float))
+        return LearnedNoise(float(scale), float(h), float(v))
 
 
 @dataclass
@@ -408,6 +450,10 @@ class AidedFilter:
         self.pos_reject_since: int | None = None
         self.mag_reject_since: int | None = None
         self.mag_noise_var = (self.params.mag_heading_sigma_deg * DEG) ** 2  # R̂, the learned heading noise (rad²)
+        self.imu_noise_scale = 1.0  # λ, the learned scale of the IMU's white noise variances
+        self.vel_noise_var = [math.nan, math.nan]  # the receiver's velocity R̂, horizontal and vertical (NaN: not yet)
+        self.vel_residual = np.full((2, 3), np.nan)  # each receiver's last post-update velocity residual ε
+        self.last_learn_usec: int | None = None  # the sample time of the last fix the noise learned from
         self.last_mag_usec: int | None = None
         self.last_heading_usec = t_usec if s.has_heading else None  # the last heading update (or the alignment's)
         self.horizontal_accel = 0.0  # the last epoch's mean specific force, horizontal part (m/s²)
@@ -446,6 +492,10 @@ class AidedFilter:
             if self.use_mag and mag is not None:
                 turn = float(quat.rotate(self.q, gyro - self.bg)[2])
                 self._magnetometer(np.asarray(mag, dtype=float), turn)
+
+    @property
+    def learned_noise(self) -> LearnedNoise:
+        return LearnedNoise.of(self.imu_noise_scale, self.vel_noise_var)
 
     @property
     def status(self) -> int:
@@ -488,7 +538,7 @@ class AidedFilter:
         F = np.eye(N_STATES)
         F[TH, BG] = -R * T
         Q = np.zeros(N_STATES)
-        Q[TH] = p.gyro_noise_rad_s_sqrt_hz**2 * T
+        Q[TH] = self.imu_noise_scale * p.gyro_noise_rad_s_sqrt_hz**2 * T
         Q[BG] = p.gyro_bias_walk_rad_s_sqrt_s**2 * T
         Q[BA] = p.accel_bias_walk_m_s2_sqrt_s**2 * T
         Q[BM] = p.mag_offset_walk_sqrt_s**2 * T
@@ -496,18 +546,18 @@ class AidedFilter:
             F[VEL, TH] = -skew(self.epoch_dv)
             F[VEL, BA] = -R * T
             F[POS, VEL] = np.eye(3) * T
-            Q[VEL] = p.accel_noise_m_s2_sqrt_hz**2 * T
+            Q[VEL] = self.imu_noise_scale * p.accel_noise_m_s2_sqrt_hz**2 * T
         self.P = F @ self.P @ F.T + np.diag(Q)
         self.P = 0.5 * (self.P + self.P.T)
         self.epoch_dt = 0.0
         self.epoch_dv = np.zeros(3)
 
     # ------------------------------------------------------------------ measurement updates
-    def _update(self, rows: list[tuple[int | NDArray[np.float64], float, float]]) -> None:
+    def _update(self, rows: list[tuple[int | NDArray[np.float64], float, float]]) -> NDArray[np.float64]:
         """Scalar measurements y_i = h_i·δx + v_i, var(v_i) = r_i, one after another (Joseph
         form); each innovation is taken against the error state the earlier ones estimated, and
         the error state is folded into the nominal state once at the end. ``h_i`` is a row
-        (18,) or the index of the one state it measures."""
+        (18,) or the index of the one state it measures. Returns the error state folded in."""
         dx = np.zeros(N_STATES)
         eye = np.eye(N_STATES)
         for h, y, r in rows:
@@ -520,6 +570,7 @@ class AidedFilter:
             self.P = a @ self.P @ a.T + r * np.outer(k, k)
         self.P = 0.5 * (self.P + self.P.T)
         self._inject(dx)
+        return dx
 
     def _inject(self, dx: NDArray[np.float64]) -> None:
         p = self.params
@@ -612,9 +663,13 @@ class AidedFilter:
         pos_ok = bool(np.all(y_pos**2 <= p.gnss_gate_sigmas**2 * s_pos))
         vel_rows = [i for i in range(3) if math.isfinite(vel[i])]
         y_vel = vel - vel_then
-        r_vel = np.array([sig_vel**2 if i < 2 else sig_vel**2 + p.gnss_vel_d_extra_sigma_m_s**2 for i in range(3)])
+        extra = p.gnss_vel_d_extra_sigma_m_s**2
+        r_cfg = np.array([sig_vel**2, sig_vel**2, sig_vel**2 + extra])
+        learned = np.array(self.vel_noise_var)[[0, 0, 1]]
+        r_vel = np.where(np.isfinite(learned), learned, r_cfg)
         s_vel = np.diag(self.P)[VEL] + r_vel
         vel_ok = all(y_vel[i] ** 2 <= p.gnss_gate_sigmas**2 * s_vel[i] for i in vel_rows)
+        self._learn_noise(receiver, t_fix, y_vel, s_vel, r_cfg, vel_rows, vel_ok)
         self.diag.pos_innovation_m = y_pos
         self.diag.vel_innovation_m_s = np.where(np.isfinite(y_vel), y_vel, 0.0)
         if pos_ok:
@@ -638,11 +693,34 @@ class AidedFilter:
             rows += [(3 + i, float(y_vel[i]), float(r_vel[i])) for i in vel_rows]
         if pos_ok:
             rows += [(6 + i, float(y_pos[i]), float(r_pos[i])) for i in range(3)]
-        self._update(rows)
+        dx = self._update(rows)
+        if vel_ok:
+            self.vel_residual[receiver] = y_vel - dx[VEL]
         self.last_accept_usec = now
         if pos_ok and vel_ok:
             c.fixes_used += 1
         return record
+
+    def _learn_noise(self, receiver: int, t_fix: int, y_vel, s_vel, r_cfg, vel_rows: list[int], vel_ok: bool) -> None:
+        """The IMU noise scale and the receiver's velocity noise after one more fix (see
+        ``AidedParams``): its velocity innovations ``y_vel`` (NaN: not measured), their variances
+        ``s_vel`` and the configured receiver variances ``r_cfg``; ``vel_ok``: they passed the gate."""
+        p = self.params
+        dt_s = 0.0 if self.last_learn_usec is None else max(t_fix - self.last_learn_usec, 0) * 1e-6
+        self.last_learn_usec = t_fix
+        if vel_rows:
+            nis = [float(y_vel[i] ** 2 / s_vel[i]) for i in vel_rows]
+            self.imu_noise_scale = learned_imu_noise_scale(self.imu_noise_scale, nis, dt_s / p.imu_noise_window_s, p)
+        previous = self.vel_residual[receiver]
+        if vel_ok:
+            for group, axes in ((0, (0, 1)), (1, (2,))):
+                steps = [float(y_vel[i] - previous[i]) for i in axes if i in vel_rows and math.isfinite(previous[i])]
+                if steps:
+                    floor = p.gnss_vel_sigma_floor_m_s**2 + (p.gnss_vel_d_extra_sigma_m_s**2 if group else 0.0)
+                    alpha = dt_s / p.gnss_vel_noise_window_s
+                    self.vel_noise_var[group] = learned_velocity_noise(self.vel_noise_var[group], steps,
+                                                                       float(r_cfg[axes[0]]), floor, alpha, p)
+        self.vel_residual[receiver] = np.nan  # until this fix's update sets it
 
     def datable(self, utc_usec: int) -> bool:
         """Whether a fix with this UTC (0: unknown) can date the World Magnetic Model."""
@@ -682,6 +760,7 @@ class AidedFilter:
         sv = [sig_vel if vel_given[i] else 3.0 * p.gnss_vel_sigma_default_m_s for i in range(3)]
         self.P[VEL, VEL] = np.diag(np.square(sv))
         self.P[POS, POS] = np.diag(np.square(sig_pos))
+        self.vel_residual[:] = np.nan
         self.aided = True
         self.diag.aided = True
         self.counts.gnss_restarts += 1
@@ -753,6 +832,26 @@ def learned_heading_noise(var: float, innovation: float, predicted_var: float, p
     alpha = 1.0 / max(p.mag_noise_window_s * p.mag_rate_hz, 1.0)
     excess = min(innovation * innovation, p.mag_gate_sigmas**2 * top) - predicted_var
     return min(max(var + alpha * (excess - var), (p.mag_heading_sigma_min_deg * DEG) ** 2), top)
+
+
+def learned_imu_noise_scale(scale: float, nis: list[float], alpha: float, p: AidedParams) -> float:
+    """The IMU noise scale λ after one more fix (see ``AidedParams``): ``nis`` its velocity
+    components' ν²/S, ``alpha`` the fix's Δt over the window."""
+    gate2 = p.gnss_gate_sigmas**2
+    mean = sum(min(v, gate2) for v in nis) / len(nis)
+    return min(max(scale * (1.0 + min(alpha, 1.0) * (mean - 1.0)), p.imu_noise_scale_min), 1.0)
+
+
+def learned_velocity_noise(var: float, steps: list[float], configured: float, floor: float, alpha: float,
+                           p: AidedParams) -> float:
+    """The receiver's velocity noise R̂ (m²/s², horizontal or vertical) after one more fix (see
+    ``AidedParams``): ``steps`` its components' ν_k − ε_{k−1}, ``configured`` the variance the
+    parameters give (where R̂ starts: ``var`` NaN), ``floor`` the least variance, ``alpha`` the
+    fix's Δt over the window."""
+    base = var if math.isfinite(var) else configured
+    cap = p.gnss_gate_sigmas**2 * base
+    term = sum(min(0.5 * d * d, cap) for d in steps) / len(steps)
+    return max(base + min(alpha, 1.0) * (term - base), floor)
 
 
 def earth_field_at(place: tuple[float, float, float, int], fallback_decimal_year: float | None):

@@ -40,7 +40,10 @@ N = aided.N_STATES
  _S_LAST_FIX, _S_MAG_VERDICT) = (0, 1, 2, 3, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 18, 19, 20, 21, 22, 24)
 _S_LAST_HEADING, _S_HORIZ = 25, 26  # the last heading update's time; the last epoch's horizontal specific force
 _S_MAG_VAR = 27  # the learned heading noise (aided.learned_heading_noise)
-_N_SCALARS = 28  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
+# the learned IMU noise scale, the receiver's velocity noise (horizontal, vertical), each receiver's last
+# post-update velocity residual (2 × 3), the last learning fix's time (aided.AidedFilter._learn_noise)
+_S_IMU_SCALE, _S_VEL_VAR, _S_RESIDUAL, _S_LEARN_T = 28, 29, 31, 37
+_N_SCALARS = 38  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
 MAG_USED, MAG_DISTURBED, MAG_REJECTED = (float(aided.MagVerdict.USED), float(aided.MagVerdict.DISTURBED),
                                          float(aided.MagVerdict.REJECTED))
 STATUS_GNSS_AIDING, STATUS_MAG_SHIFT, STATUS_HEADING_BLIND = (aided.STATUS_GNSS_AIDING, aided.STATUS_MAG_SHIFT,
@@ -70,6 +73,8 @@ P_MAG_SIGMA_MIN, P_MAG_WINDOW = _P["mag_heading_sigma_min_deg"], _P["mag_noise_w
 P_TILT_SIGMA, P_TILT_CORR, P_MAG_AGE = _P["tilt_accel_sigma_m_s2"], _P["tilt_corr_s"], _P["mag_age_s"]
 P_BM_WALK, P_BM_CLIP = _P["mag_offset_walk_sqrt_s"], _P["mag_offset_clip"]
 P_BLIND, P_HEADING_ACCEL = _P["heading_blind_s"], _P["heading_accel_m_s2"]
+P_VEL_WINDOW, P_IMU_SCALE_MIN, P_IMU_WINDOW = (_P["gnss_vel_noise_window_s"], _P["imu_noise_scale_min"],
+                                               _P["imu_noise_window_s"])
 V_USED, V_PARTIAL, V_GATED, V_NO_FIX, V_STALE, V_RESTART, V_REPEATED = (
     int(aided.FixVerdict.USED), int(aided.FixVerdict.PARTIAL), int(aided.FixVerdict.GATED),
     int(aided.FixVerdict.NO_FIX), int(aided.FixVerdict.STALE), int(aided.FixVerdict.RESTART),
@@ -167,10 +172,10 @@ def _predict(nom, P, sc, prm, R, work, ep, rn):  # pragma: no cover - compiled
         for j in range(N):
             work[i, j] = P[j, i]
     phi_left(work, R, dv, T, aided)  # Φ·(Φ·P)ᵀ = Φ·P·Φᵀ
-    qg = prm[P_GYRO_NOISE] ** 2 * T
+    qg = sc[_S_IMU_SCALE] * prm[P_GYRO_NOISE] ** 2 * T
     qbg = prm[P_BG_WALK] ** 2 * T
     qba = prm[P_BA_WALK] ** 2 * T
-    qv = prm[P_ACCEL_NOISE] ** 2 * T if aided else 0.0
+    qv = sc[_S_IMU_SCALE] * prm[P_ACCEL_NOISE] ** 2 * T if aided else 0.0
     qbm = prm[P_BM_WALK] ** 2 * T
     for i in range(N):
         for j in range(N):
@@ -380,6 +385,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
             sv = sig_vel if math.isfinite(f_vel[j, i]) else 3.0 * prm[P_VEL_DEF]
             P[3 + i, 3 + i] = sv * sv
             P[6 + i, 6 + i] = r_pos[i]
+        sc[_S_RESIDUAL:_S_RESIDUAL + 6] = np.nan
         sc[_S_AIDED] = 1.0
         rn[RN_CUT] = 1.0
         counts[C_RESTARTS] += 1
@@ -392,18 +398,25 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
         if not y_pos[i] ** 2 <= gate2 * (P[6 + i, 6 + i] + r_pos[i]):
             pos_ok = False
     y_vel = np.empty(3)
+    r_cfg = np.empty(3)
     r_vel = np.empty(3)
+    s_vel = np.empty(3)
     vel_ok = True
     for i in range(3):
         y_vel[i] = f_vel[j, i] - vel_then[i]
-        r_vel[i] = sig_vel * sig_vel + (prm[P_VEL_D_EXTRA] ** 2 if i == 2 else 0.0)
-        if math.isfinite(y_vel[i]) and not y_vel[i] ** 2 <= gate2 * (P[3 + i, 3 + i] + r_vel[i]):
+        r_cfg[i] = sig_vel * sig_vel + (prm[P_VEL_D_EXTRA] ** 2 if i == 2 else 0.0)
+        learned = sc[_S_VEL_VAR + (1 if i == 2 else 0)]
+        r_vel[i] = learned if learned == learned else r_cfg[i]
+        s_vel[i] = P[3 + i, 3 + i] + r_vel[i]
+        if math.isfinite(y_vel[i]) and not y_vel[i] ** 2 <= gate2 * s_vel[i]:
             vel_ok = False
+    rcv = min(f_rcv[j], 1)
+    _learn_noise(sc, prm, rcv, t_fix, y_vel, s_vel, r_cfg, vel_ok)
     rec[0] = V_USED
     for i in range(3):
         rec[1 + i] = y_pos[i]
         rec[4 + i] = y_vel[i]
-        rec[7 + i] = P[3 + i, 3 + i] + r_vel[i]
+        rec[7 + i] = s_vel[i]
     if pos_ok:
         sc[_S_POS_REJECT] = np.nan
     elif sc[_S_POS_REJECT] != sc[_S_POS_REJECT]:
@@ -437,9 +450,49 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
         for i in range(3):
             _scalar(P, dx, h, 6 + i, y_pos[i], r_pos[i], ph, kk, ep, up, rn)
     _inject(nom, dx, prm, hist, hs, ep, rn)
+    if vel_ok:
+        for i in range(3):
+            sc[_S_RESIDUAL + 3 * rcv + i] = y_vel[i] - dx[3 + i]
     sc[_S_LAST_ACCEPT] = now
     if pos_ok and vel_ok:
         counts[C_USED] += 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _learn_noise(sc, prm, rcv, t_fix, y_vel, s_vel, r_cfg, vel_ok):  # pragma: no cover - compiled
+    """The IMU noise scale and the receiver's velocity noise after one more fix
+    (aided.AidedFilter._learn_noise, aided.learned_imu_noise_scale, aided.learned_velocity_noise)."""
+    dt_s = 0.0 if sc[_S_LEARN_T] != sc[_S_LEARN_T] else max(t_fix - sc[_S_LEARN_T], 0.0) * 1e-6
+    sc[_S_LEARN_T] = t_fix
+    gate2 = prm[P_GATE] ** 2
+    total, n = 0.0, 0
+    for i in range(3):
+        if math.isfinite(y_vel[i]):
+            total += min(y_vel[i] ** 2 / s_vel[i], gate2)
+            n += 1
+    if n > 0:
+        a = min(dt_s / prm[P_IMU_WINDOW], 1.0)
+        scale = sc[_S_IMU_SCALE] * (1.0 + a * (total / n - 1.0))
+        sc[_S_IMU_SCALE] = min(max(scale, prm[P_IMU_SCALE_MIN]), 1.0)
+    if vel_ok:
+        for group in range(2):
+            first, last = (0, 2) if group == 0 else (2, 3)
+            total, n = 0.0, 0
+            var = sc[_S_VEL_VAR + group]
+            base = var if var == var else r_cfg[first]
+            cap = gate2 * base
+            for i in range(first, last):
+                prev = sc[_S_RESIDUAL + 3 * rcv + i]
+                if math.isfinite(y_vel[i]) and prev == prev:
+                    d = y_vel[i] - prev
+                    total += min(0.5 * d * d, cap)
+                    n += 1
+            if n > 0:
+                a = min(dt_s / prm[P_VEL_WINDOW], 1.0)
+                floor = prm[P_VEL_FLOOR] ** 2 + (prm[P_VEL_D_EXTRA] ** 2 if group == 1 else 0.0)
+                sc[_S_VEL_VAR + group] = max(base + a * (total / n - base), floor)
+    for i in range(3):
+        sc[_S_RESIDUAL + 3 * rcv + i] = np.nan
 
 
 @numba.njit(cache=True, nogil=True)
@@ -663,6 +716,7 @@ class AidedState:
         sc[_S_LAST_HEADING] = nan if ref.last_heading_usec is None else float(ref.last_heading_usec)
         sc[_S_HORIZ] = 0.0
         sc[_S_MAG_VAR] = ref.mag_noise_var
+        sc[_S_IMU_SCALE] = ref.imu_noise_scale
         self.sc = sc
         self.counts_array = np.zeros(len(_COUNTS), np.int64)
         self.hist = np.zeros((HISTORY, 7))
@@ -700,6 +754,10 @@ class AidedState:
     @property
     def counts(self) -> aided.AidedCounts:
         return aided.AidedCounts(*(int(v) for v in self.counts_array))
+
+    @property
+    def learned_noise(self) -> aided.LearnedNoise:
+        return aided.LearnedNoise.of(self.sc[_S_IMU_SCALE], self.sc[_S_VEL_VAR:_S_VEL_VAR + 2])
 
     @property
     def bias_rad_s(self) -> NDArray[np.float64]:

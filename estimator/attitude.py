@@ -298,6 +298,14 @@ class AttitudeEstimator:
         return self._phase2.counts
 
     @property
+    def gnss_learned_noise(self) -> aided.LearnedNoise | None:
+        """The noise aided mode has learned from the log so far (None before its filter has
+        started, and in the other modes)."""
+        if self.params.mode != "aided" or self._phase2 is None:
+            return None
+        return self._phase2.learned_noise
+
+    @property
     def fused_state(self) -> fusion_batch.FusionState | None:
         """Fused mode, compiled engine: the fused filter's state now (None before the window ends)."""
         phase2 = self._phase2
@@ -645,6 +653,10 @@ class _AidedPhase2:
         if self._aided is not None:
             return self._aided.bias_rad_s if self._compiled else self._aided.bg.copy()
         return np.array(self._fusion.bias, dtype=np.float64)
+
+    @property
+    def learned_noise(self) -> aided.LearnedNoise | None:
+        return None if self._aided is None else self._aided.learned_noise
 
     @property
     def counts(self) -> aided.AidedCounts:

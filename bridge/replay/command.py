@@ -152,6 +152,13 @@ def format_summary(s: dict) -> str:
                        "σ too small on this log" if nis["mean"] > 2.0 else "σ fits within a factor 2 in variance")
             lines.append(f"  consistency GNSS velocity ν²/S mean {nis['mean']} over {nis['terms']} terms (1 when the "
                          f"filter's noise model fits the log): {verdict}")
+        learned = g.get("learned_noise")
+        if learned:
+            def ms(v):
+                return "—" if v is None else f"{v} m/s"
+            lines.append(f"  learned    IMU white noise ×{learned['imu_noise_scale']} of the defaults' variance; "
+                         f"receiver velocity 1σ {ms(learned['vel_sigma_m_s'])} horizontal, "
+                         f"{ms(learned['vel_d_sigma_m_s'])} vertical (last run)")
     for k, run in enumerate(s["runs"]):
         label = f"  run {k + 1}    " if len(s["runs"]) > 1 else "  alignment  "
         if not run["aligned"]:

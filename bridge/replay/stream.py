@@ -54,6 +54,7 @@ class _Run:
     last_time_usec: int = 0
     summary: AlignmentSummary | None = None
     gnss_counts: aided.AidedCounts | None = None
+    learned_noise: aided.LearnedNoise | None = None
     gnss_fixes_during_alignment: int = 0
     declination_rad: float = 0.0
     aiding_started: bool = False  # aided mode: the receiver has aided this run
@@ -65,6 +66,7 @@ class _Run:
             return
         self.summary, self.gnss_fixes_during_alignment = e.summary, e.gnss_fixes_during_alignment
         self.gnss_counts = replace(e.gnss_counts) if e.gnss_counts is not None else None
+        self.learned_noise = e.gnss_learned_noise
         self.declination_rad = e.current_declination_rad
         self.estimator = None
 
@@ -505,13 +507,23 @@ class StreamReplay:
                 if span and self._gnss_usable > 1 and span[1] > span[0] else None)
         declinations = [r.declination_rad for r in self._runs]
         nis, terms = self._velocity_nis
+        learned = [r.learned_noise for r in self._runs if r.learned_noise is not None]
         return {"source": gnss_source(self.log.format, self._receivers), "fixes_read": self._gnss_received,
                 "fixes_3d": self._gnss_usable,
                 "rate_hz": round(rate, 2) if rate is not None else None, **totals,
                 **{name: stretch.as_dict() for name, stretch in self._intervals.items()},
                 "sigma_median_deg": self._sigma.as_dict(),
                 "velocity_nis": {"mean": round(nis / terms, 3) if terms else None, "terms": terms},
+                "learned_noise": _learned_noise_dict(learned[-1]) if learned else None,
                 "declination_deg": round(math.degrees(declinations[-1]), 4) if declinations else None}
+
+
+def _learned_noise_dict(n: aided.LearnedNoise) -> dict:
+    """The last run's learned noise, for the summary (None where not learned)."""
+    def rounded(v: float, digits: int) -> float | None:
+        return round(v, digits) if math.isfinite(v) else None
+    return {"imu_noise_scale": rounded(n.imu_noise_scale, 4), "vel_sigma_m_s": rounded(n.vel_sigma_m_s, 3),
+            "vel_d_sigma_m_s": rounded(n.vel_d_sigma_m_s, 3)}
 
 
 # The receiver messages each log format holds (receiver 0, receiver 1), as the summary names them.

@@ -185,21 +185,66 @@ def test_velocity_accel_bias_and_innovations_are_reported() -> None:
 
 
 @pytest.mark.parametrize("engine", ["compiled", "reference"])
-def test_velocity_nis_is_one_when_the_receiver_noise_is_what_it_reports(engine: str) -> None:
-    """A receiver whose velocity noise (1 m/s, far above what the IMU adds between fixes) is
-    what it reports: the mean of ν²/S is 1, as for χ²(1) terms. One ten times quieter than the
-    filter's floor: far below 1, the filter's σ conservative there."""
+def test_the_filter_learns_a_receiver_noisier_than_it_reports(engine: str) -> None:
+    """A receiver whose velocity noise is 1 m/s (far above what the IMU adds between fixes) and
+    reports 0.07: the learned R̂ finds the 1 m/s, and with it the mean ν²/S is about 1, as for
+    χ²(1) terms, and hardly a fix is gated. Reported truthfully, the same. Learning off (the
+    window so long that R̂ never leaves the configured 0.15 m/s floor), the overconfident filter
+    gates most of the lying receiver's fixes."""
     f = flight()
-    means = []
-    for std in (1.0, 0.015):
-        receiver = simu.GnssReceiverParams(horiz_vel_std_m_s=std, vert_vel_std_m_s=std)
-        fixes = simu.measure_gnss(f.motion, receiver, seed=5).fixes
-        _, res = run(f, params(f), fixes, engine=engine)
+    receiver = simu.GnssReceiverParams(horiz_vel_std_m_s=1.0, vert_vel_std_m_s=1.0)
+    truthful = simu.measure_gnss(f.motion, receiver, seed=5).fixes
+    lying = dataclasses.replace(truthful, speed_acc_m_s=np.full(len(truthful), 0.07))
+    for fixes, window_s in ((truthful, 5.0), (lying, 5.0), (lying, 1e9)):
+        p = params(f, aided=aided.AidedParams(gnss_vel_noise_window_s=window_s))
+        est, res = run(f, p, fixes, engine=engine)
         total, n = aided.velocity_nis(res.gnss_events)
-        assert n > 1000
-        means.append(total / n)
-    assert 0.8 < means[0] < 1.2
-    assert means[1] < 0.3
+        gated = est.gnss_counts.fixes_rejected / len(fixes)
+        if window_s > 1e6:
+            assert gated > 0.3
+            continue
+        assert n > 1000 and gated < 0.03
+        assert 0.8 < total / n < 1.25
+        learned = est.gnss_learned_noise
+        assert (learned.vel_sigma_m_s, learned.vel_d_sigma_m_s) == pytest.approx((1.0, 1.0), rel=0.25)
+
+
+def test_the_imu_noise_scale_follows_the_innovations() -> None:
+    """λ falls while ν²/S stays below 1, rises while above, stays in its bounds, and a gated
+    innovation counts as at most gate² (one wild fix cannot throw it open)."""
+    p = aided.AidedParams()
+    a = 0.2 / p.imu_noise_window_s  # a 5 Hz receiver
+    scale = 1.0
+    for _ in range(50):  # 10 s: one window
+        scale = aided.learned_imu_noise_scale(scale, [0.25, 0.25, 0.25], a, p)
+    assert scale == pytest.approx((1.0 - 0.75 * a) ** 50)
+    for _ in range(2000):
+        scale = aided.learned_imu_noise_scale(scale, [0.01], a, p)
+    assert scale == p.imu_noise_scale_min
+    for _ in range(2000):
+        scale = aided.learned_imu_noise_scale(scale, [4.0, 4.0], a, p)
+    assert scale == 1.0
+    wild = aided.learned_imu_noise_scale(0.1, [1e12], a, p)
+    assert wild == pytest.approx(0.1 * (1.0 + a * (p.gnss_gate_sigmas**2 - 1.0)))
+
+
+@pytest.mark.parametrize(("std", "expected"), [(0.5, 0.5), (0.02, 0.15)])
+def test_the_receiver_velocity_noise_is_learned_from_successive_fixes(std: float, expected: float) -> None:
+    """Half the mean square of ν_k − ε_{k−1} (white noise on two fixes: twice its variance) over a
+    few windows: 0.5 m/s found, 0.02 m/s held at the floor (0.15 m/s); starting from the
+    configured variance; a term far off the gate counts as gate² times R̂."""
+    p = aided.AidedParams()
+    rng = np.random.default_rng(4)
+    noise = rng.normal(0.0, std, (1500, 2))  # 5 min at 5 Hz, two horizontal axes
+    floor = p.gnss_vel_sigma_floor_m_s**2
+    var = math.nan
+    first = aided.learned_velocity_noise(var, [0.0], 0.3**2, floor, 0.0, p)
+    assert first == pytest.approx(0.3**2)
+    for k in range(1, noise.shape[0]):
+        var = aided.learned_velocity_noise(var, list(noise[k] - noise[k - 1]), 0.3**2, floor, 0.2 / 5.0, p)
+    assert math.sqrt(var) == pytest.approx(expected, rel=0.15)
+    capped = aided.learned_velocity_noise(0.09, [1e6], 0.3**2, floor, 0.1, p)
+    assert capped == pytest.approx(0.09 + 0.1 * (p.gnss_gate_sigmas**2 * 0.09 - 0.09))
 
 
 def test_aided_holds_the_vertical_through_a_sustained_turn_where_fused_cannot() -> None:

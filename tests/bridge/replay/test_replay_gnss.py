@@ -157,6 +157,11 @@ def test_sigma_columns_mcap_field_and_summary_agree(sim_log, run_mavatt, tmp_pat
     assert nis["terms"] == 2 * (g["fixes_used"] - g["gnss_restarts"])
     assert 0.05 < nis["mean"] < 0.5
     assert f"ν²/S mean {nis['mean']} over {nis['terms']} terms" in r.out and "σ conservative on this log" in r.out
+    # what it learned: the IMU noise scaled down (ν²/S < 1), the receiver held at that floor
+    learned = g["learned_noise"]
+    assert AidedParams().imu_noise_scale_min <= learned["imu_noise_scale"] < 0.5
+    assert learned["vel_sigma_m_s"] == AidedParams().gnss_vel_sigma_floor_m_s and learned["vel_d_sigma_m_s"] is None
+    assert f"IMU white noise ×{learned['imu_noise_scale']} of the defaults' variance" in r.out
 
 
 def test_the_summary_table_carries_the_self_check(sim_log, run_mavatt, tmp_path: Path) -> None:
