@@ -125,12 +125,14 @@ class AidedParams:
         between two fixes less the change the IMU predicted: twice the receiver's white noise, plus
         the little the inertial prediction errs over one interval, so a receiver whose error
         wanders slowly is not mistaken for a noisy one. R̂ starts from the configured variance
-        (the reported accuracy, floor, default above) and never goes below the floor's (horizontal
-        ``gnss_vel_sigma_floor_m_s``², vertical with ``gnss_vel_d_extra_sigma_m_s`` added): below it
+        (the reported accuracy, floor, default above), never goes below the floor's (horizontal
+        ``gnss_vel_sigma_floor_m_s``², vertical with ``gnss_vel_d_extra_sigma_m_s`` added), and
+        each term is at most ``gnss_gate_sigmas``² times R̂. A fix that reports its accuracy is
+        weighted by the larger of R̂ and its own configured variance (a receiver knows at once
+        when its solution degrades; a mean over seconds does not); one that reports none by R̂
+        (in place of the default). So R̂ catches a receiver noisier than it says. Below the floor
         the tilt follows a receiver's slow errors (ArduPilot SITL's onboard log: pitch 0.05° →
-        0.09° RMS with a 0.02 m/s floor). It catches a receiver noisier than it reports, and one
-        that reports nothing (the default's 0.3 m/s). Each term at most ``gnss_gate_sigmas``² times
-        R̂.
+        0.09° RMS with a 0.02 m/s floor).
     imu_noise_scale_min, imu_noise_window_s: the IMU's white noise densities above are a cautious
         ceiling (a vibrating vehicle); both are scaled by one factor λ ∈ [``imu_noise_scale_min``, 1]
         (on the variances) learned from the velocity innovations' normalized squares ν²/S
@@ -666,7 +668,8 @@ class AidedFilter:
         extra = p.gnss_vel_d_extra_sigma_m_s**2
         r_cfg = np.array([sig_vel**2, sig_vel**2, sig_vel**2 + extra])
         learned = np.array(self.vel_noise_var)[[0, 0, 1]]
-        r_vel = np.where(np.isfinite(learned), learned, r_cfg)
+        reported = math.isfinite(float(fixes.speed_acc_m_s[k])) and float(fixes.speed_acc_m_s[k]) > 0.0
+        r_vel = np.where(np.isfinite(learned), np.maximum(learned, r_cfg) if reported else learned, r_cfg)
         s_vel = np.diag(self.P)[VEL] + r_vel
         vel_ok = all(y_vel[i] ** 2 <= p.gnss_gate_sigmas**2 * s_vel[i] for i in vel_rows)
         self._learn_noise(receiver, t_fix, y_vel, s_vel, r_cfg, vel_rows, vel_ok)

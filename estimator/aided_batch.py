@@ -406,7 +406,12 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
         y_vel[i] = f_vel[j, i] - vel_then[i]
         r_cfg[i] = sig_vel * sig_vel + (prm[P_VEL_D_EXTRA] ** 2 if i == 2 else 0.0)
         learned = sc[_S_VEL_VAR + (1 if i == 2 else 0)]
-        r_vel[i] = learned if learned == learned else r_cfg[i]
+        if learned != learned:
+            r_vel[i] = r_cfg[i]
+        elif math.isfinite(f_sacc[j]) and f_sacc[j] > 0.0:  # reported: never below this fix's own accuracy
+            r_vel[i] = max(learned, r_cfg[i])
+        else:
+            r_vel[i] = learned
         s_vel[i] = P[3 + i, 3 + i] + r_vel[i]
         if math.isfinite(y_vel[i]) and not y_vel[i] ** 2 <= gate2 * s_vel[i]:
             vel_ok = False

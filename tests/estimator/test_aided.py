@@ -209,6 +209,29 @@ def test_the_filter_learns_a_receiver_noisier_than_it_reports(engine: str) -> No
         assert (learned.vel_sigma_m_s, learned.vel_d_sigma_m_s) == pytest.approx((1.0, 1.0), rel=0.25)
 
 
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+def test_a_fix_that_reports_a_worse_accuracy_is_weighted_by_it(engine: str) -> None:
+    """The learned R̂ is a mean over seconds; a receiver knows at once when its solution degrades:
+    the fixes that report 2 m/s are weighted by it (S ≥ 4 m²/s²), the others by R̂. Without a
+    reported accuracy the default (0.3 m/s) gives way to R̂, held at the floor by a good receiver."""
+    f = flight()
+    fixes = f.fixes
+    acc = fixes.speed_acc_m_s.copy()
+    acc[200:210] = 2.0
+    _, res = run(f, params(f), dataclasses.replace(fixes, speed_acc_m_s=acc), engine=engine)
+    ev = res.gnss_events
+    degraded = np.isin(ev.t_usec, fixes.t_usec[200:210]) & (ev.verdict == aided.FixVerdict.USED)
+    assert degraded.sum() == 10
+    assert (ev.vel_innovation_var[degraded, :2] >= 4.0).all()
+    later = (ev.t_usec > fixes.t_usec[220]) & (ev.verdict == aided.FixVerdict.USED)
+    assert (ev.vel_innovation_var[later, :2] < 0.1).all()
+    _, res = run(f, params(f), dataclasses.replace(fixes, speed_acc_m_s=np.full(len(fixes), np.nan)), engine=engine)
+    ev = res.gnss_events
+    used = ev.verdict == aided.FixVerdict.USED
+    floor = aided.AidedParams().gnss_vel_sigma_floor_m_s
+    assert np.median(ev.vel_innovation_var[used, 0][-100:]) == pytest.approx(floor**2, rel=0.2)
+
+
 def test_the_imu_noise_scale_follows_the_innovations() -> None:
     """λ falls while ν²/S stays below 1, rises while above, stays in its bounds, and a gated
     innovation counts as at most gate² (one wild fix cannot throw it open)."""
@@ -226,6 +249,21 @@ def test_the_imu_noise_scale_follows_the_innovations() -> None:
     assert scale == 1.0
     wild = aided.learned_imu_noise_scale(0.1, [1e12], a, p)
     assert wild == pytest.approx(0.1 * (1.0 + a * (p.gnss_gate_sigmas**2 - 1.0)))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(1e-3, 1.0), st.lists(st.floats(0.0, 1e12), min_size=1, max_size=3),
+       st.floats(0.0, 1e3), st.floats(1e-9, 1e3), st.lists(st.floats(-1e6, 1e6), min_size=1, max_size=2))
+def test_the_learners_stay_in_their_bounds(scale, nis, dt_s, var, steps) -> None:
+    """Whatever the innovations and however far apart the fixes: λ within [min, 1], R̂ finite and
+    at least its floor."""
+    p = aided.AidedParams()
+    lam = aided.learned_imu_noise_scale(scale, nis, dt_s / p.imu_noise_window_s, p)
+    assert p.imu_noise_scale_min <= lam <= 1.0
+    floor = p.gnss_vel_sigma_floor_m_s**2
+    r = aided.learned_velocity_noise(var, steps, 0.09, floor, dt_s / p.gnss_vel_noise_window_s, p)
+    assert math.isfinite(r) and r >= floor
+    assert r <= max(var, floor) * p.gnss_gate_sigmas**2
 
 
 @pytest.mark.parametrize(("std", "expected"), [(0.5, 0.5), (0.02, 0.15)])
