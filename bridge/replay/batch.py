@@ -39,8 +39,9 @@ TABLE_COLUMNS = (
     # --smooth: the smoothed (non-causal) attitude's, empty without it
     "smoothed_vehicle_total_rms_deg", "smoothed_truth_roll_rms_deg", "smoothed_truth_pitch_rms_deg",
     "smoothed_truth_yaw_rms_deg", "smoothed_truth_total_rms_deg",
-    # aided mode: the filter's self-check (mean ν²/S of its GNSS velocity innovations; 1 when its σ fits)
-    "gnss_velocity_nis", "elapsed_s",
+    # aided mode: the filter's self-check (mean ν²/S of its GNSS velocity innovations; 1 when its σ fits),
+    # and the noise it learned (the IMU noise scale, the receiver's horizontal velocity 1σ)
+    "gnss_velocity_nis", "gnss_imu_noise_scale", "gnss_vel_sigma_m_s", "elapsed_s",
 )
 
 
@@ -280,7 +281,11 @@ def flat_row(row: dict) -> dict:
             "rejected": (s["rejected_saturated"] + s["rejected_non_finite"]) if s else None,
             "duplicates": s.get("duplicates"), "reordered": s.get("reordered"), "gaps": s.get("gaps"),
             "resets": s.get("resets"), "elapsed_s": row.get("elapsed_s")}
-    flat["gnss_velocity_nis"] = ((s.get("gnss") or {}).get("velocity_nis") or {}).get("mean")
+    gnss = s.get("gnss") or {}
+    flat["gnss_velocity_nis"] = (gnss.get("velocity_nis") or {}).get("mean")
+    learned = gnss.get("learned_noise") or {}
+    flat["gnss_imu_noise_scale"] = learned.get("imu_noise_scale")
+    flat["gnss_vel_sigma_m_s"] = learned.get("vel_sigma_m_s")
     smoothed = (s.get("smoothed") or {}).get("compare", {})
     for ref in ("vehicle", "truth"):
         for axis in ("roll", "pitch", "yaw", "total"):

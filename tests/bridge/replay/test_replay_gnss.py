@@ -175,6 +175,11 @@ def test_the_summary_table_carries_the_self_check(sim_log, run_mavatt, tmp_path:
         cells = [row["gnss_velocity_nis"] for row in csv.DictReader(f)]
     means = [row["summary"]["gnss"]["velocity_nis"]["mean"] for row in json.loads(js.read_text())["logs"]]
     assert [float(c) for c in cells] == means and 0.05 < means[0] < 0.5
+    with open(table, newline="") as f:
+        rows = list(csv.DictReader(f))
+    learned = json.loads(js.read_text())["logs"][0]["summary"]["gnss"]["learned_noise"]
+    assert [float(r["gnss_imu_noise_scale"]) for r in rows] == [learned["imu_noise_scale"]] * 2
+    assert float(rows[0]["gnss_vel_sigma_m_s"]) == learned["vel_sigma_m_s"]
 
 
 def test_after_a_reboot_the_next_run_takes_its_own_fixes(sim_log, run_mavatt, tmp_path: Path) -> None:
