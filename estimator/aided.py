@@ -70,6 +70,7 @@ from estimator import quaternion as quat
 DEG = math.pi / 180.0
 N_STATES = 18
 HISTORY_MAX = 4096  # samples of state history at most (the compiled engine's ring)
+LEARN_STEP_MAX_S = 1.0  # the noise learns from at most this much time per fix (a gap is no information)
 TH, VEL, POS, BG, BA, BM = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), slice(15, 18)
 
 
@@ -121,10 +122,10 @@ class AidedParams:
         the log, horizontal and vertical apart: R̂ = ½·⟨(ν_k − ε_{k−1})²⟩, the mean over about
         ``gnss_vel_noise_window_s`` (an exponential window) of half the squared difference between
         a fix's velocity innovation ν_k and the previous fix's post-update residual ε_{k−1} (the
-        same receiver's, both used). That difference is the change of the measured velocity
-        between two fixes less the change the IMU predicted: twice the receiver's white noise, plus
-        the little the inertial prediction errs over one interval, so a receiver whose error
-        wanders slowly is not mistaken for a noisy one. R̂ starts from the configured variance
+        same receiver's, both used; each receiver learns its own). That difference is the change
+        of the measured velocity between two fixes less the change the IMU predicted: twice the
+        receiver's white noise, plus the little the inertial prediction errs over one interval,
+        so a receiver whose error wanders slowly is not mistaken for a noisy one. R̂ starts from the configured variance
         (the reported accuracy, floor, default above), never goes below the floor's (horizontal
         ``gnss_vel_sigma_floor_m_s``², vertical with ``gnss_vel_d_extra_sigma_m_s`` added), and
         each term is at most ``gnss_gate_sigmas``² times R̂. A fix that reports its accuracy is
@@ -136,10 +137,12 @@ class AidedParams:
     imu_noise_scale_min, imu_noise_window_s: the IMU's white noise densities above are a cautious
         ceiling (a vibrating vehicle); both are scaled by one factor λ ∈ [``imu_noise_scale_min``, 1]
         (on the variances) learned from the velocity innovations' normalized squares ν²/S
-        (covariance matching, Mehra 1970, on one scale): λ ← λ·(1 + a·(⟨ν²/S⟩ − 1)), a = Δt /
-        ``imu_noise_window_s`` per fix, each ν²/S at most ``gnss_gate_sigmas``². A mean ν²/S below 1
-        says the filter expected more error than it met, and λ falls until it does not or reaches
-        its bound; gated fixes count too, so a filter that has become too sure opens again.
+        (covariance matching, Mehra 1970, on one scale): λ ← λ·(1 + a·(⟨ν²/S⟩ − 1)) per fix,
+        a = Δt / ``imu_noise_window_s``, Δt the time since the same receiver's last fix (at most
+        ``LEARN_STEP_MAX_S``; none across an outage), each ν²/S at most ``gnss_gate_sigmas``². A
+        mean ν²/S below 1 says the filter expected more error than it met, and λ falls until it
+        does not or reaches its bound; gated fixes count too, so a filter that has become too sure
+        opens again. The same Δt paces R̂.
     heading_blind_s, heading_accel_m_s2: the heading is flagged unobservable while no heading
         update has come for ``heading_blind_s`` and the receiver does not aid with a horizontal
         acceleration (the last epoch's mean specific force, horizontal part) of at least
@@ -194,8 +197,9 @@ class AidedParams:
 @dataclass(frozen=True)
 class LearnedNoise:
     """The noise the filter has learned from the log so far (see ``AidedParams``): the IMU noise
-    scale λ (on the variances), and the receiver's velocity noise 1σ (m/s), horizontal and
-    vertical, NaN before two successive fixes have been used."""
+    scale λ (on the variances), and the first receiver's velocity noise 1σ (m/s), horizontal and
+    vertical, NaN before two of its successive fixes have been used (a second receiver learns
+    its own)."""
 
     imu_noise_scale: float
     vel_sigma_m_s: float
@@ -453,9 +457,11 @@ class AidedFilter:
         self.mag_reject_since: int | None = None
         self.mag_noise_var = (self.params.mag_heading_sigma_deg * DEG) ** 2  # R̂, the learned heading noise (rad²)
         self.imu_noise_scale = 1.0  # λ, the learned scale of the IMU's white noise variances
-        self.vel_noise_var = [math.nan, math.nan]  # the receiver's velocity R̂, horizontal and vertical (NaN: not yet)
-        self.vel_residual = np.full((2, 3), np.nan)  # each receiver's last post-update velocity residual ε
-        self.last_learn_usec: int | None = None  # the sample time of the last fix the noise learned from
+        # per receiver (0 and 1+): the velocity R̂, horizontal and vertical (NaN: not yet); the last
+        # post-update velocity residual ε; the sample time of the last fix the noise learned from
+        self.vel_noise_var = np.full((2, 2), np.nan)
+        self.vel_residual = np.full((2, 3), np.nan)
+        self.last_learn_usec: list[int | None] = [None, None]
         self.last_mag_usec: int | None = None
         self.last_heading_usec = t_usec if s.has_heading else None  # the last heading update (or the alignment's)
         self.horizontal_accel = 0.0  # the last epoch's mean specific force, horizontal part (m/s²)
@@ -497,7 +503,7 @@ class AidedFilter:
 
     @property
     def learned_noise(self) -> LearnedNoise:
-        return LearnedNoise.of(self.imu_noise_scale, self.vel_noise_var)
+        return LearnedNoise.of(self.imu_noise_scale, self.vel_noise_var[0])
 
     @property
     def status(self) -> int:
@@ -667,7 +673,7 @@ class AidedFilter:
         y_vel = vel - vel_then
         extra = p.gnss_vel_d_extra_sigma_m_s**2
         r_cfg = np.array([sig_vel**2, sig_vel**2, sig_vel**2 + extra])
-        learned = np.array(self.vel_noise_var)[[0, 0, 1]]
+        learned = self.vel_noise_var[receiver][[0, 0, 1]]
         reported = math.isfinite(float(fixes.speed_acc_m_s[k])) and float(fixes.speed_acc_m_s[k]) > 0.0
         r_vel = np.where(np.isfinite(learned), np.maximum(learned, r_cfg) if reported else learned, r_cfg)
         s_vel = np.diag(self.P)[VEL] + r_vel
@@ -709,8 +715,9 @@ class AidedFilter:
         ``AidedParams``): its velocity innovations ``y_vel`` (NaN: not measured), their variances
         ``s_vel`` and the configured receiver variances ``r_cfg``; ``vel_ok``: they passed the gate."""
         p = self.params
-        dt_s = 0.0 if self.last_learn_usec is None else max(t_fix - self.last_learn_usec, 0) * 1e-6
-        self.last_learn_usec = t_fix
+        last = self.last_learn_usec[receiver]
+        dt_s = 0.0 if last is None else min(max(t_fix - last, 0) * 1e-6, LEARN_STEP_MAX_S)
+        self.last_learn_usec[receiver] = t_fix
         if vel_rows:
             nis = [float(y_vel[i] ** 2 / s_vel[i]) for i in vel_rows]
             self.imu_noise_scale = learned_imu_noise_scale(self.imu_noise_scale, nis, dt_s / p.imu_noise_window_s, p)
@@ -721,8 +728,9 @@ class AidedFilter:
                 if steps:
                     floor = p.gnss_vel_sigma_floor_m_s**2 + (p.gnss_vel_d_extra_sigma_m_s**2 if group else 0.0)
                     alpha = dt_s / p.gnss_vel_noise_window_s
-                    self.vel_noise_var[group] = learned_velocity_noise(self.vel_noise_var[group], steps,
-                                                                       float(r_cfg[axes[0]]), floor, alpha, p)
+                    var = float(self.vel_noise_var[receiver, group])
+                    self.vel_noise_var[receiver, group] = learned_velocity_noise(var, steps, float(r_cfg[axes[0]]),
+                                                                                 floor, alpha, p)
         self.vel_residual[receiver] = np.nan  # until this fix's update sets it
 
     def datable(self, utc_usec: int) -> bool:
@@ -764,6 +772,7 @@ class AidedFilter:
         self.P[VEL, VEL] = np.diag(np.square(sv))
         self.P[POS, POS] = np.diag(np.square(sig_pos))
         self.vel_residual[:] = np.nan
+        self.last_learn_usec = [None, None]  # an outage is no interval to learn over
         self.aided = True
         self.diag.aided = True
         self.counts.gnss_restarts += 1

@@ -32,6 +32,7 @@ from estimator.gnss import WGS84_A_M, WGS84_E2, GnssFixes
 from estimator.smoother import RN_CUT, RN_T, open_epoch, record_injection, record_update
 
 HISTORY = aided.HISTORY_MAX
+LEARN_STEP_MAX_S = aided.LEARN_STEP_MAX_S
 N = aided.N_STATES
 
 # scalars
@@ -40,10 +41,10 @@ N = aided.N_STATES
  _S_LAST_FIX, _S_MAG_VERDICT) = (0, 1, 2, 3, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 18, 19, 20, 21, 22, 24)
 _S_LAST_HEADING, _S_HORIZ = 25, 26  # the last heading update's time; the last epoch's horizontal specific force
 _S_MAG_VAR = 27  # the learned heading noise (aided.learned_heading_noise)
-# the learned IMU noise scale, the receiver's velocity noise (horizontal, vertical), each receiver's last
-# post-update velocity residual (2 × 3), the last learning fix's time (aided.AidedFilter._learn_noise)
-_S_IMU_SCALE, _S_VEL_VAR, _S_RESIDUAL, _S_LEARN_T = 28, 29, 31, 37
-_N_SCALARS = 38  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
+# the learned IMU noise scale; per receiver (0, 1+): its velocity noise (horizontal, vertical), its last
+# post-update velocity residual (3), its last learning fix's time (aided.AidedFilter._learn_noise)
+_S_IMU_SCALE, _S_VEL_VAR, _S_RESIDUAL, _S_LEARN_T = 28, 29, 33, 39
+_N_SCALARS = 41  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
 MAG_USED, MAG_DISTURBED, MAG_REJECTED = (float(aided.MagVerdict.USED), float(aided.MagVerdict.DISTURBED),
                                          float(aided.MagVerdict.REJECTED))
 STATUS_GNSS_AIDING, STATUS_MAG_SHIFT, STATUS_HEADING_BLIND = (aided.STATUS_GNSS_AIDING, aided.STATUS_MAG_SHIFT,
@@ -321,7 +322,8 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
         counts[C_NO_FIX] += 1
         rec[0] = V_NO_FIX
         return
-    slot = _S_LAST_FIX + min(f_rcv[j], 1)
+    rcv = min(f_rcv[j], 1)
+    slot = _S_LAST_FIX + rcv
     if float(f_t[j]) == sc[slot]:
         counts[C_REPEATED] += 1
         rec[0] = V_REPEATED
@@ -386,6 +388,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
             P[3 + i, 3 + i] = sv * sv
             P[6 + i, 6 + i] = r_pos[i]
         sc[_S_RESIDUAL:_S_RESIDUAL + 6] = np.nan
+        sc[_S_LEARN_T:_S_LEARN_T + 2] = np.nan  # an outage is no interval to learn over
         sc[_S_AIDED] = 1.0
         rn[RN_CUT] = 1.0
         counts[C_RESTARTS] += 1
@@ -405,7 +408,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
     for i in range(3):
         y_vel[i] = f_vel[j, i] - vel_then[i]
         r_cfg[i] = sig_vel * sig_vel + (prm[P_VEL_D_EXTRA] ** 2 if i == 2 else 0.0)
-        learned = sc[_S_VEL_VAR + (1 if i == 2 else 0)]
+        learned = sc[_S_VEL_VAR + 2 * rcv + (1 if i == 2 else 0)]
         if learned != learned:
             r_vel[i] = r_cfg[i]
         elif math.isfinite(f_sacc[j]) and f_sacc[j] > 0.0:  # reported: never below this fix's own accuracy
@@ -415,7 +418,6 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
         s_vel[i] = P[3 + i, 3 + i] + r_vel[i]
         if math.isfinite(y_vel[i]) and not y_vel[i] ** 2 <= gate2 * s_vel[i]:
             vel_ok = False
-    rcv = min(f_rcv[j], 1)
     _learn_noise(sc, prm, rcv, t_fix, y_vel, s_vel, r_cfg, vel_ok)
     rec[0] = V_USED
     for i in range(3):
@@ -467,8 +469,9 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
 def _learn_noise(sc, prm, rcv, t_fix, y_vel, s_vel, r_cfg, vel_ok):  # pragma: no cover - compiled
     """The IMU noise scale and the receiver's velocity noise after one more fix
     (aided.AidedFilter._learn_noise, aided.learned_imu_noise_scale, aided.learned_velocity_noise)."""
-    dt_s = 0.0 if sc[_S_LEARN_T] != sc[_S_LEARN_T] else max(t_fix - sc[_S_LEARN_T], 0.0) * 1e-6
-    sc[_S_LEARN_T] = t_fix
+    last = sc[_S_LEARN_T + rcv]
+    dt_s = 0.0 if last != last else min(max(t_fix - last, 0.0) * 1e-6, LEARN_STEP_MAX_S)
+    sc[_S_LEARN_T + rcv] = t_fix
     gate2 = prm[P_GATE] ** 2
     total, n = 0.0, 0
     for i in range(3):
@@ -483,19 +486,19 @@ def _learn_noise(sc, prm, rcv, t_fix, y_vel, s_vel, r_cfg, vel_ok):  # pragma: n
         for group in range(2):
             first, last = (0, 2) if group == 0 else (2, 3)
             total, n = 0.0, 0
-            var = sc[_S_VEL_VAR + group]
+            var = sc[_S_VEL_VAR + 2 * rcv + group]
             base = var if var == var else r_cfg[first]
             cap = gate2 * base
             for i in range(first, last):
                 prev = sc[_S_RESIDUAL + 3 * rcv + i]
-                if math.isfinite(y_vel[i]) and prev == prev:
+                if math.isfinite(y_vel[i]) and math.isfinite(prev):
                     d = y_vel[i] - prev
                     total += min(0.5 * d * d, cap)
                     n += 1
             if n > 0:
                 a = min(dt_s / prm[P_VEL_WINDOW], 1.0)
                 floor = prm[P_VEL_FLOOR] ** 2 + (prm[P_VEL_D_EXTRA] ** 2 if group == 1 else 0.0)
-                sc[_S_VEL_VAR + group] = max(base + a * (total / n - base), floor)
+                sc[_S_VEL_VAR + 2 * rcv + group] = max(base + a * (total / n - base), floor)
     for i in range(3):
         sc[_S_RESIDUAL + 3 * rcv + i] = np.nan
 
@@ -762,7 +765,7 @@ class AidedState:
 
     @property
     def learned_noise(self) -> aided.LearnedNoise:
-        return aided.LearnedNoise.of(self.sc[_S_IMU_SCALE], self.sc[_S_VEL_VAR:_S_VEL_VAR + 2])
+        return aided.LearnedNoise.of(self.sc[_S_IMU_SCALE], self.sc[_S_VEL_VAR:_S_VEL_VAR + 2])  # receiver 0's
 
     @property
     def bias_rad_s(self) -> NDArray[np.float64]:

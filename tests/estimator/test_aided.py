@@ -106,6 +106,42 @@ def test_compiled_engine_matches_the_reference() -> None:
     assert est_c.gnss_counts.fixes_used > 100
 
 
+def test_the_engines_agree_while_they_learn_the_noise() -> None:
+    """With the noise learning at work: a second receiver ten times noisier than the first, which
+    reports no accuracy and whose fixes are stamped 60 ms before the first's; a fix with an
+    infinite vertical velocity; an outage. The engines agree, each receiver learns its own R̂
+    (the first's stays at the floor), and an outage teaches λ nothing (the first fix after it
+    has no interval)."""
+    f = flight(60.0, seed=2, circle_s=12.0)
+    first = f.fixes
+    vel = first.vel_ned_m_s.copy()
+    vel[80, 2] = np.inf
+    first = dataclasses.replace(first, vel_ned_m_s=vel)
+    noisy = simu.measure_gnss(f.motion, simu.GnssReceiverParams(horiz_vel_std_m_s=1.0, vert_vel_std_m_s=1.0),
+                              seed=8).fixes
+    n = len(noisy)
+    noisy = dataclasses.replace(noisy, t_usec=noisy.t_usec - 60_000, t_arrival_usec=noisy.t_arrival_usec + 1_000,
+                                speed_acc_m_s=np.full(n, np.nan), receiver=np.ones(n, np.int64))
+    both = GnssFixes.concatenate([first, noisy])
+    both = both.take(np.argsort(both.t_arrival_usec, kind="stable"))
+    t = (both.t_arrival_usec - both.t_arrival_usec[0]) * 1e-6
+    both = both.take(~((t > 30.0) & (t < 36.0)))
+    p = params(f)
+    est_c, res_c = run(f, p, both)
+    est_r, res_r = run(f, p, both, engine="reference")
+    assert est_c.gnss_counts == est_r.gnss_counts and est_c.gnss_counts.gnss_restarts == 2
+    np.testing.assert_allclose(res_c.q_nb, res_r.q_nb, rtol=0, atol=1e-9)
+    known = ~np.isnan(res_r.attitude_cov[:, 0])
+    np.testing.assert_allclose(res_c.attitude_cov[known], res_r.attitude_cov[known], rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(res_c.gnss_events.vel_innovation_var, res_r.gnss_events.vel_innovation_var,
+                               rtol=1e-9, atol=0)
+    assert dataclasses.astuple(est_c.gnss_learned_noise) == pytest.approx(dataclasses.astuple(est_r.gnss_learned_noise),
+                                                                          rel=1e-9)
+    learned = est_r._phase2._aided.vel_noise_var  # the reference's per-receiver R̂
+    floor = aided.AidedParams().gnss_vel_sigma_floor_m_s
+    assert math.sqrt(learned[0, 0]) == pytest.approx(floor) and 0.7 < math.sqrt(learned[1, 0]) < 1.3
+
+
 @settings(max_examples=8, deadline=None)
 @given(st.lists(st.integers(1, 900), min_size=1, max_size=12))
 def test_any_split_gives_the_same_bits(cuts: list[int]) -> None:
@@ -252,18 +288,19 @@ def test_the_imu_noise_scale_follows_the_innovations() -> None:
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.floats(1e-3, 1.0), st.lists(st.floats(0.0, 1e12), min_size=1, max_size=3),
-       st.floats(0.0, 1e3), st.floats(1e-9, 1e3), st.lists(st.floats(-1e6, 1e6), min_size=1, max_size=2))
+@given(st.floats(1e-3, 1.0), st.lists(st.floats(0.0, np.inf), min_size=1, max_size=3),
+       st.floats(0.0, 1e3), st.one_of(st.just(math.nan), st.floats(1e-9, 1e3)),
+       st.lists(st.floats(-np.inf, np.inf), min_size=1, max_size=2))
 def test_the_learners_stay_in_their_bounds(scale, nis, dt_s, var, steps) -> None:
-    """Whatever the innovations and however far apart the fixes: λ within [min, 1], R̂ finite and
-    at least its floor."""
+    """Whatever the innovations (infinite ones too), however far apart the fixes, from the first
+    fix on: λ within [min, 1], R̂ finite, at least its floor and at most gate² times where it was."""
     p = aided.AidedParams()
     lam = aided.learned_imu_noise_scale(scale, nis, dt_s / p.imu_noise_window_s, p)
     assert p.imu_noise_scale_min <= lam <= 1.0
     floor = p.gnss_vel_sigma_floor_m_s**2
     r = aided.learned_velocity_noise(var, steps, 0.09, floor, dt_s / p.gnss_vel_noise_window_s, p)
     assert math.isfinite(r) and r >= floor
-    assert r <= max(var, floor) * p.gnss_gate_sigmas**2
+    assert r <= max(0.09 if math.isnan(var) else var, floor) * p.gnss_gate_sigmas**2
 
 
 @pytest.mark.parametrize(("std", "expected"), [(0.5, 0.5), (0.02, 0.15)])
