@@ -125,10 +125,11 @@ class AidedParams:
         same receiver's, both used; each receiver learns its own). That difference is the change
         of the measured velocity between two fixes less the change the IMU predicted: twice the
         receiver's white noise, plus the little the inertial prediction errs over one interval,
-        so a receiver whose error wanders slowly is not mistaken for a noisy one. R̂ starts from the configured variance
-        (the reported accuracy, floor, default above), never goes below the floor's (horizontal
-        ``gnss_vel_sigma_floor_m_s``², vertical with ``gnss_vel_d_extra_sigma_m_s`` added), and
-        each term is at most ``gnss_gate_sigmas``² times R̂. A fix that reports its accuracy is
+        so a receiver whose error wanders slowly is not mistaken for a noisy one. R̂ starts from
+        the configured variance (the reported accuracy, floor, default above), never goes below
+        the floor's (horizontal ``gnss_vel_sigma_floor_m_s``², vertical with
+        ``gnss_vel_d_extra_sigma_m_s`` added), and each term is at most ``gnss_gate_sigmas``²
+        times R̂. A fix that reports its accuracy is
         weighted by the larger of R̂ and its own configured variance (a receiver knows at once
         when its solution degrades; a mean over seconds does not); one that reports none by R̂
         (in place of the default). So R̂ catches a receiver noisier than it says. Below the floor
@@ -671,8 +672,7 @@ class AidedFilter:
         pos_ok = bool(np.all(y_pos**2 <= p.gnss_gate_sigmas**2 * s_pos))
         vel_rows = [i for i in range(3) if math.isfinite(vel[i])]
         y_vel = vel - vel_then
-        extra = p.gnss_vel_d_extra_sigma_m_s**2
-        r_cfg = np.array([sig_vel**2, sig_vel**2, sig_vel**2 + extra])
+        r_cfg = np.array([sig_vel**2, sig_vel**2, sig_vel**2 + p.gnss_vel_d_extra_sigma_m_s**2])
         learned = self.vel_noise_var[receiver][[0, 0, 1]]
         reported = math.isfinite(float(fixes.speed_acc_m_s[k])) and float(fixes.speed_acc_m_s[k]) > 0.0
         r_vel = np.where(np.isfinite(learned), np.maximum(learned, r_cfg) if reported else learned, r_cfg)

@@ -484,12 +484,12 @@ def _learn_noise(sc, prm, rcv, t_fix, y_vel, s_vel, r_cfg, vel_ok):  # pragma: n
         sc[_S_IMU_SCALE] = min(max(scale, prm[P_IMU_SCALE_MIN]), 1.0)
     if vel_ok:
         for group in range(2):
-            first, last = (0, 2) if group == 0 else (2, 3)
+            lo, hi = (0, 2) if group == 0 else (2, 3)  # the components: horizontal, vertical
             total, n = 0.0, 0
             var = sc[_S_VEL_VAR + 2 * rcv + group]
-            base = var if var == var else r_cfg[first]
+            base = var if var == var else r_cfg[lo]
             cap = gate2 * base
-            for i in range(first, last):
+            for i in range(lo, hi):
                 prev = sc[_S_RESIDUAL + 3 * rcv + i]
                 if math.isfinite(y_vel[i]) and math.isfinite(prev):
                     d = y_vel[i] - prev
