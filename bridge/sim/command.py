@@ -110,6 +110,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ideal", action="store_true",
                         help="perfect sensors: no bias, scale error, noise or quantization; a "
                         "receiver without position or velocity errors or delay jitter")
+    parser.add_argument("--gyro-bias-walk", type=float, default=0.0, metavar="RAD_S_SQRT_S",
+                        help="the gyro bias's random walk, rad/s/sqrt(s), each axis (default: 0, a bias "
+                        "that stays put; ArduPilot SITL's drifts at about 5e-5)")
     parser.add_argument("--no-mag", action="store_true",
                         help="send zeros as the magnetometer (a vehicle without compass)")
     parser.add_argument("--gnss", action=argparse.BooleanOptionalAction, default=None,
@@ -410,8 +413,12 @@ def run(args: argparse.Namespace) -> int:
         stream_hz = getattr(args, "stream_hz", 4.0)
         if not (np.isfinite(stream_hz) and stream_hz >= 0):
             raise ConfigError(f"--stream-hz must be >= 0, got {stream_hz:g}")
+    walk = getattr(args, "gyro_bias_walk", 0.0)
+    if not (np.isfinite(walk) and walk >= 0.0):
+        raise ConfigError(f"--gyro-bias-walk must be a rate >= 0, got {walk:g}")
     motion = motion_for(args)
     model = ImuErrorModel.ideal() if args.ideal else ImuErrorModel.mpu9250()
+    model = dataclasses.replace(model, gyro=dataclasses.replace(model.gyro, bias_walk_rad_s_sqrt_s=walk))
     meas = simulation.measure(motion, model, args.seed)
     if args.no_mag:
         meas = dataclasses.replace(meas, mag_gauss=np.zeros_like(meas.mag_gauss))

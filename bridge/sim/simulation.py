@@ -112,6 +112,8 @@ class GyroErrorParams:
     * ``ar``: AR(p) coefficients φ1..φp of the drift ``d_k = Σ φ_i d_{k−i} + e_k`` (paper
       eq. 12), the same for the three axes; ``()`` for none. Must be stationary.
     * ``ar_noise_std_rad_s``: std of the AR driving noise ``e_k``, rad/s (per sample).
+    * ``bias_walk_rad_s_sqrt_s``: the bias's random walk (its instability over minutes),
+      rad/s/√s, the same for the three axes; 0 for none (the default: a bias that stays put).
     * ``white_noise_density_rad_s_sqrt_hz``: white rate noise density ``N``, rad/s/√Hz. The
       discrete white noise ``w_k`` has std ``N·√(fs/2)`` (noise band-limited to Nyquist, fs
       the sample rate): the datasheet's rms = density·√bandwidth (0.01 °/s/√Hz · √92 Hz ≈
@@ -126,6 +128,7 @@ class GyroErrorParams:
     scale_error: tuple[float, float, float] = (1.0e-3, -0.8e-3, 0.6e-3)
     ar: tuple[float, ...] = (0.1850, 0.0798)
     ar_noise_std_rad_s: float = 0.07 * DEG
+    bias_walk_rad_s_sqrt_s: float = 0.0
     white_noise_density_rad_s_sqrt_hz: float = 0.01 * DEG
     full_scale_rad_s: float = 2000.0 * DEG
     lsb_rad_s: float = 2000.0 * DEG / 32768.0
@@ -710,30 +713,32 @@ def autopilot_lowpass(x: np.ndarray, cutoff_hz: float, rate_hz: float) -> np.nda
 def measure(motion: Motion, model: ImuErrorModel, seed: int) -> ImuMeasurements:
     """Sensor readings of ``motion`` through ``model``; noise from ``seed``.
 
-    * gyro ``(1 + s)·ω + b + d + w``, d the AR drift, w white with std
+    * gyro ``(1 + s)·ω + b + b_w + d + w``, b_w the bias's random walk, d the AR drift, w white with std
       ``density·√(fs/2)`` (:func:`white_noise_std`), fs the mean sample rate;
     * accel ``(1 + s)·f + b + w``; mag ``m + offset + w``;
     * then each is saturated and quantized (:class:`GyroErrorParams` and siblings).
 
-    The four random streams (AR drift, gyro white, accel white, mag noise) are independent
-    children of ``np.random.SeedSequence(seed)``: changing one sensor's parameters does not
-    change the others' noise.
+    The five random streams (AR drift, gyro white, accel white, mag noise, gyro bias walk) are
+    independent children of ``np.random.SeedSequence(seed)``: changing one sensor's parameters
+    does not change the others' noise.
     """
     n = len(motion.t_usec)
     if n < 2:
         raise ValueError("measure needs at least 2 samples (the rate comes from the times)")
     t = np.asarray(motion.t_usec, dtype=np.int64)
     rate_hz = (n - 1) * 1e6 / float(t[-1] - t[0])
-    rng_ar, rng_gyro, rng_accel, rng_mag = (
-        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
+    rng_ar, rng_gyro, rng_accel, rng_mag, rng_walk = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5)
     )
     g, a, m = model.gyro, model.accel, model.mag
 
     drift = ar_drift(tuple(g.ar), g.ar_noise_std_rad_s, n, rng_ar)
     gyro_white = white_noise_std(g.white_noise_density_rad_s_sqrt_hz, rate_hz) * (
         rng_gyro.standard_normal((n, 3)))
+    steps = g.bias_walk_rad_s_sqrt_s * np.sqrt(np.diff(t, prepend=t[0]) * 1e-6)[:, None]
+    bias_walk = np.cumsum(steps * rng_walk.standard_normal((n, 3)), axis=0)
     gyro = ((1.0 + np.asarray(g.scale_error)) * motion.omega_b_rad_s + np.asarray(g.bias_rad_s)
-            + drift + gyro_white)
+            + bias_walk + drift + gyro_white)
 
     accel_white = white_noise_std(a.noise_density_m_s2_sqrt_hz, rate_hz) * (
         rng_accel.standard_normal((n, 3)))

@@ -155,6 +155,18 @@ def test_no_mag_and_ideal_sensors(tmp_path: Path) -> None:
     assert all((m.xgyro, m.ygyro, m.zgyro) == (0, 0, 0) for m in raw)
 
 
+def test_a_wandering_gyro_bias(tmp_path: Path) -> None:
+    """--gyro-bias-walk: at rest, the ideal gyro's reading wanders away from zero; a negative or
+    infinite walk is refused in one line."""
+    path, _ = write(tmp_path, "--scenario", "stationary", "--duration", "60", "--rate-hz", "20", "--ideal",
+                    "--gyro-bias-walk", "1e-3")
+    raw = [m for _, m in read(path) if m.get_type() == "RAW_IMU"]
+    assert any((m.xgyro, m.ygyro, m.zgyro) != (0, 0, 0) for m in raw[len(raw) // 2:])
+    for bad in ("-1e-4", "inf"):
+        with pytest.raises(ConfigError, match="--gyro-bias-walk"):
+            write(tmp_path, "--scenario", "stationary", "--duration", "1", f"--gyro-bias-walk={bad}")
+
+
 def test_pymavlink_reads_the_log(tmp_path: Path) -> None:
     path, _ = write(tmp_path, "--scenario", "stationary", "--duration", "2.5", "--rate-hz", "40")
     conn = mavutil.mavlink_connection(str(path))

@@ -230,6 +230,20 @@ def test_bias_only_shifts_the_mean_by_the_bias(short_flight: sim.Motion) -> None
                                atol=1e-14)
 
 
+def test_the_bias_walk_grows_as_the_square_root_of_time() -> None:
+    """A random walk of σ rad/s/√s: the change of the gyro's error over a lag L has the variance
+    σ²·L, whatever L (independent steps), per axis; the default model's bias stays put."""
+    motion = sim.stationary(duration_s=400.0, rate_hz=50.0)
+    sigma = 1e-3
+    err = sim.measure(motion, only(bias_walk_rad_s_sqrt_s=sigma), seed=4).gyro_rad_s - motion.omega_b_rad_s
+    for lag_s in (1.0, 10.0):
+        lag = int(lag_s * 50)
+        step = err[lag:] - err[:-lag]
+        assert np.mean(step**2) == pytest.approx(sigma**2 * lag_s, rel=0.15)
+    still = sim.measure(motion, only(bias_rad_s=(0.01, 0.0, 0.0)), seed=4).gyro_rad_s
+    assert np.all(np.ptp(still - motion.omega_b_rad_s, axis=0) == 0.0)
+
+
 def test_scale_error_multiplies_the_rate(short_flight: sim.Motion) -> None:
     meas = sim.measure(short_flight, only(scale_error=(0.01, 0.0, -0.02)), seed=0)
     np.testing.assert_allclose(meas.gyro_rad_s, short_flight.omega_b_rad_s * [1.01, 1.0, 0.98],
