@@ -22,8 +22,9 @@ The nominal state moves with every IMU sample (exact quaternion exponential, tra
 velocity and position); the covariance moves once per *epoch* (``cov_epoch_s``, and always
 before a measurement) on the accumulated Δt and NED velocity increment — as EKF3 predicts on
 accumulated delta angles and velocities — first order: Φ = I + F·T with
-F_vθ·T = −[Δv_n]×, and Q = diag(λ·σ_g², λ·σ_a², 0, σ_bg², σ_ba², σ_bm²)·T, λ the IMU noise scale
-learned from the velocity innovations (``AidedParams.imu_noise_scale_min``).
+F_vθ·T = −[Δv_n]×, and Q = diag(λ·σ_g², λ·σ_a², 0, μ·σ_bg², σ_ba², σ_bm²)·T, λ the IMU white noise
+scale and μ the gyro bias walk's, both learned from the log by maximum likelihood
+(``AidedParams.process_noise_window_s``).
 
 Measurements, each as sequential scalar updates (diagonal R), Joseph form:
 
@@ -71,6 +72,9 @@ DEG = math.pi / 180.0
 N_STATES = 18
 HISTORY_MAX = 4096  # samples of state history at most (the compiled engine's ring)
 LEARN_STEP_MAX_S = 1.0  # the noise learns from at most this much time per fix (a gap is no information)
+N_SCALES = 2  # the learned process noise scales θ = (ln λ, ln μ): the IMU white noise's, the gyro bias walk's
+PRIOR_INFO = 1.0  # the information on each θ_j before the first fix (1/ln-units²)
+SCALE_STEP_MAX = 0.5  # the largest change of a θ_j one fix may make
 TH, VEL, POS, BG, BA, BM = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), slice(15, 18)
 
 
@@ -135,15 +139,26 @@ class AidedParams:
         (in place of the default). So R̂ catches a receiver noisier than it says. Below the floor
         the tilt follows a receiver's slow errors (ArduPilot SITL's onboard log: pitch 0.05° →
         0.09° RMS with a 0.02 m/s floor).
-    imu_noise_scale_min, imu_noise_window_s: the IMU's white noise densities above are a cautious
-        ceiling (a vibrating vehicle); both are scaled by one factor λ ∈ [``imu_noise_scale_min``, 1]
-        (on the variances) learned from the velocity innovations' normalized squares ν²/S
-        (covariance matching, Mehra 1970, on one scale): λ ← λ·(1 + a·(⟨ν²/S⟩ − 1)) per fix,
-        a = Δt / ``imu_noise_window_s``, Δt the time since the same receiver's last fix (at most
-        ``LEARN_STEP_MAX_S``; none across an outage), each ν²/S at most ``gnss_gate_sigmas``². A
-        mean ν²/S below 1 says the filter expected more error than it met, and λ falls until it
-        does not or reaches its bound; gated fixes count too, so a filter that has become too sure
-        opens again. The same Δt paces R̂.
+    imu_noise_scale_min, gyro_bias_walk_scale_min, process_noise_window_s: the IMU's white
+        noise densities (gyro and accelerometer) and the gyro bias walk above are cautious
+        ceilings (a vibrating vehicle, a drifting MEMS gyro); how large they really are differs
+        by orders of magnitude between vehicles (a simulator's bias may not wander at all), and
+        the tilt's σ follows them. The filter scales the white noise variances by λ ∈
+        [``imu_noise_scale_min``, 1] and the walk's by μ ∈ [``gyro_bias_walk_scale_min``, 1],
+        both learned from the velocity innovations by maximum likelihood: a recursive
+        Gauss–Newton step on θ = (ln λ, ln μ) per fix (Mehra 1970; Ljung & Söderström,
+        *Theory and Practice of Recursive Identification*, 1983, ch. 3). For each θ_j the filter
+        carries the derivatives of its covariance and its estimate, M_j = ∂P/∂θ_j and
+        ξ_j = ∂x̂/∂θ_j, moved with P and x̂ (:func:`scale_scores`). A scalar velocity innovation ν
+        of variance s scores ½·(ν²/s − 1)·hᵀM_jh/s − ν·∂ν_j/s, ∂ν_j = −hᵀξ_j, and informs
+        ½·(hᵀM_ih/s)·(hᵀM_jh/s) + ∂ν_i·∂ν_j/s; θ moves by the fix's score over the information
+        gathered, which fades over about ``process_noise_window_s`` (Δt the time since the same
+        receiver's last fix, at most ``LEARN_STEP_MAX_S``, none across an outage; the same Δt
+        paces R̂), beside a ``PRIOR_INFO`` that does not fade: it bounds the step where the log
+        tells little. λ = μ = 1 at the start: cautious until the log shows otherwise. The
+        innovations' size alone cannot tell the three noises apart (a mean ν²/S below 1 says
+        only that the filter expected more error than it met); how each would change the
+        innovations, in size and in the estimate they come from, can.
     heading_blind_s, heading_accel_m_s2: the heading is flagged unobservable while no heading
         update has come for ``heading_blind_s`` and the receiver does not aid with a horizontal
         acceleration (the last epoch's mean specific force, horizontal part) of at least
@@ -190,7 +205,8 @@ class AidedParams:
     tilt_corr_s: float = 1.0
     gnss_vel_noise_window_s: float = 5.0
     imu_noise_scale_min: float = 0.01
-    imu_noise_window_s: float = 10.0
+    gyro_bias_walk_scale_min: float = 0.001
+    process_noise_window_s: float = 60.0
     heading_blind_s: float = 1.0
     heading_accel_m_s2: float = 0.5
 
@@ -198,18 +214,20 @@ class AidedParams:
 @dataclass(frozen=True)
 class LearnedNoise:
     """The noise the filter has learned from the log so far (see ``AidedParams``): the IMU noise
-    scale λ (on the variances), and the first receiver's velocity noise 1σ (m/s), horizontal and
+    scale λ (on the variances); the first receiver's velocity noise 1σ (m/s), horizontal and
     vertical, NaN before two of its successive fixes have been used (a second receiver learns
-    its own)."""
+    its own); the gyro bias walk (rad/s/√s)."""
 
     imu_noise_scale: float
     vel_sigma_m_s: float
     vel_d_sigma_m_s: float
+    gyro_bias_walk_rad_s_sqrt_s: float
 
     @staticmethod
-    def of(scale: float, vel_var: ArrayLike) -> LearnedNoise:
+    def of(log_scales: ArrayLike, vel_var: ArrayLike, p: AidedParams) -> LearnedNoise:
+        imu, walk = np.exp(np.asarray(log_scales, dtype=float))
         h, v = np.sqrt(np.asarray(vel_var, dtype=float))
-        return LearnedNoise(float(scale), float(h), float(v))
+        return LearnedNoise(float(imu), float(h), float(v), p.gyro_bias_walk_rad_s_sqrt_s * math.sqrt(walk))
 
 
 @dataclass
@@ -441,6 +459,12 @@ class AidedFilter:
         P[BA, BA] = np.eye(3) * p.accel_bias_sigma_m_s2**2
         P[BM, BM] = np.eye(3) * p.mag_offset_sigma**2
         self.P = P
+        # the learned process noise scales θ = (ln λ, ln μ), the information on them, and the
+        # derivatives of P and of the estimate (error-state coordinates) by each
+        self.log_scales = np.zeros(N_SCALES)
+        self.scale_info = np.eye(N_SCALES) * PRIOR_INFO
+        self.M = np.zeros((N_SCALES, N_STATES, N_STATES))
+        self.xi = np.zeros((N_SCALES, N_STATES))
         self.t_usec = t_usec
         self.aided = False
         self.origin: tuple[float, float, float] | None = None
@@ -457,7 +481,6 @@ class AidedFilter:
         self.pos_reject_since: int | None = None
         self.mag_reject_since: int | None = None
         self.mag_noise_var = (self.params.mag_heading_sigma_deg * DEG) ** 2  # R̂, the learned heading noise (rad²)
-        self.imu_noise_scale = 1.0  # λ, the learned scale of the IMU's white noise variances
         # per receiver (0 and 1+): the velocity R̂, horizontal and vertical (NaN: not yet); the last
         # post-update velocity residual ε; the sample time of the last fix the noise learned from
         self.vel_noise_var = np.full((2, 2), np.nan)
@@ -504,7 +527,7 @@ class AidedFilter:
 
     @property
     def learned_noise(self) -> LearnedNoise:
-        return LearnedNoise.of(self.imu_noise_scale, self.vel_noise_var[0])
+        return LearnedNoise.of(self.log_scales, self.vel_noise_var[0], self.params)
 
     @property
     def status(self) -> int:
@@ -522,11 +545,13 @@ class AidedFilter:
         self.aided = False
         self.diag.aided = False
         self.v = np.zeros(3)
+        self.xi[:, VEL] = 0.0
         for blk in (VEL, POS):
-            d = np.diag(self.P)[blk].copy()
-            self.P[blk, :] = 0.0
-            self.P[:, blk] = 0.0
-            self.P[blk, blk] = np.diag(d)
+            for C in (self.P, *self.M):
+                d = np.diag(C)[blk].copy()
+                C[blk, :] = 0.0
+                C[:, blk] = 0.0
+                C[blk, blk] = np.diag(d)
 
     def _end_epoch(self) -> None:
         dv = self.epoch_dv.copy()
@@ -547,39 +572,61 @@ class AidedFilter:
         F = np.eye(N_STATES)
         F[TH, BG] = -R * T
         Q = np.zeros(N_STATES)
-        Q[TH] = self.imu_noise_scale * p.gyro_noise_rad_s_sqrt_hz**2 * T
-        Q[BG] = p.gyro_bias_walk_rad_s_sqrt_s**2 * T
+        imu, walk = np.exp(self.log_scales)
+        Q[TH] = imu * p.gyro_noise_rad_s_sqrt_hz**2 * T
+        Q[BG] = walk * p.gyro_bias_walk_rad_s_sqrt_s**2 * T
         Q[BA] = p.accel_bias_walk_m_s2_sqrt_s**2 * T
         Q[BM] = p.mag_offset_walk_sqrt_s**2 * T
         if self.aided:
             F[VEL, TH] = -skew(self.epoch_dv)
             F[VEL, BA] = -R * T
             F[POS, VEL] = np.eye(3) * T
-            Q[VEL] = self.imu_noise_scale * p.accel_noise_m_s2_sqrt_hz**2 * T
+            Q[VEL] = imu * p.accel_noise_m_s2_sqrt_hz**2 * T
         self.P = F @ self.P @ F.T + np.diag(Q)
         self.P = 0.5 * (self.P + self.P.T)
+        dQ = np.zeros((N_SCALES, N_STATES))  # ∂Q/∂θ_j
+        dQ[0, TH], dQ[0, VEL], dQ[1, BG] = Q[TH], Q[VEL], Q[BG]
+        for j in range(N_SCALES):
+            Mj = F @ self.M[j] @ F.T + np.diag(dQ[j])
+            self.M[j] = 0.5 * (Mj + Mj.T)
+            self.xi[j] = F @ self.xi[j]
         self.epoch_dt = 0.0
         self.epoch_dv = np.zeros(3)
 
     # ------------------------------------------------------------------ measurement updates
-    def _update(self, rows: list[tuple[int | NDArray[np.float64], float, float]]) -> NDArray[np.float64]:
+    def _update(self, rows: list[tuple[int | NDArray[np.float64], float, float]],
+                scored: int = 0) -> tuple[NDArray[np.float64], float, float]:
         """Scalar measurements y_i = h_i·δx + v_i, var(v_i) = r_i, one after another (Joseph
         form); each innovation is taken against the error state the earlier ones estimated, and
         the error state is folded into the nominal state once at the end. ``h_i`` is a row
-        (18,) or the index of the one state it measures. Returns the error state folded in."""
+        (N_STATES,) or the index of the one state it measures. Returns the error state folded
+        in, and the first ``scored`` rows' summed score (N_SCALES,) and information
+        (N_SCALES, N_SCALES) on the process noise scales (:func:`scale_scores`)."""
         dx = np.zeros(N_STATES)
         eye = np.eye(N_STATES)
-        for h, y, r in rows:
+        score, info = np.zeros(N_SCALES), np.zeros((N_SCALES, N_SCALES))
+        for m, (h, y, r) in enumerate(rows):
             if isinstance(h, int):
                 h = eye[h]
             ph = self.P @ h
-            k = ph / (float(h @ ph) + r)
-            dx = dx + k * (y - float(h @ dx))
+            s = float(h @ ph) + r
+            k = ph / s
+            nu = y - float(h @ dx)
+            mh = self.M @ h  # (N_SCALES, N_STATES)
+            hmh = mh @ h
+            d_nu = -(self.xi @ h)
+            if m < scored:
+                g, i = scale_scores(nu, s, hmh, d_nu, self.params)
+                score, info = score + g, info + i
+            dx = dx + k * nu
+            self.xi = self.xi + (mh - np.outer(hmh, k)) / s * nu + np.outer(d_nu, k)
             a = eye - np.outer(k, h)
             self.P = a @ self.P @ a.T + r * np.outer(k, k)
+            self.M = a @ self.M @ a.T
         self.P = 0.5 * (self.P + self.P.T)
+        self.M = 0.5 * (self.M + self.M.transpose(0, 2, 1))
         self._inject(dx)
-        return dx
+        return dx, score, info
 
     def _inject(self, dx: NDArray[np.float64]) -> None:
         p = self.params
@@ -678,7 +725,7 @@ class AidedFilter:
         r_vel = np.where(np.isfinite(learned), np.maximum(learned, r_cfg) if reported else learned, r_cfg)
         s_vel = np.diag(self.P)[VEL] + r_vel
         vel_ok = all(y_vel[i] ** 2 <= p.gnss_gate_sigmas**2 * s_vel[i] for i in vel_rows)
-        self._learn_noise(receiver, t_fix, y_vel, s_vel, r_cfg, vel_rows, vel_ok)
+        learn_dt = self._learn_noise(receiver, t_fix, y_vel, s_vel, r_cfg, vel_rows, vel_ok)
         self.diag.pos_innovation_m = y_pos
         self.diag.vel_innovation_m_s = np.where(np.isfinite(y_vel), y_vel, 0.0)
         if pos_ok:
@@ -702,25 +749,25 @@ class AidedFilter:
             rows += [(3 + i, float(y_vel[i]), float(r_vel[i])) for i in vel_rows]
         if pos_ok:
             rows += [(6 + i, float(y_pos[i]), float(r_pos[i])) for i in range(3)]
-        dx = self._update(rows)
+        dx, score, info = self._update(rows, len(vel_rows) if vel_ok else 0)
         if vel_ok:
             self.vel_residual[receiver] = y_vel - dx[VEL]
+            self.log_scales, self.scale_info = learned_scales(self.log_scales, self.scale_info, score, info,
+                                                              learn_dt / p.process_noise_window_s, p)
         self.last_accept_usec = now
         if pos_ok and vel_ok:
             c.fixes_used += 1
         return record
 
-    def _learn_noise(self, receiver: int, t_fix: int, y_vel, s_vel, r_cfg, vel_rows: list[int], vel_ok: bool) -> None:
-        """The IMU noise scale and the receiver's velocity noise after one more fix (see
+    def _learn_noise(self, receiver: int, t_fix: int, y_vel, s_vel, r_cfg, vel_rows: list[int], vel_ok: bool) -> float:
+        """The receiver's velocity noise after one more fix (see
         ``AidedParams``): its velocity innovations ``y_vel`` (NaN: not measured), their variances
-        ``s_vel`` and the configured receiver variances ``r_cfg``; ``vel_ok``: they passed the gate."""
+        ``s_vel`` and the configured receiver variances ``r_cfg``; ``vel_ok``: they passed the gate.
+        Returns the time it learns over (s)."""
         p = self.params
         last = self.last_learn_usec[receiver]
         dt_s = 0.0 if last is None else min(max(t_fix - last, 0) * 1e-6, LEARN_STEP_MAX_S)
         self.last_learn_usec[receiver] = t_fix
-        if vel_rows:
-            nis = [float(y_vel[i] ** 2 / s_vel[i]) for i in vel_rows]
-            self.imu_noise_scale = learned_imu_noise_scale(self.imu_noise_scale, nis, dt_s / p.imu_noise_window_s, p)
         previous = self.vel_residual[receiver]
         if vel_ok:
             for group, axes in ((0, (0, 1)), (1, (2,))):
@@ -732,6 +779,7 @@ class AidedFilter:
                     self.vel_noise_var[receiver, group] = learned_velocity_noise(var, steps, float(r_cfg[axes[0]]),
                                                                                  floor, alpha, p)
         self.vel_residual[receiver] = np.nan  # until this fix's update sets it
+        return dt_s
 
     def datable(self, utc_usec: int) -> bool:
         """Whether a fix with this UTC (0: unknown) can date the World Magnetic Model."""
@@ -766,8 +814,10 @@ class AidedFilter:
             pos += dpos
             vel += dvel
         for blk in (VEL, POS):
-            self.P[blk, :] = 0.0
-            self.P[:, blk] = 0.0
+            for C in (self.P, *self.M):
+                C[blk, :] = 0.0
+                C[:, blk] = 0.0
+            self.xi[:, blk] = 0.0
         sv = [sig_vel if vel_given[i] else 3.0 * p.gnss_vel_sigma_default_m_s for i in range(3)]
         self.P[VEL, VEL] = np.diag(np.square(sv))
         self.P[POS, POS] = np.diag(np.square(sig_pos))
@@ -781,8 +831,10 @@ class AidedFilter:
         self.pos = self.pos + dpos
         for _, pos, _v in self.history:
             pos += dpos
-        self.P[POS, :] = 0.0
-        self.P[:, POS] = 0.0
+        for C in (self.P, *self.M):
+            C[POS, :] = 0.0
+            C[:, POS] = 0.0
+        self.xi[:, POS] = 0.0
         self.P[POS, POS] = np.diag(np.square(sig_pos))
 
     def _magnetometer(self, m_b: NDArray[np.float64], turn_rad_s: float) -> None:
@@ -846,12 +898,31 @@ def learned_heading_noise(var: float, innovation: float, predicted_var: float, p
     return min(max(var + alpha * (excess - var), (p.mag_heading_sigma_min_deg * DEG) ** 2), top)
 
 
-def learned_imu_noise_scale(scale: float, nis: list[float], alpha: float, p: AidedParams) -> float:
-    """The IMU noise scale λ after one more fix (see ``AidedParams``): ``nis`` its velocity
-    components' ν²/S, ``alpha`` the fix's Δt over the window."""
-    gate2 = p.gnss_gate_sigmas**2
-    mean = sum(min(v, gate2) for v in nis) / len(nis)
-    return min(max(scale * (1.0 + min(alpha, 1.0) * (mean - 1.0)), p.imu_noise_scale_min), 1.0)
+def scale_scores(nu: float, s: float, hmh: NDArray[np.float64], d_nu: NDArray[np.float64],
+                 p: AidedParams) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """One scalar innovation ν of variance s, whose variance grows by ``hmh`` = hᵀ·M_j·h and
+    which changes by ``d_nu`` = −hᵀ·ξ_j per unit of each θ_j: the log-likelihood's slope in θ
+    (N_SCALES,) and the (Fisher) information on θ (N_SCALES, N_SCALES) (see
+    ``AidedParams.process_noise_window_s``); ν²/s at most the gate's square."""
+    g = hmh / s
+    nis = min(nu * nu / s, p.gnss_gate_sigmas**2)
+    z = math.copysign(math.sqrt(nis), nu) / math.sqrt(s)  # ν/s, ν clipped as ν²/s
+    return 0.5 * g * (nis - 1.0) - z * d_nu, 0.5 * np.outer(g, g) + np.outer(d_nu, d_nu) / s
+
+
+def learned_scales(log_scales: NDArray[np.float64], info: NDArray[np.float64], score: NDArray[np.float64],
+                   fix_info: NDArray[np.float64], alpha: float,
+                   p: AidedParams) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The process noise scales θ = (ln λ, ln μ) and the information on them after one more fix
+    (see ``AidedParams``): ``score``, ``fix_info`` its velocity innovations' summed
+    :func:`scale_scores`, ``alpha`` its Δt over the window: the information gathered fades
+    (``PRIOR_INFO``'s does not), then a Gauss–Newton step, each component at most
+    ``SCALE_STEP_MAX``, then bounded."""
+    prior = np.eye(N_SCALES) * PRIOR_INFO
+    info = (1.0 - min(alpha, 1.0)) * (info - prior) + prior + fix_info
+    step = np.clip(np.linalg.solve(info, score), -SCALE_STEP_MAX, SCALE_STEP_MAX)
+    low = np.log([p.imu_noise_scale_min, p.gyro_bias_walk_scale_min])
+    return np.clip(log_scales + step, low, 0.0), info
 
 
 def learned_velocity_noise(var: float, steps: list[float], configured: float, floor: float, alpha: float,

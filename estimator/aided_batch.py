@@ -11,9 +11,11 @@ the same numbers), and the algebra written for the structure of the problem:
 * each scalar update in the expanded Joseph form P ← P − k·phᵀ − ph·kᵀ + s·k·kᵀ
   (ph = P·h, s = hᵀ·ph + r, k = ph/s), O(n²), with ph a column of P when h selects one state.
 
-State: ``nom`` (19,) = q_nb (4), v_n (3), p_n (3), b_g (3), b_a (3), b_m (3); ``P`` (18, 18); ``sc``
-(the scalars, layout ``_S_*``); ``counts`` (``aided.AidedCounts`` in field order); the state
-history for late fixes, a ring of ``HISTORY`` rows (time, p_n, v_n).
+State: ``nom`` (19,) = q_nb (4), v_n (3), p_n (3), b_g (3), b_a (3), b_m (3); ``P`` (18, 18); the
+derivatives of P and of the estimate by the learned process noise scales, ``M`` (K, 18, 18) and
+``xi`` (K, 18) (K = ``aided.N_SCALES``); ``sc`` (the scalars, layout ``_S_*``); ``counts``
+(``aided.AidedCounts`` in field order); the state history for late fixes, a ring of ``HISTORY``
+rows (time, p_n, v_n).
 
 Tests hold it to the reference to 1e-9 in every quaternion component, however it is fed.
 """
@@ -34,6 +36,9 @@ from estimator.smoother import RN_CUT, RN_T, open_epoch, record_injection, recor
 HISTORY = aided.HISTORY_MAX
 LEARN_STEP_MAX_S = aided.LEARN_STEP_MAX_S
 N = aided.N_STATES
+K = aided.N_SCALES
+SCALE_STEP_MAX = aided.SCALE_STEP_MAX
+PRIOR_INFO = aided.PRIOR_INFO
 
 # scalars
 (_S_T, _S_AIDED, _S_EPOCH_DT, _S_DV, _S_LAST_ACCEPT, _S_POS_REJECT, _S_MAG_REJECT, _S_LAST_MAG, _S_DECL,
@@ -41,10 +46,14 @@ N = aided.N_STATES
  _S_LAST_FIX, _S_MAG_VERDICT) = (0, 1, 2, 3, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 18, 19, 20, 21, 22, 24)
 _S_LAST_HEADING, _S_HORIZ = 25, 26  # the last heading update's time; the last epoch's horizontal specific force
 _S_MAG_VAR = 27  # the learned heading noise (aided.learned_heading_noise)
-# the learned IMU noise scale; per receiver (0, 1+): its velocity noise (horizontal, vertical), its last
-# post-update velocity residual (3), its last learning fix's time (aided.AidedFilter._learn_noise)
-_S_IMU_SCALE, _S_VEL_VAR, _S_RESIDUAL, _S_LEARN_T = 28, 29, 33, 39
-_N_SCALARS = 41  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
+# the learned process noise scales θ (K) and the information on them (K × K, row-major); per receiver
+# (0, 1+): its velocity noise (horizontal, vertical), its last post-update velocity residual (3), its
+# last learning fix's time (aided.AidedFilter._learn_noise)
+_S_LOG_SCALES, _S_INFO, _S_VEL_VAR, _S_RESIDUAL, _S_LEARN_T = 28, 30, 34, 38, 44
+_N_SCALARS = 46  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
+# the scalar updates' scratch (``acc``): the summed score (K), the summed information (K × K), M_j·h (N)
+_A_SCORE, _A_INFO, _A_MH = 0, K, K + K * K
+_A_SIZE = _A_MH + N
 MAG_USED, MAG_DISTURBED, MAG_REJECTED = (float(aided.MagVerdict.USED), float(aided.MagVerdict.DISTURBED),
                                          float(aided.MagVerdict.REJECTED))
 STATUS_GNSS_AIDING, STATUS_MAG_SHIFT, STATUS_HEADING_BLIND = (aided.STATUS_GNSS_AIDING, aided.STATUS_MAG_SHIFT,
@@ -74,8 +83,9 @@ P_MAG_SIGMA_MIN, P_MAG_WINDOW = _P["mag_heading_sigma_min_deg"], _P["mag_noise_w
 P_TILT_SIGMA, P_TILT_CORR, P_MAG_AGE = _P["tilt_accel_sigma_m_s2"], _P["tilt_corr_s"], _P["mag_age_s"]
 P_BM_WALK, P_BM_CLIP = _P["mag_offset_walk_sqrt_s"], _P["mag_offset_clip"]
 P_BLIND, P_HEADING_ACCEL = _P["heading_blind_s"], _P["heading_accel_m_s2"]
-P_VEL_WINDOW, P_IMU_SCALE_MIN, P_IMU_WINDOW = (_P["gnss_vel_noise_window_s"], _P["imu_noise_scale_min"],
-                                               _P["imu_noise_window_s"])
+P_VEL_WINDOW, P_IMU_SCALE_MIN, P_WALK_SCALE_MIN, P_SCALE_WINDOW = (
+    _P["gnss_vel_noise_window_s"], _P["imu_noise_scale_min"], _P["gyro_bias_walk_scale_min"],
+    _P["process_noise_window_s"])
 V_USED, V_PARTIAL, V_GATED, V_NO_FIX, V_STALE, V_RESTART, V_REPEATED = (
     int(aided.FixVerdict.USED), int(aided.FixVerdict.PARTIAL), int(aided.FixVerdict.GATED),
     int(aided.FixVerdict.NO_FIX), int(aided.FixVerdict.STALE), int(aided.FixVerdict.RESTART),
@@ -156,9 +166,29 @@ def phi_left(M, R, dv, T, aided):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _predict(nom, P, sc, prm, R, work, ep, rn):  # pragma: no cover - compiled
-    """Φ·P·Φᵀ + Q over the epoch since the last prediction (aided.AidedFilter._predict); recorded
-    for the smoother when ``ep`` has rows (also without a prediction after a cut)."""
+def _learning(prm):  # pragma: no cover - compiled
+    """Whether any process noise scale is learned (else M and ξ stay zero and are not moved)."""
+    return prm[P_IMU_SCALE_MIN] < 1.0 or prm[P_WALK_SCALE_MIN] < 1.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _predict_covariance(C, R, dv, T, aided, work):  # pragma: no cover - compiled
+    """C ← Φ·C·Φᵀ, symmetric."""
+    phi_left(C, R, dv, T, aided)  # C ← Φ·C
+    for i in range(N):
+        for j in range(N):
+            work[i, j] = C[j, i]
+    phi_left(work, R, dv, T, aided)  # Φ·(Φ·C)ᵀ = Φ·C·Φᵀ
+    for i in range(N):
+        for j in range(N):
+            C[i, j] = 0.5 * (work[i, j] + work[j, i])
+
+
+@numba.njit(cache=True, nogil=True)
+def _predict(nom, P, M, xi, sc, prm, R, work, ep, rn):  # pragma: no cover - compiled
+    """Φ·P·Φᵀ + Q over the epoch since the last prediction (aided.AidedFilter._predict), and the
+    derivatives M, ξ; recorded for the smoother when ``ep`` has rows (also without a prediction
+    after a cut)."""
     T = sc[_S_EPOCH_DT]
     if ep.shape[0] > 0 and (T > 0.0 or rn[RN_CUT] != 0.0):
         _dcm(nom[0:4], R)
@@ -168,19 +198,21 @@ def _predict(nom, P, sc, prm, R, work, ep, rn):  # pragma: no cover - compiled
     aided = sc[_S_AIDED] != 0.0
     _dcm(nom[0:4], R)
     dv = sc[_S_DV:_S_DV + 3]
-    phi_left(P, R, dv, T, aided)  # P ← Φ·P
-    for i in range(N):
-        for j in range(N):
-            work[i, j] = P[j, i]
-    phi_left(work, R, dv, T, aided)  # Φ·(Φ·P)ᵀ = Φ·P·Φᵀ
-    qg = sc[_S_IMU_SCALE] * prm[P_GYRO_NOISE] ** 2 * T
-    qbg = prm[P_BG_WALK] ** 2 * T
+    _predict_covariance(P, R, dv, T, aided, work)
+    imu = math.exp(sc[_S_LOG_SCALES])
+    qg = imu * prm[P_GYRO_NOISE] ** 2 * T
+    qbg = math.exp(sc[_S_LOG_SCALES + 1]) * prm[P_BG_WALK] ** 2 * T
     qba = prm[P_BA_WALK] ** 2 * T
-    qv = sc[_S_IMU_SCALE] * prm[P_ACCEL_NOISE] ** 2 * T if aided else 0.0
+    qv = imu * prm[P_ACCEL_NOISE] ** 2 * T if aided else 0.0
     qbm = prm[P_BM_WALK] ** 2 * T
-    for i in range(N):
-        for j in range(N):
-            P[i, j] = 0.5 * (work[i, j] + work[j, i])
+    if _learning(prm):  # ∂Q/∂θ: θ_0 scales the white noises, θ_1 the bias walk
+        for jj in range(K):
+            _predict_covariance(M[jj], R, dv, T, aided, work)
+            phi_left(xi[jj].reshape((N, 1)), R, dv, T, aided)
+        for i in range(3):
+            M[0, i, i] += qg
+            M[0, 3 + i, 3 + i] += qv
+            M[1, 9 + i, 9 + i] += qbg
     for i in range(3):
         P[i, i] += qg
         P[3 + i, 3 + i] += qv
@@ -192,10 +224,11 @@ def _predict(nom, P, sc, prm, R, work, ep, rn):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _scalar(P, dx, h, idx, y, r, ph, k, ep, up, rn):  # pragma: no cover - compiled
+def _scalar(P, M, xi, dx, h, idx, y, r, ph, k, ep, up, rn, prm, acc, scored):  # pragma: no cover - compiled
     """One scalar measurement of the sequence (aided.AidedFilter._update): h a row (18,), or the
-    state ``idx`` ≥ 0 alone. Updates the error state dx and P in place (expanded Joseph form);
-    recorded for the smoother when ``ep`` has rows."""
+    state ``idx`` ≥ 0 alone. Updates the error state dx, P (expanded Joseph form) and the
+    derivatives M, ξ in place; ``scored``: adds its score and information on the process noise
+    scales to ``acc`` (aided.scale_scores); recorded for the smoother when ``ep`` has rows."""
     n = N
     if idx >= 0:
         for i in range(n):
@@ -205,10 +238,10 @@ def _scalar(P, dx, h, idx, y, r, ph, k, ep, up, rn):  # pragma: no cover - compi
     else:
         hdx = 0.0
         for i in range(n):
-            acc = 0.0
+            total = 0.0
             for j in range(n):
-                acc += P[i, j] * h[j]
-            ph[i] = acc
+                total += P[i, j] * h[j]
+            ph[i] = total
             hdx += h[i] * dx[i]
         s = r
         for i in range(n):
@@ -225,6 +258,51 @@ def _scalar(P, dx, h, idx, y, r, ph, k, ep, up, rn):  # pragma: no cover - compi
             v = P[i, j] - k[i] * ph[j] - ph[i] * k[j] + s * k[i] * k[j]
             P[i, j] = v
             P[j, i] = v
+    if _learning(prm):
+        _sensitivities(M, xi, h, idx, innovation, s, k, prm, acc, scored)
+
+
+@numba.njit(cache=True, nogil=True)
+def _sensitivities(M, xi, h, idx, innovation, s, k, prm, acc, scored):  # pragma: no cover - compiled
+    """M_j, ξ_j through one scalar update of gain k, innovation ν and variance s (see
+    aided.AidedFilter._update); ``scored``: its aided.scale_scores added to ``acc``."""
+    mh = acc[_A_MH:_A_MH + N]
+    hmh = np.empty(K)
+    d_nu = np.empty(K)
+    for jj in range(K):
+        Mj = M[jj]
+        if idx >= 0:
+            for i in range(N):
+                mh[i] = Mj[i, idx]
+            hmh[jj] = mh[idx]
+            d_nu[jj] = -xi[jj, idx]
+        else:
+            hm, dn = 0.0, 0.0
+            for i in range(N):
+                total = 0.0
+                for c in range(N):
+                    total += Mj[i, c] * h[c]
+                mh[i] = total
+            for i in range(N):
+                hm += h[i] * mh[i]
+                dn -= h[i] * xi[jj, i]
+            hmh[jj], d_nu[jj] = hm, dn
+        g = hmh[jj]
+        for i in range(N):
+            xi[jj, i] += (mh[i] - k[i] * g) / s * innovation + k[i] * d_nu[jj]
+        for i in range(N):
+            for j in range(i, N):
+                v = Mj[i, j] - k[i] * mh[j] - mh[i] * k[j] + g * k[i] * k[j]
+                Mj[i, j] = v
+                Mj[j, i] = v
+    if scored:
+        nis = min(innovation * innovation / s, prm[P_GATE] ** 2)
+        z = math.copysign(math.sqrt(nis), innovation) / math.sqrt(s)
+        for a in range(K):
+            ga = hmh[a] / s
+            acc[_A_SCORE + a] += 0.5 * ga * (nis - 1.0) - z * d_nu[a]
+            for b in range(K):
+                acc[_A_INFO + K * a + b] += 0.5 * ga * hmh[b] / s + d_nu[a] * d_nu[b] / s
 
 
 @numba.njit(cache=True, nogil=True)
@@ -271,6 +349,20 @@ def _decouple(P, first):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _clear(P, M, xi, first):  # pragma: no cover - compiled
+    """Zero the rows and columns of states first..first+2 in P and each M_j, and those of each ξ_j."""
+    for i in range(first, first + 3):
+        for c in range(N):
+            P[i, c] = 0.0
+            P[c, i] = 0.0
+            for jj in range(K):
+                M[jj, i, c] = 0.0
+                M[jj, c, i] = 0.0
+        for jj in range(K):
+            xi[jj, i] = 0.0
+
+
+@numba.njit(cache=True, nogil=True)
 def _ecef(lat_deg, lon_deg, alt):  # pragma: no cover - compiled
     lat, lon = math.radians(lat_deg), math.radians(lon_deg)
     s, c = math.sin(lat), math.cos(lat)
@@ -314,8 +406,8 @@ def _apply_field(nom, sc, rn):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc,
-         j, field_at, rec, R, work, dx, h, ph, kk, ep, up, rn):  # pragma: no cover - compiled
+def _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc,
+         f_sacc, j, field_at, rec, R, work, dx, h, ph, kk, acc, ep, up, rn):  # pragma: no cover - compiled
     """Receiver fix j (aided.AidedFilter.fix); ``field_at`` is the placing fix's index (−1: none here);
     its record (aided.FIX_RECORD, NaN-filled) goes to ``rec``."""
     if not f_usable[j]:
@@ -364,7 +456,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
     sig_v = _sigma(f_vacc[j], prm[P_ALT_FLOOR], prm[P_ALT_DEF])
     sig_vel = _sigma(f_sacc[j], prm[P_VEL_FLOOR], prm[P_VEL_DEF])
     now = sc[_S_T]
-    _predict(nom, P, sc, prm, R, work, ep, rn)
+    _predict(nom, P, M, xi, sc, prm, R, work, ep, rn)
     r_pos = np.array([sig_h * sig_h, sig_h * sig_h, sig_v * sig_v])
     if sc[_S_AIDED] == 0.0:  # restart: velocity and position from the fix
         rec[0] = V_RESTART
@@ -379,10 +471,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
                 hist[r, 1 + i] += y_pos[i]
                 hist[r, 4 + i] += dvel
         for first in (3, 6):
-            for i in range(first, first + 3):
-                for c in range(N):
-                    P[i, c] = 0.0
-                    P[c, i] = 0.0
+            _clear(P, M, xi, first)
         for i in range(3):
             sv = sig_vel if math.isfinite(f_vel[j, i]) else 3.0 * prm[P_VEL_DEF]
             P[3 + i, 3 + i] = sv * sv
@@ -418,7 +507,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
         s_vel[i] = P[3 + i, 3 + i] + r_vel[i]
         if math.isfinite(y_vel[i]) and not y_vel[i] ** 2 <= gate2 * s_vel[i]:
             vel_ok = False
-    _learn_noise(sc, prm, rcv, t_fix, y_vel, s_vel, r_cfg, vel_ok)
+    learn_dt = _learn_noise(sc, prm, rcv, t_fix, y_vel, s_vel, r_cfg, vel_ok)
     rec[0] = V_USED
     for i in range(3):
         rec[1 + i] = y_pos[i]
@@ -432,10 +521,7 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
         for i in range(3):
             nom[7 + i] += y_pos[i]
         _shift_history(hist, hs, y_pos[0], y_pos[1], y_pos[2], 0.0, 0.0, 0.0)
-        for i in range(6, 9):
-            for c in range(N):
-                P[i, c] = 0.0
-                P[c, i] = 0.0
+        _clear(P, M, xi, 6)
         for i in range(3):
             P[6 + i, 6 + i] = r_pos[i]
             y_pos[i] = 0.0
@@ -449,17 +535,19 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
         if not vel_ok and not pos_ok:
             return
     dx[:] = 0.0
+    acc[:] = 0.0
     if vel_ok:
         for i in range(3):
             if math.isfinite(y_vel[i]):
-                _scalar(P, dx, h, 3 + i, y_vel[i], r_vel[i], ph, kk, ep, up, rn)
+                _scalar(P, M, xi, dx, h, 3 + i, y_vel[i], r_vel[i], ph, kk, ep, up, rn, prm, acc, True)
     if pos_ok:
         for i in range(3):
-            _scalar(P, dx, h, 6 + i, y_pos[i], r_pos[i], ph, kk, ep, up, rn)
+            _scalar(P, M, xi, dx, h, 6 + i, y_pos[i], r_pos[i], ph, kk, ep, up, rn, prm, acc, False)
     _inject(nom, dx, prm, hist, hs, ep, rn)
     if vel_ok:
         for i in range(3):
             sc[_S_RESIDUAL + 3 * rcv + i] = y_vel[i] - dx[3 + i]
+        _learn_scales(sc, prm, acc, learn_dt / prm[P_SCALE_WINDOW])
     sc[_S_LAST_ACCEPT] = now
     if pos_ok and vel_ok:
         counts[C_USED] += 1
@@ -467,21 +555,12 @@ def _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, 
 
 @numba.njit(cache=True, nogil=True)
 def _learn_noise(sc, prm, rcv, t_fix, y_vel, s_vel, r_cfg, vel_ok):  # pragma: no cover - compiled
-    """The IMU noise scale and the receiver's velocity noise after one more fix
-    (aided.AidedFilter._learn_noise, aided.learned_imu_noise_scale, aided.learned_velocity_noise)."""
+    """The receiver's velocity noise after one more fix (aided.AidedFilter._learn_noise,
+    aided.learned_velocity_noise); returns the time it learns over (s)."""
     last = sc[_S_LEARN_T + rcv]
     dt_s = 0.0 if last != last else min(max(t_fix - last, 0.0) * 1e-6, LEARN_STEP_MAX_S)
     sc[_S_LEARN_T + rcv] = t_fix
     gate2 = prm[P_GATE] ** 2
-    total, n = 0.0, 0
-    for i in range(3):
-        if math.isfinite(y_vel[i]):
-            total += min(y_vel[i] ** 2 / s_vel[i], gate2)
-            n += 1
-    if n > 0:
-        a = min(dt_s / prm[P_IMU_WINDOW], 1.0)
-        scale = sc[_S_IMU_SCALE] * (1.0 + a * (total / n - 1.0))
-        sc[_S_IMU_SCALE] = min(max(scale, prm[P_IMU_SCALE_MIN]), 1.0)
     if vel_ok:
         for group in range(2):
             lo, hi = (0, 2) if group == 0 else (2, 3)  # the components: horizontal, vertical
@@ -501,10 +580,29 @@ def _learn_noise(sc, prm, rcv, t_fix, y_vel, s_vel, r_cfg, vel_ok):  # pragma: n
                 sc[_S_VEL_VAR + 2 * rcv + group] = max(base + a * (total / n - base), floor)
     for i in range(3):
         sc[_S_RESIDUAL + 3 * rcv + i] = np.nan
+    return dt_s
 
 
 @numba.njit(cache=True, nogil=True)
-def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, R, hist, hs, dx, h, ph, kk, ep, up,
+def _learn_scales(sc, prm, acc, alpha):  # pragma: no cover - compiled
+    """The process noise scales after one more fix (aided.learned_scales, K = 2): the information
+    gathered fades by ``alpha`` and gains the fix's, then a Gauss–Newton step."""
+    keep = 1.0 - min(alpha, 1.0)
+    for m in range(K * K):
+        prior = PRIOR_INFO if m % (K + 1) == 0 else 0.0
+        sc[_S_INFO + m] = keep * (sc[_S_INFO + m] - prior) + prior + acc[_A_INFO + m]
+    a, b, c, d = sc[_S_INFO], sc[_S_INFO + 1], sc[_S_INFO + 2], sc[_S_INFO + 3]
+    g0, g1 = acc[_A_SCORE], acc[_A_SCORE + 1]
+    det = a * d - b * c
+    steps = ((d * g0 - b * g1) / det, (a * g1 - c * g0) / det)
+    lows = (math.log(prm[P_IMU_SCALE_MIN]), math.log(prm[P_WALK_SCALE_MIN]))
+    for m in range(K):
+        step = min(max(steps[m], -SCALE_STEP_MAX), SCALE_STEP_MAX)
+        sc[_S_LOG_SCALES + m] = min(max(sc[_S_LOG_SCALES + m] + step, lows[m]), 0.0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, turn, R, hist, hs, dx, h, ph, kk, acc, ep, up,
                   rn):  # pragma: no cover - compiled
     """A heading update from the field (aided.AidedFilter._magnetometer)."""
     if not (math.isfinite(m0) and math.isfinite(m1) and math.isfinite(m2)) or (m0 == 0.0 and m1 == 0.0 and m2 == 0.0):
@@ -565,7 +663,7 @@ def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, R, hist, hs, dx, h,
         P[2, 2] = max(P[2, 2], y * y)
     sc[_S_MAG_REJECT] = np.nan
     dx[:] = 0.0
-    _scalar(P, dx, h, -1, y, r, ph, kk, ep, up, rn)
+    _scalar(P, M, xi, dx, h, -1, y, r, ph, kk, ep, up, rn, prm, acc, False)
     _inject(nom, dx, prm, hist, hs, ep, rn)
     sc[_S_LAST_HEADING] = t
     counts[C_MAG_USED] += 1
@@ -573,7 +671,8 @@ def _magnetometer(nom, P, sc, counts, prm, m0, m1, m2, turn, R, hist, hs, dx, h,
 
 
 @numba.njit(cache=True, nogil=True)
-def _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk, ep, up, rn):  # pragma: no cover - compiled
+def _tilt(nom, P, M, xi, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk, acc, ep, up,
+          rn):  # pragma: no cover - compiled
     """The unaided tilt measurement from the epoch's mean specific force (aided.AidedFilter._tilt)."""
     g = sc[_S_G]
     z0, z1 = -f0, -f1
@@ -585,16 +684,16 @@ def _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk, ep, up, rn
     h[:] = 0.0
     h[1], h[2] = f2, -f1
     h[12], h[13], h[14] = -R[0, 0], -R[0, 1], -R[0, 2]
-    _scalar(P, dx, h, -1, z0, r, ph, kk, ep, up, rn)
+    _scalar(P, M, xi, dx, h, -1, z0, r, ph, kk, ep, up, rn, prm, acc, False)
     h[:] = 0.0
     h[0], h[2] = -f2, f0
     h[12], h[13], h[14] = -R[1, 0], -R[1, 1], -R[1, 2]
-    _scalar(P, dx, h, -1, z1, r, ph, kk, ep, up, rn)
+    _scalar(P, M, xi, dx, h, -1, z1, r, ph, kk, ep, up, rn, prm, acc, False)
     _inject(nom, dx, prm, hist, hs, ep, rn)
 
 
 @numba.njit(cache=True, nogil=True)
-def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs, f_t, f_arr, f_usable, f_rcv,
+def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, M, xi, sc, counts, hist, hs, f_t, f_arr, f_usable, f_rcv,
             f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc, f_sacc, field_at, q_out, bias_out, vel_out, ba_out,
             status_out, cov_out, rec_out, ep, up, rn):  # pragma: no cover - compiled
     """AidedFilter.update + fix over N samples; returns how many fixes were taken (their records
@@ -607,6 +706,7 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs,
     h = np.empty(N)
     ph = np.empty(N)
     kk = np.empty(N)
+    acc = np.zeros(_A_SIZE)
     size = hist.shape[0]
     j = 0
     n_fix = f_t.size
@@ -655,26 +755,29 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, sc, counts, hist, hs,
             hs[0] = (hs[0] + 1) % size
             hs[1] -= 1
         if sc[_S_AIDED] != 0.0 and sc[_S_T] - sc[_S_LAST_ACCEPT] > prm[P_TIMEOUT] * 1e6:
-            _predict(nom, P, sc, prm, R, work, ep, rn)
+            _predict(nom, P, M, xi, sc, prm, R, work, ep, rn)
             sc[_S_AIDED] = 0.0
             rn[RN_CUT] = 1.0
             nom[4] = nom[5] = nom[6] = 0.0
-            _decouple(P, 3)
-            _decouple(P, 6)
+            for C in (P, M[0], M[1]):
+                _decouple(C, 3)
+                _decouple(C, 6)
+            for jj in range(K):
+                xi[jj, 3] = xi[jj, 4] = xi[jj, 5] = 0.0
         if sc[_S_EPOCH_DT] >= prm[P_EPOCH]:
             T = sc[_S_EPOCH_DT]
             f0, f1, f2 = sc[_S_DV] / T, sc[_S_DV + 1] / T, sc[_S_DV + 2] / T
             sc[_S_HORIZ] = math.hypot(f0, f1)
-            _predict(nom, P, sc, prm, R, work, ep, rn)
+            _predict(nom, P, M, xi, sc, prm, R, work, ep, rn)
             if sc[_S_AIDED] == 0.0:
-                _tilt(nom, P, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk, ep, up, rn)
+                _tilt(nom, P, M, xi, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk, acc, ep, up, rn)
             if use_mag:
                 turn = _rotate(q, gyro[k, 0] - nom[10], gyro[k, 1] - nom[11], gyro[k, 2] - nom[12])[2]
-                _magnetometer(nom, P, sc, counts, prm, mag[k, 0], mag[k, 1], mag[k, 2], turn, R, hist, hs, dx, h, ph,
-                             kk, ep, up, rn)
+                _magnetometer(nom, P, M, xi, sc, counts, prm, mag[k, 0], mag[k, 1], mag[k, 2], turn, R, hist, hs, dx,
+                              h, ph, kk, acc, ep, up, rn)
         while j < n_fix and f_arr[j] < t[k]:
-            _fix(nom, P, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, f_alt, f_vel, f_hacc, f_vacc,
-                 f_sacc, j, field_at, rec_out[j], R, work, dx, h, ph, kk, ep, up, rn)
+            _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, f_alt, f_vel, f_hacc,
+                 f_vacc, f_sacc, j, field_at, rec_out[j], R, work, dx, h, ph, kk, acc, ep, up, rn)
             j += 1
         for i in range(4):
             q_out[k, i] = nom[i]
@@ -705,6 +808,9 @@ class AidedState:
         self.prm = np.array([float(getattr(params, name)) for name in _PARAMS])
         self.nom = np.concatenate([ref.q, ref.v, ref.pos, ref.bg, ref.ba, ref.bm])
         self.P = ref.P.copy()
+        self.M = ref.M.copy()
+        self.xi = ref.xi.copy()
+        self.params = params
         nan = math.nan
         sc = np.full(_N_SCALARS, nan)
         sc[_S_T] = float(t_usec)
@@ -724,7 +830,8 @@ class AidedState:
         sc[_S_LAST_HEADING] = nan if ref.last_heading_usec is None else float(ref.last_heading_usec)
         sc[_S_HORIZ] = 0.0
         sc[_S_MAG_VAR] = ref.mag_noise_var
-        sc[_S_IMU_SCALE] = ref.imu_noise_scale
+        sc[_S_LOG_SCALES:_S_LOG_SCALES + K] = ref.log_scales
+        sc[_S_INFO:_S_INFO + K * K] = ref.scale_info.ravel()
         self.sc = sc
         self.counts_array = np.zeros(len(_COUNTS), np.int64)
         self.hist = np.zeros((HISTORY, 7))
@@ -765,7 +872,8 @@ class AidedState:
 
     @property
     def learned_noise(self) -> aided.LearnedNoise:
-        return aided.LearnedNoise.of(self.sc[_S_IMU_SCALE], self.sc[_S_VEL_VAR:_S_VEL_VAR + 2])  # receiver 0's
+        return aided.LearnedNoise.of(self.sc[_S_LOG_SCALES:_S_LOG_SCALES + K], self.sc[_S_VEL_VAR:_S_VEL_VAR + 2],
+                                     self.params)  # receiver 0's
 
     @property
     def bias_rad_s(self) -> NDArray[np.float64]:
@@ -832,7 +940,8 @@ class AidedState:
         records = np.full((n, aided.FIX_RECORD), np.nan) if n else _NO_RECORDS
         if self.recording:
             self._make_room(t.size, n)
-        taken = _kernel(t, gyro, accel, mag, self.use_mag, dt, self.prm, self.nom, self.P, self.sc, self.counts_array,
+        taken = _kernel(t, gyro, accel, mag, self.use_mag, dt, self.prm, self.nom, self.P, self.M, self.xi, self.sc,
+                        self.counts_array,
                         self.hist, self.hs, *queue, self._field_at, q_out, bias_out, vel_out, accel_bias_out,
                         status_out, cov_out, records, self.ep, self.up, self.rn)
         if self.recording:

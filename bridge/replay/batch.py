@@ -41,7 +41,7 @@ TABLE_COLUMNS = (
     "smoothed_truth_yaw_rms_deg", "smoothed_truth_total_rms_deg",
     # aided mode: the filter's self-check (mean ν²/S of its GNSS velocity innovations; 1 when its σ fits),
     # and the noise it learned (the IMU noise scale, the receiver's horizontal velocity 1σ)
-    "gnss_velocity_nis", "gnss_imu_noise_scale", "gnss_vel_sigma_m_s", "elapsed_s",
+    "gnss_velocity_nis", "gnss_imu_noise_scale", "gnss_gyro_bias_walk", "gnss_vel_sigma_m_s", "elapsed_s",
 )
 
 
@@ -285,6 +285,7 @@ def flat_row(row: dict) -> dict:
     flat["gnss_velocity_nis"] = (gnss.get("velocity_nis") or {}).get("mean")
     learned = gnss.get("learned_noise") or {}
     flat["gnss_imu_noise_scale"] = learned.get("imu_noise_scale")
+    flat["gnss_gyro_bias_walk"] = learned.get("gyro_bias_walk_rad_s_sqrt_s")
     flat["gnss_vel_sigma_m_s"] = learned.get("vel_sigma_m_s")
     smoothed = (s.get("smoothed") or {}).get("compare", {})
     for ref in ("vehicle", "truth"):

@@ -157,6 +157,7 @@ def format_summary(s: dict) -> str:
             def ms(v):
                 return "—" if v is None else f"{v} m/s"
             lines.append(f"  learned    IMU white noise ×{learned['imu_noise_scale']} of the defaults' variance; "
+                         f"gyro bias walk {learned['gyro_bias_walk_rad_s_sqrt_s']} rad/s/√s; "
                          f"receiver velocity 1σ {ms(learned['vel_sigma_m_s'])} horizontal, "
                          f"{ms(learned['vel_d_sigma_m_s'])} vertical (last run)")
     for k, run in enumerate(s["runs"]):

@@ -523,7 +523,8 @@ def _learned_noise_dict(n: aided.LearnedNoise) -> dict:
     def rounded(v: float, digits: int) -> float | None:
         return round(v, digits) if math.isfinite(v) else None
     return {"imu_noise_scale": rounded(n.imu_noise_scale, 4), "vel_sigma_m_s": rounded(n.vel_sigma_m_s, 3),
-            "vel_d_sigma_m_s": rounded(n.vel_d_sigma_m_s, 3)}
+            "vel_d_sigma_m_s": rounded(n.vel_d_sigma_m_s, 3),
+            "gyro_bias_walk_rad_s_sqrt_s": float(f"{n.gyro_bias_walk_rad_s_sqrt_s:.3g}")}
 
 
 # The receiver messages each log format holds (receiver 0, receiver 1), as the summary names them.

@@ -268,35 +268,106 @@ def test_a_fix_that_reports_a_worse_accuracy_is_weighted_by_it(engine: str) -> N
     assert np.median(ev.vel_innovation_var[used, 0][-100:]) == pytest.approx(floor**2, rel=0.2)
 
 
-def test_the_imu_noise_scale_follows_the_innovations() -> None:
-    """λ falls while ν²/S stays below 1, rises while above, stays in its bounds, and a gated
-    innovation counts as at most gate² (one wild fix cannot throw it open)."""
-    p = aided.AidedParams()
-    a = 0.2 / p.imu_noise_window_s  # a 5 Hz receiver
-    scale = 1.0
-    for _ in range(50):  # 10 s: one window
-        scale = aided.learned_imu_noise_scale(scale, [0.25, 0.25, 0.25], a, p)
-    assert scale == pytest.approx((1.0 - 0.75 * a) ** 50)
-    for _ in range(2000):
-        scale = aided.learned_imu_noise_scale(scale, [0.01], a, p)
-    assert scale == p.imu_noise_scale_min
-    for _ in range(2000):
-        scale = aided.learned_imu_noise_scale(scale, [4.0, 4.0], a, p)
-    assert scale == 1.0
-    wild = aided.learned_imu_noise_scale(0.1, [1e12], a, p)
-    assert wild == pytest.approx(0.1 * (1.0 + a * (p.gnss_gate_sigmas**2 - 1.0)))
+def frozen_run(monkeypatch, f: Flight, log_scales) -> aided.AidedFilter:
+    """The reference filter over ``f`` with its process noise scales held at ``log_scales``
+    (θ = (ln λ, ln μ)) from the start, and the other learners (the receiver's and the heading's
+    noise) held at their starting values: what the derivatives it carries are derivatives of."""
+    start = aided.AidedFilter.start
+
+    def held_start(self, s, t_usec):
+        start(self, s, t_usec)
+        self.log_scales = np.array(log_scales, dtype=float)
+
+    with monkeypatch.context() as m:
+        m.setattr(aided.AidedFilter, "start", held_start)
+        m.setattr(aided, "learned_scales", lambda theta, info, *_: (theta, info))
+        held = aided.AidedParams(gnss_vel_noise_window_s=1e12, mag_noise_window_s=1e12)
+        # each fix taken at its own sample time: the filter's ∂ν/∂θ is the current estimate's
+        est, _ = run(f, params(f, aided=held), dataclasses.replace(f.fixes, t_arrival_usec=f.fixes.t_usec),
+                     engine="reference")
+    return est._phase2._aided
+
+
+def test_the_sensitivities_are_the_derivatives_of_the_filter(monkeypatch) -> None:
+    """M_j and ξ_j, moved with the filter, equal the central differences of its covariance and
+    its estimate (error-state coordinates: a global attitude error) between two runs with θ_j
+    shifted by ±ε, at the end of a 40 s flight with turns, fixes, heading updates."""
+    f = flight(40.0)
+    theta, eps = np.log([0.05, 0.2]), 1e-4
+    base = frozen_run(monkeypatch, f, theta)
+    for j in range(aided.N_SCALES):
+        hi, lo = (frozen_run(monkeypatch, f, theta + sign * eps * np.eye(2)[j]) for sign in (1.0, -1.0))
+        dP = (hi.P - lo.P) / (2 * eps)
+        np.testing.assert_allclose(base.M[j], dP, rtol=0.0, atol=0.02 * np.abs(dP).max())
+        dtheta = quat.log(quat.multiply(hi.q, quat.conjugate(lo.q)))
+        dx = np.concatenate([dtheta, hi.v - lo.v, hi.pos - lo.pos, hi.bg - lo.bg, hi.ba - lo.ba, hi.bm - lo.bm])
+        dx /= 2 * eps
+        for blk in (aided.TH, aided.VEL, aided.BG):
+            np.testing.assert_allclose(base.xi[j, blk], dx[blk], rtol=0.0, atol=0.05 * np.abs(dx[blk]).max() + 1e-12)
+
+
+def test_the_score_is_the_slope_of_the_likelihood(monkeypatch) -> None:
+    """The score the filter sums over its velocity innovations equals the central difference of
+    their log-likelihood Σ −½·(ln 2πs + ν²/s) in each θ_j."""
+    f = flight(40.0)
+    theta, eps = np.log([0.05, 0.2]), 1e-4
+    scores = aided.scale_scores
+
+    def likelihood(log_scales) -> tuple[float, np.ndarray]:
+        total = [0.0, np.zeros(aided.N_SCALES)]
+
+        def scoring(nu, s, hmh, d_nu, p):
+            assert nu * nu / s < p.gnss_gate_sigmas**2  # no innovation clipped
+            total[0] -= 0.5 * (math.log(2 * math.pi * s) + nu * nu / s)
+            g, info = scores(nu, s, hmh, d_nu, p)
+            total[1] = total[1] + g
+            return g, info
+
+        monkeypatch.setattr(aided, "scale_scores", scoring)
+        frozen_run(monkeypatch, f, log_scales)
+        monkeypatch.setattr(aided, "scale_scores", scores)
+        return total[0], total[1]
+
+    _, score = likelihood(theta)
+    for j in range(aided.N_SCALES):
+        (up, _), (down, _) = (likelihood(theta + sign * eps * np.eye(2)[j]) for sign in (1.0, -1.0))
+        assert score[j] == pytest.approx((up - down) / (2 * eps), rel=0.02, abs=0.02)
+
+
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+def test_the_filter_learns_how_fast_the_gyro_bias_wanders(engine: str) -> None:
+    """A gyro whose bias stays put: the learned walk falls far below the 1.5·10⁻⁴ rad/s/√s
+    ceiling. One whose bias wanders at the ceiling: it stays within a factor 3 of it."""
+    learned = {}
+    for walk in (0.0, aided.AidedParams().gyro_bias_walk_rad_s_sqrt_s):
+        f = flight()
+        model = simu.ImuErrorModel.mpu9250()
+        model = dataclasses.replace(model, gyro=dataclasses.replace(model.gyro, bias_walk_rad_s_sqrt_s=walk))
+        meas = simu.measure(f.motion, model, seed=3)
+        est = AttitudeEstimator(params(f), engine=engine)
+        est.update_batch(meas.t_usec, meas.gyro_rad_s, meas.accel_m_s2, meas.mag_gauss, f.fixes)
+        learned[walk] = est.gnss_learned_noise.gyro_bias_walk_rad_s_sqrt_s
+    still, wandering = learned.values()
+    ceiling = aided.AidedParams().gyro_bias_walk_rad_s_sqrt_s
+    assert still < 0.3 * ceiling
+    assert ceiling / 3 < wandering <= ceiling
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.floats(1e-3, 1.0), st.lists(st.floats(0.0, np.inf), min_size=1, max_size=3),
+@given(st.lists(st.floats(-1e6, 1e6), min_size=2, max_size=2), st.lists(st.floats(-1e3, 1e3), min_size=4, max_size=4),
        st.floats(0.0, 1e3), st.one_of(st.just(math.nan), st.floats(1e-9, 1e3)),
        st.lists(st.floats(-np.inf, np.inf), min_size=1, max_size=2))
-def test_the_learners_stay_in_their_bounds(scale, nis, dt_s, var, steps) -> None:
+def test_the_learners_stay_in_their_bounds(score, a, dt_s, var, steps) -> None:
     """Whatever the innovations (infinite ones too), however far apart the fixes, from the first
-    fix on: λ within [min, 1], R̂ finite, at least its floor and at most gate² times where it was."""
+    fix on: λ and μ within [min, 1], their information positive definite; R̂ finite, at least
+    its floor and at most gate² times where it was."""
     p = aided.AidedParams()
-    lam = aided.learned_imu_noise_scale(scale, nis, dt_s / p.imu_noise_window_s, p)
-    assert p.imu_noise_scale_min <= lam <= 1.0
+    a = np.reshape(a, (2, 2))
+    theta, info = aided.learned_scales(np.zeros(2), np.eye(2) * aided.PRIOR_INFO, np.array(score), a @ a.T,
+                                       dt_s / p.process_noise_window_s, p)
+    assert np.all(np.isfinite(theta)) and np.linalg.eigvalsh(info).min() > 0.0
+    assert np.all(np.exp(theta) <= 1.0)
+    assert np.all(np.exp(theta) >= np.array([p.imu_noise_scale_min, p.gyro_bias_walk_scale_min]) * (1 - 1e-12))
     floor = p.gnss_vel_sigma_floor_m_s**2
     r = aided.learned_velocity_noise(var, steps, 0.09, floor, dt_s / p.gnss_vel_noise_window_s, p)
     assert math.isfinite(r) and r >= floor

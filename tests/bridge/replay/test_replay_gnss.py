@@ -157,11 +157,14 @@ def test_sigma_columns_mcap_field_and_summary_agree(sim_log, run_mavatt, tmp_pat
     assert nis["terms"] == 2 * (g["fixes_used"] - g["gnss_restarts"])
     assert 0.05 < nis["mean"] < 0.5
     assert f"ν²/S mean {nis['mean']} over {nis['terms']} terms" in r.out and "σ conservative on this log" in r.out
-    # what it learned: the IMU noise scaled down (ν²/S < 1), the receiver held at that floor
-    learned = g["learned_noise"]
-    assert AidedParams().imu_noise_scale_min <= learned["imu_noise_scale"] < 0.5
-    assert learned["vel_sigma_m_s"] == AidedParams().gnss_vel_sigma_floor_m_s and learned["vel_d_sigma_m_s"] is None
-    assert f"IMU white noise ×{learned['imu_noise_scale']} of the defaults' variance" in r.out
+    # what it learned: the IMU noise and the gyro bias walk scaled down (the simulated bias does not
+    # wander), the receiver held at that floor
+    learned, p = g["learned_noise"], AidedParams()
+    assert p.imu_noise_scale_min <= learned["imu_noise_scale"] < 0.5
+    assert 0.0 < learned["gyro_bias_walk_rad_s_sqrt_s"] < 0.5 * p.gyro_bias_walk_rad_s_sqrt_s
+    assert learned["vel_sigma_m_s"] == p.gnss_vel_sigma_floor_m_s and learned["vel_d_sigma_m_s"] is None
+    assert (f"IMU white noise ×{learned['imu_noise_scale']} of the defaults' variance; "
+            f"gyro bias walk {learned['gyro_bias_walk_rad_s_sqrt_s']} rad/s/√s") in r.out
 
 
 def test_the_summary_table_carries_the_self_check(sim_log, run_mavatt, tmp_path: Path) -> None:
@@ -179,6 +182,7 @@ def test_the_summary_table_carries_the_self_check(sim_log, run_mavatt, tmp_path:
         rows = list(csv.DictReader(f))
     learned = json.loads(js.read_text())["logs"][0]["summary"]["gnss"]["learned_noise"]
     assert [float(r["gnss_imu_noise_scale"]) for r in rows] == [learned["imu_noise_scale"]] * 2
+    assert float(rows[0]["gnss_gyro_bias_walk"]) == learned["gyro_bias_walk_rad_s_sqrt_s"]
     assert float(rows[0]["gnss_vel_sigma_m_s"]) == learned["vel_sigma_m_s"]
 
 
