@@ -170,14 +170,17 @@ def score_log(path: Path, modes: list[str], everything_airborne: bool = False) -
     return out
 
 
-def sim_flight_log(tmp: Path, seed: int, bias_deg_s: float) -> Path:
+def sim_flight_log(tmp: Path, seed: int, bias_deg_s: float, walk_rad_s_sqrt_s: float = 0.0) -> Path:
+    """A simulated 120 s flight with a receiver: turn-on gyro bias ±``bias_deg_s`` per axis, the
+    bias wandering at ``walk_rad_s_sqrt_s`` (0: not at all)."""
     model = simu.ImuErrorModel.mpu9250()
     b = np.deg2rad(bias_deg_s)
-    model = dataclasses.replace(model, gyro=dataclasses.replace(model.gyro, bias_rad_s=(b, -b, b)))
+    model = dataclasses.replace(model, gyro=dataclasses.replace(model.gyro, bias_rad_s=(b, -b, b),
+                                                                bias_walk_rad_s_sqrt_s=walk_rad_s_sqrt_s))
     field = simu.earth_field_at()
     motion = simu.flight(duration_s=120.0, rate_hz=200.0, seed=seed, field_ned_gauss=field.ned_gauss)
     gnss = simu.measure_gnss(motion, simu.GnssReceiverParams(), seed=seed)
-    path = tmp / f"flight_{seed}.tlog"
+    path = tmp / f"flight_{seed}{'_walk' if walk_rad_s_sqrt_s else ''}.tlog"
     sim.write_tlog(path, motion, simu.measure(motion, model, seed=seed), imu="raw_imu", gnss=gnss)
     return path
 

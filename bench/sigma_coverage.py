@@ -1,7 +1,8 @@
 """Is the σ honest? The share of true errors within 2σ, per axis, against the truth.
 
 For each log with a true attitude (ArduPilot SITL's telemetry and onboard logs from
-../shared/data when present, and ``mavatt sim`` flights with a receiver, several seeds),
+../shared/data when present, and ``mavatt sim`` flights with a receiver, several seeds, with a
+gyro bias that stays put and with one that wanders at ``--walk`` rad/s/√s),
 replay it as a user would (``mavatt replay LOG --mode aided --smooth``) and, on the airborne
 samples where the filter carries a covariance, compare each sample's roll, pitch and yaw error
 with the σ the replay reports (CSV ``sigma_*_deg``), for the causal estimate and for the smoothed
@@ -10,7 +11,8 @@ about 95 % of the errors within 2σ; the issue's bar is 90–98 % per axis. The 
 how much: the factor that would put 95 % of the errors within 2σ (the 95th percentile of
 |error|/σ, halved), 1 for an honest σ, 0.25 for one four times too wide. Beside it, the
 filter's own check that needs no truth (the summary's ``consistency`` line): the mean ν²/S of
-its GNSS velocity innovations, 1 when its noise model fits the log. It is also given for the
+its GNSS velocity innovations, 1 when its noise model fits the log; and the gyro bias walk the
+filter learned (the summary's ``learned`` line). Both are also given for the
 PX4 logs with a receiver and no truth (a real CubeOrange, PX4's SITL): what a tuning does on
 a real vehicle shows there first — above 1, the filter is surer than its innovations allow.
 
@@ -18,7 +20,7 @@ With ``--aided NAME=VALUE`` (repeatable) the aided filter runs with that
 :class:`estimator.aided.AidedParams` field in place of its default — a what-if for tuning
 experiments, e.g. ``--aided accel_noise_m_s2_sqrt_hz=0.005``; everything else as a user's replay.
 
-Usage:  python bench/sigma_coverage.py [--seeds 3] [--aided NAME=VALUE ...]
+Usage:  python bench/sigma_coverage.py [--seeds 3] [--walk 5e-5] [--aided NAME=VALUE ...]
 """
 
 from __future__ import annotations
@@ -52,7 +54,9 @@ def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
     keep = (res.aligned[i_est] & np.all(np.isfinite(res.sigma_rad[i_est]), axis=1)
             & flights.airborne_mask(path, res.t_usec[i_est], res.sysid, everything_airborne))
     i_est, i_ref = i_est[keep], i_ref[keep]
-    out = {"velocity_nis": res.summary["gnss"]["velocity_nis"]["mean"]}
+    gnss = res.summary["gnss"]
+    out = {"velocity_nis": gnss["velocity_nis"]["mean"],
+           "walk": gnss["learned_noise"]["gyro_bias_walk_rad_s_sqrt_s"]}
     for name, q, sigma in (("causal", res.q_nb, res.sigma_rad), ("smoothed", res.smoothed_q_nb,
                                                                   res.smoothed_sigma_rad)):
         err = np.abs(uncertainty.euler_errors(q[i_est], np.asarray(ref.q_nb)[i_ref]))
@@ -67,6 +71,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--bias-deg-s", type=float, default=1.5, help="simulated turn-on gyro bias per axis")
+    ap.add_argument("--walk", type=float, default=5e-5,
+                    help="the wandering simulated gyro's bias walk, rad/s/√s (default: about ArduPilot SITL's)")
     flights.add_tuning_argument(ap)
     args = ap.parse_args()
     flights.apply_tuning(args.aided)
@@ -78,24 +84,33 @@ def main() -> int:
         for seed in range(args.seeds):
             path = flights.sim_flight_log(Path(tmp), seed, args.bias_deg_s)
             rows.append((f"sim flight 120 s + GNSS, seed {seed}", coverage(path, everything_airborne=True)))
+        for seed in range(args.seeds):
+            path = flights.sim_flight_log(Path(tmp), seed, args.bias_deg_s, args.walk)
+            rows.append((f"sim flight, gyro bias walk {args.walk:g} rad/s/√s, seed {seed}",
+                         coverage(path, everything_airborne=True)))
     print("Aided estimate, airborne: share of errors within 2σ (goal 90–98 %), error RMS / median σ (deg);\n"
           "causal, and smoothed (non-causal, replay --smooth).\n")
     print("| flight | estimate | samples | " + " | ".join(f"{a} within 2σ" for a in AXES) + " | σ scale r / p / y | "
-          + " | ".join(f"{a} RMS / σ" for a in AXES) + " | velocity ν²/S |")
-    print("|---|---|---|" + "---|" * 8)
+          + " | ".join(f"{a} RMS / σ" for a in AXES) + " | velocity ν²/S | learned walk rad/s/√s |")
+    print("|---|---|---|" + "---|" * 9)
     for label, both in rows:
-        nis = both.pop("velocity_nis")
+        checks = both.pop("velocity_nis"), both.pop("walk")
         for name, r in both.items():
             cells = [f"{100 * v:.1f} %" for v in r["inside"]] + [" / ".join(f"{v:.2f}" for v in r["scale"])]
             cells += [f"{e:.2f} / {s:.2f}" for e, s in zip(r["rms_deg"], r["sigma_deg"], strict=True)]
-            cells.append(f"{nis}" if name == "causal" else "")
+            cells += [f"{v}" if name == "causal" else "" for v in checks]
             print(f"| {label} | {name} | {r['samples']} | " + " | ".join(cells) + " |")
     untrue = [(name, path) for name, path in NO_TRUTH if path.exists()]
     if untrue:
-        print("\nNo truth, the filter's own check only (causal):\n\n| flight | velocity ν²/S |\n|---|---|")
+        print("\nNo truth, the filter's own check only (causal):\n\n| flight | velocity ν²/S | learned walk rad/s/√s |"
+              "\n|---|---|---|")
         for name, path in untrue:
             gnss = flights.replay_run(path, "aided").summary["gnss"]
-            print(f"| {name} | {gnss['velocity_nis']['mean'] if gnss else 'no receiver'} |")
+            if gnss:
+                print(f"| {name} | {gnss['velocity_nis']['mean']} | "
+                      f"{gnss['learned_noise']['gyro_bias_walk_rad_s_sqrt_s']} |")
+            else:
+                print(f"| {name} | no receiver | |")
     return 0
 
 

@@ -725,7 +725,7 @@ class AidedFilter:
         r_vel = np.where(np.isfinite(learned), np.maximum(learned, r_cfg) if reported else learned, r_cfg)
         s_vel = np.diag(self.P)[VEL] + r_vel
         vel_ok = all(y_vel[i] ** 2 <= p.gnss_gate_sigmas**2 * s_vel[i] for i in vel_rows)
-        learn_dt = self._learn_noise(receiver, t_fix, y_vel, s_vel, r_cfg, vel_rows, vel_ok)
+        learn_dt = self._learn_noise(receiver, t_fix, y_vel, r_cfg, vel_rows, vel_ok)
         self.diag.pos_innovation_m = y_pos
         self.diag.vel_innovation_m_s = np.where(np.isfinite(y_vel), y_vel, 0.0)
         if pos_ok:
@@ -759,10 +759,10 @@ class AidedFilter:
             c.fixes_used += 1
         return record
 
-    def _learn_noise(self, receiver: int, t_fix: int, y_vel, s_vel, r_cfg, vel_rows: list[int], vel_ok: bool) -> float:
+    def _learn_noise(self, receiver: int, t_fix: int, y_vel, r_cfg, vel_rows: list[int], vel_ok: bool) -> float:
         """The receiver's velocity noise after one more fix (see
-        ``AidedParams``): its velocity innovations ``y_vel`` (NaN: not measured), their variances
-        ``s_vel`` and the configured receiver variances ``r_cfg``; ``vel_ok``: they passed the gate.
+        ``AidedParams``): its velocity innovations ``y_vel`` (NaN: not measured) and the configured
+        receiver variances ``r_cfg``; ``vel_ok``: they passed the gate.
         Returns the time it learns over (s)."""
         p = self.params
         last = self.last_learn_usec[receiver]

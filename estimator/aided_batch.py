@@ -507,7 +507,7 @@ def _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, 
         s_vel[i] = P[3 + i, 3 + i] + r_vel[i]
         if math.isfinite(y_vel[i]) and not y_vel[i] ** 2 <= gate2 * s_vel[i]:
             vel_ok = False
-    learn_dt = _learn_noise(sc, prm, rcv, t_fix, y_vel, s_vel, r_cfg, vel_ok)
+    learn_dt = _learn_noise(sc, prm, rcv, t_fix, y_vel, r_cfg, vel_ok)
     rec[0] = V_USED
     for i in range(3):
         rec[1 + i] = y_pos[i]
@@ -554,7 +554,7 @@ def _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, 
 
 
 @numba.njit(cache=True, nogil=True)
-def _learn_noise(sc, prm, rcv, t_fix, y_vel, s_vel, r_cfg, vel_ok):  # pragma: no cover - compiled
+def _learn_noise(sc, prm, rcv, t_fix, y_vel, r_cfg, vel_ok):  # pragma: no cover - compiled
     """The receiver's velocity noise after one more fix (aided.AidedFilter._learn_noise,
     aided.learned_velocity_noise); returns the time it learns over (s)."""
     last = sc[_S_LEARN_T + rcv]

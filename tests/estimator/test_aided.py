@@ -110,8 +110,8 @@ def test_the_engines_agree_while_they_learn_the_noise() -> None:
     """With the noise learning at work: a second receiver ten times noisier than the first, which
     reports no accuracy and whose fixes are stamped 60 ms before the first's; a fix with an
     infinite vertical velocity; an outage. The engines agree, each receiver learns its own R̂
-    (the first's stays at the floor), and an outage teaches λ nothing (the first fix after it
-    has no interval)."""
+    (the first's stays at the floor), and an outage teaches the noise nothing (the first fix
+    after it has no interval)."""
     f = flight(60.0, seed=2, circle_s=12.0)
     first = f.fixes
     vel = first.vel_ned_m_s.copy()
