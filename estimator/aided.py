@@ -152,10 +152,12 @@ class AidedParams:
         ξ_j = ∂x̂/∂θ_j, moved with P and x̂ (:func:`scale_scores`). A scalar velocity innovation ν
         of variance s scores ½·(ν²/s − 1)·hᵀM_jh/s − ν·∂ν_j/s, ∂ν_j = −hᵀξ_j, and informs
         ½·(hᵀM_ih/s)·(hᵀM_jh/s) + ∂ν_i·∂ν_j/s; θ moves by the fix's score over the information
-        gathered, which fades over about ``process_noise_window_s`` (Δt the time since the same
-        receiver's last fix, at most ``LEARN_STEP_MAX_S``, none across an outage; the same Δt
-        paces R̂), beside a ``PRIOR_INFO`` that does not fade: it bounds the step where the log
-        tells little. λ = μ = 1 at the start: cautious until the log shows otherwise. The
+        gathered, which fades over about ``process_noise_window_s`` (Δt the time since the last
+        fix it learned from, of any receiver, at most ``LEARN_STEP_MAX_S``, none across an
+        outage), beside a ``PRIOR_INFO`` that does not fade: it bounds the step where the log
+        tells little, and on a short flight (a minute of fixes adds 0.2–2) sets the pace. A scale
+        held at its bound by a slope pushing past it does not move the other's step. λ = μ = 1
+        at the start: cautious until the log shows otherwise. The
         innovations' size alone cannot tell the three noises apart (a mean ν²/S below 1 says
         only that the filter expected more error than it met); how each would change the
         innovations, in size and in the estimate they come from, can.
@@ -486,6 +488,7 @@ class AidedFilter:
         self.vel_noise_var = np.full((2, 2), np.nan)
         self.vel_residual = np.full((2, 3), np.nan)
         self.last_learn_usec: list[int | None] = [None, None]
+        self.last_scale_usec: int | None = None  # the sample time of the last fix the process noise learned from
         self.last_mag_usec: int | None = None
         self.last_heading_usec = t_usec if s.has_heading else None  # the last heading update (or the alignment's)
         self.horizontal_accel = 0.0  # the last epoch's mean specific force, horizontal part (m/s²)
@@ -637,6 +640,9 @@ class AidedFilter:
         self.bg = np.clip(self.bg + dx[BG], -clip_g, clip_g)
         self.ba = np.clip(self.ba + dx[BA], -p.accel_bias_clip_m_s2, p.accel_bias_clip_m_s2)
         self.bm = np.clip(self.bm + dx[BM], -p.mag_offset_clip, p.mag_offset_clip)
+        for blk, value, clip in ((BG, self.bg, clip_g), (BA, self.ba, p.accel_bias_clip_m_s2),
+                                 (BM, self.bm, p.mag_offset_clip)):
+            self.xi[:, blk] = np.where(np.abs(value) >= clip, 0.0, self.xi[:, blk])  # held at the bound
         # The history moves with the state, so the next late fix compares against corrected values.
         for _, pos, vel in self.history:
             pos += dx[POS]
@@ -725,7 +731,7 @@ class AidedFilter:
         r_vel = np.where(np.isfinite(learned), np.maximum(learned, r_cfg) if reported else learned, r_cfg)
         s_vel = np.diag(self.P)[VEL] + r_vel
         vel_ok = all(y_vel[i] ** 2 <= p.gnss_gate_sigmas**2 * s_vel[i] for i in vel_rows)
-        learn_dt = self._learn_noise(receiver, t_fix, y_vel, r_cfg, vel_rows, vel_ok)
+        self._learn_noise(receiver, t_fix, y_vel, r_cfg, vel_rows, vel_ok)
         self.diag.pos_innovation_m = y_pos
         self.diag.vel_innovation_m_s = np.where(np.isfinite(y_vel), y_vel, 0.0)
         if pos_ok:
@@ -752,18 +758,19 @@ class AidedFilter:
         dx, score, info = self._update(rows, len(vel_rows) if vel_ok else 0)
         if vel_ok:
             self.vel_residual[receiver] = y_vel - dx[VEL]
+            last, self.last_scale_usec = self.last_scale_usec, t_fix
+            dt_s = 0.0 if last is None else min(max(t_fix - last, 0) * 1e-6, LEARN_STEP_MAX_S)
             self.log_scales, self.scale_info = learned_scales(self.log_scales, self.scale_info, score, info,
-                                                              learn_dt / p.process_noise_window_s, p)
+                                                              dt_s / p.process_noise_window_s, p)
         self.last_accept_usec = now
         if pos_ok and vel_ok:
             c.fixes_used += 1
         return record
 
-    def _learn_noise(self, receiver: int, t_fix: int, y_vel, r_cfg, vel_rows: list[int], vel_ok: bool) -> float:
+    def _learn_noise(self, receiver: int, t_fix: int, y_vel, r_cfg, vel_rows: list[int], vel_ok: bool) -> None:
         """The receiver's velocity noise after one more fix (see
         ``AidedParams``): its velocity innovations ``y_vel`` (NaN: not measured) and the configured
-        receiver variances ``r_cfg``; ``vel_ok``: they passed the gate.
-        Returns the time it learns over (s)."""
+        receiver variances ``r_cfg``; ``vel_ok``: they passed the gate."""
         p = self.params
         last = self.last_learn_usec[receiver]
         dt_s = 0.0 if last is None else min(max(t_fix - last, 0) * 1e-6, LEARN_STEP_MAX_S)
@@ -779,7 +786,6 @@ class AidedFilter:
                     self.vel_noise_var[receiver, group] = learned_velocity_noise(var, steps, float(r_cfg[axes[0]]),
                                                                                  floor, alpha, p)
         self.vel_residual[receiver] = np.nan  # until this fix's update sets it
-        return dt_s
 
     def datable(self, utc_usec: int) -> bool:
         """Whether a fix with this UTC (0: unknown) can date the World Magnetic Model."""
@@ -823,6 +829,7 @@ class AidedFilter:
         self.P[POS, POS] = np.diag(np.square(sig_pos))
         self.vel_residual[:] = np.nan
         self.last_learn_usec = [None, None]  # an outage is no interval to learn over
+        self.last_scale_usec = None
         self.aided = True
         self.diag.aided = True
         self.counts.gnss_restarts += 1
@@ -861,6 +868,7 @@ class AidedFilter:
         if not self.heading_known:
             self.q = quat.normalize(quat.multiply(quat.exp(np.array([0.0, 0.0, y])), self.q))
             self.heading_known = True
+            self.xi[:, 2] = 0.0  # the heading is the field's now
             self.last_heading_usec = self.t_usec
             self.diag.mag_verdict = MagVerdict.USED
             return
@@ -881,7 +889,9 @@ class AidedFilter:
                 self.counts.mag_rejected += 1
                 self.diag.mag_verdict = MagVerdict.REJECTED
                 return
-            self.P[2, 2] = max(self.P[2, 2], y * y)  # heading reset: trust the field again
+            if y * y > self.P[2, 2]:  # heading reset: trust the field again
+                self.P[2, 2] = y * y
+                self.M[:, 2, 2] = 0.0
         self.mag_reject_since = None
         self._update([(h, y, r)])
         self.last_heading_usec = self.t_usec
@@ -916,12 +926,22 @@ def learned_scales(log_scales: NDArray[np.float64], info: NDArray[np.float64], s
     """The process noise scales θ = (ln λ, ln μ) and the information on them after one more fix
     (see ``AidedParams``): ``score``, ``fix_info`` its velocity innovations' summed
     :func:`scale_scores`, ``alpha`` its Δt over the window: the information gathered fades
-    (``PRIOR_INFO``'s does not), then a Gauss–Newton step, each component at most
-    ``SCALE_STEP_MAX``, then bounded."""
+    (``PRIOR_INFO``'s does not), then a Gauss–Newton step on the scales not held at a bound by a
+    slope pushing past it, each component at most ``SCALE_STEP_MAX``, then bounded. A fix whose
+    score or information is not finite teaches nothing."""
     prior = np.eye(N_SCALES) * PRIOR_INFO
+    if not (np.all(np.isfinite(score)) and np.all(np.isfinite(fix_info))):
+        score, fix_info = np.zeros(N_SCALES), np.zeros((N_SCALES, N_SCALES))  # nothing learned from it
     info = (1.0 - min(alpha, 1.0)) * (info - prior) + prior + fix_info
-    step = np.clip(np.linalg.solve(info, score), -SCALE_STEP_MAX, SCALE_STEP_MAX)
     low = np.log([p.imu_noise_scale_min, p.gyro_bias_walk_scale_min])
+    # a scale at its bound that the slope pushes past stays there; the others step without it
+    free = ~(((log_scales >= 0.0) & (score > 0.0)) | ((log_scales <= low) & (score < 0.0)))
+    step = np.zeros(N_SCALES)
+    if free.any():
+        sub = info[np.ix_(free, free)]
+        if np.linalg.det(sub) > 0.0:  # else too ill-conditioned to step on
+            step[free] = np.linalg.solve(sub, score[free])
+    step = np.clip(np.where(np.isfinite(step), step, 0.0), -SCALE_STEP_MAX, SCALE_STEP_MAX)
     return np.clip(log_scales + step, low, 0.0), info
 
 

@@ -50,7 +50,8 @@ _S_MAG_VAR = 27  # the learned heading noise (aided.learned_heading_noise)
 # (0, 1+): its velocity noise (horizontal, vertical), its last post-update velocity residual (3), its
 # last learning fix's time (aided.AidedFilter._learn_noise)
 _S_LOG_SCALES, _S_INFO, _S_VEL_VAR, _S_RESIDUAL, _S_LEARN_T = 28, 30, 34, 38, 44
-_N_SCALARS = 46  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
+_S_SCALE_T = 46  # the sample time of the last fix the process noise scales learned from
+_N_SCALARS = 47  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
 # the scalar updates' scratch (``acc``): the summed score (K), the summed information (K × K), M_j·h (N)
 _A_SCORE, _A_INFO, _A_MH = 0, K, K + K * K
 _A_SIZE = _A_MH + N
@@ -306,8 +307,9 @@ def _sensitivities(M, xi, h, idx, innovation, s, k, prm, acc, scored):  # pragma
 
 
 @numba.njit(cache=True, nogil=True)
-def _inject(nom, dx, prm, hist, hs, ep, rn):  # pragma: no cover - compiled
-    """Fold the error state into the nominal state (aided.AidedFilter._inject), the history too."""
+def _inject(nom, xi, dx, prm, hist, hs, ep, rn):  # pragma: no cover - compiled
+    """Fold the error state into the nominal state (aided.AidedFilter._inject), the history too; a
+    bias held at its bound no longer depends on the noise scales (ξ)."""
     if ep.shape[0] > 0:
         record_injection(ep, rn, dx[0], dx[1], dx[2])
     _left_rotate(nom[0:4], dx[0], dx[1], dx[2])
@@ -321,6 +323,10 @@ def _inject(nom, dx, prm, hist, hs, ep, rn):  # pragma: no cover - compiled
         nom[10 + i] = min(max(nom[10 + i] + dx[9 + i], -clip_g), clip_g)
         nom[13 + i] = min(max(nom[13 + i] + dx[12 + i], -clip_a), clip_a)
         nom[16 + i] = min(max(nom[16 + i] + dx[15 + i], -clip_m), clip_m)
+        for first, clip in ((9, clip_g), (12, clip_a), (15, clip_m)):
+            if abs(nom[first + 1 + i]) >= clip:
+                for jj in range(K):
+                    xi[jj, first + i] = 0.0
     _shift_history(hist, hs, dx[6], dx[7], dx[8], dx[3], dx[4], dx[5])
 
 
@@ -478,6 +484,7 @@ def _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, 
             P[6 + i, 6 + i] = r_pos[i]
         sc[_S_RESIDUAL:_S_RESIDUAL + 6] = np.nan
         sc[_S_LEARN_T:_S_LEARN_T + 2] = np.nan  # an outage is no interval to learn over
+        sc[_S_SCALE_T] = np.nan
         sc[_S_AIDED] = 1.0
         rn[RN_CUT] = 1.0
         counts[C_RESTARTS] += 1
@@ -507,7 +514,7 @@ def _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, 
         s_vel[i] = P[3 + i, 3 + i] + r_vel[i]
         if math.isfinite(y_vel[i]) and not y_vel[i] ** 2 <= gate2 * s_vel[i]:
             vel_ok = False
-    learn_dt = _learn_noise(sc, prm, rcv, t_fix, y_vel, r_cfg, vel_ok)
+    _learn_noise(sc, prm, rcv, t_fix, y_vel, r_cfg, vel_ok)
     rec[0] = V_USED
     for i in range(3):
         rec[1 + i] = y_pos[i]
@@ -543,11 +550,14 @@ def _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, 
     if pos_ok:
         for i in range(3):
             _scalar(P, M, xi, dx, h, 6 + i, y_pos[i], r_pos[i], ph, kk, ep, up, rn, prm, acc, False)
-    _inject(nom, dx, prm, hist, hs, ep, rn)
+    _inject(nom, xi, dx, prm, hist, hs, ep, rn)
     if vel_ok:
         for i in range(3):
             sc[_S_RESIDUAL + 3 * rcv + i] = y_vel[i] - dx[3 + i]
-        _learn_scales(sc, prm, acc, learn_dt / prm[P_SCALE_WINDOW])
+        last = sc[_S_SCALE_T]
+        sc[_S_SCALE_T] = t_fix
+        dt_s = 0.0 if last != last else min(max(t_fix - last, 0.0) * 1e-6, LEARN_STEP_MAX_S)
+        _learn_scales(sc, prm, acc, dt_s / prm[P_SCALE_WINDOW])
     sc[_S_LAST_ACCEPT] = now
     if pos_ok and vel_ok:
         counts[C_USED] += 1
@@ -556,7 +566,7 @@ def _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, 
 @numba.njit(cache=True, nogil=True)
 def _learn_noise(sc, prm, rcv, t_fix, y_vel, r_cfg, vel_ok):  # pragma: no cover - compiled
     """The receiver's velocity noise after one more fix (aided.AidedFilter._learn_noise,
-    aided.learned_velocity_noise); returns the time it learns over (s)."""
+    aided.learned_velocity_noise)."""
     last = sc[_S_LEARN_T + rcv]
     dt_s = 0.0 if last != last else min(max(t_fix - last, 0.0) * 1e-6, LEARN_STEP_MAX_S)
     sc[_S_LEARN_T + rcv] = t_fix
@@ -580,24 +590,35 @@ def _learn_noise(sc, prm, rcv, t_fix, y_vel, r_cfg, vel_ok):  # pragma: no cover
                 sc[_S_VEL_VAR + 2 * rcv + group] = max(base + a * (total / n - base), floor)
     for i in range(3):
         sc[_S_RESIDUAL + 3 * rcv + i] = np.nan
-    return dt_s
 
 
 @numba.njit(cache=True, nogil=True)
 def _learn_scales(sc, prm, acc, alpha):  # pragma: no cover - compiled
     """The process noise scales after one more fix (aided.learned_scales, K = 2): the information
-    gathered fades by ``alpha`` and gains the fix's, then a Gauss–Newton step."""
+    gathered fades by ``alpha`` and gains the fix's, then a Gauss–Newton step on the scales not
+    held at a bound."""
+    finite = True
+    for m in range(K + K * K):
+        finite = finite and math.isfinite(acc[m])
     keep = 1.0 - min(alpha, 1.0)
     for m in range(K * K):
         prior = PRIOR_INFO if m % (K + 1) == 0 else 0.0
-        sc[_S_INFO + m] = keep * (sc[_S_INFO + m] - prior) + prior + acc[_A_INFO + m]
+        sc[_S_INFO + m] = keep * (sc[_S_INFO + m] - prior) + prior + (acc[_A_INFO + m] if finite else 0.0)
+    if not finite:
+        return
     a, b, c, d = sc[_S_INFO], sc[_S_INFO + 1], sc[_S_INFO + 2], sc[_S_INFO + 3]
     g0, g1 = acc[_A_SCORE], acc[_A_SCORE + 1]
-    det = a * d - b * c
-    steps = ((d * g0 - b * g1) / det, (a * g1 - c * g0) / det)
+    t0, t1 = sc[_S_LOG_SCALES], sc[_S_LOG_SCALES + 1]
     lows = (math.log(prm[P_IMU_SCALE_MIN]), math.log(prm[P_WALK_SCALE_MIN]))
+    free0 = not ((t0 >= 0.0 and g0 > 0.0) or (t0 <= lows[0] and g0 < 0.0))
+    free1 = not ((t1 >= 0.0 and g1 > 0.0) or (t1 <= lows[1] and g1 < 0.0))
+    if free0 and free1:
+        det = a * d - b * c
+        steps = ((d * g0 - b * g1) / det, (a * g1 - c * g0) / det) if det > 0.0 else (0.0, 0.0)
+    else:
+        steps = (g0 / a if free0 else 0.0, g1 / d if free1 else 0.0)
     for m in range(K):
-        step = min(max(steps[m], -SCALE_STEP_MAX), SCALE_STEP_MAX)
+        step = min(max(steps[m], -SCALE_STEP_MAX), SCALE_STEP_MAX) if math.isfinite(steps[m]) else 0.0
         sc[_S_LOG_SCALES + m] = min(max(sc[_S_LOG_SCALES + m] + step, lows[m]), 0.0)
 
 
@@ -629,6 +650,8 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, turn, R, hist, hs,
     if sc[_S_HEADING] == 0.0:
         _left_rotate(nom[0:4], 0.0, 0.0, y)
         rn[RN_CUT] = 1.0
+        for jj in range(K):
+            xi[jj, 2] = 0.0  # the heading is the field's now
         sc[_S_HEADING] = 1.0
         sc[_S_LAST_HEADING] = t
         sc[_S_MAG_VERDICT] = MAG_USED
@@ -660,11 +683,14 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, turn, R, hist, hs,
             counts[C_MAG_REJECTED] += 1
             sc[_S_MAG_VERDICT] = MAG_REJECTED
             return
-        P[2, 2] = max(P[2, 2], y * y)
+        if y * y > P[2, 2]:
+            P[2, 2] = y * y
+            for jj in range(K):
+                M[jj, 2, 2] = 0.0
     sc[_S_MAG_REJECT] = np.nan
     dx[:] = 0.0
     _scalar(P, M, xi, dx, h, -1, y, r, ph, kk, ep, up, rn, prm, acc, False)
-    _inject(nom, dx, prm, hist, hs, ep, rn)
+    _inject(nom, xi, dx, prm, hist, hs, ep, rn)
     sc[_S_LAST_HEADING] = t
     counts[C_MAG_USED] += 1
     sc[_S_MAG_VERDICT] = MAG_USED
@@ -689,7 +715,7 @@ def _tilt(nom, P, M, xi, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk, acc
     h[0], h[2] = -f2, f0
     h[12], h[13], h[14] = -R[1, 0], -R[1, 1], -R[1, 2]
     _scalar(P, M, xi, dx, h, -1, z1, r, ph, kk, ep, up, rn, prm, acc, False)
-    _inject(nom, dx, prm, hist, hs, ep, rn)
+    _inject(nom, xi, dx, prm, hist, hs, ep, rn)
 
 
 @numba.njit(cache=True, nogil=True)

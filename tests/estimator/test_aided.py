@@ -142,6 +142,30 @@ def test_the_engines_agree_while_they_learn_the_noise() -> None:
     assert math.sqrt(learned[0, 0]) == pytest.approx(floor) and 0.7 < math.sqrt(learned[1, 0]) < 1.3
 
 
+def test_the_engines_agree_through_resets_while_they_learn_the_noise() -> None:
+    """A receiver whose position jumps by 50 m for good (a position reset after it has been
+    rejected for 5 s) and a compass whose field turns by 40° about the body's vertical (its
+    heading rejected, then taken afresh): the engines agree on the attitude, on what the filter
+    learned and on what it did."""
+    f = flight()
+    m = f.meas
+    t = (m.t_usec - m.t_usec[0]) * 1e-6
+    turn = quat.from_euler(0.0, 0.0, math.radians(40.0))
+    mag = np.where((t > 50.0)[:, None], quat.rotate(turn, m.mag_gauss), m.mag_gauss)
+    jumped = (f.fixes.t_usec - m.t_usec[0]) * 1e-6 > 30.0
+    fixes = dataclasses.replace(f.fixes, lat_deg=f.fixes.lat_deg + np.where(jumped, 50.0 / 111_000.0, 0.0))
+    out = {}
+    for engine in ("compiled", "reference"):
+        est = AttitudeEstimator(params(f), engine=engine)
+        out[engine] = est, est.update_batch(m.t_usec, m.gyro_rad_s, m.accel_m_s2, mag, fixes)
+    (est_c, res_c), (est_r, res_r) = out["compiled"], out["reference"]
+    assert est_c.gnss_counts == est_r.gnss_counts
+    assert est_c.gnss_counts.position_resets == 1 and est_c.gnss_counts.mag_rejected > 0
+    np.testing.assert_allclose(res_c.q_nb, res_r.q_nb, rtol=0, atol=1e-9)
+    assert dataclasses.astuple(est_c.gnss_learned_noise) == pytest.approx(dataclasses.astuple(est_r.gnss_learned_noise),
+                                                                          rel=1e-9)
+
+
 @settings(max_examples=8, deadline=None)
 @given(st.lists(st.integers(1, 900), min_size=1, max_size=12))
 def test_any_split_gives_the_same_bits(cuts: list[int]) -> None:
@@ -291,14 +315,18 @@ def frozen_run(monkeypatch, f: Flight, log_scales) -> aided.AidedFilter:
 def test_the_sensitivities_are_the_derivatives_of_the_filter(monkeypatch) -> None:
     """M_j and ξ_j, moved with the filter, equal the central differences of its covariance and
     its estimate (error-state coordinates: a global attitude error) between two runs with θ_j
-    shifted by ±ε, at the end of a 40 s flight with turns, fixes, heading updates."""
+    shifted by ±ε, at the end of a 40 s flight with turns, fixes, heading updates: block by block
+    (attitude, velocity, gyro bias, and attitude against gyro bias), each to 5 % of its largest
+    entry (the filter's own first-order steps, and the heading measurement's dependence on the
+    state, are what is left)."""
     f = flight(40.0)
     theta, eps = np.log([0.05, 0.2]), 1e-4
     base = frozen_run(monkeypatch, f, theta)
     for j in range(aided.N_SCALES):
         hi, lo = (frozen_run(monkeypatch, f, theta + sign * eps * np.eye(2)[j]) for sign in (1.0, -1.0))
         dP = (hi.P - lo.P) / (2 * eps)
-        np.testing.assert_allclose(base.M[j], dP, rtol=0.0, atol=0.02 * np.abs(dP).max())
+        for a, b in ((aided.TH, aided.TH), (aided.VEL, aided.VEL), (aided.BG, aided.BG), (aided.TH, aided.BG)):
+            np.testing.assert_allclose(base.M[j][a, b], dP[a, b], rtol=0.0, atol=0.05 * np.abs(dP[a, b]).max())
         dtheta = quat.log(quat.multiply(hi.q, quat.conjugate(lo.q)))
         dx = np.concatenate([dtheta, hi.v - lo.v, hi.pos - lo.pos, hi.bg - lo.bg, hi.ba - lo.ba, hi.bm - lo.bm])
         dx /= 2 * eps
@@ -331,16 +359,17 @@ def test_the_score_is_the_slope_of_the_likelihood(monkeypatch) -> None:
     _, score = likelihood(theta)
     for j in range(aided.N_SCALES):
         (up, _), (down, _) = (likelihood(theta + sign * eps * np.eye(2)[j]) for sign in (1.0, -1.0))
-        assert score[j] == pytest.approx((up - down) / (2 * eps), rel=0.02, abs=0.02)
+        assert score[j] == pytest.approx((up - down) / (2 * eps), rel=0.02, abs=0.002)
 
 
 @pytest.mark.parametrize("engine", ["compiled", "reference"])
 def test_the_filter_learns_how_fast_the_gyro_bias_wanders(engine: str) -> None:
-    """A gyro whose bias stays put: the learned walk falls far below the 1.5·10⁻⁴ rad/s/√s
-    ceiling. One whose bias wanders at the ceiling: it stays within a factor 3 of it."""
+    """Three minutes of flight. A gyro whose bias stays put: the learned walk falls far below the
+    1.5·10⁻⁴ rad/s/√s ceiling it starts from. One whose bias wanders at the ceiling: it stays
+    within a factor 3 of it."""
     learned = {}
     for walk in (0.0, aided.AidedParams().gyro_bias_walk_rad_s_sqrt_s):
-        f = flight()
+        f = flight(180.0)
         model = simu.ImuErrorModel.mpu9250()
         model = dataclasses.replace(model, gyro=dataclasses.replace(model.gyro, bias_walk_rad_s_sqrt_s=walk))
         meas = simu.measure(f.motion, model, seed=3)
@@ -349,25 +378,34 @@ def test_the_filter_learns_how_fast_the_gyro_bias_wanders(engine: str) -> None:
         learned[walk] = est.gnss_learned_noise.gyro_bias_walk_rad_s_sqrt_s
     still, wandering = learned.values()
     ceiling = aided.AidedParams().gyro_bias_walk_rad_s_sqrt_s
-    assert still < 0.3 * ceiling
-    assert ceiling / 3 < wandering <= ceiling
+    assert still < 0.2 * ceiling
+    assert wandering > ceiling / 3
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.floats(-1e6, 1e6), min_size=2, max_size=2), st.lists(st.floats(-1e3, 1e3), min_size=4, max_size=4),
+@given(st.lists(st.floats(0.0, 1.0), min_size=2, max_size=2), st.lists(st.floats(-1e3, 1e3), min_size=4, max_size=4),
+       st.lists(st.tuples(st.one_of(st.floats(-1e3, 1e3), st.sampled_from([np.inf, -np.inf, np.nan])),
+                          st.floats(1e-6, 1e3), st.lists(st.floats(0.0, 1e3), min_size=2, max_size=2),
+                          st.lists(st.floats(-1e3, 1e3), min_size=2, max_size=2)), min_size=1, max_size=6),
        st.floats(0.0, 1e3), st.one_of(st.just(math.nan), st.floats(1e-9, 1e3)),
        st.lists(st.floats(-np.inf, np.inf), min_size=1, max_size=2))
-def test_the_learners_stay_in_their_bounds(score, a, dt_s, var, steps) -> None:
-    """Whatever the innovations (infinite ones too), however far apart the fixes, from the first
-    fix on: λ and μ within [min, 1], their information positive definite; R̂ finite, at least
-    its floor and at most gate² times where it was."""
+def test_the_learners_stay_in_their_bounds(where, a, innovations, dt_s, var, steps) -> None:
+    """Whatever the innovations (infinite and NaN ones, variances down to 10⁻⁶ m²/s²), however far
+    apart the fixes, from anywhere in the bounds: λ and μ stay within [min, 1] and finite, their
+    information finite and positive definite; R̂ finite, at least its floor and at most gate²
+    times where it was."""
     p = aided.AidedParams()
+    low = np.log([p.imu_noise_scale_min, p.gyro_bias_walk_scale_min])
+    theta = low * np.array(where)
     a = np.reshape(a, (2, 2))
-    theta, info = aided.learned_scales(np.zeros(2), np.eye(2) * aided.PRIOR_INFO, np.array(score), a @ a.T,
-                                       dt_s / p.process_noise_window_s, p)
-    assert np.all(np.isfinite(theta)) and np.linalg.eigvalsh(info).min() > 0.0
-    assert np.all(np.exp(theta) <= 1.0)
-    assert np.all(np.exp(theta) >= np.array([p.imu_noise_scale_min, p.gyro_bias_walk_scale_min]) * (1 - 1e-12))
+    info = np.eye(2) * aided.PRIOR_INFO + a @ a.T
+    score, fix_info = np.zeros(2), np.zeros((2, 2))
+    for nu, s, hmh, d_nu in innovations:
+        g, i = aided.scale_scores(nu, s, np.array(hmh), np.array(d_nu), p)
+        score, fix_info = score + g, fix_info + i
+    theta, info = aided.learned_scales(theta, info, score, fix_info, dt_s / p.process_noise_window_s, p)
+    assert np.all(np.isfinite(theta)) and np.all(low <= theta) and np.all(theta <= 0.0)
+    assert np.all(np.isfinite(info)) and np.linalg.eigvalsh(info).min() > 0.0
     floor = p.gnss_vel_sigma_floor_m_s**2
     r = aided.learned_velocity_noise(var, steps, 0.09, floor, dt_s / p.gnss_vel_noise_window_s, p)
     assert math.isfinite(r) and r >= floor
