@@ -758,8 +758,8 @@ class AidedFilter:
         dx, score, info = self._update(rows, len(vel_rows) if vel_ok else 0)
         if vel_ok:
             self.vel_residual[receiver] = y_vel - dx[VEL]
-            last, self.last_scale_usec = self.last_scale_usec, t_fix
-            dt_s = 0.0 if last is None else min(max(t_fix - last, 0) * 1e-6, LEARN_STEP_MAX_S)
+            dt_s = learn_step_s(self.last_scale_usec, t_fix)
+            self.last_scale_usec = t_fix
             self.log_scales, self.scale_info = learned_scales(self.log_scales, self.scale_info, score, info,
                                                               dt_s / p.process_noise_window_s, p)
         self.last_accept_usec = now
@@ -772,8 +772,7 @@ class AidedFilter:
         ``AidedParams``): its velocity innovations ``y_vel`` (NaN: not measured) and the configured
         receiver variances ``r_cfg``; ``vel_ok``: they passed the gate."""
         p = self.params
-        last = self.last_learn_usec[receiver]
-        dt_s = 0.0 if last is None else min(max(t_fix - last, 0) * 1e-6, LEARN_STEP_MAX_S)
+        dt_s = learn_step_s(self.last_learn_usec[receiver], t_fix)
         self.last_learn_usec[receiver] = t_fix
         previous = self.vel_residual[receiver]
         if vel_ok:
@@ -906,6 +905,12 @@ def learned_heading_noise(var: float, innovation: float, predicted_var: float, p
     alpha = 1.0 / max(p.mag_noise_window_s * p.mag_rate_hz, 1.0)
     excess = min(innovation * innovation, p.mag_gate_sigmas**2 * top) - predicted_var
     return min(max(var + alpha * (excess - var), (p.mag_heading_sigma_min_deg * DEG) ** 2), top)
+
+
+def learn_step_s(last_usec: int | None, t_usec: int) -> float:
+    """The time (s) a fix at ``t_usec`` learns over, since the fix at ``last_usec`` (None: none
+    since the start or an outage), at most ``LEARN_STEP_MAX_S``."""
+    return 0.0 if last_usec is None else min(max(t_usec - last_usec, 0) * 1e-6, LEARN_STEP_MAX_S)
 
 
 def scale_scores(nu: float, s: float, hmh: NDArray[np.float64], d_nu: NDArray[np.float64],

@@ -52,9 +52,12 @@ _S_MAG_VAR = 27  # the learned heading noise (aided.learned_heading_noise)
 _S_LOG_SCALES, _S_INFO, _S_VEL_VAR, _S_RESIDUAL, _S_LEARN_T = 28, 30, 34, 38, 44
 _S_SCALE_T = 46  # the sample time of the last fix the process noise scales learned from
 _N_SCALARS = 47  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
-# the scalar updates' scratch (``acc``): the summed score (K), the summed information (K × K), M_j·h (N)
+# the scalar updates' scratch (``acc``): the summed score (K), the summed information (K × K), M_j·h (N),
+# hᵀ·M_j·h (K), ∂ν_j (K)
 _A_SCORE, _A_INFO, _A_MH = 0, K, K + K * K
-_A_SIZE = _A_MH + N
+_A_HMH = _A_MH + N
+_A_DNU = _A_HMH + K
+_A_SIZE = _A_DNU + K
 MAG_USED, MAG_DISTURBED, MAG_REJECTED = (float(aided.MagVerdict.USED), float(aided.MagVerdict.DISTURBED),
                                          float(aided.MagVerdict.REJECTED))
 STATUS_GNSS_AIDING, STATUS_MAG_SHIFT, STATUS_HEADING_BLIND = (aided.STATUS_GNSS_AIDING, aided.STATUS_MAG_SHIFT,
@@ -268,8 +271,8 @@ def _sensitivities(M, xi, h, idx, innovation, s, k, prm, acc, scored):  # pragma
     """M_j, ξ_j through one scalar update of gain k, innovation ν and variance s (see
     aided.AidedFilter._update); ``scored``: its aided.scale_scores added to ``acc``."""
     mh = acc[_A_MH:_A_MH + N]
-    hmh = np.empty(K)
-    d_nu = np.empty(K)
+    hmh = acc[_A_HMH:_A_HMH + K]
+    d_nu = acc[_A_DNU:_A_DNU + K]
     for jj in range(K):
         Mj = M[jj]
         if idx >= 0:
@@ -554,9 +557,8 @@ def _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, 
     if vel_ok:
         for i in range(3):
             sc[_S_RESIDUAL + 3 * rcv + i] = y_vel[i] - dx[3 + i]
-        last = sc[_S_SCALE_T]
+        dt_s = _learn_step_s(sc[_S_SCALE_T], t_fix)
         sc[_S_SCALE_T] = t_fix
-        dt_s = 0.0 if last != last else min(max(t_fix - last, 0.0) * 1e-6, LEARN_STEP_MAX_S)
         _learn_scales(sc, prm, acc, dt_s / prm[P_SCALE_WINDOW])
     sc[_S_LAST_ACCEPT] = now
     if pos_ok and vel_ok:
@@ -564,11 +566,16 @@ def _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, 
 
 
 @numba.njit(cache=True, nogil=True)
+def _learn_step_s(last, t):  # pragma: no cover - compiled
+    """aided.learn_step_s (``last`` NaN: no fix since the start or an outage)."""
+    return 0.0 if last != last else min(max(t - last, 0.0) * 1e-6, LEARN_STEP_MAX_S)
+
+
+@numba.njit(cache=True, nogil=True)
 def _learn_noise(sc, prm, rcv, t_fix, y_vel, r_cfg, vel_ok):  # pragma: no cover - compiled
     """The receiver's velocity noise after one more fix (aided.AidedFilter._learn_noise,
     aided.learned_velocity_noise)."""
-    last = sc[_S_LEARN_T + rcv]
-    dt_s = 0.0 if last != last else min(max(t_fix - last, 0.0) * 1e-6, LEARN_STEP_MAX_S)
+    dt_s = _learn_step_s(sc[_S_LEARN_T + rcv], t_fix)
     sc[_S_LEARN_T + rcv] = t_fix
     gate2 = prm[P_GATE] ** 2
     if vel_ok:

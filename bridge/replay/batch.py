@@ -40,7 +40,7 @@ TABLE_COLUMNS = (
     "smoothed_vehicle_total_rms_deg", "smoothed_truth_roll_rms_deg", "smoothed_truth_pitch_rms_deg",
     "smoothed_truth_yaw_rms_deg", "smoothed_truth_total_rms_deg",
     # aided mode: the filter's self-check (mean ν²/S of its GNSS velocity innovations; 1 when its σ fits),
-    # and the noise it learned (the IMU noise scale, the receiver's horizontal velocity 1σ)
+    # and the noise it learned (the IMU noise scale, the gyro bias walk, the receiver's horizontal velocity 1σ)
     "gnss_velocity_nis", "gnss_imu_noise_scale", "gnss_gyro_bias_walk", "gnss_vel_sigma_m_s", "elapsed_s",
 )
 

@@ -413,7 +413,7 @@ def run(args: argparse.Namespace) -> int:
         stream_hz = getattr(args, "stream_hz", 4.0)
         if not (np.isfinite(stream_hz) and stream_hz >= 0):
             raise ConfigError(f"--stream-hz must be >= 0, got {stream_hz:g}")
-    walk = getattr(args, "gyro_bias_walk", 0.0)
+    walk = args.gyro_bias_walk
     if not (np.isfinite(walk) and walk >= 0.0):
         raise ConfigError(f"--gyro-bias-walk must be a rate >= 0, got {walk:g}")
     motion = motion_for(args)
