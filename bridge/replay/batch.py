@@ -58,12 +58,14 @@ class ReplayOptions:
     verbose: bool = False
     no_gnss: bool = False
     smooth: bool = False
+    imu_delay_ms: float | None = None
+    gnss_delay_ms: float | None = None
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> ReplayOptions:
         calib = os.path.abspath(args.calib) if args.calib else None
         return cls(args.mode, args.literal_tuning, args.imu, args.no_mag, args.declination_deg, calib, args.verbose,
-                   args.no_gnss, args.smooth)
+                   args.no_gnss, args.smooth, args.imu_delay_ms, args.gnss_delay_ms)
 
 
 @dataclass(frozen=True)
