@@ -75,6 +75,7 @@ LEARN_STEP_MAX_S = 1.0  # the noise learns from at most this much time per fix (
 N_SCALES = 2  # the learned process noise scales θ = (ln λ, ln μ): the IMU white noise's, the gyro bias walk's
 PRIOR_INFO = 1.0  # the information on each θ_j before the first fix (1/ln-units²)
 SCALE_STEP_MAX = 0.5  # the largest change of a θ_j one fix may make
+LAG_STEP_MAX_S = 0.01  # the largest change of a receiver's learned lag one fix may make
 TH, VEL, POS, BG, BA, BM = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), slice(15, 18)
 
 
@@ -161,6 +162,22 @@ class AidedParams:
         innovations' size alone cannot tell the three noises apart (a mean ν²/S below 1 says
         only that the filter expected more error than it met); how each would change the
         innovations, in size and in the estimate they come from, can.
+    gnss_lag_sigma_s, gnss_lag_max_s, gnss_lag_slope_s: how much older a fix is than its stamp
+        says — the receiver's lag, which the replay takes from the log or the driver's figure
+        (``--gnss-delay-ms``; bridge.logs.delays) and a log often gets wrong — is learned as a
+        correction δ per receiver: each fix is compared with the state at its stamp less δ. A
+        fix that is e older than that reads its velocity innovation as ν ≈ −a·e, a the
+        vehicle's acceleration then, so δ follows the innovations' regression on the nominal
+        acceleration (the velocity's slope over ± ``gnss_lag_slope_s`` in the state history): a
+        Gauss–Newton step per fix on the likelihood, δ ← δ − Σ(ν_i·a_i/s_i) / I, the
+        information I = Σ a_i²/s_i fading over ``process_noise_window_s`` beside a prior
+        1/``gnss_lag_sigma_s``² that does not (0: δ is not learned), each step at most
+        ``LAG_STEP_MAX_S``, |δ| at most ``gnss_lag_max_s``. The step leaves out what the
+        filter's earlier corrections took from ν (their sensitivity to δ): they shorten the
+        step, not where it ends, since at the right lag the innovations no longer correlate
+        with an acceleration the filter knew before the fix. A hover teaches nothing (a = 0);
+        the prior holds δ there. ArduPilot's SITL: GPS1_DELAY_MS 0, so 120 ms is assumed, while
+        its fixes match the truth 83 ms before their stamps (bench/receiver_lag.py).
     heading_blind_s, heading_accel_m_s2: the heading is flagged unobservable while no heading
         update has come for ``heading_blind_s`` and the receiver does not aid with a horizontal
         acceleration (the last epoch's mean specific force, horizontal part) of at least
@@ -209,6 +226,9 @@ class AidedParams:
     imu_noise_scale_min: float = 0.01
     gyro_bias_walk_scale_min: float = 0.001
     process_noise_window_s: float = 60.0
+    gnss_lag_sigma_s: float = 0.05
+    gnss_lag_max_s: float = 0.15
+    gnss_lag_slope_s: float = 0.05
     heading_blind_s: float = 1.0
     heading_accel_m_s2: float = 0.5
 
@@ -218,18 +238,21 @@ class LearnedNoise:
     """The noise the filter has learned from the log so far (see ``AidedParams``): the IMU noise
     scale λ (on the variances); the first receiver's velocity noise 1σ (m/s), horizontal and
     vertical, NaN before two of its successive fixes have been used (a second receiver learns
-    its own); the gyro bias walk (rad/s/√s)."""
+    its own); the gyro bias walk (rad/s/√s); the first receiver's learned lag correction δ (s:
+    its fixes are that much older than the lag they were stamped with says)."""
 
     imu_noise_scale: float
     vel_sigma_m_s: float
     vel_d_sigma_m_s: float
     gyro_bias_walk_rad_s_sqrt_s: float
+    receiver_lag_correction_s: float
 
     @staticmethod
-    def of(log_scales: ArrayLike, vel_var: ArrayLike, p: AidedParams) -> LearnedNoise:
+    def of(log_scales: ArrayLike, vel_var: ArrayLike, lag_s: float, p: AidedParams) -> LearnedNoise:
         imu, walk = np.exp(np.asarray(log_scales, dtype=float))
         h, v = np.sqrt(np.asarray(vel_var, dtype=float))
-        return LearnedNoise(float(imu), float(h), float(v), p.gyro_bias_walk_rad_s_sqrt_s * math.sqrt(walk))
+        return LearnedNoise(float(imu), float(h), float(v), p.gyro_bias_walk_rad_s_sqrt_s * math.sqrt(walk),
+                            float(lag_s))
 
 
 @dataclass
@@ -489,6 +512,8 @@ class AidedFilter:
         self.vel_residual = np.full((2, 3), np.nan)
         self.last_learn_usec: list[int | None] = [None, None]
         self.last_scale_usec: int | None = None  # the sample time of the last fix the process noise learned from
+        self.receiver_lag = np.zeros(2)  # per receiver: the learned lag correction δ (s), and the information on it
+        self.lag_info = np.full(2, lag_prior_info(p))
         self.last_mag_usec: int | None = None
         self.last_heading_usec = t_usec if s.has_heading else None  # the last heading update (or the alignment's)
         self.horizontal_accel = 0.0  # the last epoch's mean specific force, horizontal part (m/s²)
@@ -530,7 +555,7 @@ class AidedFilter:
 
     @property
     def learned_noise(self) -> LearnedNoise:
-        return LearnedNoise.of(self.log_scales, self.vel_noise_var[0], self.params)
+        return LearnedNoise.of(self.log_scales, self.vel_noise_var[0], float(self.receiver_lag[0]), self.params)
 
     @property
     def status(self) -> int:
@@ -663,7 +688,16 @@ class AidedFilter:
             rows.append((h, float(z[i]), r))
         self._update(rows)
 
-    def _state_at(self, t_usec: int) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    def _acceleration_at(self, t_usec: float) -> NDArray[np.float64]:
+        """The nominal acceleration (NED, m/s²) about ``t_usec``: the velocity's slope over
+        ± ``gnss_lag_slope_s``, as far as the history reaches (zero where it holds no span)."""
+        w = self.params.gnss_lag_slope_s * 1e6
+        lo, hi = max(t_usec - w, self.history[0][0]), min(t_usec + w, self.history[-1][0])
+        if not hi > lo:
+            return np.zeros(3)
+        return (self._state_at(hi)[1] - self._state_at(lo)[1]) / ((hi - lo) * 1e-6)
+
+    def _state_at(self, t_usec: float) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """Nominal position and velocity at ``t_usec``, interpolated in the history; None when
         older than it."""
         hist = self.history
@@ -698,7 +732,8 @@ class AidedFilter:
         if not self.field_known and self.datable(int(fixes.utc_usec[k])):
             self.place(lat, lon, alt, int(fixes.utc_usec[k]))
         t_fix = int(fixes.t_usec[k])
-        then = self._state_at(t_fix)
+        t_then = t_fix - self.receiver_lag[receiver] * 1e6  # the fix's sample time, the learned lag applied
+        then = self._state_at(t_then)
         if then is None and not self.aided:  # unaided, velocity and position stand still: any time will do
             then = self.history[0][1].copy(), self.history[0][2].copy()
         if then is None:
@@ -731,7 +766,13 @@ class AidedFilter:
         r_vel = np.where(np.isfinite(learned), np.maximum(learned, r_cfg) if reported else learned, r_cfg)
         s_vel = np.diag(self.P)[VEL] + r_vel
         vel_ok = all(y_vel[i] ** 2 <= p.gnss_gate_sigmas**2 * s_vel[i] for i in vel_rows)
-        self._learn_noise(receiver, t_fix, y_vel, r_cfg, vel_rows, vel_ok)
+        dt_s = learn_step_s(self.last_learn_usec[receiver], t_fix)
+        self.last_learn_usec[receiver] = t_fix
+        self._learn_noise(receiver, dt_s, y_vel, r_cfg, vel_rows, vel_ok)
+        if vel_ok and p.gnss_lag_sigma_s > 0.0:
+            self.receiver_lag[receiver], self.lag_info[receiver] = learned_lag(
+                float(self.receiver_lag[receiver]), float(self.lag_info[receiver]), y_vel, s_vel,
+                self._acceleration_at(t_then), dt_s / p.process_noise_window_s, p)
         self.diag.pos_innovation_m = y_pos
         self.diag.vel_innovation_m_s = np.where(np.isfinite(y_vel), y_vel, 0.0)
         if pos_ok:
@@ -767,13 +808,11 @@ class AidedFilter:
             c.fixes_used += 1
         return record
 
-    def _learn_noise(self, receiver: int, t_fix: int, y_vel, r_cfg, vel_rows: list[int], vel_ok: bool) -> None:
-        """The receiver's velocity noise after one more fix (see
-        ``AidedParams``): its velocity innovations ``y_vel`` (NaN: not measured) and the configured
-        receiver variances ``r_cfg``; ``vel_ok``: they passed the gate."""
+    def _learn_noise(self, receiver: int, dt_s: float, y_vel, r_cfg, vel_rows: list[int], vel_ok: bool) -> None:
+        """The receiver's velocity noise after one more fix, ``dt_s`` after the last it learned from
+        (see ``AidedParams``): its velocity innovations ``y_vel`` (NaN: not measured) and the
+        configured receiver variances ``r_cfg``; ``vel_ok``: they passed the gate."""
         p = self.params
-        dt_s = learn_step_s(self.last_learn_usec[receiver], t_fix)
-        self.last_learn_usec[receiver] = t_fix
         previous = self.vel_residual[receiver]
         if vel_ok:
             for group, axes in ((0, (0, 1)), (1, (2,))):
@@ -948,6 +987,32 @@ def learned_scales(log_scales: NDArray[np.float64], info: NDArray[np.float64], s
             step[free] = np.linalg.solve(sub, score[free])
     step = np.clip(np.where(np.isfinite(step), step, 0.0), -SCALE_STEP_MAX, SCALE_STEP_MAX)
     return np.clip(log_scales + step, low, 0.0), info
+
+
+def lag_prior_info(p: AidedParams) -> float:
+    """The information (1/s²) on a receiver's lag correction before its first fix (0: not learned)."""
+    return p.gnss_lag_sigma_s**-2 if p.gnss_lag_sigma_s > 0.0 else 0.0
+
+
+def learned_lag(lag_s: float, info: float, nu: ArrayLike, s: ArrayLike, accel: ArrayLike, alpha: float,
+                p: AidedParams) -> tuple[float, float]:
+    """A receiver's lag correction δ (s) and the information on it after one more fix (see
+    ``AidedParams.gnss_lag_sigma_s``): ``nu`` its velocity innovations (NaN: not measured), ``s``
+    their variances, ``accel`` the nominal acceleration at the fix's time, ``alpha`` its Δt over
+    the window. Each ν²/s at most the gate's square; a fix whose terms are not finite teaches
+    nothing."""
+    prior = lag_prior_info(p)
+    score = fix_info = 0.0
+    for n_i, s_i, a_i in zip(np.asarray(nu, float), np.asarray(s, float), np.asarray(accel, float), strict=True):
+        if math.isfinite(n_i) and math.isfinite(a_i) and s_i > 0.0:
+            nis = min(n_i * n_i / s_i, p.gnss_gate_sigmas**2)
+            score -= math.copysign(math.sqrt(nis), n_i) * a_i / math.sqrt(s_i)
+            fix_info += a_i * a_i / s_i
+    if not (math.isfinite(score) and math.isfinite(fix_info)):
+        score = fix_info = 0.0
+    info = (1.0 - min(alpha, 1.0)) * (info - prior) + prior + fix_info
+    step = min(max(score / info, -LAG_STEP_MAX_S), LAG_STEP_MAX_S) if info > 0.0 else 0.0
+    return min(max(lag_s + step, -p.gnss_lag_max_s), p.gnss_lag_max_s), info
 
 
 def learned_velocity_noise(var: float, steps: list[float], configured: float, floor: float, alpha: float,

@@ -39,6 +39,7 @@ N = aided.N_STATES
 K = aided.N_SCALES
 SCALE_STEP_MAX = aided.SCALE_STEP_MAX
 PRIOR_INFO = aided.PRIOR_INFO
+LAG_STEP_MAX_S = aided.LAG_STEP_MAX_S
 
 # scalars
 (_S_T, _S_AIDED, _S_EPOCH_DT, _S_DV, _S_LAST_ACCEPT, _S_POS_REJECT, _S_MAG_REJECT, _S_LAST_MAG, _S_DECL,
@@ -51,7 +52,8 @@ _S_MAG_VAR = 27  # the learned heading noise (aided.learned_heading_noise)
 # last learning fix's time (aided.AidedFilter._learn_noise)
 _S_LOG_SCALES, _S_INFO, _S_VEL_VAR, _S_RESIDUAL, _S_LEARN_T = 28, 30, 34, 38, 44
 _S_SCALE_T = 46  # the sample time of the last fix the process noise scales learned from
-_N_SCALARS = 47  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
+_S_LAG, _S_LAG_INFO = 47, 49  # per receiver (0, 1+): the learned lag correction (s), the information on it
+_N_SCALARS = 51  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
 # the scalar updates' scratch (``acc``): the summed score (K), the summed information (K × K), M_j·h (N),
 # hᵀ·M_j·h (K), ∂ν_j (K)
 _A_SCORE, _A_INFO, _A_MH = 0, K, K + K * K
@@ -90,6 +92,7 @@ P_BLIND, P_HEADING_ACCEL = _P["heading_blind_s"], _P["heading_accel_m_s2"]
 P_VEL_WINDOW, P_IMU_SCALE_MIN, P_WALK_SCALE_MIN, P_SCALE_WINDOW = (
     _P["gnss_vel_noise_window_s"], _P["imu_noise_scale_min"], _P["gyro_bias_walk_scale_min"],
     _P["process_noise_window_s"])
+P_LAG_SIGMA, P_LAG_MAX, P_LAG_SLOPE = _P["gnss_lag_sigma_s"], _P["gnss_lag_max_s"], _P["gnss_lag_slope_s"]
 V_USED, V_PARTIAL, V_GATED, V_NO_FIX, V_STALE, V_RESTART, V_REPEATED = (
     int(aided.FixVerdict.USED), int(aided.FixVerdict.PARTIAL), int(aided.FixVerdict.GATED),
     int(aided.FixVerdict.NO_FIX), int(aided.FixVerdict.STALE), int(aided.FixVerdict.RESTART),
@@ -347,6 +350,44 @@ def _shift_history(hist, hs, p0, p1, p2, v0, v1, v2):  # pragma: no cover - comp
 
 
 @numba.njit(cache=True, nogil=True)
+def _history_at(hist, hs, t, col, out):  # pragma: no cover - compiled
+    """The history's columns col..col+2 at time ``t`` (aided.AidedFilter._state_at): interpolated
+    between the rows about it, the newest row's from its time on, the oldest's before it."""
+    size = hist.shape[0]
+    newest = (hs[0] + hs[1] - 1) % size
+    if t >= hist[newest, 0]:
+        row_a, row_b, a = newest, newest, 0.0
+    elif t < hist[hs[0], 0]:
+        row_a, row_b, a = hs[0], hs[0], 0.0
+    else:
+        m = hs[1] - 1
+        while m > 0 and hist[(hs[0] + m - 1) % size, 0] > t:
+            m -= 1
+        row_a, row_b = (hs[0] + m - 1) % size, (hs[0] + m) % size
+        t0, t1 = hist[row_a, 0], hist[row_b, 0]
+        a = (t - t0) / (t1 - t0) if t1 > t0 else 1.0
+    for i in range(3):
+        out[i] = hist[row_a, col + i] + a * (hist[row_b, col + i] - hist[row_a, col + i])
+
+
+@numba.njit(cache=True, nogil=True)
+def _acceleration_at(hist, hs, t, prm, out):  # pragma: no cover - compiled
+    """The nominal acceleration about ``t`` (aided.AidedFilter._acceleration_at)."""
+    size = hist.shape[0]
+    w = prm[P_LAG_SLOPE] * 1e6
+    lo = max(t - w, hist[hs[0], 0])
+    hi = min(t + w, hist[(hs[0] + hs[1] - 1) % size, 0])
+    if not hi > lo:
+        out[:] = 0.0
+        return
+    v_lo = np.empty(3)
+    _history_at(hist, hs, lo, 4, v_lo)
+    _history_at(hist, hs, hi, 4, out)
+    for i in range(3):
+        out[i] = (out[i] - v_lo[i]) / ((hi - lo) * 1e-6)
+
+
+@numba.njit(cache=True, nogil=True)
 def _decouple(P, first):  # pragma: no cover - compiled
     """Zero the rows and columns of states first..first+2 except their diagonal."""
     for i in range(first, first + 3):
@@ -435,30 +476,19 @@ def _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, 
         sc[_S_ORIGIN], sc[_S_ORIGIN + 1], sc[_S_ORIGIN + 2] = lat, lon, alt
     if j == field_at:
         _apply_field(nom, sc, rn)
-    # the state at the fix's own time, from the history
+    # the state at the fix's own time (its stamp less the learned lag), from the history; unaided,
+    # velocity and position stand still: any time will do
     size = hist.shape[0]
     t_fix = float(f_t[j])
-    newest = (hs[0] + hs[1] - 1) % size
-    if t_fix >= hist[newest, 0]:
-        row_a, row_b, a = newest, newest, 0.0
-    elif t_fix < hist[hs[0], 0]:
-        if sc[_S_AIDED] != 0.0:
-            counts[C_STALE] += 1
-            rec[0] = V_STALE
-            return
-        row_a, row_b, a = hs[0], hs[0], 0.0  # unaided, velocity and position stand still: any time will do
-    else:
-        m = hs[1] - 1
-        while m > 0 and hist[(hs[0] + m - 1) % size, 0] > t_fix:
-            m -= 1
-        row_a, row_b = (hs[0] + m - 1) % size, (hs[0] + m) % size
-        t0, t1 = hist[row_a, 0], hist[row_b, 0]
-        a = (t_fix - t0) / (t1 - t0) if t1 > t0 else 1.0
+    t_then = t_fix - sc[_S_LAG + rcv] * 1e6
+    if t_then < hist[hs[0], 0] and sc[_S_AIDED] != 0.0:
+        counts[C_STALE] += 1
+        rec[0] = V_STALE
+        return
     pos_then = np.empty(3)
     vel_then = np.empty(3)
-    for i in range(3):
-        pos_then[i] = hist[row_a, 1 + i] + a * (hist[row_b, 1 + i] - hist[row_a, 1 + i])
-        vel_then[i] = hist[row_a, 4 + i] + a * (hist[row_b, 4 + i] - hist[row_a, 4 + i])
+    _history_at(hist, hs, t_then, 1, pos_then)
+    _history_at(hist, hs, t_then, 4, vel_then)
     z0, z1, z2 = _local_ned(lat, lon, alt, sc[_S_ORIGIN], sc[_S_ORIGIN + 1], sc[_S_ORIGIN + 2])
     y_pos = np.array([z0 - pos_then[0], z1 - pos_then[1], z2 - pos_then[2]])
     sig_h = _sigma(f_hacc[j], prm[P_POS_FLOOR], prm[P_POS_DEF])
@@ -517,7 +547,13 @@ def _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, 
         s_vel[i] = P[3 + i, 3 + i] + r_vel[i]
         if math.isfinite(y_vel[i]) and not y_vel[i] ** 2 <= gate2 * s_vel[i]:
             vel_ok = False
-    _learn_noise(sc, prm, rcv, t_fix, y_vel, r_cfg, vel_ok)
+    dt_learn = _learn_step_s(sc[_S_LEARN_T + rcv], t_fix)
+    sc[_S_LEARN_T + rcv] = t_fix
+    _learn_noise(sc, prm, rcv, dt_learn, y_vel, r_cfg, vel_ok)
+    if vel_ok and prm[P_LAG_SIGMA] > 0.0:
+        a_then = np.empty(3)
+        _acceleration_at(hist, hs, t_then, prm, a_then)
+        _learn_lag(sc, prm, rcv, y_vel, s_vel, a_then, dt_learn / prm[P_SCALE_WINDOW])
     rec[0] = V_USED
     for i in range(3):
         rec[1 + i] = y_pos[i]
@@ -572,11 +608,9 @@ def _learn_step_s(last, t):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _learn_noise(sc, prm, rcv, t_fix, y_vel, r_cfg, vel_ok):  # pragma: no cover - compiled
-    """The receiver's velocity noise after one more fix (aided.AidedFilter._learn_noise,
-    aided.learned_velocity_noise)."""
-    dt_s = _learn_step_s(sc[_S_LEARN_T + rcv], t_fix)
-    sc[_S_LEARN_T + rcv] = t_fix
+def _learn_noise(sc, prm, rcv, dt_s, y_vel, r_cfg, vel_ok):  # pragma: no cover - compiled
+    """The receiver's velocity noise after one more fix, ``dt_s`` after the last it learned from
+    (aided.AidedFilter._learn_noise, aided.learned_velocity_noise)."""
     gate2 = prm[P_GATE] ** 2
     if vel_ok:
         for group in range(2):
@@ -597,6 +631,25 @@ def _learn_noise(sc, prm, rcv, t_fix, y_vel, r_cfg, vel_ok):  # pragma: no cover
                 sc[_S_VEL_VAR + 2 * rcv + group] = max(base + a * (total / n - base), floor)
     for i in range(3):
         sc[_S_RESIDUAL + 3 * rcv + i] = np.nan
+
+
+@numba.njit(cache=True, nogil=True)
+def _learn_lag(sc, prm, rcv, nu, s, accel, alpha):  # pragma: no cover - compiled
+    """The receiver's lag correction after one more fix (aided.learned_lag)."""
+    prior = prm[P_LAG_SIGMA] ** -2
+    gate2 = prm[P_GATE] ** 2
+    score, fix_info = 0.0, 0.0
+    for i in range(3):
+        if math.isfinite(nu[i]) and math.isfinite(accel[i]) and s[i] > 0.0:
+            nis = min(nu[i] * nu[i] / s[i], gate2)
+            score -= math.copysign(math.sqrt(nis), nu[i]) * accel[i] / math.sqrt(s[i])
+            fix_info += accel[i] * accel[i] / s[i]
+    if not (math.isfinite(score) and math.isfinite(fix_info)):
+        score, fix_info = 0.0, 0.0
+    info = (1.0 - min(alpha, 1.0)) * (sc[_S_LAG_INFO + rcv] - prior) + prior + fix_info
+    sc[_S_LAG_INFO + rcv] = info
+    step = min(max(score / info, -LAG_STEP_MAX_S), LAG_STEP_MAX_S) if info > 0.0 else 0.0
+    sc[_S_LAG + rcv] = min(max(sc[_S_LAG + rcv] + step, -prm[P_LAG_MAX]), prm[P_LAG_MAX])
 
 
 @numba.njit(cache=True, nogil=True)
@@ -865,6 +918,8 @@ class AidedState:
         sc[_S_MAG_VAR] = ref.mag_noise_var
         sc[_S_LOG_SCALES:_S_LOG_SCALES + K] = ref.log_scales
         sc[_S_INFO:_S_INFO + K * K] = ref.scale_info.ravel()
+        sc[_S_LAG:_S_LAG + 2] = ref.receiver_lag
+        sc[_S_LAG_INFO:_S_LAG_INFO + 2] = ref.lag_info
         self.sc = sc
         self.counts_array = np.zeros(len(_COUNTS), np.int64)
         self.hist = np.zeros((HISTORY, 7))
@@ -906,7 +961,7 @@ class AidedState:
     @property
     def learned_noise(self) -> aided.LearnedNoise:
         return aided.LearnedNoise.of(self.sc[_S_LOG_SCALES:_S_LOG_SCALES + K], self.sc[_S_VEL_VAR:_S_VEL_VAR + 2],
-                                     self.params)  # receiver 0's
+                                     float(self.sc[_S_LAG]), self.params)  # receiver 0's
 
     @property
     def bias_rad_s(self) -> NDArray[np.float64]:

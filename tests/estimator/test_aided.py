@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bridge.sim import simulation as simu
-from estimator import aided, aided_batch
+from estimator import aided, aided_batch, latency
 from estimator import quaternion as quat
 from estimator.attitude import AttitudeEstimator, EstimatorParams
 from estimator.gnss import GnssFixes
@@ -295,7 +295,8 @@ def test_a_fix_that_reports_a_worse_accuracy_is_weighted_by_it(engine: str) -> N
 def frozen_run(monkeypatch, f: Flight, log_scales) -> aided.AidedFilter:
     """The reference filter over ``f`` with its process noise scales held at ``log_scales``
     (θ = (ln λ, ln μ)) from the start, and the other learners (the receiver's and the heading's
-    noise) held at their starting values: what the derivatives it carries are derivatives of."""
+    noise, the receiver's lag) held at their starting values: what the derivatives it carries
+    are derivatives of."""
     start = aided.AidedFilter.start
 
     def held_start(self, s, t_usec):
@@ -305,7 +306,7 @@ def frozen_run(monkeypatch, f: Flight, log_scales) -> aided.AidedFilter:
     with monkeypatch.context() as m:
         m.setattr(aided.AidedFilter, "start", held_start)
         m.setattr(aided, "learned_scales", lambda theta, info, *_: (theta, info))
-        held = aided.AidedParams(gnss_vel_noise_window_s=1e12, mag_noise_window_s=1e12)
+        held = aided.AidedParams(gnss_vel_noise_window_s=1e12, mag_noise_window_s=1e12, gnss_lag_sigma_s=0.0)
         # each fix taken at its own sample time: the filter's ∂ν/∂θ is the current estimate's
         est, _ = run(f, params(f, aided=held), dataclasses.replace(f.fixes, t_arrival_usec=f.fixes.t_usec),
                      engine="reference")
@@ -443,12 +444,63 @@ def test_aided_holds_the_vertical_through_a_sustained_turn_where_fused_cannot() 
 
 
 def test_a_late_fix_is_applied_at_its_own_time() -> None:
-    """The receiver's data is 0.2 s old on arrival: taken as current, every acceleration reads as tilt."""
+    """The receiver's data is 0.2 s old on arrival: taken as current, every acceleration reads as
+    tilt (the lag held at the stamps', not learned)."""
     f = flight()
+    held = params(f, aided=aided.AidedParams(gnss_lag_sigma_s=0.0))
     as_current = dataclasses.replace(f.fixes, t_usec=f.fixes.t_arrival_usec.copy())
-    _, right = run(f, params(f))
-    _, wrong = run(f, params(f), as_current)
+    _, right = run(f, held)
+    _, wrong = run(f, held, as_current)
     assert inclination_heading_rms_deg(f, wrong.q_nb)[0] > 1.5 * inclination_heading_rms_deg(f, right.q_nb)[0]
+
+
+@pytest.mark.parametrize(("engine", "stamp_error_ms"), [("compiled", 50.0), ("compiled", -50.0), ("reference", 50.0)])
+def test_the_filter_learns_a_receiver_lag_the_log_gets_wrong(engine: str, stamp_error_ms: float) -> None:
+    """Fixes stamped 50 ms after or before their sample time (a log that misstates the
+    receiver's lag): the filter learns the correction to within 10 ms — the stamps' error less the
+    simulated IMU's own low-pass delay (11 ms at 20 Hz, which these estimator-level runs do
+    not take off) — and its attitude is better for it than with the lag held at the stamps'."""
+    f = flight()
+    fixes = dataclasses.replace(f.fixes, t_usec=f.fixes.t_usec + int(stamp_error_ms * 1e3))
+    est, learning = run(f, params(f), fixes, engine=engine)
+    imu_delay_ms = latency.butterworth_delay_s(f.meas.lowpass_hz) * 1e3
+    learned_ms = est.gnss_learned_noise.receiver_lag_correction_s * 1e3
+    assert learned_ms == pytest.approx(stamp_error_ms - imu_delay_ms, abs=10.0)
+    if engine == "compiled":
+        _, held = run(f, params(f, aided=aided.AidedParams(gnss_lag_sigma_s=0.0)), fixes)
+        better, worse = (inclination_heading_rms_deg(f, r.q_nb) for r in (learning, held))
+        assert better[0] < worse[0] and better[1] < 0.7 * worse[1]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-0.15, 0.15), st.floats(0.0, 1e9),
+       st.lists(st.tuples(st.one_of(st.floats(-1e3, 1e3), st.sampled_from([np.inf, -np.inf, np.nan])),
+                          st.floats(1e-6, 1e3), st.one_of(st.floats(-1e3, 1e3), st.just(np.nan))),
+                min_size=3, max_size=3),
+       st.floats(0.0, 1e3))
+def test_the_lag_learner_stays_in_its_bounds(lag_s, extra_info, terms, dt_s) -> None:
+    """Whatever the innovations and accelerations (infinite and NaN ones), from anywhere in the
+    bound: the lag stays finite within ±gnss_lag_max_s, moves by at most LAG_STEP_MAX_S, and its
+    information stays finite and at least the prior's."""
+    p = aided.AidedParams()
+    nu, s, accel = (np.array(v) for v in zip(*terms, strict=True))
+    prior = aided.lag_prior_info(p)
+    lag, info = aided.learned_lag(lag_s, prior + extra_info, nu, s, accel, dt_s / p.process_noise_window_s, p)
+    assert math.isfinite(lag) and abs(lag) <= p.gnss_lag_max_s and abs(lag - lag_s) <= aided.LAG_STEP_MAX_S + 1e-15
+    assert math.isfinite(info) and info >= prior * (1 - 1e-12)
+
+
+def test_the_lag_step_is_the_innovations_regression_on_the_acceleration() -> None:
+    """One fix whose velocity innovations are ν = −a·e (a fix e older than assumed, no noise), the
+    information before it I₀: the lag moves by e·Σ(a²/s) / (I₀ + Σ(a²/s)), toward e; with no
+    acceleration, not at all."""
+    p = aided.AidedParams()
+    a, s, e = np.array([1.5, -0.5, 0.2]), np.array([0.03, 0.03, 0.08]), 0.004
+    gain = float(np.sum(a * a / s))
+    lag, info = aided.learned_lag(0.0, 500.0, -a * e, s, a, 0.0, p)
+    assert info == pytest.approx(500.0 + gain)
+    assert lag == pytest.approx(e * gain / (500.0 + gain), rel=1e-12)
+    assert aided.learned_lag(0.0, 500.0, np.array([0.1, 0.1, 0.1]), s, np.zeros(3), 0.0, p)[0] == 0.0
 
 
 def test_declination_comes_from_the_world_magnetic_model_at_the_first_fix() -> None:

@@ -84,14 +84,16 @@ def test_the_autopilot_is_the_flight_controllers_heartbeat_in_both_scans(tmp_pat
 def test_replay_compensates_the_delay_and_is_closer_to_the_truth(tmp_path: Path):
     """The sample flight went through the simulated ArduPilot's 20 Hz low-pass and its fixes are
     stamped 120 ms after their instant (its log says INS_GYRO_FILTER 20, GPS1_DELAY_MS 120):
-    compensated, the attitude is much closer to the truth than without."""
-    errors = {}
+    compensated, the attitude is closer to the truth than without; without, the filter learns
+    most of the receiver's lag from the log itself."""
+    errors, learned_lag_ms = {}, {}
     for label, flags in (("compensated", ()), ("off", ("--imu-delay-ms", "0", "--gnss-delay-ms", "0"))):
         out = tmp_path / f"{label}.json"
         rc, text = main_quiet("replay", SAMPLE_FLIGHT, "--no-progress", "--summary-json", out, *flags)
         assert rc == 0
         s = json.loads(out.read_text())
         errors[label] = s["compare"]["truth"]
+        learned_lag_ms[label] = s["gnss"]["learned_noise"]["receiver_lag_correction_ms"]
         if label == "compensated":
             assert s["delays"] == {"gyro_ms": 11.25, "accel_ms": 11.25, "source": "INS_GYRO_FILTER 20 Hz",
                                    "receiver_ms": 120.0, "receiver_source": "GPS1_DELAY_MS 120 ms"}
@@ -99,5 +101,7 @@ def test_replay_compensates_the_delay_and_is_closer_to_the_truth(tmp_path: Path)
             assert "receiver fixes 120.0 ms older than their stamps (GPS1_DELAY_MS 120 ms)" in text
         else:
             assert s["delays"]["gyro_ms"] == s["delays"]["receiver_ms"] == 0.0 and "delays " not in text
-    for axis in ("roll_rms_deg", "pitch_rms_deg"):
+    assert errors["compensated"]["roll_rms_deg"] < errors["off"]["roll_rms_deg"]
+    for axis in ("pitch_rms_deg", "total_rms_deg"):
         assert errors["compensated"][axis] < 0.8 * errors["off"][axis], axis
+    assert abs(learned_lag_ms["compensated"]) < 15.0 and learned_lag_ms["off"] > 60.0
