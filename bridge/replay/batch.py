@@ -40,8 +40,10 @@ TABLE_COLUMNS = (
     "smoothed_vehicle_total_rms_deg", "smoothed_truth_roll_rms_deg", "smoothed_truth_pitch_rms_deg",
     "smoothed_truth_yaw_rms_deg", "smoothed_truth_total_rms_deg",
     # aided mode: the filter's self-check (mean ν²/S of its GNSS velocity innovations; 1 when its σ fits),
-    # and the noise it learned (the IMU noise scale, the gyro bias walk, the receiver's horizontal velocity 1σ)
-    "gnss_velocity_nis", "gnss_imu_noise_scale", "gnss_gyro_bias_walk", "gnss_vel_sigma_m_s", "elapsed_s",
+    # and the noise it learned (the IMU noise scale, the gyro bias walk, the receiver's horizontal velocity 1σ),
+    # and the receiver's lag (ms; the assumed one and the learned correction)
+    "gnss_velocity_nis", "gnss_imu_noise_scale", "gnss_gyro_bias_walk", "gnss_vel_sigma_m_s", "gnss_receiver_lag_ms",
+    "elapsed_s",
 )
 
 
@@ -289,6 +291,9 @@ def flat_row(row: dict) -> dict:
     flat["gnss_imu_noise_scale"] = learned.get("imu_noise_scale")
     flat["gnss_gyro_bias_walk"] = learned.get("gyro_bias_walk_rad_s_sqrt_s")
     flat["gnss_vel_sigma_m_s"] = learned.get("vel_sigma_m_s")
+    lag = learned.get("receiver_lag_correction_ms")
+    flat["gnss_receiver_lag_ms"] = (None if lag is None else
+                                    round(((s.get("delays") or {}).get("receiver_ms") or 0.0) + lag, 1))
     smoothed = (s.get("smoothed") or {}).get("compare", {})
     for ref in ("vehicle", "truth"):
         for axis in ("roll", "pitch", "yaw", "total"):

@@ -186,6 +186,25 @@ def test_the_summary_table_carries_the_self_check(sim_log, run_mavatt, tmp_path:
     assert float(rows[0]["gnss_vel_sigma_m_s"]) == learned["vel_sigma_m_s"]
 
 
+def test_a_misstated_receiver_lag_is_learned_and_reported(sim_log, run_mavatt, tmp_path: Path) -> None:
+    """The simulated receiver's fixes are 120 ms older than their stamps (GPS1_DELAY_MS says so);
+    told 70 ms, the replay learns most of the difference, and the summary, its JSON and the fleet
+    table say what it learned."""
+    log = sim_log("gnss_flight", *FLIGHT)
+    js = tmp_path / "one.json"
+    r = run_mavatt("replay", log, "--gnss-delay-ms", "70", "--summary-json", js, "--no-progress")
+    assert r.rc == 0, r.err
+    s = json.loads(js.read_text())
+    correction = s["gnss"]["learned_noise"]["receiver_lag_correction_ms"]
+    assert s["delays"]["receiver_ms"] == 70.0 and 25.0 < correction < 60.0
+    assert f"receiver lag {70.0 + correction:.1f} ms (70 assumed)" in r.out
+    table = tmp_path / "fleet.csv"  # a fleet's replay takes the flag too
+    r = run_mavatt("replay", log, log, "--gnss-delay-ms", "70", "--summary-table", table, "--no-progress")
+    assert r.rc == 0, r.err
+    with open(table, newline="") as f:
+        assert [float(row["gnss_receiver_lag_ms"]) for row in csv.DictReader(f)] == [round(70.0 + correction, 1)] * 2
+
+
 def test_after_a_reboot_the_next_run_takes_its_own_fixes(sim_log, run_mavatt, tmp_path: Path) -> None:
     """The receiver's times start over with the IMU's: the fixes after the jump back are the new run's
     (not taken for the old run's alignment), and both runs are aided."""
