@@ -627,13 +627,18 @@ class Vehicle:
         return "aligning"
 
     def delays_state(self) -> str:
-        """For the status line: how late the IMU and the receiver's fixes are taken to be, and why."""
+        """For the status line: how late the IMU and the receiver's fixes are taken to be, and why;
+        once aided mode has started, the receiver's lag it has learned since."""
         d = self.delays
-        if not (d.gyro_s or d.receiver_s):
+        learned = self.estimator.gnss_learned_noise if self.estimator is not None else None
+        if not (d.gyro_s or d.receiver_s or learned):
             return "no sensor delay"
         parts = [f"IMU {d.gyro_s * 1e3:.1f} ms late ({d.source})"] if d.gyro_s else []
-        if d.receiver_s:
-            parts.append(f"fixes {d.receiver_s * 1e3:.0f} ms old ({d.receiver_source})")
+        if d.receiver_s or learned:
+            fixes = f"fixes {d.receiver_s * 1e3:.0f} ms old ({d.receiver_source}"
+            if learned:
+                fixes += f"; learned {(d.receiver_s + learned.receiver_lag_correction_s) * 1e3:.0f} ms"
+            parts.append(fixes + ")")
         return ", ".join(parts)
 
     def gnss_state(self) -> str:

@@ -6,6 +6,7 @@ simulated live vehicle (``mavatt sim --out``)."""
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import re
 
@@ -383,10 +384,11 @@ def test_sim_flight_through_serve_aided_tracks_the_truth_better_than_no_gnss() -
 # --------------------------------------------------------------------------- a played log, as replay
 def test_a_played_tlog_with_a_receiver_runs_as_replay_decides(tmp_path) -> None:
     """A tlog as --fc: auto → aided because the log has a 3-D fix, the model's declination, and the
-    same estimate as replay, sample for sample."""
-    log, csv = tmp_path / "flight.tlog", tmp_path / "flight.csv"
+    same estimate as replay, sample for sample; the status line gives the receiver lag it
+    learned, replay's."""
+    log, csv, js = tmp_path / "flight.tlog", tmp_path / "flight.csv", tmp_path / "flight.json"
     assert cli.main(["sim", "-o", str(log), *FLIGHT]) == 0
-    assert cli.main(["replay", str(log), "-o", str(csv), "--no-progress"]) == 0
+    assert cli.main(["replay", str(log), "-o", str(csv), "--no-progress", "--summary-json", str(js)]) == 0
     rows = np.loadtxt(csv, delimiter=",", skiprows=1)
 
     async def main():
@@ -402,6 +404,8 @@ def test_a_played_tlog_with_a_receiver_runs_as_replay_decides(tmp_path) -> None:
     service, aq = run(main(), timeout=90)
     v = service.vehicles[1]
     assert v.params.mode == "aided" and v.declination_now()[1] == WMM_AT_FIX
+    correction_ms = json.loads(js.read_text())["gnss"]["learned_noise"]["receiver_lag_correction_ms"]
+    assert f"fixes 120 ms old (GPS1_DELAY_MS 120 ms; learned {120.0 + correction_ms:.0f} ms)" in v.delays_state()
     q = np.array([[m.q1, m.q2, m.q3, m.q4] for m in aq])
     t_ms = np.array([m.time_boot_ms for m in aq])
     assert np.array_equal(t_ms, rows[:, 0].astype(np.int64) // 1000)
