@@ -11,8 +11,8 @@ about 95 % of the errors within 2σ; the issue's bar is 90–98 % per axis. The 
 how much: the factor that would put 95 % of the errors within 2σ (the 95th percentile of
 |error|/σ, halved), 1 for an honest σ, 0.25 for one four times too wide. Beside it, the
 filter's own check that needs no truth (the summary's ``consistency`` line): the mean ν²/S of
-its GNSS velocity innovations, 1 when its noise model fits the log; and the gyro bias walk the
-filter learned (the summary's ``learned`` line). Both are also given for the
+its GNSS velocity innovations, 1 when its noise model fits the log; and the gyro bias walk and
+the receiver lag the filter learned (the summary's ``learned`` line). They are also given for the
 PX4 logs with a receiver and no truth (a real CubeOrange, PX4's SITL): what a tuning does on
 a real vehicle shows there first — above 1, the filter is surer than its innovations allow.
 
@@ -45,6 +45,12 @@ NO_TRUTH = (("PX4 CubeOrange hover .ulg", flights.DATA / "px4" / "px4_cubeorange
             ("PX4 SITL .ulg", flights.DATA / "px4" / "px4_sitl_events.ulg"))
 
 
+def learned_lag_ms(summary: dict) -> float:
+    """The receiver lag the replay learned (ms): the one it assumed, corrected."""
+    assumed = (summary.get("delays") or {}).get("receiver_ms") or 0.0
+    return round(assumed + summary["gnss"]["learned_noise"]["receiver_lag_correction_ms"], 1)
+
+
 def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
     """Causal and smoothed, per axis: the share of |error| ≤ 2σ, the σ scale, the error RMS and
     the median σ (deg), and the samples."""
@@ -56,7 +62,7 @@ def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
     i_est, i_ref = i_est[keep], i_ref[keep]
     gnss = res.summary["gnss"]
     out = {"velocity_nis": gnss["velocity_nis"]["mean"],
-           "walk": gnss["learned_noise"]["gyro_bias_walk_rad_s_sqrt_s"]}
+           "walk": gnss["learned_noise"]["gyro_bias_walk_rad_s_sqrt_s"], "lag": learned_lag_ms(res.summary)}
     for name, q, sigma in (("causal", res.q_nb, res.sigma_rad), ("smoothed", res.smoothed_q_nb,
                                                                   res.smoothed_sigma_rad)):
         err = np.abs(uncertainty.euler_errors(q[i_est], np.asarray(ref.q_nb)[i_ref]))
@@ -91,10 +97,11 @@ def main() -> int:
     print("Aided estimate, airborne: share of errors within 2σ (goal 90–98 %), error RMS / median σ (deg);\n"
           "causal, and smoothed (non-causal, replay --smooth).\n")
     print("| flight | estimate | samples | " + " | ".join(f"{a} within 2σ" for a in AXES) + " | σ scale r / p / y | "
-          + " | ".join(f"{a} RMS / σ" for a in AXES) + " | velocity ν²/S | learned walk rad/s/√s |")
-    print("|---|---|---|" + "---|" * 9)
+          + " | ".join(f"{a} RMS / σ" for a in AXES) + " | velocity ν²/S | learned walk rad/s/√s | "
+          "learned receiver lag ms |")
+    print("|---|---|---|" + "---|" * 10)
     for label, both in rows:
-        checks = both.pop("velocity_nis"), both.pop("walk")
+        checks = both.pop("velocity_nis"), both.pop("walk"), both.pop("lag")
         for name, r in both.items():
             cells = [f"{100 * v:.1f} %" for v in r["inside"]] + [" / ".join(f"{v:.2f}" for v in r["scale"])]
             cells += [f"{e:.2f} / {s:.2f}" for e, s in zip(r["rms_deg"], r["sigma_deg"], strict=True)]
@@ -102,15 +109,16 @@ def main() -> int:
             print(f"| {label} | {name} | {r['samples']} | " + " | ".join(cells) + " |")
     untrue = [(name, path) for name, path in NO_TRUTH if path.exists()]
     if untrue:
-        print("\nNo truth, the filter's own check only (causal):\n\n| flight | velocity ν²/S | learned walk rad/s/√s |"
-              "\n|---|---|---|")
+        print("\nNo truth, the filter's own check only (causal):\n\n| flight | velocity ν²/S | learned walk rad/s/√s | "
+              "learned receiver lag ms |\n|---|---|---|---|")
         for name, path in untrue:
-            gnss = flights.replay_run(path, "aided").summary["gnss"]
+            summary = flights.replay_run(path, "aided").summary
+            gnss = summary["gnss"]
             if gnss:
                 print(f"| {name} | {gnss['velocity_nis']['mean']} | "
-                      f"{gnss['learned_noise']['gyro_bias_walk_rad_s_sqrt_s']} |")
+                      f"{gnss['learned_noise']['gyro_bias_walk_rad_s_sqrt_s']} | {learned_lag_ms(summary)} |")
             else:
-                print(f"| {name} | no receiver | |")
+                print(f"| {name} | no receiver | | |")
     return 0
 
 
