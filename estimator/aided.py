@@ -170,7 +170,8 @@ class AidedParams:
         vehicle's acceleration then, so δ follows the innovations' regression on the nominal
         acceleration (the velocity's slope over ± ``gnss_lag_slope_s`` in the state history): a
         Gauss–Newton step per fix on the likelihood, δ ← δ − Σ(ν_i·a_i/s_i) / I, the
-        information I = Σ a_i²/s_i fading over ``process_noise_window_s`` beside a prior
+        information I = Σ a_i²/s_i fading over ``process_noise_window_s`` (gated fixes add
+        none, but their intervals count) beside a prior
         1/``gnss_lag_sigma_s``² that does not (0: δ is not learned), each step at most
         ``LAG_STEP_MAX_S``, |δ| at most ``gnss_lag_max_s``. The step leaves out what the
         filter's earlier corrections took from ν (their sensitivity to δ): they shorten the
@@ -573,6 +574,9 @@ class AidedFilter:
         self.aided = False
         self.diag.aided = False
         self.v = np.zeros(3)
+        for _, pos, vel in self.history:  # frozen all along, as far as a restarting fix can look back
+            pos[:] = self.pos
+            vel[:] = 0.0
         self.xi[:, VEL] = 0.0
         for blk in (VEL, POS):
             for C in (self.P, *self.M):
@@ -769,10 +773,11 @@ class AidedFilter:
         dt_s = learn_step_s(self.last_learn_usec[receiver], t_fix)
         self.last_learn_usec[receiver] = t_fix
         self._learn_noise(receiver, dt_s, y_vel, r_cfg, vel_rows, vel_ok)
-        if vel_ok and p.gnss_lag_sigma_s > 0.0:
+        if p.gnss_lag_sigma_s > 0.0:  # a gated fix teaches nothing, but its interval counts
             self.receiver_lag[receiver], self.lag_info[receiver] = learned_lag(
-                float(self.receiver_lag[receiver]), float(self.lag_info[receiver]), y_vel, s_vel,
-                self._acceleration_at(t_then), dt_s / p.process_noise_window_s, p)
+                float(self.receiver_lag[receiver]), float(self.lag_info[receiver]),
+                y_vel if vel_ok else np.full(3, np.nan), s_vel,
+                self._acceleration_at(t_then) if vel_ok else np.zeros(3), dt_s / p.process_noise_window_s, p)
         self.diag.pos_innovation_m = y_pos
         self.diag.vel_innovation_m_s = np.where(np.isfinite(y_vel), y_vel, 0.0)
         if pos_ok:

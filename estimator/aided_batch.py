@@ -550,10 +550,11 @@ def _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, 
     dt_learn = _learn_step_s(sc[_S_LEARN_T + rcv], t_fix)
     sc[_S_LEARN_T + rcv] = t_fix
     _learn_noise(sc, prm, rcv, dt_learn, y_vel, r_cfg, vel_ok)
-    if vel_ok and prm[P_LAG_SIGMA] > 0.0:
-        a_then = np.empty(3)
-        _acceleration_at(hist, hs, t_then, prm, a_then)
-        _learn_lag(sc, prm, rcv, y_vel, s_vel, a_then, dt_learn / prm[P_SCALE_WINDOW])
+    if prm[P_LAG_SIGMA] > 0.0:  # a gated fix teaches nothing, but its interval counts
+        a_then = np.zeros(3)
+        if vel_ok:
+            _acceleration_at(hist, hs, t_then, prm, a_then)
+        _learn_lag(sc, prm, rcv, y_vel, s_vel, a_then, dt_learn / prm[P_SCALE_WINDOW], vel_ok)
     rec[0] = V_USED
     for i in range(3):
         rec[1 + i] = y_pos[i]
@@ -634,13 +635,14 @@ def _learn_noise(sc, prm, rcv, dt_s, y_vel, r_cfg, vel_ok):  # pragma: no cover 
 
 
 @numba.njit(cache=True, nogil=True)
-def _learn_lag(sc, prm, rcv, nu, s, accel, alpha):  # pragma: no cover - compiled
-    """The receiver's lag correction after one more fix (aided.learned_lag)."""
+def _learn_lag(sc, prm, rcv, nu, s, accel, alpha, used):  # pragma: no cover - compiled
+    """The receiver's lag correction after one more fix (aided.learned_lag); ``used``: its
+    velocity passed the gate (else it only fades the information)."""
     prior = prm[P_LAG_SIGMA] ** -2
     gate2 = prm[P_GATE] ** 2
     score, fix_info = 0.0, 0.0
     for i in range(3):
-        if math.isfinite(nu[i]) and math.isfinite(accel[i]) and s[i] > 0.0:
+        if used and math.isfinite(nu[i]) and math.isfinite(accel[i]) and s[i] > 0.0:
             nis = min(nu[i] * nu[i] / s[i], gate2)
             score -= math.copysign(math.sqrt(nis), nu[i]) * accel[i] / math.sqrt(s[i])
             fix_info += accel[i] * accel[i] / s[i]
@@ -845,6 +847,11 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, M, xi, sc, counts, hi
             sc[_S_AIDED] = 0.0
             rn[RN_CUT] = 1.0
             nom[4] = nom[5] = nom[6] = 0.0
+            for m in range(hs[1]):  # frozen all along, as far as a restarting fix can look back
+                r = (hs[0] + m) % size
+                for i in range(3):
+                    hist[r, 1 + i] = nom[7 + i]
+                    hist[r, 4 + i] = 0.0
             for C in (P, M[0], M[1]):
                 _decouple(C, 3)
                 _decouple(C, 6)

@@ -631,14 +631,15 @@ class Vehicle:
         once aided mode has started, the receiver's lag it has learned since."""
         d = self.delays
         learned = self.estimator.gnss_learned_noise if self.estimator is not None else None
-        if not (d.gyro_s or d.receiver_s or learned):
+        if not (d.gyro_s or d.receiver_s or learned is not None):
             return "no sensor delay"
         parts = [f"IMU {d.gyro_s * 1e3:.1f} ms late ({d.source})"] if d.gyro_s else []
-        if d.receiver_s or learned:
-            fixes = f"fixes {d.receiver_s * 1e3:.0f} ms old ({d.receiver_source}"
-            if learned:
-                fixes += f"; learned {(d.receiver_s + learned.receiver_lag_correction_s) * 1e3:.0f} ms"
-            parts.append(fixes + ")")
+        if learned is not None:
+            lag_ms = (d.receiver_s + learned.receiver_lag_correction_s) * 1e3
+            parts.append(f"fixes {d.receiver_s * 1e3:.0f} ms old ({d.receiver_source}; learned {lag_ms:.0f} ms)"
+                         if d.receiver_s else f"fixes {lag_ms:.0f} ms old (learned)")
+        elif d.receiver_s:
+            parts.append(f"fixes {d.receiver_s * 1e3:.0f} ms old ({d.receiver_source})")
         return ", ".join(parts)
 
     def gnss_state(self) -> str:

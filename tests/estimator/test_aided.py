@@ -568,6 +568,21 @@ def test_an_outage_goes_unaided_and_aiding_restarts() -> None:
     assert inclination_heading_rms_deg(f, res.q_nb)[0] < inclination_heading_rms_deg(f, fused.q_nb)[0]
 
 
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+def test_a_restart_just_after_the_timeout_takes_the_fix_velocity(engine: str) -> None:
+    """An outage just over the 2.5 s timeout: the first fix after it was measured before the
+    filter went unaided, so the state it is compared with comes from the history before the
+    velocity was frozen. That history must read as frozen too (zero velocity), else the restart
+    keeps a near-zero velocity while the vehicle flies and the next fixes are gated (it did:
+    12 gated, inclination 0.30° against 0.18°)."""
+    f = flight()
+    t = (f.fixes.t_arrival_usec - f.fixes.t_arrival_usec[0]) * 1e-6
+    est, res = run(f, params(f), f.fixes.take(~((t > 30.0) & (t < 32.5))), engine=engine)
+    _, whole = run(f, params(f))
+    assert est.gnss_counts.gnss_restarts == 2 and est.gnss_counts.fixes_rejected == 0
+    assert inclination_heading_rms_deg(f, res.q_nb)[0] < 1.1 * inclination_heading_rms_deg(f, whole.q_nb)[0]
+
+
 def test_the_status_says_when_the_receiver_aids_and_what_the_magnetometer_check_found() -> None:
     f = flight()
     t_fix = (f.fixes.t_arrival_usec - f.fixes.t_arrival_usec[0]) * 1e-6

@@ -198,11 +198,15 @@ def test_a_misstated_receiver_lag_is_learned_and_reported(sim_log, run_mavatt, t
     correction = s["gnss"]["learned_noise"]["receiver_lag_correction_ms"]
     assert s["delays"]["receiver_ms"] == 70.0 and 25.0 < correction < 60.0
     assert f"receiver lag {70.0 + correction:.1f} ms (70 assumed)" in r.out
-    table = tmp_path / "fleet.csv"  # a fleet's replay takes the flag too
-    r = run_mavatt("replay", log, log, "--gnss-delay-ms", "70", "--summary-table", table, "--no-progress")
+    table, fleet = tmp_path / "fleet.csv", tmp_path / "fleet.json"  # a fleet's replay takes the flags too
+    r = run_mavatt("replay", log, log, "--gnss-delay-ms", "70", "--imu-delay-ms", "11.25", "--summary-table", table,
+                   "--summary-json", fleet, "--no-progress")
     assert r.rc == 0, r.err
     with open(table, newline="") as f:
         assert [float(row["gnss_receiver_lag_ms"]) for row in csv.DictReader(f)] == [round(70.0 + correction, 1)] * 2
+    for row in json.loads(fleet.read_text())["logs"]:
+        d = row["summary"]["delays"]
+        assert (d["receiver_source"], d["source"], d["gyro_ms"]) == ("--gnss-delay-ms", "--imu-delay-ms", 11.25)
 
 
 def test_after_a_reboot_the_next_run_takes_its_own_fixes(sim_log, run_mavatt, tmp_path: Path) -> None:
