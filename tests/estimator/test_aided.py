@@ -393,8 +393,9 @@ def test_the_filter_learns_how_fast_the_gyro_bias_wanders(engine: str) -> None:
 def test_the_learners_stay_in_their_bounds(where, a, innovations, dt_s, var, steps) -> None:
     """Whatever the innovations (infinite and NaN ones, variances down to 10⁻⁶ m²/s²), however far
     apart the fixes, from anywhere in the bounds: λ and μ stay within [min, 1] and finite, their
-    information finite and positive definite; R̂ finite, at least its floor and at most gate²
-    times where it was."""
+    information finite and positive semi-definite (up to rounding: a term 10¹⁶ times the prior
+    swamps it in float64) with at least the prior on its diagonal; R̂ finite, at least its floor
+    and at most gate² times where it was."""
     p = aided.AidedParams()
     low = np.log([p.imu_noise_scale_min, p.gyro_bias_walk_scale_min])
     theta = low * np.array(where)
@@ -406,7 +407,9 @@ def test_the_learners_stay_in_their_bounds(where, a, innovations, dt_s, var, ste
         score, fix_info = score + g, fix_info + i
     theta, info = aided.learned_scales(theta, info, score, fix_info, dt_s / p.process_noise_window_s, p)
     assert np.all(np.isfinite(theta)) and np.all(low <= theta) and np.all(theta <= 0.0)
-    assert np.all(np.isfinite(info)) and np.linalg.eigvalsh(info).min() > 0.0
+    eig = np.linalg.eigvalsh(info)
+    assert np.all(np.isfinite(info)) and eig.min() >= -1e-12 * eig.max()
+    assert np.all(np.diag(info) >= aided.PRIOR_INFO * (1.0 - 1e-12))
     floor = p.gnss_vel_sigma_floor_m_s**2
     r = aided.learned_velocity_noise(var, steps, 0.09, floor, dt_s / p.gnss_vel_noise_window_s, p)
     assert math.isfinite(r) and r >= floor
