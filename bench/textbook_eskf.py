@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import bridge  # noqa: F401  (before any kernel is defined: where they are cached, bridge.kernel_cache)
 from estimator import quaternion as quat
 from estimator.aided import earth_field_at
 from estimator.gnss import GnssFixes, to_local_ned

@@ -14,13 +14,19 @@ Four wings, each a subpackage, and a few modules beside them:
 
 Beside them: :mod:`bridge.cli` (the ``mavatt`` command) and :mod:`bridge.calib_cmd` (``mavatt
 calib``); and what several wings share, which imports no wing: :mod:`bridge.errors`,
-:mod:`bridge.compile_notice` (saying so when the kernels compile), :mod:`bridge.calibfile`
-(calibration files) and :mod:`bridge.declination` (where the declination comes from).
+:mod:`bridge.compile_notice` (saying so when the kernels compile), :mod:`bridge.kernel_cache`
+(where they are cached: importing this package sets it, before any kernel is defined),
+:mod:`bridge.calibfile` (calibration files) and :mod:`bridge.declination` (where the
+declination comes from).
 
-Layers, lowest first, each importing only from those below it: ``errors`` and
-``compile_notice``; ``logs``, ``calibfile`` and ``declination``, independent of one another;
+Layers, lowest first, each importing only from those below it: ``errors``, ``compile_notice``
+and ``kernel_cache``; ``logs``, ``calibfile`` and ``declination``, independent of one another;
 ``live``; ``replay``, ``sim`` and ``calib_cmd``, independent of one another, and ``replay``
 reaching into neither ``live`` nor ``sim``; ``cli``. :mod:`estimator` and :mod:`calib` import
 nothing of bridge, and no package has an import circle. pyproject.toml's
 ``[tool.importlinter]`` states this as contracts, which the test suite checks.
 """
+
+from bridge import kernel_cache as _kernel_cache
+
+_kernel_cache.configure()

@@ -1,9 +1,9 @@
 """Saying so when the compiled kernels compile.
 
-mavatt's loops are numba kernels cached on disk (``cache=True``: ``__pycache__`` beside the
-sources, or numba's cache directory). On a machine's first run they compile — about 10–20 s
-for a replay, during which nothing else would show — and every later run loads them in well
-under a second. :func:`compile_notice` reports the first compilation as it begins and, at the
+mavatt's loops are numba kernels cached on disk (``cache=True``, in the directory
+:mod:`bridge.kernel_cache` chooses). On a machine's first run, and after a source changed,
+they compile — about 10–20 s for a replay, during which nothing else would show — and every
+later run loads them in well under a second. :func:`compile_notice` reports the first compilation as it begins and, at the
 end, how long compiling took; runs that only load cached kernels say nothing.
 """
 

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+import bridge  # noqa: F401  (before any kernel is defined: where they are cached, bridge.kernel_cache)
+
 REPO = Path(__file__).resolve().parents[1]
 
 
