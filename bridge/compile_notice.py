@@ -3,8 +3,9 @@
 mavatt's loops are numba kernels cached on disk (``cache=True``, in the directory
 :mod:`bridge.kernel_cache` chooses). On a machine's first run, and after a source changed,
 they compile — about 10–20 s for a replay, during which nothing else would show — and every
-later run loads them in well under a second. :func:`compile_notice` reports the first compilation as it begins and, at the
-end, how long compiling took; runs that only load cached kernels say nothing.
+later run loads them in well under a second. :func:`compile_notice` reports the first
+compilation as it begins and, at the end, how long compiling took; runs that only load cached
+kernels say nothing.
 """
 
 from __future__ import annotations

@@ -171,14 +171,15 @@ class AidedParams:
         acceleration (the velocity's slope over ± ``gnss_lag_slope_s`` in the state history): a
         Gauss–Newton step per fix on the likelihood, δ ← δ − Σ(ν_i·a_i/s_i) / I, the
         information I = Σ a_i²/s_i fading over ``process_noise_window_s`` (gated fixes add
-        none, but their intervals count) beside a prior
-        1/``gnss_lag_sigma_s``² that does not (0: δ is not learned), each step at most
-        ``LAG_STEP_MAX_S``, |δ| at most ``gnss_lag_max_s``. The step leaves out what the
-        filter's earlier corrections took from ν (their sensitivity to δ): they shorten the
-        step, not where it ends, since at the right lag the innovations no longer correlate
-        with an acceleration the filter knew before the fix. A hover teaches nothing (a = 0);
-        the prior holds δ there. ArduPilot's SITL: GPS1_DELAY_MS 0, so 120 ms is assumed, while
-        its fixes match the truth 83 ms before their stamps (bench/receiver_lag.py).
+        none, but their intervals count) beside a prior 1/``gnss_lag_sigma_s``² that does not
+        fade (0: δ is not learned); each step at most ``LAG_STEP_MAX_S``, |δ| at most
+        ``gnss_lag_max_s``. The step leaves out what the filter's earlier corrections took
+        from ν (their sensitivity to δ): that shortens the steps, not where they end, since at
+        the right lag the innovations no longer correlate with an acceleration the filter knew
+        before the fix. A hover teaches nothing (a = 0), and the prior keeps δ from wandering
+        there: it damps the steps (it does not pull δ back to 0). ArduPilot's SITL: its log
+        says GPS1_DELAY_MS 0, so 120 ms is assumed, while its fixes match the truth 83 ms
+        before their stamps (bench/receiver_lag.py).
     heading_blind_s, heading_accel_m_s2: the heading is flagged unobservable while no heading
         update has come for ``heading_blind_s`` and the receiver does not aid with a horizontal
         acceleration (the last epoch's mean specific force, horizontal part) of at least
