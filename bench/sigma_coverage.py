@@ -37,18 +37,12 @@ sys.path.insert(0, str(ROOT))
 
 import flights  # noqa: E402
 
-from bridge.replay import compare  # noqa: E402
+from bridge.replay import compare, pipeline  # noqa: E402
 from estimator import uncertainty  # noqa: E402
 
 AXES = ("roll", "pitch", "yaw")
 NO_TRUTH = (("PX4 CubeOrange hover .ulg", flights.DATA / "px4" / "px4_cubeorange_takeoff_hover.ulg"),
             ("PX4 SITL .ulg", flights.DATA / "px4" / "px4_sitl_events.ulg"))
-
-
-def learned_lag_ms(summary: dict) -> float:
-    """The receiver lag the replay learned (ms): the one it assumed, corrected."""
-    assumed = (summary.get("delays") or {}).get("receiver_ms") or 0.0
-    return round(assumed + summary["gnss"]["learned_noise"]["receiver_lag_correction_ms"], 1)
 
 
 def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
@@ -62,7 +56,8 @@ def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
     i_est, i_ref = i_est[keep], i_ref[keep]
     gnss = res.summary["gnss"]
     out = {"velocity_nis": gnss["velocity_nis"]["mean"],
-           "walk": gnss["learned_noise"]["gyro_bias_walk_rad_s_sqrt_s"], "lag": learned_lag_ms(res.summary)}
+           "walk": gnss["learned_noise"]["gyro_bias_walk_rad_s_sqrt_s"],
+           "lag": pipeline.learned_receiver_lag_ms(res.summary)}
     for name, q, sigma in (("causal", res.q_nb, res.sigma_rad), ("smoothed", res.smoothed_q_nb,
                                                                   res.smoothed_sigma_rad)):
         err = np.abs(uncertainty.euler_errors(q[i_est], np.asarray(ref.q_nb)[i_ref]))
@@ -116,7 +111,8 @@ def main() -> int:
             gnss = summary["gnss"]
             if gnss:
                 print(f"| {name} | {gnss['velocity_nis']['mean']} | "
-                      f"{gnss['learned_noise']['gyro_bias_walk_rad_s_sqrt_s']} | {learned_lag_ms(summary)} |")
+                      f"{gnss['learned_noise']['gyro_bias_walk_rad_s_sqrt_s']} | "
+                      f"{pipeline.learned_receiver_lag_ms(summary)} |")
             else:
                 print(f"| {name} | no receiver | | |")
     return 0

@@ -291,9 +291,7 @@ def flat_row(row: dict) -> dict:
     flat["gnss_imu_noise_scale"] = learned.get("imu_noise_scale")
     flat["gnss_gyro_bias_walk"] = learned.get("gyro_bias_walk_rad_s_sqrt_s")
     flat["gnss_vel_sigma_m_s"] = learned.get("vel_sigma_m_s")
-    lag = learned.get("receiver_lag_correction_ms")
-    flat["gnss_receiver_lag_ms"] = (None if lag is None else
-                                    round(((s.get("delays") or {}).get("receiver_ms") or 0.0) + lag, 1))
+    flat["gnss_receiver_lag_ms"] = pipeline.learned_receiver_lag_ms(s)
     smoothed = (s.get("smoothed") or {}).get("compare", {})
     for ref in ("vehicle", "truth"):
         for axis in ("roll", "pitch", "yaw", "total"):

@@ -156,14 +156,13 @@ def format_summary(s: dict) -> str:
         if learned:
             def ms(v):
                 return "—" if v is None else f"{v} m/s"
-            assumed = (d or {}).get("receiver_ms") or 0.0
-            correction = learned.get("receiver_lag_correction_ms")
-            lag = "—" if correction is None else f"{assumed + correction:.1f} ms"
+            lag = pipeline.learned_receiver_lag_ms(s)
+            lag_text = "—" if lag is None else f"{lag:.1f} ms"
             lines.append(f"  learned    IMU white noise ×{learned['imu_noise_scale']} of the defaults' variance; "
                          f"gyro bias walk {learned['gyro_bias_walk_rad_s_sqrt_s']} rad/s/√s; "
                          f"receiver velocity 1σ {ms(learned['vel_sigma_m_s'])} horizontal, "
-                         f"{ms(learned['vel_d_sigma_m_s'])} vertical; receiver lag {lag} ({assumed:g} assumed) "
-                         "(last run)")
+                         f"{ms(learned['vel_d_sigma_m_s'])} vertical; receiver lag {lag_text} "
+                         f"({pipeline.assumed_receiver_lag_ms(s):g} assumed) (last run)")
     for k, run in enumerate(s["runs"]):
         label = f"  run {k + 1}    " if len(s["runs"]) > 1 else "  alignment  "
         if not run["aligned"]:

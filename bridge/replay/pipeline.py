@@ -184,6 +184,18 @@ def _delays(d: SensorDelays, mode: str) -> dict:
     return out
 
 
+def assumed_receiver_lag_ms(summary: dict) -> float:
+    """The receiver lag a replay assumed (ms; the summary's ``delays``, 0 without one)."""
+    return (summary.get("delays") or {}).get("receiver_ms") or 0.0
+
+
+def learned_receiver_lag_ms(summary: dict) -> float | None:
+    """The receiver lag aided mode ended with (ms): the one assumed plus the correction learned
+    (``gnss.learned_noise``); None where nothing was learned."""
+    correction = ((summary.get("gnss") or {}).get("learned_noise") or {}).get("receiver_lag_correction_ms")
+    return None if correction is None else round(assumed_receiver_lag_ms(summary) + correction, 1)
+
+
 def replay_file(path: str, args: argparse.Namespace, cal: Calibration | None, progress=None,
                 **chunking: int | None) -> Collected:
     """Replay one log into memory (a :class:`~bridge.replay.chunks.Collector`): every
