@@ -89,7 +89,12 @@ class AidedParams:
     gyro_bias_walk_rad_s_sqrt_s, accel_bias_walk_m_s2_sqrt_s: random walk of the biases.
     cov_epoch_s: longest interval between covariance predictions.
     tilt_sigma_init_deg, yaw_sigma_init_deg: 1σ of the alignment's attitude (yaw without a
-        magnetometer: ``yaw_sigma_no_heading_deg``).
+        magnetometer: ``yaw_sigma_no_heading_deg``). A start at rest (the fused filter it starts
+        from at rest, ``Start.at_rest``) knows its tilt better: there the tilt is the
+        accelerometer's, so its error is the horizontal accelerometer bias over g, δθ_x =
+        (R_nb·b_a)_y/g, δθ_y = −(R_nb·b_a)_x/g, and P starts with that tilt variance and its
+        correlation with the bias state (``accel_bias_sigma_m_s2``), plus
+        ``tilt_sigma_rest_deg`` of the filter's own (its noise and vibration on the ground).
     gyro_bias_sigma_rest_deg_s / _init_deg_s: 1σ of the start-up bias from a rest window / a prior.
     accel_bias_sigma_m_s2: 1σ of the accelerometer bias at the start; ``accel_bias_clip_m_s2``
         and ``gyro_bias_clip_deg_s`` bound the estimates.
@@ -192,6 +197,7 @@ class AidedParams:
     accel_bias_walk_m_s2_sqrt_s: float = 1e-3
     cov_epoch_s: float = 0.02
     tilt_sigma_init_deg: float = 2.0
+    tilt_sigma_rest_deg: float = 0.1
     yaw_sigma_init_deg: float = 10.0
     yaw_sigma_no_heading_deg: float = 180.0
     gyro_bias_sigma_rest_deg_s: float = 0.05
@@ -380,6 +386,10 @@ class GnssEvents:
                           records[:, 0].astype(np.int64), records[:, 1:4].copy(), records[:, 4:7].copy(),
                           records[:, 7:10].copy())
 
+    def select(self, rows: NDArray[np.bool_]) -> GnssEvents:
+        """The events of the fixes where ``rows`` is True."""
+        return GnssEvents(*(getattr(self, f.name)[rows] for f in fields(GnssEvents)))
+
     @staticmethod
     def concatenate(parts: list[GnssEvents]) -> GnssEvents:
         if not parts:
@@ -453,6 +463,7 @@ class Start:
     declination_rad: float
     declination_known: bool  # False: take it from the World Magnetic Model at the first fix
     bias_cov: NDArray[np.float64] | None = None  # (3, 3) (rad/s)² of the bias, when known (else from the params)
+    at_rest: bool = False  # the vehicle is at rest: the tilt is the accelerometer's (AidedParams.tilt_sigma_init_deg)
 
 
 class AidedFilter:
@@ -480,10 +491,17 @@ class AidedFilter:
         yaw_sigma = (p.yaw_sigma_init_deg if s.has_heading else p.yaw_sigma_no_heading_deg) * DEG
         bias_sigma = (p.gyro_bias_sigma_rest_deg_s if s.bias_from_rest else p.gyro_bias_sigma_init_deg_s) * DEG
         P = np.zeros((N_STATES, N_STATES))
-        P[0, 0] = P[1, 1] = (p.tilt_sigma_init_deg * DEG) ** 2
+        P[0, 0] = P[1, 1] = ((p.tilt_sigma_rest_deg if s.at_rest else p.tilt_sigma_init_deg) * DEG) ** 2
         P[2, 2] = yaw_sigma**2
         P[BG, BG] = np.eye(3) * bias_sigma**2 if s.bias_cov is None else s.bias_cov
         P[BA, BA] = np.eye(3) * p.accel_bias_sigma_m_s2**2
+        if s.at_rest:  # the tilt error is the horizontal accelerometer bias over g: δθ_xy = A·δb_a
+            R = quat.to_dcm(self.q)
+            A = np.vstack([R[1], -R[0]]) / self.g_n[2]
+            tilt = A @ P[BA, BA] @ A.T
+            P[0:2, 0:2] += 0.5 * (tilt + tilt.T)
+            P[0:2, BA] = A @ P[BA, BA]
+            P[BA, 0:2] = P[0:2, BA].T
         P[BM, BM] = np.eye(3) * p.mag_offset_sigma**2
         self.P = P
         # the learned process noise scales θ = (ln λ, ln μ), the information on them, and the

@@ -639,6 +639,8 @@ class _AidedPhase2:
         self._aided: aided.AidedFilter | aided_batch.AidedState | None = None
         self._pending: list[GnssFixes] = []  # fixes received while fused, from the first usable one on
         self._no_fix_while_fused = 0
+        self._alignment_at_rest = summary.bias_from_rest and not summary.ended_by_motion
+        self._t_first: int | None = None  # the stamp of phase 2's first sample
         # The last run_into's extra outputs: velocity, accelerometer bias (M, 3; NaN while fused), the
         # status (M,; aided.status, 0 while fused), the attitude covariance (M, 6; aided.ATTITUDE_COV,
         # NaN while fused), fix events.
@@ -697,6 +699,8 @@ class _AidedPhase2:
         self.status = st = np.zeros(n, np.int8)  # aided.status; 0 while the fused filter runs
         self.attitude_cov = cov = np.full((n, 6), np.nan)
         events = []
+        if self._t_first is None and n:
+            self._t_first = int(t[0])
         if self._aided is None:
             cut = self._handover_row(t)
             k = min(cut + 1, n)
@@ -740,8 +744,14 @@ class _AidedPhase2:
         f = self._fusion
         bias_cov = np.array(f.p if self._compiled else f.bias_p, dtype=np.float64)
         heading_known = bool(f.scal[2]) if self._compiled else f.heading_known
+        # At rest: the fused filter's rest detector says so, or it has seen rest on every sample
+        # since an alignment at rest, too few yet to say so itself.
+        rest_s = f.scal[1] if self._compiled else f.rest_time
+        elapsed_s = (t_usec - self._t_first) * 1e-6
+        at_rest = rest_s >= min(p.fusion.rest_min_s, elapsed_s) and (elapsed_s >= p.fusion.rest_min_s
+                                                                       or self._alignment_at_rest)
         start = aided.Start(q_nb.copy(), bias_rad_s.copy(), heading_known, self._bias_from_rest, self._mag_norm_dip,
-                            self._declination, self._declination_known, bias_cov)
+                            self._declination, self._declination_known, bias_cov, bool(at_rest))
         if self._compiled:
             self._aided = aided_batch.AidedState(p.aided, p.use_mag, p.gravity_m_s2, p.decimal_year, start, t_usec)
             if self._record:

@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bridge.sim import simulation as simu
-from estimator import aided, aided_batch, latency
+from estimator import aided, aided_batch, alignment, latency
 from estimator import quaternion as quat
 from estimator.attitude import AttitudeEstimator, EstimatorParams
 from estimator.gnss import GnssFixes
@@ -217,6 +217,37 @@ def test_structured_covariance_prediction_is_phi_p_phi_t(seed: int, is_aided: bo
     np.testing.assert_allclose(W, F @ P @ F.T, rtol=1e-12, atol=1e-12)
 
 
+@settings(max_examples=100, deadline=None)
+@given(st.floats(-1.2, 1.2), st.floats(-1.2, 1.2), st.floats(-math.pi, math.pi),
+       st.lists(st.floats(-0.3, 0.3), min_size=3, max_size=3))
+def test_a_start_at_rest_knows_its_tilt_error_is_the_accelerometer_bias(roll, pitch, yaw, bias) -> None:
+    """At rest the tilt comes from the specific force, so an accelerometer bias b tilts it by
+    δθ_xy = A·b (R_true = (I + [δθ]×)·R_est): the tilt an accelerometer-only alignment finds
+    from −R_bn·g_n + b, against the truth, is A·b to first order (the rest within 2|A·b|²), A the rows the start's
+    covariance is built with; and P starts as Cov([δθ; δb]) of δθ_xy = A·δb plus the rest's own
+    tilt noise: positive definite over attitude and bias, the cross-covariance A·Σ_b."""
+    p = aided.AidedParams()
+    g = 9.80665
+    q_true = quat.from_euler(roll, pitch, yaw)
+    f_b = quat.rotate(quat.conjugate(q_true), [0.0, 0.0, -g]) + np.array(bias)
+    r_est, p_est = alignment.roll_pitch_from_accel(f_b)
+    q_est = quat.from_euler(float(r_est), float(p_est), yaw)
+    dtheta = quat.log(quat.multiply(q_true, quat.conjugate(q_est)))
+    R = quat.to_dcm(q_est)
+    A = np.vstack([R[1], -R[0]]) / g
+    first_order = A @ bias  # what is left is of second order in the tilt error
+    np.testing.assert_allclose(dtheta[:2], first_order, rtol=0, atol=2.0 * first_order @ first_order + 1e-12)
+    ref = aided.AidedFilter(p)
+    ref.start(aided.Start(q_est, np.zeros(3), True, True, None, 0.0, True, at_rest=True), 0)
+    sb = p.accel_bias_sigma_m_s2**2
+    np.testing.assert_allclose(ref.P[0:2, aided.BA], A * sb, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(ref.P[0:2, 0:2], A @ A.T * sb + np.eye(2) * (p.tilt_sigma_rest_deg * aided.DEG) ** 2,
+                               rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(ref.P, ref.P.T)
+    tilt_and_bias = np.r_[0:3, 12:15]
+    assert np.linalg.eigvalsh(ref.P[np.ix_(tilt_and_bias, tilt_and_bias)]).min() > 0.0
+
+
 def test_covariance_stays_symmetric_and_positive() -> None:
     f = flight()
     est, _ = run(f, params(f))
@@ -250,7 +281,8 @@ def test_the_filter_learns_a_receiver_noisier_than_it_reports(engine: str) -> No
     reports 0.07: the learned R̂ finds the 1 m/s, and with it the mean ν²/S is about 1, as for
     χ²(1) terms, and hardly a fix is gated. Reported truthfully, the same. Learning off (the
     window so long that R̂ never leaves the configured 0.15 m/s floor), the overconfident filter
-    gates most of the lying receiver's fixes."""
+    gates most of the lying receiver's fixes. The mean is taken once R̂ has had two windows to
+    learn: before, the lying receiver's fixes score 3–4 (R̂ still near its floor)."""
     f = flight()
     receiver = simu.GnssReceiverParams(horiz_vel_std_m_s=1.0, vert_vel_std_m_s=1.0)
     truthful = simu.measure_gnss(f.motion, receiver, seed=5).fixes
@@ -258,11 +290,12 @@ def test_the_filter_learns_a_receiver_noisier_than_it_reports(engine: str) -> No
     for fixes, window_s in ((truthful, 5.0), (lying, 5.0), (lying, 1e9)):
         p = params(f, aided=aided.AidedParams(gnss_vel_noise_window_s=window_s))
         est, res = run(f, p, fixes, engine=engine)
-        total, n = aided.velocity_nis(res.gnss_events)
         gated = est.gnss_counts.fixes_rejected / len(fixes)
         if window_s > 1e6:
             assert gated > 0.3
             continue
+        ev = res.gnss_events
+        total, n = aided.velocity_nis(ev.select(ev.t_usec >= ev.t_usec[0] + 2 * window_s * 1e6))
         assert n > 1000 and gated < 0.03
         assert 0.8 < total / n < 1.25
         learned = est.gnss_learned_noise

@@ -138,8 +138,11 @@ def test_sigma_columns_mcap_field_and_summary_agree(sim_log, run_mavatt, tmp_pat
     known = np.isfinite(sigma).all(axis=1)
     first = int(np.argmax(known))
     assert first > 0 and known[first:].all() and not known[:first].any()  # NaN until aiding starts, then always
-    start = AidedParams().tilt_sigma_init_deg  # the aided filter's start; then the fixes shrink it
-    assert sigma[first, :2] == pytest.approx([start, start], rel=0.01) and (sigma[-1, :2] < start / 4).all()
+    # the aided filter starts at rest (the simulated vehicle sits through its alignment): its tilt
+    # is the accelerometer's, off by the bias over g, and its own; then the fixes shrink it
+    p = AidedParams()
+    start = math.hypot(math.degrees(p.accel_bias_sigma_m_s2 / 9.80665), p.tilt_sigma_rest_deg)
+    assert sigma[first, :2] == pytest.approx([start, start], rel=0.01) and (sigma[-1, :2] < start / 3).all()
     assert (sigma[known] > 0.0).all()
     diag = [doc for _, doc, _ in read_mcap(mcap)["/diagnostics"]]
     assert len(diag) == len(rows)
@@ -202,9 +205,14 @@ def test_a_misstated_receiver_lag_is_learned_and_reported(sim_log, run_mavatt, t
     r = run_mavatt("replay", log, log, "--gnss-delay-ms", "70", "--imu-delay-ms", "11.25", "--summary-table", table,
                    "--summary-json", fleet, "--no-progress")
     assert r.rc == 0, r.err
+    logs = json.loads(fleet.read_text())["logs"]
+    # 11.25 ms is a little off the 20 Hz filter's own delay, so the fleet learns a hair apart
+    fleet_corrections = [row["summary"]["gnss"]["learned_noise"]["receiver_lag_correction_ms"] for row in logs]
+    assert fleet_corrections == pytest.approx([correction] * 2, abs=1.0)
     with open(table, newline="") as f:
-        assert [float(row["gnss_receiver_lag_ms"]) for row in csv.DictReader(f)] == [round(70.0 + correction, 1)] * 2
-    for row in json.loads(fleet.read_text())["logs"]:
+        assert [float(row["gnss_receiver_lag_ms"]) for row in csv.DictReader(f)] == [round(70.0 + c, 1)
+                                                                                     for c in fleet_corrections]
+    for row in logs:
         d = row["summary"]["delays"]
         assert (d["receiver_source"], d["source"], d["gyro_ms"]) == ("--gnss-delay-ms", "--imu-delay-ms", 11.25)
 
