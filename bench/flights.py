@@ -21,9 +21,11 @@ from the same alignment instant: with each fix applied when it arrived (causal, 
 and, as its best case, at its own sample time (non-causal: no live filter can).
 
 ``--aided NAME=VALUE`` (repeatable; here and in bench/sigma_coverage.py): the aided filter with
-that :class:`estimator.aided.AidedParams` field in place of its default, a tuning what-if.
+that :class:`estimator.aided.AidedParams` field in place of its default, a tuning what-if;
+``--imu-delay-ms``, ``--gnss-delay-ms``: the replay's flags of those names on every log.
 
 Usage:  python bench/flights.py [--seeds 3] [--bias-deg-s 1.5] [--modes aided,fused] [--aided NAME=VALUE ...]
+        [--imu-delay-ms MS] [--gnss-delay-ms MS]
 """
 
 from __future__ import annotations
@@ -86,11 +88,14 @@ def vqf_9d(t_usec, gyro, accel, mag, declination_rad: float) -> np.ndarray:
     return quat.multiply(quat.exp(np.array([0.0, 0.0, declination_rad])), q)
 
 
+REPLAY_FLAGS: list[str] = []  # the delay what-ifs (:func:`apply_tuning`), passed to every replay
+
+
 def replay_run(path: Path, mode: str):
     """The replay in ``mode``; aided mode with --smooth (its causal outputs are the same)."""
     parser = argparse.ArgumentParser()
     replay.add_arguments(parser)
-    flags = [str(path), "--mode", mode, "--no-progress"] + (["--smooth"] if mode == "aided" else [])
+    flags = [str(path), "--mode", mode, "--no-progress"] + (["--smooth"] if mode == "aided" else []) + REPLAY_FLAGS
     return pipeline.replay_file(str(path), parser.parse_args(flags), None)
 
 
@@ -205,16 +210,24 @@ def aided_params(pairs: list[str]) -> aided.AidedParams:
 def add_tuning_argument(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--aided", action="append", default=[], metavar="NAME=VALUE",
                     help="an AidedParams field in place of its default (repeatable): a tuning what-if")
+    for flag in ("--imu-delay-ms", "--gnss-delay-ms"):
+        ap.add_argument(flag, type=float, metavar="MS",
+                        help=f"replay {flag} on every log, the simulated ones too: a what-if")
 
 
-def apply_tuning(pairs: list[str]) -> None:
-    """Every replay of this process with the aided filter tuned by ``pairs`` (see :func:`aided_params`):
-    the pipeline's EstimatorParams replaced, for this benchmark process only, by one that brings the
-    tuning (the replay itself stays a user's)."""
+def apply_tuning(args: argparse.Namespace) -> None:
+    """Every replay of this process with the aided filter tuned by ``args.aided`` (see
+    :func:`aided_params`): the pipeline's EstimatorParams replaced, for this benchmark process only,
+    by one that brings the tuning (the replay itself stays a user's); and with the delays given."""
+    pairs = args.aided
     if pairs:
         tuning = aided_params(pairs)
         pipeline.EstimatorParams = functools.partial(attitude.EstimatorParams, aided=tuning)
-        print("aided filter tuned: " + ", ".join(pairs) + " (the defaults otherwise)\n")
+    for name in ("imu_delay_ms", "gnss_delay_ms"):
+        if (value := getattr(args, name)) is not None:
+            REPLAY_FLAGS.extend(["--" + name.replace("_", "-"), f"{value:g}"])
+    if pairs or REPLAY_FLAGS:
+        print("what-if: " + " ".join(pairs + REPLAY_FLAGS) + " (the defaults otherwise)\n")
 
 
 def main() -> int:
@@ -224,7 +237,7 @@ def main() -> int:
     ap.add_argument("--modes", default="aided,fused", help="mavatt modes to score (comma-separated)")
     add_tuning_argument(ap)
     args = ap.parse_args()
-    apply_tuning(args.aided)
+    apply_tuning(args)
     modes = args.modes.split(",")
     rows = []
     for label, path in REAL_LOGS:

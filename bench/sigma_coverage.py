@@ -19,8 +19,15 @@ a real vehicle shows there first — above 1, the filter is surer than its innov
 With ``--aided NAME=VALUE`` (repeatable) the aided filter runs with that
 :class:`estimator.aided.AidedParams` field in place of its default — a what-if for tuning
 experiments, e.g. ``--aided accel_noise_m_s2_sqrt_hz=0.005``; everything else as a user's replay.
+``--imu-delay-ms`` and ``--gnss-delay-ms`` pass the replay's flags of those names to every log.
+
+A second table asks how much of each error is timing rather than attitude: the time offset that
+best explains the errors as the estimate running ahead of the truth (their least-squares
+regression on the truth's Euler-angle rates), and the share within 2σ and RMS with that part
+taken off. It is a diagnosis of the comparison, not a correction: the figures above stand.
 
 Usage:  python bench/sigma_coverage.py [--seeds 3] [--walk 5e-5] [--aided NAME=VALUE ...]
+        [--imu-delay-ms MS] [--gnss-delay-ms MS]
 """
 
 from __future__ import annotations
@@ -38,6 +45,7 @@ sys.path.insert(0, str(ROOT))
 import flights  # noqa: E402
 
 from bridge.replay import compare, pipeline  # noqa: E402
+from estimator import quaternion as quat  # noqa: E402
 from estimator import uncertainty  # noqa: E402
 
 AXES = ("roll", "pitch", "yaw")
@@ -45,12 +53,27 @@ NO_TRUTH = (("PX4 CubeOrange hover .ulg", flights.DATA / "px4" / "px4_cubeorange
             ("PX4 SITL .ulg", flights.DATA / "px4" / "px4_sitl_events.ulg"))
 
 
+def time_offset(err: np.ndarray, rate: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The time offset τ (s) per axis that best explains the errors (N, 3) as the estimate being
+    τ ahead of the truth, err ≈ τ·rate + c (least squares, c a constant offset), ``rate`` the
+    truth's Euler-angle rates (N, 3); and the errors with τ·rate taken off."""
+    tau = np.empty(3)
+    for k in range(3):
+        design = np.column_stack([rate[:, k], np.ones(len(rate))])
+        tau[k] = np.linalg.lstsq(design, err[:, k], rcond=None)[0][0]
+    return tau, err - tau * rate
+
+
 def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
     """Causal and smoothed, per axis: the share of |error| ≤ 2σ, the σ scale, the error RMS and
-    the median σ (deg), and the samples."""
+    the median σ (deg), and the samples; the time offset that best explains the errors
+    (:func:`time_offset`, ms) and the share within 2σ and RMS without it."""
     res = flights.replay_run(path, "aided")  # with --smooth
     ref = res.truth
-    i_est, i_ref = compare.pair_by_time(res.t_usec, np.asarray(ref.t_usec), 3000)
+    t_ref = np.asarray(ref.t_usec)
+    euler_ref = np.unwrap(np.stack(quat.to_euler(np.asarray(ref.q_nb))), axis=1)
+    rate_ref = np.gradient(euler_ref, t_ref * 1e-6, axis=1).T
+    i_est, i_ref = compare.pair_by_time(res.t_usec, t_ref, 3000)
     keep = (res.aligned[i_est] & np.all(np.isfinite(res.sigma_rad[i_est]), axis=1)
             & flights.airborne_mask(path, res.t_usec[i_est], res.sysid, everything_airborne))
     i_est, i_ref = i_est[keep], i_ref[keep]
@@ -60,11 +83,15 @@ def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
            "lag": pipeline.learned_receiver_lag_ms(res.summary)}
     for name, q, sigma in (("causal", res.q_nb, res.sigma_rad), ("smoothed", res.smoothed_q_nb,
                                                                   res.smoothed_sigma_rad)):
-        err = np.abs(uncertainty.euler_errors(q[i_est], np.asarray(ref.q_nb)[i_ref]))
+        signed = uncertainty.euler_errors(q[i_est], np.asarray(ref.q_nb)[i_ref])
+        err = np.abs(signed)
         sig = sigma[i_est]
+        tau, untimed = time_offset(signed, rate_ref[i_ref])
         out[name] = {"inside": np.mean(err <= 2.0 * sig, axis=0), "scale": np.quantile(err / sig, 0.95, axis=0) / 2,
                      "rms_deg": np.degrees(np.sqrt(np.mean(err**2, axis=0))),
-                     "sigma_deg": np.degrees(np.median(sig, axis=0)), "samples": int(keep.sum())}
+                     "sigma_deg": np.degrees(np.median(sig, axis=0)), "samples": int(keep.sum()),
+                     "offset_ms": tau * 1e3, "inside_untimed": np.mean(np.abs(untimed) <= 2.0 * sig, axis=0),
+                     "rms_untimed_deg": np.degrees(np.sqrt(np.mean(untimed**2, axis=0)))}
     return out
 
 
@@ -76,7 +103,7 @@ def main() -> int:
                     help="the wandering simulated gyro's bias walk, rad/s/√s (default: about ArduPilot SITL's)")
     flights.add_tuning_argument(ap)
     args = ap.parse_args()
-    flights.apply_tuning(args.aided)
+    flights.apply_tuning(args)
     rows = []
     for label, path in flights.REAL_LOGS:
         if path.exists() and "SITL" in label:
@@ -102,6 +129,18 @@ def main() -> int:
             cells += [f"{e:.2f} / {s:.2f}" for e, s in zip(r["rms_deg"], r["sigma_deg"], strict=True)]
             cells += [f"{v}" if name == "causal" else "" for v in checks]
             print(f"| {label} | {name} | {r['samples']} | " + " | ".join(cells) + " |")
+    print("\nHow much of it is timing: the time offset τ that best explains the errors as the estimate\n"
+          "running τ ahead of the truth (least squares on the truth's Euler-angle rates, with a constant\n"
+          "offset), and the errors with τ·rate taken off. A simulated flight's IMU and truth share one\n"
+          "clock (τ ≈ 0); a SITL log stamps its IMU data and its truth as the autopilot sends or logs them.\n")
+    print("| flight | estimate | τ r / p / y ms | " + " | ".join(f"{a} within 2σ, RMS without τ" for a in AXES) + " |")
+    print("|---|---|---|" + "---|" * 3)
+    for label, both in rows:
+        for name, r in both.items():
+            cells = [" / ".join(f"{v:.1f}" for v in r["offset_ms"])]
+            pairs = zip(r["inside_untimed"], r["rms_untimed_deg"], strict=True)
+            cells += [f"{100 * v:.1f} %, {e:.3f}" for v, e in pairs]
+            print(f"| {label} | {name} | " + " | ".join(cells) + " |")
     untrue = [(name, path) for name, path in NO_TRUTH if path.exists()]
     if untrue:
         print("\nNo truth, the filter's own check only (causal):\n\n| flight | velocity ν²/S | learned walk rad/s/√s | "
