@@ -21,10 +21,13 @@ With ``--aided NAME=VALUE`` (repeatable) the aided filter runs with that
 experiments, e.g. ``--aided accel_noise_m_s2_sqrt_hz=0.005``; everything else as a user's replay.
 ``--imu-delay-ms`` and ``--gnss-delay-ms`` pass the replay's flags of those names to every log.
 
-A second table asks how much of each error is timing rather than attitude: the time offset that
-best explains the errors as the estimate running ahead of the truth (their least-squares
-regression on the truth's Euler-angle rates), and the share within 2σ and RMS with that part
-taken off. It is a diagnosis of the comparison, not a correction: the figures above stand.
+A second table says what those shares rest on: the RMS of error/σ (1 for an honest σ); how many
+independent values the errors hold (an error that wanders for a minute is a few values, not
+thousands of samples, and 100 % of five within 2σ proves little); and how much of each error is
+timing rather than attitude: the time offset that best explains the errors as the estimate
+running ahead of the truth (their least-squares regression on the truth's Euler-angle rates),
+and the share within 2σ and RMS with that part taken off. It is a diagnosis of the comparison,
+not a correction: the figures above stand.
 
 Usage:  python bench/sigma_coverage.py [--seeds 3] [--walk 5e-5] [--aided NAME=VALUE ...]
         [--imu-delay-ms MS] [--gnss-delay-ms MS]
@@ -64,6 +67,22 @@ def time_offset(err: np.ndarray, rate: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return tau, err - tau * rate
 
 
+def independent_errors(z: np.ndarray) -> float:
+    """How many independent values a series (N,) of errors holds: N over its integrated
+    autocorrelation time in samples, 1 + 2·Σρ_k summed until ρ first drops below 0 (Sokal's
+    window, roughly). An error that wanders for a minute is a few values, not thousands."""
+    x = z - z.mean()
+    n = x.size
+    spectrum = np.fft.rfft(x, 2 * n)
+    acf = np.fft.irfft(spectrum * np.conj(spectrum))[:n]
+    if acf[0] <= 0.0:
+        return float(n)
+    acf = acf / acf[0]
+    below = np.flatnonzero(acf < 0.0)
+    cut = int(below[0]) if below.size else n
+    return float(n / max(1.0, 1.0 + 2.0 * acf[1:cut].sum()))
+
+
 def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
     """Causal and smoothed, per axis: the share of |error| ≤ 2σ, the σ scale, the error RMS and
     the median σ (deg), and the samples; the time offset that best explains the errors
@@ -90,6 +109,8 @@ def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
         out[name] = {"inside": np.mean(err <= 2.0 * sig, axis=0), "scale": np.quantile(err / sig, 0.95, axis=0) / 2,
                      "rms_deg": np.degrees(np.sqrt(np.mean(err**2, axis=0))),
                      "sigma_deg": np.degrees(np.median(sig, axis=0)), "samples": int(keep.sum()),
+                     "z_rms": np.sqrt(np.mean((signed / sig) ** 2, axis=0)),
+                     "independent": [independent_errors(signed[:, k] / sig[:, k]) for k in range(3)],
                      "offset_ms": tau * 1e3, "inside_untimed": np.mean(np.abs(untimed) <= 2.0 * sig, axis=0),
                      "rms_untimed_deg": np.degrees(np.sqrt(np.mean(untimed**2, axis=0)))}
     return out
@@ -129,15 +150,19 @@ def main() -> int:
             cells += [f"{e:.2f} / {s:.2f}" for e, s in zip(r["rms_deg"], r["sigma_deg"], strict=True)]
             cells += [f"{v}" if name == "causal" else "" for v in checks]
             print(f"| {label} | {name} | {r['samples']} | " + " | ".join(cells) + " |")
-    print("\nHow much of it is timing: the time offset τ that best explains the errors as the estimate\n"
-          "running τ ahead of the truth (least squares on the truth's Euler-angle rates, with a constant\n"
-          "offset), and the errors with τ·rate taken off. A simulated flight's IMU and truth share one\n"
-          "clock (τ ≈ 0); a SITL log stamps its IMU data and its truth as the autopilot sends or logs them.\n")
-    print("| flight | estimate | τ r / p / y ms | " + " | ".join(f"{a} within 2σ, RMS without τ" for a in AXES) + " |")
-    print("|---|---|---|" + "---|" * 3)
+    print("\nWhat the shares rest on. RMS of error/σ: 1 for an honest σ. Independent errors: how many\n"
+          "independent values the errors hold (their integrated autocorrelation time): 100 % within 2σ\n"
+          "says little of 5, much of 50. And how much is timing: the time offset τ that best explains the\n"
+          "errors as the estimate running τ ahead of the truth (least squares on the truth's Euler-angle\n"
+          "rates, with a constant offset), and the errors with τ·rate taken off. A simulated flight's IMU\n"
+          "and truth share one clock (τ ≈ 0 on roll and pitch).\n")
+    print("| flight | estimate | RMS error/σ r / p / y | independent errors r / p / y | τ r / p / y ms | "
+          + " | ".join(f"{a} within 2σ, RMS without τ" for a in AXES) + " |")
+    print("|---|---|---|---|---|" + "---|" * 3)
     for label, both in rows:
         for name, r in both.items():
-            cells = [" / ".join(f"{v:.1f}" for v in r["offset_ms"])]
+            cells = [" / ".join(f"{v:.2f}" for v in r["z_rms"]), " / ".join(f"{v:.0f}" for v in r["independent"]),
+                     " / ".join(f"{v:.1f}" for v in r["offset_ms"])]
             pairs = zip(r["inside_untimed"], r["rms_untimed_deg"], strict=True)
             cells += [f"{100 * v:.1f} %, {e:.3f}" for v, e in pairs]
             print(f"| {label} | {name} | " + " | ".join(cells) + " |")
