@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bridge.sim import simulation as simu
-from estimator import aided, aided_batch, alignment, latency
+from estimator import aided, aided_batch, alignment, latency, uncertainty
 from estimator import quaternion as quat
 from estimator.attitude import AttitudeEstimator, EstimatorParams
 from estimator.gnss import GnssFixes
@@ -246,6 +246,23 @@ def test_a_start_at_rest_knows_its_tilt_error_is_the_accelerometer_bias(roll, pi
     np.testing.assert_array_equal(ref.P, ref.P.T)
     tilt_and_bias = np.r_[0:3, 12:15]
     assert np.linalg.eigvalsh(ref.P[np.ix_(tilt_and_bias, tilt_and_bias)]).min() > 0.0
+
+
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+def test_the_start_takes_the_accelerometer_tilt_only_at_rest(engine: str) -> None:
+    """The flight hovers still for its first 10 s: its first fix comes then, and the aided filter
+    starts with the tilt σ of the accelerometer's bias over g and its own 0.1°. With the fixes
+    from 25 s on, it starts in the manoeuvres, where the specific force is no measure of the tilt:
+    the 2° of any other start."""
+    f = flight()
+    p = aided.AidedParams()
+    at_rest = math.hypot(math.degrees(p.accel_bias_sigma_m_s2 / 9.80665), p.tilt_sigma_rest_deg)
+    late = f.fixes.t_usec >= f.meas.t_usec[0] + 25_000_000
+    for fixes, start_deg in ((f.fixes, at_rest), (f.fixes.take(late), p.tilt_sigma_init_deg)):
+        _, res = run(f, params(f), fixes, engine=engine)
+        first = int(np.argmax(np.isfinite(res.attitude_cov[:, 0])))
+        sigma = np.degrees(uncertainty.euler_sigma(res.q_nb[first], res.attitude_cov[first]))[0]
+        assert sigma[:2] == pytest.approx([start_deg, start_deg], rel=0.02)
 
 
 def test_covariance_stays_symmetric_and_positive() -> None:
