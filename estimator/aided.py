@@ -172,17 +172,21 @@ class AidedParams:
         (``--gnss-delay-ms``; bridge.logs.delays) and a log often gets wrong — is learned as a
         correction δ per receiver: each fix is compared with the state at its stamp less δ. A
         fix that is e older than that reads its velocity innovation as ν ≈ −a·e, a the
-        vehicle's acceleration then, so δ follows the innovations' regression on the nominal
-        acceleration (the velocity's slope over ± ``gnss_lag_slope_s`` in the state history): a
-        Gauss–Newton step per fix on the likelihood, δ ← δ − Σ(ν_i·a_i/s_i) / I, the
-        information I = Σ a_i²/s_i fading over ``process_noise_window_s`` (gated fixes add
-        none, but their intervals count) beside a prior 1/``gnss_lag_sigma_s``² that does not
-        fade (0: δ is not learned); each step at most ``LAG_STEP_MAX_S``, |δ| at most
-        ``gnss_lag_max_s``. The step leaves out what the filter's earlier corrections took
-        from ν (their sensitivity to δ): that shortens the steps, not where they end, since at
-        the right lag the innovations no longer correlate with an acceleration the filter knew
-        before the fix. A hover teaches nothing (a = 0), and the prior keeps δ from wandering
-        there: it damps the steps (it does not pull δ back to 0). ArduPilot's SITL: its log
+        vehicle's acceleration then (the velocity's slope over ± ``gnss_lag_slope_s`` in the
+        state history); but the filter's earlier corrections took some of that error into the
+        state already (into the tilt and the accelerometer bias, through every fix and heading
+        update since), so the innovation moves with δ by ∂ν/∂δ = a − hᵀξ_δ, ξ_δ = ∂x̂/∂δ the
+        estimate's sensitivity to the lag, carried with the state as the noise scales' ξ_j are
+        (moved by Φ, and by each update: ξ_δ ← ξ_δ + k·∂ν/∂δ, a position innovation's direct
+        term the velocity). δ takes a Gauss–Newton step per fix on the likelihood,
+        δ ← δ − Σ(ν_i·d_i/s_i) / I with d_i = ∂ν_i/∂δ, the information I = Σ d_i²/s_i fading
+        over ``process_noise_window_s`` (gated fixes add none, but their intervals count)
+        beside a prior 1/``gnss_lag_sigma_s``² that does not fade (0: δ is not learned); each
+        step at most ``LAG_STEP_MAX_S``, |δ| at most ``gnss_lag_max_s``. Without ξ_δ the steps
+        would end where the innovations stop correlating with the acceleration, not at the
+        likelihood's peak: ArduPilot's SITL onboard log then settles at 102 ms where the peak,
+        and its simulator's true velocity, say 83 (with ξ_δ: 84). The prior damps the steps (it
+        does not pull δ back to 0). ArduPilot's SITL: its log
         says GPS1_DELAY_MS 0, so 120 ms is assumed, while its fixes match the truth 83 ms
         before their stamps (bench/receiver_lag.py).
     heading_blind_s, heading_accel_m_s2: the heading is flagged unobservable while no heading
@@ -509,7 +513,7 @@ class AidedFilter:
         self.log_scales = np.zeros(N_SCALES)
         self.scale_info = np.eye(N_SCALES) * PRIOR_INFO
         self.M = np.zeros((N_SCALES, N_STATES, N_STATES))
-        self.xi = np.zeros((N_SCALES, N_STATES))
+        self.xi = np.zeros((N_SCALES + 2, N_STATES))  # and, rows N_SCALES + r, by receiver r's lag correction δ
         self.t_usec = t_usec
         self.aided = False
         self.origin: tuple[float, float, float] | None = None
@@ -640,19 +644,21 @@ class AidedFilter:
         for j in range(N_SCALES):
             Mj = F @ self.M[j] @ F.T + np.diag(dQ[j])
             self.M[j] = 0.5 * (Mj + Mj.T)
-            self.xi[j] = F @ self.xi[j]
+        self.xi = self.xi @ F.T
         self.epoch_dt = 0.0
         self.epoch_dv = np.zeros(3)
 
     # ------------------------------------------------------------------ measurement updates
-    def _update(self, rows: list[tuple[int | NDArray[np.float64], float, float]],
-                scored: int = 0) -> tuple[NDArray[np.float64], float, float]:
+    def _update(self, rows: list[tuple[int | NDArray[np.float64], float, float]], scored: int = 0,
+                lag: tuple[int, list[float]] | None = None) -> tuple[NDArray[np.float64], float, float]:
         """Scalar measurements y_i = h_i·δx + v_i, var(v_i) = r_i, one after another (Joseph
         form); each innovation is taken against the error state the earlier ones estimated, and
         the error state is folded into the nominal state once at the end. ``h_i`` is a row
-        (N_STATES,) or the index of the one state it measures. Returns the error state folded
-        in, and the first ``scored`` rows' summed score (N_SCALES,) and information
-        (N_SCALES, N_SCALES) on the process noise scales (:func:`scale_scores`)."""
+        (N_STATES,) or the index of the one state it measures. ``lag``: the receiver whose fix
+        the rows are, and how each row's innovation moves with its lag directly (ξ_δ's update).
+        Returns the error state folded in, and the first ``scored`` rows' summed score
+        (N_SCALES,) and information (N_SCALES, N_SCALES) on the process noise scales
+        (:func:`scale_scores`)."""
         dx = np.zeros(N_STATES)
         eye = np.eye(N_STATES)
         score, info = np.zeros(N_SCALES), np.zeros((N_SCALES, N_SCALES))
@@ -666,11 +672,14 @@ class AidedFilter:
             mh = self.M @ h  # (N_SCALES, N_STATES)
             hmh = mh @ h
             d_nu = -(self.xi @ h)
+            if lag is not None:
+                d_nu[N_SCALES + lag[0]] += lag[1][m]
             if m < scored:
-                g, i = scale_scores(nu, s, hmh, d_nu, self.params)
+                g, i = scale_scores(nu, s, hmh, d_nu[:N_SCALES], self.params)
                 score, info = score + g, info + i
             dx = dx + k * nu
-            self.xi = self.xi + (mh - np.outer(hmh, k)) / s * nu + np.outer(d_nu, k)
+            self.xi[:N_SCALES] += (mh - np.outer(hmh, k)) / s * nu
+            self.xi = self.xi + np.outer(d_nu, k)
             a = eye - np.outer(k, h)
             self.P = a @ self.P @ a.T + r * np.outer(k, k)
             self.M = a @ self.M @ a.T
@@ -796,7 +805,8 @@ class AidedFilter:
             self.receiver_lag[receiver], self.lag_info[receiver] = learned_lag(
                 float(self.receiver_lag[receiver]), float(self.lag_info[receiver]),
                 y_vel if vel_ok else np.full(3, np.nan), s_vel,
-                self._acceleration_at(t_then) if vel_ok else np.zeros(3), dt_s / p.process_noise_window_s, p)
+                self._acceleration_at(t_then) - self.xi[N_SCALES + receiver, VEL] if vel_ok else np.zeros(3),
+                dt_s / p.process_noise_window_s, p)
         self.diag.pos_innovation_m = y_pos
         self.diag.vel_innovation_m_s = np.where(np.isfinite(y_vel), y_vel, 0.0)
         if pos_ok:
@@ -815,12 +825,14 @@ class AidedFilter:
             record[0] = FixVerdict.PARTIAL if (pos_ok or vel_ok) else FixVerdict.GATED
             if not vel_ok and not pos_ok:
                 return record
-        rows = []
+        rows, direct = [], []
         if vel_ok:
             rows += [(3 + i, float(y_vel[i]), float(r_vel[i])) for i in vel_rows]
+            direct += [float(a) for a in self._acceleration_at(t_then)[vel_rows]]
         if pos_ok:
             rows += [(6 + i, float(y_pos[i]), float(r_pos[i])) for i in range(3)]
-        dx, score, info = self._update(rows, len(vel_rows) if vel_ok else 0)
+            direct += [float(v) for v in vel_then]
+        dx, score, info = self._update(rows, len(vel_rows) if vel_ok else 0, (receiver, direct))
         if vel_ok:
             self.vel_residual[receiver] = y_vel - dx[VEL]
             dt_s = learn_step_s(self.last_scale_usec, t_fix)
@@ -1018,16 +1030,16 @@ def lag_prior_info(p: AidedParams) -> float:
     return p.gnss_lag_sigma_s**-2 if p.gnss_lag_sigma_s > 0.0 else 0.0
 
 
-def learned_lag(lag_s: float, info: float, nu: ArrayLike, s: ArrayLike, accel: ArrayLike, alpha: float,
+def learned_lag(lag_s: float, info: float, nu: ArrayLike, s: ArrayLike, d_nu: ArrayLike, alpha: float,
                 p: AidedParams) -> tuple[float, float]:
     """A receiver's lag correction δ (s) and the information on it after one more fix (see
     ``AidedParams.gnss_lag_sigma_s``): ``nu`` its velocity innovations (NaN: not measured), ``s``
-    their variances, ``accel`` the nominal acceleration at the fix's time, ``alpha`` its Δt over
-    the window. Each ν²/s at most the gate's square; a fix whose terms are not finite teaches
-    nothing."""
+    their variances, ``d_nu`` how they move with the lag, ∂ν/∂δ (the nominal acceleration at
+    the fix's time less what the state took of it, hᵀξ_δ), ``alpha`` its Δt over the window.
+    Each ν²/s at most the gate's square; a fix whose terms are not finite teaches nothing."""
     prior = lag_prior_info(p)
     score = fix_info = 0.0
-    for n_i, s_i, a_i in zip(np.asarray(nu, float), np.asarray(s, float), np.asarray(accel, float), strict=True):
+    for n_i, s_i, a_i in zip(np.asarray(nu, float), np.asarray(s, float), np.asarray(d_nu, float), strict=True):
         if math.isfinite(n_i) and math.isfinite(a_i) and s_i > 0.0:
             nis = min(n_i * n_i / s_i, p.gnss_gate_sigmas**2)
             score -= math.copysign(math.sqrt(nis), n_i) * a_i / math.sqrt(s_i)

@@ -13,9 +13,9 @@ the same numbers), and the algebra written for the structure of the problem:
 
 State: ``nom`` (19,) = q_nb (4), v_n (3), p_n (3), b_g (3), b_a (3), b_m (3); ``P`` (18, 18); the
 derivatives of P and of the estimate by the learned process noise scales, ``M`` (K, 18, 18) and
-``xi`` (K, 18) (K = ``aided.N_SCALES``); ``sc`` (the scalars, layout ``_S_*``); ``counts``
-(``aided.AidedCounts`` in field order); the state history for late fixes, a ring of ``HISTORY``
-rows (time, p_n, v_n).
+``xi`` (K + 2, 18) (K = ``aided.N_SCALES``; its last two rows by each receiver's lag); ``sc`` (the
+scalars, layout ``_S_*``); ``counts`` (``aided.AidedCounts`` in field order); the state history
+for late fixes, a ring of ``HISTORY`` rows (time, p_n, v_n).
 
 Tests hold it to the reference to 1e-9 in every quaternion component, however it is fed.
 """
@@ -174,8 +174,14 @@ def phi_left(M, R, dv, T, aided):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def _learning(prm):  # pragma: no cover - compiled
-    """Whether any process noise scale is learned (else M and ξ stay zero and are not moved)."""
+    """Whether any process noise scale is learned (else M and ξ_0..K−1 stay zero and are not moved)."""
     return prm[P_IMU_SCALE_MIN] < 1.0 or prm[P_WALK_SCALE_MIN] < 1.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _learning_lag(prm):  # pragma: no cover - compiled
+    """Whether the receivers' lags are learned (else ξ_K, ξ_K+1 stay zero and are not moved)."""
+    return prm[P_LAG_SIGMA] > 0.0
 
 
 @numba.njit(cache=True, nogil=True)
@@ -220,6 +226,9 @@ def _predict(nom, P, M, xi, sc, prm, R, work, ep, rn):  # pragma: no cover - com
             M[0, i, i] += qg
             M[0, 3 + i, 3 + i] += qv
             M[1, 9 + i, 9 + i] += qbg
+    if _learning_lag(prm):  # ξ_δ moves with the state
+        for jj in range(K, K + 2):
+            phi_left(xi[jj].reshape((N, 1)), R, dv, T, aided)
     for i in range(3):
         P[i, i] += qg
         P[3 + i, 3 + i] += qv
@@ -231,11 +240,14 @@ def _predict(nom, P, M, xi, sc, prm, R, work, ep, rn):  # pragma: no cover - com
 
 
 @numba.njit(cache=True, nogil=True)
-def _scalar(P, M, xi, dx, h, idx, y, r, ph, k, ep, up, rn, prm, acc, scored):  # pragma: no cover - compiled
+def _scalar(P, M, xi, dx, h, idx, y, r, ph, k, ep, up, rn, prm, acc, scored, rcv=-1,
+            direct=0.0):  # pragma: no cover - compiled
     """One scalar measurement of the sequence (aided.AidedFilter._update): h a row (18,), or the
     state ``idx`` ≥ 0 alone. Updates the error state dx, P (expanded Joseph form) and the
     derivatives M, ξ in place; ``scored``: adds its score and information on the process noise
-    scales to ``acc`` (aided.scale_scores); recorded for the smoother when ``ep`` has rows."""
+    scales to ``acc`` (aided.scale_scores); ``rcv`` (−1: none) the receiver whose fix this is,
+    ``direct`` how its innovation moves with that receiver's lag (ξ_K+rcv); recorded for the
+    smoother when ``ep`` has rows."""
     n = N
     if idx >= 0:
         for i in range(n):
@@ -267,6 +279,16 @@ def _scalar(P, M, xi, dx, h, idx, y, r, ph, k, ep, up, rn, prm, acc, scored):  #
             P[j, i] = v
     if _learning(prm):
         _sensitivities(M, xi, h, idx, innovation, s, k, prm, acc, scored)
+    if _learning_lag(prm):
+        for jj in range(K, K + 2):
+            d_nu = direct if jj == K + rcv else 0.0
+            if idx >= 0:
+                d_nu -= xi[jj, idx]
+            else:
+                for i in range(n):
+                    d_nu -= h[i] * xi[jj, i]
+            for i in range(n):
+                xi[jj, i] += k[i] * d_nu
 
 
 @numba.njit(cache=True, nogil=True)
@@ -331,7 +353,7 @@ def _inject(nom, xi, dx, prm, hist, hs, ep, rn):  # pragma: no cover - compiled
         nom[16 + i] = min(max(nom[16 + i] + dx[15 + i], -clip_m), clip_m)
         for first, clip in ((9, clip_g), (12, clip_a), (15, clip_m)):
             if abs(nom[first + 1 + i]) >= clip:
-                for jj in range(K):
+                for jj in range(xi.shape[0]):
                     xi[jj, first + i] = 0.0
     _shift_history(hist, hs, dx[6], dx[7], dx[8], dx[3], dx[4], dx[5])
 
@@ -408,7 +430,7 @@ def _clear(P, M, xi, first):  # pragma: no cover - compiled
             for jj in range(K):
                 M[jj, i, c] = 0.0
                 M[jj, c, i] = 0.0
-        for jj in range(K):
+        for jj in range(xi.shape[0]):
             xi[jj, i] = 0.0
 
 
@@ -550,11 +572,13 @@ def _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, 
     dt_learn = _learn_step_s(sc[_S_LEARN_T + rcv], t_fix)
     sc[_S_LEARN_T + rcv] = t_fix
     _learn_noise(sc, prm, rcv, dt_learn, y_vel, r_cfg, vel_ok)
-    if prm[P_LAG_SIGMA] > 0.0:  # a gated fix teaches nothing, but its interval counts
-        a_then = np.zeros(3)
-        if vel_ok:
-            _acceleration_at(hist, hs, t_then, prm, a_then)
-        _learn_lag(sc, prm, rcv, y_vel, s_vel, a_then, dt_learn / prm[P_SCALE_WINDOW], vel_ok)
+    a_then = np.zeros(3)  # the velocity innovations' direct sensitivity to the lag
+    if _learning_lag(prm):  # a gated fix teaches nothing, but its interval counts
+        _acceleration_at(hist, hs, t_then, prm, a_then)
+        d_nu = np.empty(3)
+        for i in range(3):
+            d_nu[i] = a_then[i] - xi[K + rcv, 3 + i]
+        _learn_lag(sc, prm, rcv, y_vel, s_vel, d_nu, dt_learn / prm[P_SCALE_WINDOW], vel_ok)
     rec[0] = V_USED
     for i in range(3):
         rec[1 + i] = y_pos[i]
@@ -586,10 +610,12 @@ def _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, 
     if vel_ok:
         for i in range(3):
             if math.isfinite(y_vel[i]):
-                _scalar(P, M, xi, dx, h, 3 + i, y_vel[i], r_vel[i], ph, kk, ep, up, rn, prm, acc, True)
+                _scalar(P, M, xi, dx, h, 3 + i, y_vel[i], r_vel[i], ph, kk, ep, up, rn, prm, acc, True, rcv,
+                        a_then[i])
     if pos_ok:
         for i in range(3):
-            _scalar(P, M, xi, dx, h, 6 + i, y_pos[i], r_pos[i], ph, kk, ep, up, rn, prm, acc, False)
+            _scalar(P, M, xi, dx, h, 6 + i, y_pos[i], r_pos[i], ph, kk, ep, up, rn, prm, acc, False, rcv,
+                    vel_then[i])
     _inject(nom, xi, dx, prm, hist, hs, ep, rn)
     if vel_ok:
         for i in range(3):
@@ -635,17 +661,17 @@ def _learn_noise(sc, prm, rcv, dt_s, y_vel, r_cfg, vel_ok):  # pragma: no cover 
 
 
 @numba.njit(cache=True, nogil=True)
-def _learn_lag(sc, prm, rcv, nu, s, accel, alpha, used):  # pragma: no cover - compiled
-    """The receiver's lag correction after one more fix (aided.learned_lag); ``used``: its
-    velocity passed the gate (else it only fades the information)."""
+def _learn_lag(sc, prm, rcv, nu, s, d_nu, alpha, used):  # pragma: no cover - compiled
+    """The receiver's lag correction after one more fix (aided.learned_lag; ``d_nu`` = ∂ν/∂δ);
+    ``used``: its velocity passed the gate (else it only fades the information)."""
     prior = prm[P_LAG_SIGMA] ** -2
     gate2 = prm[P_GATE] ** 2
     score, fix_info = 0.0, 0.0
     for i in range(3):
-        if used and math.isfinite(nu[i]) and math.isfinite(accel[i]) and s[i] > 0.0:
+        if used and math.isfinite(nu[i]) and math.isfinite(d_nu[i]) and s[i] > 0.0:
             nis = min(nu[i] * nu[i] / s[i], gate2)
-            score -= math.copysign(math.sqrt(nis), nu[i]) * accel[i] / math.sqrt(s[i])
-            fix_info += accel[i] * accel[i] / s[i]
+            score -= math.copysign(math.sqrt(nis), nu[i]) * d_nu[i] / math.sqrt(s[i])
+            fix_info += d_nu[i] * d_nu[i] / s[i]
     if not (math.isfinite(score) and math.isfinite(fix_info)):
         score, fix_info = 0.0, 0.0
     info = (1.0 - min(alpha, 1.0)) * (sc[_S_LAG_INFO + rcv] - prior) + prior + fix_info
@@ -712,7 +738,7 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, turn, R, hist, hs,
     if sc[_S_HEADING] == 0.0:
         _left_rotate(nom[0:4], 0.0, 0.0, y)
         rn[RN_CUT] = 1.0
-        for jj in range(K):
+        for jj in range(xi.shape[0]):
             xi[jj, 2] = 0.0  # the heading is the field's now
         sc[_S_HEADING] = 1.0
         sc[_S_LAST_HEADING] = t
@@ -855,7 +881,7 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, M, xi, sc, counts, hi
             for C in (P, M[0], M[1]):
                 _decouple(C, 3)
                 _decouple(C, 6)
-            for jj in range(K):
+            for jj in range(xi.shape[0]):
                 xi[jj, 3] = xi[jj, 4] = xi[jj, 5] = 0.0
         if sc[_S_EPOCH_DT] >= prm[P_EPOCH]:
             T = sc[_S_EPOCH_DT]

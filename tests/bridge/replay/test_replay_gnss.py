@@ -189,6 +189,19 @@ def test_the_summary_table_carries_the_self_check(sim_log, run_mavatt, tmp_path:
     assert float(rows[0]["gnss_vel_sigma_m_s"]) == learned["vel_sigma_m_s"]
 
 
+def test_sitl_onboard_log_receiver_lag_is_learned_where_its_simulator_puts_it(shared_data: Path, run_mavatt,
+                                                                             tmp_path: Path) -> None:
+    """ArduPilot's SITL onboard log says GPS1_DELAY_MS 0, so the replay assumes the u-blox
+    driver's 120 ms; its fixes match the simulator's true velocity (SIM2) 83 ms before their
+    stamps (bench/receiver_lag.py), and the innovations' likelihood peaks there too. The learned
+    lag lands within 8 ms of it — not at the 102 ms where the innovations merely stop correlating
+    with the acceleration, which is where a learner blind to what the state already took of the
+    lag error (its sensitivity ξ_δ) settles."""
+    s = summary(run_mavatt, shared_data / "sitl" / "sitl_copter_flight.bin", tmp_path, "bin", "--mode", "aided")
+    assert s["delays"]["receiver_ms"] == 120.0
+    assert 75.0 < 120.0 + s["gnss"]["learned_noise"]["receiver_lag_correction_ms"] < 91.0
+
+
 def test_a_misstated_receiver_lag_is_learned_and_reported(sim_log, run_mavatt, tmp_path: Path) -> None:
     """The simulated receiver's fixes are 120 ms older than their stamps (GPS1_DELAY_MS says so);
     told 70 ms, the replay learns most of the difference, and the summary, its JSON and the fleet
