@@ -69,8 +69,9 @@ def time_offset(err: np.ndarray, rate: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 def independent_errors(z: np.ndarray) -> float:
     """How many independent values a series (N,) of errors holds: N over its integrated
-    autocorrelation time in samples, 1 + 2·Σρ_k summed until ρ first drops below 0 (Sokal's
-    window, roughly). An error that wanders for a minute is a few values, not thousands."""
+    autocorrelation time in samples, 1 + 2·Σρ_k summed until ρ first drops below 0 (a simple
+    window; the airborne stretches joined end to end). An error that wanders for a minute is a
+    few values, not thousands."""
     x = z - z.mean()
     n = x.size
     spectrum = np.fft.rfft(x, 2 * n)

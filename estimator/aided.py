@@ -467,7 +467,7 @@ class Start:
     declination_rad: float
     declination_known: bool  # False: take it from the World Magnetic Model at the first fix
     bias_cov: NDArray[np.float64] | None = None  # (3, 3) (rad/s)² of the bias, when known (else from the params)
-    at_rest: bool = False  # the vehicle is at rest: the tilt is the accelerometer's (AidedParams.tilt_sigma_init_deg)
+    at_rest: bool = False  # the vehicle is at rest: the tilt is the accelerometer's (AidedParams.tilt_sigma_rest_deg)
 
 
 class AidedFilter:
@@ -801,11 +801,12 @@ class AidedFilter:
         dt_s = learn_step_s(self.last_learn_usec[receiver], t_fix)
         self.last_learn_usec[receiver] = t_fix
         self._learn_noise(receiver, dt_s, y_vel, r_cfg, vel_rows, vel_ok)
+        accel_then = self._acceleration_at(t_then)  # the velocity innovations' direct sensitivity to the lag
         if p.gnss_lag_sigma_s > 0.0:  # a gated fix teaches nothing, but its interval counts
             self.receiver_lag[receiver], self.lag_info[receiver] = learned_lag(
                 float(self.receiver_lag[receiver]), float(self.lag_info[receiver]),
                 y_vel if vel_ok else np.full(3, np.nan), s_vel,
-                self._acceleration_at(t_then) - self.xi[N_SCALES + receiver, VEL] if vel_ok else np.zeros(3),
+                accel_then - self.xi[N_SCALES + receiver, VEL] if vel_ok else np.zeros(3),
                 dt_s / p.process_noise_window_s, p)
         self.diag.pos_innovation_m = y_pos
         self.diag.vel_innovation_m_s = np.where(np.isfinite(y_vel), y_vel, 0.0)
@@ -815,7 +816,7 @@ class AidedFilter:
             self.pos_reject_since = now
         record = fix_record(FixVerdict.USED, y_pos, y_vel, s_vel)
         if not pos_ok and now - self.pos_reject_since >= p.gnss_reset_s * 1e6:
-            self._reset_position(y_pos, (sig_h, sig_h, sig_v))
+            self._reset_position(y_pos, (sig_h, sig_h, sig_v), receiver, vel_then)
             self.pos_reject_since = None
             c.position_resets += 1
             pos_ok = True
@@ -828,7 +829,7 @@ class AidedFilter:
         rows, direct = [], []
         if vel_ok:
             rows += [(3 + i, float(y_vel[i]), float(r_vel[i])) for i in vel_rows]
-            direct += [float(a) for a in self._acceleration_at(t_then)[vel_rows]]
+            direct += [float(a) for a in accel_then[vel_rows]]
         if pos_ok:
             rows += [(6 + i, float(y_pos[i]), float(r_pos[i])) for i in range(3)]
             direct += [float(v) for v in vel_then]
@@ -908,7 +909,9 @@ class AidedFilter:
         self.diag.aided = True
         self.counts.gnss_restarts += 1
 
-    def _reset_position(self, dpos, sig_pos) -> None:
+    def _reset_position(self, dpos, sig_pos, receiver: int, vel_then: NDArray[np.float64]) -> None:
+        """The position taken from receiver ``receiver``'s fix, ``dpos`` from the state at its time,
+        whose velocity was ``vel_then``."""
         self.pos = self.pos + dpos
         for _, pos, _v in self.history:
             pos += dpos
@@ -916,6 +919,7 @@ class AidedFilter:
             C[POS, :] = 0.0
             C[:, POS] = 0.0
         self.xi[:, POS] = 0.0
+        self.xi[N_SCALES + receiver, POS] = vel_then  # the fix's p − p̂(t − δ) moves with δ by v(t − δ)
         self.P[POS, POS] = np.diag(np.square(sig_pos))
 
     def _magnetometer(self, m_b: NDArray[np.float64], turn_rad_s: float) -> None:

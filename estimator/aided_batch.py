@@ -593,6 +593,9 @@ def _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, 
             nom[7 + i] += y_pos[i]
         _shift_history(hist, hs, y_pos[0], y_pos[1], y_pos[2], 0.0, 0.0, 0.0)
         _clear(P, M, xi, 6)
+        if _learning_lag(prm):  # the fix's p − p̂(t − δ) moves with δ by v(t − δ)
+            for i in range(3):
+                xi[K + rcv, 6 + i] = vel_then[i]
         for i in range(3):
             P[6 + i, 6 + i] = r_pos[i]
             y_pos[i] = 0.0

@@ -344,16 +344,17 @@ def test_a_fix_that_reports_a_worse_accuracy_is_weighted_by_it(engine: str) -> N
     assert np.median(ev.vel_innovation_var[used, 0][-100:]) == pytest.approx(floor**2, rel=0.2)
 
 
-def frozen_run(monkeypatch, f: Flight, log_scales) -> aided.AidedFilter:
+def frozen_run(monkeypatch, f: Flight, log_scales, lag_s: float = 0.0) -> aided.AidedFilter:
     """The reference filter over ``f`` with its process noise scales held at ``log_scales``
-    (θ = (ln λ, ln μ)) from the start, and the other learners (the receiver's and the heading's
-    noise, the receiver's lag) held at their starting values: what the derivatives it carries
-    are derivatives of."""
+    (θ = (ln λ, ln μ)) and the receiver's lag correction at ``lag_s`` from the start, and the
+    other learners (the receiver's and the heading's noise) held at their starting values: what
+    the derivatives it carries are derivatives of."""
     start = aided.AidedFilter.start
 
     def held_start(self, s, t_usec):
         start(self, s, t_usec)
         self.log_scales = np.array(log_scales, dtype=float)
+        self.receiver_lag[:] = lag_s
 
     with monkeypatch.context() as m:
         m.setattr(aided.AidedFilter, "start", held_start)
@@ -385,6 +386,27 @@ def test_the_sensitivities_are_the_derivatives_of_the_filter(monkeypatch) -> Non
         dx /= 2 * eps
         for blk in (aided.TH, aided.VEL, aided.BG):
             np.testing.assert_allclose(base.xi[j, blk], dx[blk], rtol=0.0, atol=0.05 * np.abs(dx[blk]).max() + 1e-12)
+
+
+def test_the_lag_sensitivity_is_the_derivative_of_the_filter(monkeypatch) -> None:
+    """ξ_δ, moved with the filter, is the central difference of its estimate between two runs with
+    the receiver's lag correction δ shifted by ±ε: the tilt, the velocity and the accelerometer
+    bias at the end of a 40 s flight with turns, each to 15 % of its largest entry (measured:
+    9, 7, 13 %). What is left is the approximation the filter makes: a fix is compared with the
+    state 4–6 ms before it, and the current estimate's sensitivity stands in for that state's
+    (the position's is off by 30 %, and is not held here). A learner stepping on the
+    acceleration alone takes ξ_δ = 0: everything here."""
+    f = flight(40.0)
+    theta, lag, eps = np.log([0.05, 0.2]), 0.005, 1e-3  # each fix against the state 4–6 ms before it
+    base = frozen_run(monkeypatch, f, theta, lag)
+    hi, lo = (frozen_run(monkeypatch, f, theta, lag + sign * eps) for sign in (1.0, -1.0))
+    dtheta = quat.log(quat.multiply(hi.q, quat.conjugate(lo.q)))
+    dx = np.concatenate([dtheta, hi.v - lo.v, hi.pos - lo.pos, hi.bg - lo.bg, hi.ba - lo.ba, hi.bm - lo.bm])
+    dx /= 2 * eps
+    xi = base.xi[aided.N_SCALES]
+    for blk in (slice(0, 2), aided.VEL, aided.BA):
+        assert np.abs(dx[blk]).max() > 1e-3
+        np.testing.assert_allclose(xi[blk], dx[blk], rtol=0.0, atol=0.15 * np.abs(dx[blk]).max())
 
 
 def test_the_score_is_the_slope_of_the_likelihood(monkeypatch) -> None:
@@ -515,8 +537,8 @@ def test_the_filter_learns_a_receiver_lag_the_log_gets_wrong(engine: str, stamp_
     receiver's lag): the filter learns the correction to within 10 ms — the stamps' error less the
     simulated IMU's own low-pass delay (11 ms at 20 Hz, which these estimator-level runs do
     not take off) — and its heading is better for it than with the lag held at the stamps' (by
-    over 30 %), its inclination no worse (stamped late, it hardly depends on the lag here: 0.187°
-    held, 0.188° learned)."""
+    over 30 %), its inclination too (stamped early: 0.185° against 0.329°), or no worse (stamped
+    late, where it hardly depends on the lag: 0.188° learned, 0.187° held)."""
     f = flight()
     fixes = dataclasses.replace(f.fixes, t_usec=f.fixes.t_usec + int(stamp_error_ms * 1e3))
     est, learning = run(f, params(f), fixes, engine=engine)
@@ -526,7 +548,7 @@ def test_the_filter_learns_a_receiver_lag_the_log_gets_wrong(engine: str, stamp_
     if engine == "compiled":
         _, held = run(f, params(f, aided=aided.AidedParams(gnss_lag_sigma_s=0.0)), fixes)
         better, worse = (inclination_heading_rms_deg(f, r.q_nb) for r in (learning, held))
-        assert better[0] < 1.02 * worse[0] and better[1] < 0.7 * worse[1]
+        assert better[0] < (1.02 if stamp_error_ms > 0 else 1.0) * worse[0] and better[1] < 0.7 * worse[1]
 
 
 @settings(max_examples=200, deadline=None)

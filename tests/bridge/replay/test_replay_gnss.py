@@ -219,9 +219,10 @@ def test_a_misstated_receiver_lag_is_learned_and_reported(sim_log, run_mavatt, t
                    "--summary-json", fleet, "--no-progress")
     assert r.rc == 0, r.err
     logs = json.loads(fleet.read_text())["logs"]
-    # 11.25 ms is a little off the 20 Hz filter's own delay, so the fleet learns a hair apart
+    # 11.25 ms is a hair off the 20 Hz filter's own delay (11.254 ms): the same lag to the
+    # printed digit or nearly, and the table rounds what each log learned
     fleet_corrections = [row["summary"]["gnss"]["learned_noise"]["receiver_lag_correction_ms"] for row in logs]
-    assert fleet_corrections == pytest.approx([correction] * 2, abs=1.0)
+    assert fleet_corrections == pytest.approx([correction] * 2, abs=0.2)
     with open(table, newline="") as f:
         assert [float(row["gnss_receiver_lag_ms"]) for row in csv.DictReader(f)] == [round(70.0 + c, 1)
                                                                                      for c in fleet_corrections]
