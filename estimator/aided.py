@@ -182,13 +182,12 @@ class AidedParams:
         δ ← δ − Σ(ν_i·d_i/s_i) / I with d_i = ∂ν_i/∂δ, the information I = Σ d_i²/s_i fading
         over ``process_noise_window_s`` (gated fixes add none, but their intervals count)
         beside a prior 1/``gnss_lag_sigma_s``² that does not fade (0: δ is not learned); each
-        step at most ``LAG_STEP_MAX_S``, |δ| at most ``gnss_lag_max_s``. Without ξ_δ the steps
-        would end where the innovations stop correlating with the acceleration, not at the
-        likelihood's peak: ArduPilot's SITL onboard log then settles at 102 ms where the peak,
-        and its simulator's true velocity, say 83 (with ξ_δ: 84). The prior damps the steps (it
-        does not pull δ back to 0). ArduPilot's SITL: its log
-        says GPS1_DELAY_MS 0, so 120 ms is assumed, while its fixes match the truth 83 ms
-        before their stamps (bench/receiver_lag.py).
+        step at most ``LAG_STEP_MAX_S``, |δ| at most ``gnss_lag_max_s``; the prior damps the
+        steps (it does not pull δ back to 0). Without ξ_δ the steps would end where the
+        innovations stop correlating with the acceleration, not at the likelihood's peak:
+        ArduPilot's SITL onboard log says GPS1_DELAY_MS 0, so 120 ms is assumed, while its fixes
+        match the simulator's true velocity 83 ms before their stamps (bench/receiver_lag.py),
+        and the likelihood peaks there too; with ξ_δ the filter learns 84 ms, without it 102.
     heading_blind_s, heading_accel_m_s2: the heading is flagged unobservable while no heading
         update has come for ``heading_blind_s`` and the receiver does not aid with a horizontal
         acceleration (the last epoch's mean specific force, horizontal part) of at least
