@@ -77,13 +77,17 @@ def messy_receiver(f: Flight) -> GnssFixes:
     return fx.take(~((t > 20.0) & (t < 26.0)))
 
 
-@pytest.mark.parametrize("lag_sigma_s", [aided.AidedParams().gnss_lag_sigma_s, 0.0], ids=["lag learned", "lag held"])
-def test_compiled_engine_matches_the_reference(lag_sigma_s: float) -> None:
+CLIPPED = {"accel_bias_clip_m_s2": 0.02, "gyro_bias_clip_deg_s": 0.02}  # below the flight's biases
+
+
+@pytest.mark.parametrize("tuning", [{}, {"gnss_lag_sigma_s": 0.0}, CLIPPED], ids=["lag learned", "lag held", "clipped"])
+def test_compiled_engine_matches_the_reference(tuning: dict) -> None:
     """The compiled engine against the numpy reference, through every branch a receiver can take
     them down: aided, gated, repeated, no fix, the outage (unaided) and the restart; with the
-    receiver's lag learned (and the estimate's sensitivity to it carried) and held."""
+    receiver's lag learned (and the estimate's sensitivity to it carried), held, and learned
+    with the biases held at bounds they reach (which the sensitivities no longer move)."""
     f = flight(40.0, seed=1, circle_s=10.0)
-    p = params(f, aided=aided.AidedParams(gnss_lag_sigma_s=lag_sigma_s))
+    p = params(f, aided=aided.AidedParams(**tuning))
     fixes = messy_receiver(f)
     est_c, res_c = run(f, p, fixes)
     est_r, res_r = run(f, p, fixes, engine="reference")
