@@ -223,8 +223,10 @@ def apply_tuning(args: argparse.Namespace) -> None:
     if pairs:
         tuning = aided_params(pairs)
         pipeline.EstimatorParams = functools.partial(attitude.EstimatorParams, aided=tuning)
-    REPLAY_FLAGS[:] = [flag for name in ("imu_delay_ms", "gnss_delay_ms") if (value := getattr(args, name)) is not None
-                       for flag in ("--" + name.replace("_", "-"), f"{value:g}")]
+    REPLAY_FLAGS.clear()
+    for flag, value in (("--imu-delay-ms", args.imu_delay_ms), ("--gnss-delay-ms", args.gnss_delay_ms)):
+        if value is not None:
+            REPLAY_FLAGS.extend([flag, f"{value:g}"])
     if pairs or REPLAY_FLAGS:
         print("what-if: " + " ".join(pairs + REPLAY_FLAGS) + " (the defaults otherwise)\n")
 
