@@ -175,17 +175,21 @@ def score_log(path: Path, modes: list[str], everything_airborne: bool = False) -
     return out
 
 
-def sim_flight_log(tmp: Path, seed: int, bias_deg_s: float, walk_rad_s_sqrt_s: float = 0.0) -> Path:
-    """A simulated 120 s flight with a receiver: turn-on gyro bias ±``bias_deg_s`` per axis, the
-    bias wandering at ``walk_rad_s_sqrt_s`` (0: not at all)."""
+def sim_flight_log(tmp: Path, seed: int, bias_deg_s: float, walk_rad_s_sqrt_s: float = 0.0,
+                   accel_bias_m_s2: tuple[float, float, float] | None = None, duration_s: float = 120.0) -> Path:
+    """A simulated flight of ``duration_s`` with a receiver: turn-on gyro bias ±``bias_deg_s`` per
+    axis, the bias wandering at ``walk_rad_s_sqrt_s`` (0: not at all); the accelerometer's bias
+    ``accel_bias_m_s2`` (None: the simulated MPU-9250's, the same for every seed)."""
     model = simu.ImuErrorModel.mpu9250()
     b = np.deg2rad(bias_deg_s)
-    model = dataclasses.replace(model, gyro=dataclasses.replace(model.gyro, bias_rad_s=(b, -b, b),
-                                                                bias_walk_rad_s_sqrt_s=walk_rad_s_sqrt_s))
+    accel = model.accel if accel_bias_m_s2 is None else dataclasses.replace(model.accel, bias_m_s2=accel_bias_m_s2)
+    model = dataclasses.replace(model, accel=accel, gyro=dataclasses.replace(
+        model.gyro, bias_rad_s=(b, -b, b), bias_walk_rad_s_sqrt_s=walk_rad_s_sqrt_s))
     field = simu.earth_field_at()
-    motion = simu.flight(duration_s=120.0, rate_hz=200.0, seed=seed, field_ned_gauss=field.ned_gauss)
+    motion = simu.flight(duration_s=duration_s, rate_hz=200.0, seed=seed, field_ned_gauss=field.ned_gauss)
     gnss = simu.measure_gnss(motion, simu.GnssReceiverParams(), seed=seed)
-    path = tmp / f"flight_{seed}{'_walk' if walk_rad_s_sqrt_s else ''}.tlog"
+    tags = (f"_{duration_s:g}s" if duration_s != 120.0 else "") + ("_walk" if walk_rad_s_sqrt_s else "")
+    path = tmp / f"flight_{seed}{tags}{'_accel' if accel_bias_m_s2 is not None else ''}.tlog"
     sim.write_tlog(path, motion, simu.measure(motion, model, seed=seed), imu="raw_imu", gnss=gnss)
     return path
 

@@ -1,41 +1,50 @@
 """Is the σ honest? The share of true errors within 2σ, per axis, against the truth.
 
-For each log with a true attitude (ArduPilot SITL's telemetry and onboard logs from
-../shared/data when present, and ``mavatt sim`` flights with a receiver, several seeds, with a
-gyro bias that stays put and with one that wanders at ``--walk`` rad/s/√s),
-replay it as a user would (``mavatt replay LOG --mode aided --smooth``) and, on the airborne
-samples where the filter carries a covariance, compare each sample's roll, pitch and yaw error
-with the σ the replay reports (CSV ``sigma_*_deg``), for the causal estimate and for the smoothed
-one (``smoothed_sigma_*_deg``). A σ that is honest for Gaussian errors has
-about 95 % of the errors within 2σ; the issue's bar is 90–98 % per axis. The σ scale says by
-how much: the factor that would put 95 % of the errors within 2σ (the 95th percentile of
-|error|/σ, halved), 1 for an honest σ, 0.25 for one four times too wide. Beside it, the
-filter's own check that needs no truth (the summary's ``consistency`` line): the mean ν²/S of
-its GNSS velocity innovations, 1 when its noise model fits the log; and the gyro bias walk and
-the receiver lag the filter learned (the summary's ``learned`` line). They are also given for the
-PX4 logs with a receiver and no truth (a real CubeOrange, PX4's SITL): what a tuning does on
-a real vehicle shows there first — above 1, the filter is surer than its innovations allow.
+For each log with a true attitude — ArduPilot SITL's telemetry and onboard logs from
+../shared/data when present, and ``mavatt sim`` flights with a receiver (``--seeds`` of each
+length in ``--durations``, with a gyro bias that stays put and with one that wanders at
+``--walk`` rad/s/√s) — replay it as a user would (``mavatt replay LOG --mode aided --smooth``)
+and, on the airborne samples where the filter carries a covariance, compare each sample's roll,
+pitch and yaw error with the σ the replay reports (CSV ``sigma_*_deg``), for the causal
+estimate and for the smoothed one (``smoothed_sigma_*_deg``). A σ that is honest for Gaussian
+errors has about 95 % of the errors within 2σ; the issue's bar is 90–98 % per axis. The σ
+scale says by how much: the factor that would put 95 % of the errors within 2σ (the 95th
+percentile of |error|/σ, halved), 1 for an honest σ, 0.25 for one four times too wide.
+
+The simulated flights are a Monte Carlo ensemble, pooled per kind and length: each seed draws
+its own accelerometer bias from the filter's prior (:func:`drawn_accel_bias`), as a consistency
+test must, and its own flight and noise. Every share comes with its 95 % interval from the
+number of independent values the errors hold (a flight's errors wander: a few dozen values,
+not thousands of samples), so a 100 % of 30 values can be told from a 100 % of 300.
+
+Beside it, the filter's own check that needs no truth (the summary's ``consistency`` line): the
+mean ν²/S of its GNSS velocity innovations, 1 when its noise model fits the log; and the gyro
+bias walk and the receiver lag the filter learned (the summary's ``learned`` line). They are
+also given for the PX4 logs with a receiver and no truth (a real CubeOrange, PX4's SITL): what
+a tuning does on a real vehicle shows there first — above 1, the filter is surer than its
+innovations allow.
 
 With ``--aided NAME=VALUE`` (repeatable) the aided filter runs with that
 :class:`estimator.aided.AidedParams` field in place of its default — a what-if for tuning
 experiments, e.g. ``--aided accel_noise_m_s2_sqrt_hz=0.005``; everything else as a user's replay.
 ``--imu-delay-ms`` and ``--gnss-delay-ms`` pass the replay's flags of those names to every log.
 
-A second table says what those shares rest on: the RMS of error/σ (1 for an honest σ); how many
-independent values the errors hold (an error that wanders for a minute is a few values, not
-thousands of samples, and 100 % of five within 2σ proves little); and how much of each error is
-timing rather than attitude: the time offset that best explains the errors as the estimate
+A second table says what those shares rest on, flight by flight: the share, the RMS of
+error/σ (1 for an honest σ); how many independent values the errors hold (an error that
+wanders for a minute is a few values, not thousands of samples, and 100 % of five within 2σ
+proves little); and how much of each error is timing rather than attitude: the time offset that best explains the errors as the estimate
 running ahead of the truth (their least-squares regression on the truth's Euler-angle rates),
 and the share within 2σ and RMS with that part taken off. It is a diagnosis of the comparison,
 not a correction: the figures above stand.
 
-Usage:  python bench/sigma_coverage.py [--seeds 3] [--walk 5e-5] [--aided NAME=VALUE ...]
-        [--imu-delay-ms MS] [--gnss-delay-ms MS]
+Usage:  python bench/sigma_coverage.py [--seeds 4] [--durations 120,360] [--walk 5e-5]
+        [--aided NAME=VALUE ...] [--imu-delay-ms MS] [--gnss-delay-ms MS]
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import tempfile
 from pathlib import Path
@@ -48,8 +57,8 @@ sys.path.insert(0, str(ROOT))
 import flights  # noqa: E402
 
 from bridge.replay import compare, pipeline  # noqa: E402
+from estimator import aided, uncertainty  # noqa: E402
 from estimator import quaternion as quat  # noqa: E402
-from estimator import uncertainty  # noqa: E402
 
 AXES = ("roll", "pitch", "yaw")
 NO_TRUTH = (("PX4 CubeOrange hover .ulg", flights.DATA / "px4" / "px4_cubeorange_takeoff_hover.ulg"),
@@ -84,10 +93,34 @@ def independent_errors(z: np.ndarray) -> float:
     return float(n / max(1.0, 1.0 + 2.0 * acf[1:cut].sum()))
 
 
+def wilson_interval(share: float, n: float, z: float = 1.96) -> tuple[float, float]:
+    """The 95 % (Wilson score) interval of a share observed on ``n`` independent values: how far
+    the true share may lie from it by chance alone (Wilson 1927)."""
+    if n <= 0:
+        return 0.0, 1.0
+    centre = (share + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(share * (1 - share) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def shares(signed: np.ndarray, sig: np.ndarray, untimed: np.ndarray, independent: list[float]) -> dict:
+    """Per axis, of signed errors and their σ (N, 3), rad: the share within 2σ and its interval
+    (:func:`wilson_interval` on the ``independent`` values), the σ scale, the error RMS and the
+    median σ (deg), the RMS of error/σ; the share within 2σ and RMS of the errors ``untimed``."""
+    err = np.abs(signed)
+    inside = np.mean(err <= 2.0 * sig, axis=0)
+    return {"inside": inside, "interval": [wilson_interval(v, n) for v, n in zip(inside, independent, strict=True)],
+            "scale": np.quantile(err / sig, 0.95, axis=0) / 2, "rms_deg": np.degrees(np.sqrt(np.mean(err**2, axis=0))),
+            "sigma_deg": np.degrees(np.median(sig, axis=0)), "samples": len(signed),
+            "z_rms": np.sqrt(np.mean((signed / sig) ** 2, axis=0)), "independent": independent,
+            "inside_untimed": np.mean(np.abs(untimed) <= 2.0 * sig, axis=0),
+            "rms_untimed_deg": np.degrees(np.sqrt(np.mean(untimed**2, axis=0))),
+            "errors": (signed, sig, untimed)}
+
+
 def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
-    """Causal and smoothed, per axis: the share of |error| ≤ 2σ, the σ scale, the error RMS and
-    the median σ (deg), and the samples; the time offset that best explains the errors
-    (:func:`time_offset`, ms) and the share within 2σ and RMS without it."""
+    """Causal and smoothed: :func:`shares` of the airborne samples' errors against the truth, and
+    the time offset that best explains them (:func:`time_offset`, ms)."""
     res = flights.replay_run(path, "aided")  # with --smooth
     ref = res.truth
     t_ref = np.asarray(ref.t_usec)
@@ -104,66 +137,102 @@ def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
     for name, q, sigma in (("causal", res.q_nb, res.sigma_rad), ("smoothed", res.smoothed_q_nb,
                                                                   res.smoothed_sigma_rad)):
         signed = uncertainty.euler_errors(q[i_est], np.asarray(ref.q_nb)[i_ref])
-        err = np.abs(signed)
         sig = sigma[i_est]
         tau, untimed = time_offset(signed, rate_ref[i_ref])
-        out[name] = {"inside": np.mean(err <= 2.0 * sig, axis=0), "scale": np.quantile(err / sig, 0.95, axis=0) / 2,
-                     "rms_deg": np.degrees(np.sqrt(np.mean(err**2, axis=0))),
-                     "sigma_deg": np.degrees(np.median(sig, axis=0)), "samples": int(keep.sum()),
-                     "z_rms": np.sqrt(np.mean((signed / sig) ** 2, axis=0)),
-                     "independent": [independent_errors(signed[:, k] / sig[:, k]) for k in range(3)],
-                     "offset_ms": tau * 1e3, "inside_untimed": np.mean(np.abs(untimed) <= 2.0 * sig, axis=0),
-                     "rms_untimed_deg": np.degrees(np.sqrt(np.mean(untimed**2, axis=0)))}
+        out[name] = shares(signed, sig, untimed, [independent_errors(signed[:, k] / sig[:, k]) for k in range(3)])
+        out[name]["offset_ms"] = tau * 1e3
     return out
+
+
+def pooled(flights_: list[dict]) -> dict[str, dict]:
+    """Several flights' :func:`coverage` as one ensemble: every sample of every flight, the
+    independent values summed (the flights' errors are independent of each other)."""
+    out = {}
+    for name in ("causal", "smoothed"):
+        parts = [f[name]["errors"] for f in flights_]
+        signed, sig, untimed = (np.concatenate([p[i] for p in parts]) for i in range(3))
+        independent = list(np.sum([f[name]["independent"] for f in flights_], axis=0))
+        out[name] = shares(signed, sig, untimed, independent)
+        out[name]["offset_ms"] = np.mean([f[name]["offset_ms"] for f in flights_], axis=0)
+    return out
+
+
+def drawn_accel_bias(seed: int) -> tuple[float, float, float]:
+    """A simulated flight's turn-on accelerometer bias (m/s²), drawn per axis from the aided
+    filter's default prior on it: a check of the σ samples the world from the distribution the
+    filter assumes (a Monte Carlo consistency test: Bar-Shalom, Li & Kirubarajan, *Estimation
+    with Applications to Tracking and Navigation*, 2001, §5.4). One bias for every seed would
+    test the σ on one draw of it: in a hover the tilt and that bias are one unknown, so a bias a
+    third of the prior's σ (the simulated MPU-9250's) keeps every error well inside 2σ."""
+    sigma = aided.AidedParams().accel_bias_sigma_m_s2
+    return tuple(float(v) for v in np.random.default_rng([seed, 0xACCE1]).normal(0.0, sigma, 3))
+
+
+def _span(values: list[float]) -> str:
+    lo, hi = min(values), max(values)
+    return f"{lo:.3g}" if lo == hi else f"{lo:.3g}–{hi:.3g}"
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seeds", type=int, default=4, help="simulated flights per kind and length")
+    ap.add_argument("--durations", default="120,360", help="the simulated flights' lengths, s, comma-separated")
     ap.add_argument("--bias-deg-s", type=float, default=1.5, help="simulated turn-on gyro bias per axis")
     ap.add_argument("--walk", type=float, default=5e-5,
                     help="the wandering simulated gyro's bias walk, rad/s/√s (default: about ArduPilot SITL's)")
     flights.add_tuning_argument(ap)
     args = ap.parse_args()
     flights.apply_tuning(args)
-    rows = []
+    rows = []  # (label, coverage, the flights behind a pooled row)
     for label, path in flights.REAL_LOGS:
         if path.exists() and "SITL" in label:
-            rows.append((label, coverage(path)))
+            rows.append((label, coverage(path), []))
+    detail = [(label, c) for label, c, _ in rows]
     with tempfile.TemporaryDirectory() as tmp:
-        for seed in range(args.seeds):
-            path = flights.sim_flight_log(Path(tmp), seed, args.bias_deg_s)
-            rows.append((f"sim flight 120 s + GNSS, seed {seed}", coverage(path, everything_airborne=True)))
-        for seed in range(args.seeds):
-            path = flights.sim_flight_log(Path(tmp), seed, args.bias_deg_s, args.walk)
-            rows.append((f"sim flight, gyro bias walk {args.walk:g} rad/s/√s, seed {seed}",
-                         coverage(path, everything_airborne=True)))
-    print("Aided estimate, airborne: share of errors within 2σ (goal 90–98 %), error RMS / median σ (deg);\n"
-          "causal, and smoothed (non-causal, replay --smooth).\n")
+        for duration in (float(d) for d in args.durations.split(",")):
+            for walk in (0.0, args.walk):
+                group = []
+                for seed in range(args.seeds):
+                    path = flights.sim_flight_log(Path(tmp), seed, args.bias_deg_s, walk, drawn_accel_bias(seed),
+                                                  duration)
+                    group.append(coverage(path, everything_airborne=True))
+                    kind = f"gyro bias walk {walk:g} rad/s/√s" if walk else "gyro bias still"
+                    detail.append((f"sim {duration:g} s, {kind}, seed {seed}", group[-1]))
+                    path.unlink()
+                rows.append((f"sim, {args.seeds} flights of {duration:g} s, {kind}", pooled(group), group))
+    print("Aided estimate, airborne: share of errors within 2σ (goal 90–98 %) and its 95 % interval from the\n"
+          "independent values the errors hold, error RMS / median σ (deg); causal, and smoothed (non-causal,\n"
+          "replay --smooth). Simulated flights pooled per kind and length, each with its own accelerometer\n"
+          "bias drawn from the filter's prior.\n")
     print("| flight | estimate | samples | " + " | ".join(f"{a} within 2σ" for a in AXES) + " | σ scale r / p / y | "
           + " | ".join(f"{a} RMS / σ" for a in AXES) + " | velocity ν²/S | learned walk rad/s/√s | "
           "learned receiver lag ms |")
     print("|---|---|---|" + "---|" * 10)
-    for label, both in rows:
-        checks = both.pop("velocity_nis"), both.pop("walk"), both.pop("lag")
-        for name, r in both.items():
-            cells = [f"{100 * v:.1f} %" for v in r["inside"]] + [" / ".join(f"{v:.2f}" for v in r["scale"])]
+    for label, both, group in rows:
+        sources = group or [both]
+        checks = [_span([f[key] for f in sources]) for key in ("velocity_nis", "walk", "lag")]
+        for name in ("causal", "smoothed"):
+            r = both[name]
+            cells = [f"{100 * v:.1f} % ({100 * lo:.0f}–{100 * hi:.0f})"
+                     for v, (lo, hi) in zip(r["inside"], r["interval"], strict=True)]
+            cells += [" / ".join(f"{v:.2f}" for v in r["scale"])]
             cells += [f"{e:.2f} / {s:.2f}" for e, s in zip(r["rms_deg"], r["sigma_deg"], strict=True)]
-            cells += [f"{v}" if name == "causal" else "" for v in checks]
+            cells += checks if name == "causal" else ["", "", ""]
             print(f"| {label} | {name} | {r['samples']} | " + " | ".join(cells) + " |")
-    print("\nWhat the shares rest on. RMS of error/σ: 1 for an honest σ. Independent errors: how many\n"
-          "independent values the errors hold (their integrated autocorrelation time): 100 % within 2σ\n"
-          "says little of 5, much of 50. And how much is timing: the time offset τ that best explains the\n"
+    print("\nWhat the shares rest on, flight by flight. RMS of error/σ: 1 for an honest σ. Independent errors:\n"
+          "how many independent values the errors hold (their integrated autocorrelation time): 100 % within\n"
+          "2σ says little of 5, much of 50. And how much is timing: the time offset τ that best explains the\n"
           "errors as the estimate running τ ahead of the truth (least squares on the truth's Euler-angle\n"
           "rates, with a constant offset), and the errors with τ·rate taken off. A simulated flight's IMU\n"
           "and truth share one clock (τ ≈ 0 on roll and pitch).\n")
-    print("| flight | estimate | RMS error/σ r / p / y | independent errors r / p / y | τ r / p / y ms | "
-          + " | ".join(f"{a} within 2σ, RMS without τ" for a in AXES) + " |")
-    print("|---|---|---|---|---|" + "---|" * 3)
-    for label, both in rows:
-        for name, r in both.items():
-            cells = [" / ".join(f"{v:.2f}" for v in r["z_rms"]), " / ".join(f"{v:.0f}" for v in r["independent"]),
-                     " / ".join(f"{v:.1f}" for v in r["offset_ms"])]
+    print("| flight | estimate | within 2σ r / p / y | RMS error/σ r / p / y | independent errors r / p / y | "
+          "τ r / p / y ms | " + " | ".join(f"{a} within 2σ, RMS without τ" for a in AXES) + " |")
+    print("|---|---|---|---|---|---|" + "---|" * 3)
+    for label, both in detail:
+        for name in ("causal", "smoothed"):
+            r = both[name]
+            cells = [" / ".join(f"{100 * v:.1f}" for v in r["inside"]), " / ".join(f"{v:.2f}" for v in r["z_rms"]),
+                     " / ".join(f"{v:.0f}" for v in r["independent"]), " / ".join(f"{v:.1f}" for v in r["offset_ms"])]
             pairs = zip(r["inside_untimed"], r["rms_untimed_deg"], strict=True)
             cells += [f"{100 * v:.1f} %, {e:.3f}" for v, e in pairs]
             print(f"| {label} | {name} | " + " | ".join(cells) + " |")

@@ -38,3 +38,50 @@ def test_independent_errors_count_the_values_not_the_samples() -> None:
     for k in range(1, ar.size):
         ar[k] = 0.95 * ar[k - 1] + drive[k]
     assert sigma_coverage.independent_errors(ar) == pytest.approx(20000 / 39, rel=0.35)
+
+
+@pytest.mark.parametrize(("successes", "n"), [(95, 100), (30, 30), (0, 12), (7, 9)])
+def test_the_coverage_interval_is_wilsons(successes: int, n: int) -> None:
+    """The interval on a share of independent values is the Wilson score interval, as scipy
+    computes it; 30 of 30 within 2σ still allows a true 89 %."""
+    from scipy.stats import binomtest
+
+    expected = binomtest(successes, n).proportion_ci(confidence_level=0.95, method="wilson")
+    lo, hi = sigma_coverage.wilson_interval(successes / n, n)
+    assert lo == pytest.approx(expected.low, abs=1e-3)
+    assert hi == pytest.approx(expected.high, abs=1e-3)
+    if successes == n == 30:
+        assert lo < 0.9
+
+
+def test_flights_pool_into_one_ensemble() -> None:
+    """Pooling takes every sample of every flight and adds their independent values: two
+    flights, one with every error inside 2σ and one with half, give three quarters; the RMS of
+    error/σ is that of all samples together."""
+    sig = np.full((1000, 3), 1.0)
+    inside = np.full((1000, 3), 0.5)
+    half = np.where(np.arange(1000)[:, None] % 2 == 0, 0.5, 3.0) * np.ones((1, 3))
+    flights_ = []
+    for err in (inside, half):
+        both = {name: sigma_coverage.shares(err, sig, err, [40.0, 20.0, 10.0]) for name in ("causal", "smoothed")}
+        for r in both.values():
+            r["offset_ms"] = np.zeros(3)
+        flights_.append(both)
+    pool = sigma_coverage.pooled(flights_)["causal"]
+    np.testing.assert_allclose(pool["inside"], 0.75)
+    np.testing.assert_allclose(pool["independent"], [80.0, 40.0, 20.0])
+    np.testing.assert_allclose(pool["z_rms"], np.sqrt((0.25 * 1500 + 9.0 * 500) / 2000))
+    assert pool["samples"] == 2000
+    assert pool["interval"][0][0] < 0.75 < pool["interval"][0][1]
+
+
+def test_each_simulated_flight_draws_its_accelerometer_bias_from_the_prior() -> None:
+    """The same seed gives the same bias; over many seeds the biases scatter as the aided
+    filter's prior says (1σ per axis), centred on zero."""
+    from estimator.aided import AidedParams
+
+    assert sigma_coverage.drawn_accel_bias(3) == sigma_coverage.drawn_accel_bias(3)
+    draws = np.array([sigma_coverage.drawn_accel_bias(seed) for seed in range(2000)])
+    sigma = AidedParams().accel_bias_sigma_m_s2
+    np.testing.assert_allclose(draws.std(axis=0), sigma, rtol=0.06)
+    np.testing.assert_allclose(draws.mean(axis=0), 0.0, atol=4 * sigma / np.sqrt(2000))
