@@ -7,22 +7,27 @@ predicts where the vehicle goes, and every fix corrects the whole state through 
 correlations a tilt error builds up (a tilt δθ makes the velocity drift at g·δθ).
 
 Nominal state: q_nb (body FRD → NED), v_n (m/s), p_n (m, north-east-down of the first fix),
-gyro bias b_g (rad/s), accelerometer bias b_a (m/s²), the magnetometer's residual hard-iron
-offset b_m (body FRD, as a fraction of the reference field's norm). Error state (18,), in this order:
+gyro bias b_g (rad/s) and its rate of change ḃ_g (rad/s²), accelerometer bias b_a (m/s²), the
+magnetometer's residual hard-iron offset b_m (body FRD, as a fraction of the reference field's
+norm). Error state (21,), in this order:
 
-    δx = [δθ (3, NED), δv (3), δp (3), δb_g (3), δb_a (3), δb_m (3)],   R_true = (I + [δθ]×)·R_nb
+    δx = [δθ (3, NED), δv (3), δp (3), δb_g (3), δb_a (3), δb_m (3), δḃ_g (3)],   R_true = (I + [δθ]×)·R_nb
 
 (a "global" attitude error, Groves 2013 §14.2; Solà 2017 §7). Continuous error dynamics:
 
     δθ' = −R_nb·δb_g − R_nb·n_g
     δv' = −[R_nb·f_b]×·δθ − R_nb·δb_a − R_nb·n_a
-    δp' = δv,   δb_g' = n_bg,   δb_a' = n_ba,   δb_m' = n_bm
+    δp' = δv,   δb_g' = δḃ_g + n_bg,   δḃ_g' = n_ḃg,   δb_a' = n_ba,   δb_m' = n_bm
+
+A gyro's bias moves mostly with its temperature, smoothly, for minutes after power-on and as the
+motors warm the board: a drift at a rate that itself changes slowly. ḃ_g carries that rate (the
+nominal bias moves by it every sample), so the random walk n_bg is left with what is not smooth.
 
 The nominal state moves with every IMU sample (exact quaternion exponential, trapezoidal
 velocity and position); the covariance moves once per *epoch* (``cov_epoch_s``, and always
 before a measurement) on the accumulated Δt and NED velocity increment — as EKF3 predicts on
-accumulated delta angles and velocities — first order: Φ = I + F·T with
-F_vθ·T = −[Δv_n]×, and Q = diag(λ·σ_g², λ·σ_a², 0, μ·σ_bg², σ_ba², σ_bm²)·T, λ the IMU white noise
+accumulated delta angles and velocities — first order: Φ = I + F·T (:func:`transition`) with
+F_vθ·T = −[Δv_n]×, and Q = diag(λ·σ_g², λ·σ_a², 0, μ·σ_bg², σ_ba², σ_bm², σ_ḃg²)·T, λ the IMU white noise
 scale and μ the gyro bias walk's, both learned from the log by maximum likelihood
 (``AidedParams.process_noise_window_s``).
 
@@ -69,14 +74,15 @@ from estimator import gnss as gnss_mod
 from estimator import quaternion as quat
 
 DEG = math.pi / 180.0
-N_STATES = 18
+N_STATES = 21
 HISTORY_MAX = 4096  # samples of state history at most (the compiled engine's ring)
 LEARN_STEP_MAX_S = 1.0  # the noise learns from at most this much time per fix (a gap is no information)
 N_SCALES = 2  # the learned process noise scales θ = (ln λ, ln μ): the IMU white noise's, the gyro bias walk's
 PRIOR_INFO = 1.0  # the information on each θ_j before the first fix (1/ln-units²)
 SCALE_STEP_MAX = 0.5  # the largest change of a θ_j one fix may make
 LAG_STEP_MAX_S = 0.01  # the largest change of a receiver's learned lag one fix may make
-TH, VEL, POS, BG, BA, BM = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), slice(15, 18)
+TH, VEL, POS, BG, BA, BM, RG = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), slice(15, 18),
+                                slice(18, 21))
 
 
 @dataclass(frozen=True)
@@ -87,6 +93,10 @@ class AidedParams:
         the specific force as the filter models them (vibration and unmodelled errors
         included, so well above a datasheet's).
     gyro_bias_walk_rad_s_sqrt_s, accel_bias_walk_m_s2_sqrt_s: random walk of the biases.
+    gyro_bias_rate_sigma_deg_s_min, gyro_bias_rate_walk_rad_s2_sqrt_s, gyro_bias_rate_clip_deg_s_min:
+        the gyro bias's rate of change ḃ_g (a thermal drift): 1σ at the start (°/s per minute;
+        0.1: a MEMS gyro's 0.01–0.05 °/s per °C as its board warms by a few °C a minute), its
+        random walk (rad/s²/√s: a warm-up that slows over minutes), and its bound (°/s per minute).
     cov_epoch_s: longest interval between covariance predictions.
     tilt_sigma_init_deg, yaw_sigma_init_deg: 1σ of the alignment's attitude (yaw without a
         magnetometer: ``yaw_sigma_no_heading_deg``). A start at rest (the fused filter it starts
@@ -198,6 +208,9 @@ class AidedParams:
     accel_noise_m_s2_sqrt_hz: float = 0.08
     gyro_bias_walk_rad_s_sqrt_s: float = 1.5e-4
     accel_bias_walk_m_s2_sqrt_s: float = 1e-3
+    gyro_bias_rate_sigma_deg_s_min: float = 0.1
+    gyro_bias_rate_walk_rad_s2_sqrt_s: float = 1e-6
+    gyro_bias_rate_clip_deg_s_min: float = 1.0
     cov_epoch_s: float = 0.02
     tilt_sigma_init_deg: float = 2.0
     tilt_sigma_rest_deg: float = 0.1
@@ -306,7 +319,7 @@ ATTITUDE_COV = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 
 
 def attitude_cov(P: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The :data:`ATTITUDE_COV` row (6,) of a covariance P (18, 18)."""
+    """The :data:`ATTITUDE_COV` row (6,) of a covariance P (N_STATES, N_STATES)."""
     return np.array([P[i, j] for i, j in ATTITUDE_COV])
 
 
@@ -439,6 +452,19 @@ class AidedDiagnostics:
     mag_verdict: int = 0  # MagVerdict
 
 
+def transition(R: NDArray[np.float64], dv: NDArray[np.float64], T: float, aided: bool) -> NDArray[np.float64]:
+    """Φ = I + F·T over an epoch of length T (s) with the NED velocity increment dv (m/s), R = R_nb
+    (see the module docstring); aided, velocity and position move with the attitude."""
+    F = np.eye(N_STATES)
+    F[TH, BG] = -R * T
+    F[BG, RG] = np.eye(3) * T
+    if aided:
+        F[VEL, TH] = -skew(dv)
+        F[VEL, BA] = -R * T
+        F[POS, VEL] = np.eye(3) * T
+    return F
+
+
 def skew(v: NDArray[np.float64]) -> NDArray[np.float64]:
     """[v]×, the matrix of v × (·)."""
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
@@ -506,6 +532,8 @@ class AidedFilter:
             P[0:2, BA] = A @ P[BA, BA]
             P[BA, 0:2] = P[0:2, BA].T
         P[BM, BM] = np.eye(3) * p.mag_offset_sigma**2
+        P[RG, RG] = np.eye(3) * (p.gyro_bias_rate_sigma_deg_s_min * DEG / 60.0) ** 2
+        self.rg = np.zeros(3)
         self.P = P
         # the learned process noise scales θ = (ln λ, ln μ), the information on them, and the
         # derivatives of P and of the estimate (error-state coordinates) by each
@@ -554,6 +582,8 @@ class AidedFilter:
         f_b = np.asarray(accel_m_s2, dtype=float) - self.ba
         q0 = self.q
         self.q = quat.normalize(quat.multiply(q0, quat.exp((gyro - self.bg) * dt_s)))
+        clip_g = p.gyro_bias_clip_deg_s * DEG
+        self.bg = np.clip(self.bg + self.rg * dt_s, -clip_g, clip_g)  # the drift, after this sample's rate
         f_n = 0.5 * (quat.rotate(q0, f_b) + quat.rotate(self.q, f_b))
         if self.aided:
             v0 = self.v
@@ -622,19 +652,15 @@ class AidedFilter:
         if T <= 0.0:
             return
         p = self.params
-        R = quat.to_dcm(self.q)
-        F = np.eye(N_STATES)
-        F[TH, BG] = -R * T
+        F = transition(quat.to_dcm(self.q), self.epoch_dv, T, self.aided)
         Q = np.zeros(N_STATES)
         imu, walk = np.exp(self.log_scales)
         Q[TH] = imu * p.gyro_noise_rad_s_sqrt_hz**2 * T
         Q[BG] = walk * p.gyro_bias_walk_rad_s_sqrt_s**2 * T
         Q[BA] = p.accel_bias_walk_m_s2_sqrt_s**2 * T
         Q[BM] = p.mag_offset_walk_sqrt_s**2 * T
+        Q[RG] = p.gyro_bias_rate_walk_rad_s2_sqrt_s**2 * T
         if self.aided:
-            F[VEL, TH] = -skew(self.epoch_dv)
-            F[VEL, BA] = -R * T
-            F[POS, VEL] = np.eye(3) * T
             Q[VEL] = imu * p.accel_noise_m_s2_sqrt_hz**2 * T
         self.P = F @ self.P @ F.T + np.diag(Q)
         self.P = 0.5 * (self.P + self.P.T)
@@ -696,8 +722,10 @@ class AidedFilter:
         self.bg = np.clip(self.bg + dx[BG], -clip_g, clip_g)
         self.ba = np.clip(self.ba + dx[BA], -p.accel_bias_clip_m_s2, p.accel_bias_clip_m_s2)
         self.bm = np.clip(self.bm + dx[BM], -p.mag_offset_clip, p.mag_offset_clip)
+        clip_r = p.gyro_bias_rate_clip_deg_s_min * DEG / 60.0
+        self.rg = np.clip(self.rg + dx[RG], -clip_r, clip_r)
         for blk, value, clip in ((BG, self.bg, clip_g), (BA, self.ba, p.accel_bias_clip_m_s2),
-                                 (BM, self.bm, p.mag_offset_clip)):
+                                 (BM, self.bm, p.mag_offset_clip), (RG, self.rg, clip_r)):
             self.xi[:, blk] = np.where(np.abs(value) >= clip, 0.0, self.xi[:, blk])  # held at the bound
         # The history moves with the state, so the next late fix compares against corrected values.
         for _, pos, vel in self.history:

@@ -1,19 +1,19 @@
 """The aided filter (:mod:`estimator.aided`) over arrays, compiled with numba.
 
 :class:`estimator.aided.AidedFilter` is the reference: numpy, one sample at a time, dense
-18×18 algebra. :class:`AidedState` runs the same recursion in one compiled loop over a chunk,
+21×21 algebra. :class:`AidedState` runs the same recursion in one compiled loop over a chunk,
 with the state in small arrays that each call advances in place (any split of a run gives
 the same numbers), and the algebra written for the structure of the problem:
 
 * the covariance prediction P ← Φ·P·Φᵀ + Q as two left-multiplications by the sparse
-  Φ = I + F·T (its identity, −R·T and −[Δv_n]× blocks), P ← Φ·(Φ·P)ᵀ, about a sixth of the
+  Φ = I + F·T (its identity, −R·T, −[Δv_n]× and T·I blocks), P ← Φ·(Φ·P)ᵀ, about a sixth of the
   dense product's work;
 * each scalar update in the expanded Joseph form P ← P − k·phᵀ − ph·kᵀ + s·k·kᵀ
   (ph = P·h, s = hᵀ·ph + r, k = ph/s), O(n²), with ph a column of P when h selects one state.
 
-State: ``nom`` (19,) = q_nb (4), v_n (3), p_n (3), b_g (3), b_a (3), b_m (3); ``P`` (18, 18); the
-derivatives of P and of the estimate by the learned process noise scales, ``M`` (K, 18, 18) and
-``xi`` (K + 2, 18) (K = ``aided.N_SCALES``; its last two rows by each receiver's lag); ``sc`` (the
+State: ``nom`` (22,) = q_nb (4), v_n (3), p_n (3), b_g (3), b_a (3), b_m (3), ḃ_g (3); ``P`` (21, 21);
+the derivatives of P and of the estimate by the learned process noise scales, ``M`` (K, 21, 21) and
+``xi`` (K + 2, 21) (K = ``aided.N_SCALES``; its last two rows by each receiver's lag); ``sc`` (the
 scalars, layout ``_S_*``); ``counts`` (``aided.AidedCounts`` in field order); the state history
 for late fixes, a ring of ``HISTORY`` rows (time, p_n, v_n).
 
@@ -76,6 +76,7 @@ P_GYRO_NOISE, P_ACCEL_NOISE, P_BG_WALK, P_BA_WALK, P_EPOCH = (
     _P["gyro_noise_rad_s_sqrt_hz"], _P["accel_noise_m_s2_sqrt_hz"], _P["gyro_bias_walk_rad_s_sqrt_s"],
     _P["accel_bias_walk_m_s2_sqrt_s"], _P["cov_epoch_s"])
 P_BG_CLIP, P_BA_CLIP = _P["gyro_bias_clip_deg_s"], _P["accel_bias_clip_m_s2"]
+P_RG_WALK, P_RG_CLIP = _P["gyro_bias_rate_walk_rad_s2_sqrt_s"], _P["gyro_bias_rate_clip_deg_s_min"]
 P_POS_FLOOR, P_POS_DEF, P_ALT_FLOOR, P_ALT_DEF = (_P["gnss_pos_sigma_floor_m"], _P["gnss_pos_sigma_default_m"],
                                                   _P["gnss_alt_sigma_floor_m"], _P["gnss_alt_sigma_default_m"])
 P_VEL_FLOOR, P_VEL_DEF, P_VEL_D_EXTRA = (_P["gnss_vel_sigma_floor_m_s"], _P["gnss_vel_sigma_default_m_s"],
@@ -151,8 +152,9 @@ def _set_normalized(q, w, x, y, z):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def phi_left(M, R, dv, T, aided):  # pragma: no cover - compiled
-    """M ← Φ·M in place, Φ = I + F·T (see aided.AidedFilter._predict): rows of δθ get −R·T·M_bg;
-    aided, rows of δv get −[Δv]×·M_θ − R·T·M_ba and rows of δp get T·M_v (old rows on the right)."""
+    """M ← Φ·M in place, Φ = :func:`aided.transition`: rows of δθ get −R·T·M_bg, rows of δb_g
+    T·M_ḃg; aided, rows of δv get −[Δv]×·M_θ − R·T·M_ba and rows of δp get T·M_v (old rows on
+    the right)."""
     n = M.shape[1]
     for c in range(n):
         th0, th1, th2 = M[0, c], M[1, c], M[2, c]
@@ -160,6 +162,9 @@ def phi_left(M, R, dv, T, aided):  # pragma: no cover - compiled
         M[0, c] = th0 - T * (R[0, 0] * g0 + R[0, 1] * g1 + R[0, 2] * g2)
         M[1, c] = th1 - T * (R[1, 0] * g0 + R[1, 1] * g1 + R[1, 2] * g2)
         M[2, c] = th2 - T * (R[2, 0] * g0 + R[2, 1] * g1 + R[2, 2] * g2)
+        M[9, c] = g0 + T * M[18, c]
+        M[10, c] = g1 + T * M[19, c]
+        M[11, c] = g2 + T * M[20, c]
         if aided:
             v0, v1, v2 = M[3, c], M[4, c], M[5, c]
             a0, a1, a2 = M[12, c], M[13, c], M[14, c]
@@ -218,6 +223,7 @@ def _predict(nom, P, M, xi, sc, prm, R, work, ep, rn):  # pragma: no cover - com
     qba = prm[P_BA_WALK] ** 2 * T
     qv = imu * prm[P_ACCEL_NOISE] ** 2 * T if aided else 0.0
     qbm = prm[P_BM_WALK] ** 2 * T
+    qrg = prm[P_RG_WALK] ** 2 * T
     if _learning(prm):  # ∂Q/∂θ: θ_0 scales the white noises, θ_1 the bias walk
         for jj in range(K):
             _predict_covariance(M[jj], R, dv, T, aided, work)
@@ -235,6 +241,7 @@ def _predict(nom, P, M, xi, sc, prm, R, work, ep, rn):  # pragma: no cover - com
         P[9 + i, 9 + i] += qbg
         P[12 + i, 12 + i] += qba
         P[15 + i, 15 + i] += qbm
+        P[18 + i, 18 + i] += qrg
     sc[_S_EPOCH_DT] = 0.0
     sc[_S_DV] = sc[_S_DV + 1] = sc[_S_DV + 2] = 0.0
 
@@ -347,11 +354,13 @@ def _inject(nom, xi, dx, prm, hist, hs, ep, rn):  # pragma: no cover - compiled
     clip_g = prm[P_BG_CLIP] * DEG
     clip_a = prm[P_BA_CLIP]
     clip_m = prm[P_BM_CLIP]
+    clip_r = prm[P_RG_CLIP] * DEG / 60.0
     for i in range(3):
         nom[10 + i] = min(max(nom[10 + i] + dx[9 + i], -clip_g), clip_g)
         nom[13 + i] = min(max(nom[13 + i] + dx[12 + i], -clip_a), clip_a)
         nom[16 + i] = min(max(nom[16 + i] + dx[15 + i], -clip_m), clip_m)
-        for first, clip in ((9, clip_g), (12, clip_a), (15, clip_m)):
+        nom[19 + i] = min(max(nom[19 + i] + dx[18 + i], -clip_r), clip_r)
+        for first, clip in ((9, clip_g), (12, clip_a), (15, clip_m), (18, clip_r)):
             if abs(nom[first + 1 + i]) >= clip:
                 for jj in range(xi.shape[0]):
                     xi[jj, first + i] = 0.0
@@ -827,6 +836,7 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, M, xi, sc, counts, hi
     size = hist.shape[0]
     j = 0
     n_fix = f_t.size
+    clip_g = prm[P_BG_CLIP] * DEG
     for k in range(t.size):
         d = dt[k]
         # strapdown: q ← normalize(q ⊗ exp((ω − b_g)Δt)); f_n the mean of the rotated specific force
@@ -840,6 +850,8 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, M, xi, sc, counts, hi
         ew, ex, ey, ez = math.cos(half), s * a0, s * a1, s * a2
         _set_normalized(q, q0w * ew - q0x * ex - q0y * ey - q0z * ez, q0w * ex + q0x * ew + q0y * ez - q0z * ey,
                         q0w * ey - q0x * ez + q0y * ew + q0z * ex, q0w * ez + q0x * ey - q0y * ex + q0z * ew)
+        for i in range(3):  # the drift, after this sample's rate
+            nom[10 + i] = min(max(nom[10 + i] + nom[19 + i] * d, -clip_g), clip_g)
         u0, u1, u2 = _rotate(np.array([q0w, q0x, q0y, q0z]), b0, b1, b2)
         w0, w1, w2 = _rotate(q, b0, b1, b2)
         fn0, fn1, fn2 = 0.5 * (u0 + w0), 0.5 * (u1 + w1), 0.5 * (u2 + w2)
@@ -928,7 +940,7 @@ class AidedState:
         ref.start(start, t_usec)
         self.use_mag = use_mag
         self.prm = np.array([float(getattr(params, name)) for name in _PARAMS])
-        self.nom = np.concatenate([ref.q, ref.v, ref.pos, ref.bg, ref.ba, ref.bm])
+        self.nom = np.concatenate([ref.q, ref.v, ref.pos, ref.bg, ref.ba, ref.bm, ref.rg])
         self.P = ref.P.copy()
         self.M = ref.M.copy()
         self.xi = ref.xi.copy()
@@ -1002,6 +1014,10 @@ class AidedState:
     @property
     def bias_rad_s(self) -> NDArray[np.float64]:
         return self.nom[10:13].copy()
+
+    @property
+    def bias_rate_rad_s2(self) -> NDArray[np.float64]:
+        return self.nom[19:22].copy()
 
     @property
     def q_nb(self) -> NDArray[np.float64]:

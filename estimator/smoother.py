@@ -5,8 +5,8 @@ after an instant tells as much about it; the smoothed estimate uses both. This i
 modified Bryson–Frazier form of the Rauch–Tung–Striebel smoother (Bierman 1977, ch. X; Särkkä,
 *Bayesian Filtering and Smoothing*, 2013, §8): the forward filter records, at each covariance
 prediction (an *epoch*), the transition Φ and each scalar measurement's gain k, innovation
-variance s and innovation ν; the backward pass carries an adjoint λ (18,) and its information
-Λ (18, 18), starting from zero after the last sample:
+variance s and innovation ν; the backward pass carries an adjoint λ (21,) and its information
+Λ (21, 21), starting from zero after the last sample:
 
     through a scalar update (h, k, s, ν), latest first:
         λ ← (I − k·hᵀ)ᵀ·λ − h·ν/s
@@ -34,8 +34,8 @@ Record layouts (float64 rows):
 * epoch (``EPOCH_WIDTH``): the sample time (µs), T (s; 0 for an epoch opened without a
   prediction), whether the filter was aided, a cut before it, its number of updates, R_nb (9,
   row-major), the epoch's NED velocity increment Δv (3), P's attitude rows *before* the
-  prediction (3 × 18; P⁺ of the epoch before), the attitude part of the injected correction (3);
-* update (``UPDATE_WIDTH``): the state index h selects (−1: the full row follows), s, ν, k (18), h (18).
+  prediction (3 × 21; P⁺ of the epoch before), the attitude part of the injected correction (3);
+* update (``UPDATE_WIDTH``): the state index h selects (−1: the full row follows), s, ν, k (21), h (21).
 
 The compiled recording (called from :mod:`estimator.aided_batch`) writes into preallocated
 buffers with a small counter array ``rn``: epochs and updates held, a cut pending, the current
@@ -136,10 +136,13 @@ def record_injection(ep, rn, d0, d1, d2):  # pragma: no cover - compiled
 @numba.njit(cache=True, nogil=True)
 def phi_t_left(M, R, dv, T, aided):  # pragma: no cover - compiled
     """M ← Φᵀ·M in place for the Φ of :func:`estimator.aided_batch.phi_left` (old rows on the right):
-    rows of δθ gain [Δv]×·M_v (aided); δv gains T·M_p (aided); δb_g loses T·Rᵀ·M_θ; δb_a loses
-    T·Rᵀ·M_v (aided)."""
+    rows of δθ gain [Δv]×·M_v (aided); δv gains T·M_p (aided); δḃ_g gains T·M_bg; δb_g loses
+    T·Rᵀ·M_θ; δb_a loses T·Rᵀ·M_v (aided)."""
     for c in range(M.shape[1]):
         th0, th1, th2 = M[0, c], M[1, c], M[2, c]
+        M[18, c] += T * M[9, c]
+        M[19, c] += T * M[10, c]
+        M[20, c] += T * M[11, c]
         M[9, c] -= T * (R[0, 0] * th0 + R[1, 0] * th1 + R[2, 0] * th2)
         M[10, c] -= T * (R[0, 1] * th0 + R[1, 1] * th1 + R[2, 1] * th2)
         M[11, c] -= T * (R[0, 2] * th0 + R[1, 2] * th1 + R[2, 2] * th2)
@@ -191,8 +194,8 @@ def _through_update(lam, Lam, row, a):  # pragma: no cover - compiled
 @numba.njit(cache=True, nogil=True)
 def backward(ep, up, lam, Lam, pnext, state, out):  # pragma: no cover - compiled
     """The backward pass over a block of epochs ``ep`` (E, EPOCH_WIDTH) in forward order, last
-    first, with exactly their updates ``up`` (U, UPDATE_WIDTH). λ (18,), Λ (18, 18) and
-    ``pnext`` (3, 18; P⁺'s attitude rows of the epoch after the block) carry from the block
+    first, with exactly their updates ``up`` (U, UPDATE_WIDTH). λ (21,), Λ (21, 21) and
+    ``pnext`` (3, 21; P⁺'s attitude rows of the epoch after the block) carry from the block
     after this one; ``state[0]`` is 0 before the run's last epoch has been seen (then P⁺ of it is
     its own recorded P: nothing follows it). Writes the smoothed epochs to ``out`` (E, SMOOTHED_WIDTH)."""
     R = np.empty((3, 3))

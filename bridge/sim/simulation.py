@@ -114,6 +114,10 @@ class GyroErrorParams:
     * ``ar_noise_std_rad_s``: std of the AR driving noise ``e_k``, rad/s (per sample).
     * ``bias_walk_rad_s_sqrt_s``: the bias's random walk (its instability over minutes),
       rad/s/√s, the same for the three axes; 0 for none (the default: a bias that stays put).
+    * ``warmup_rad_s`` (3,), ``warmup_time_s``: a thermal drift as the board warms after
+      power-on: the bias moves by ``warmup_rad_s·(1 − exp(−t/warmup_time_s))``, t from the first
+      sample (its rate ``warmup_rad_s/warmup_time_s`` at the start, slowing); zeros for none (the
+      default).
     * ``white_noise_density_rad_s_sqrt_hz``: white rate noise density ``N``, rad/s/√Hz. The
       discrete white noise ``w_k`` has std ``N·√(fs/2)`` (noise band-limited to Nyquist, fs
       the sample rate): the datasheet's rms = density·√bandwidth (0.01 °/s/√Hz · √92 Hz ≈
@@ -129,9 +133,15 @@ class GyroErrorParams:
     ar: tuple[float, ...] = (0.1850, 0.0798)
     ar_noise_std_rad_s: float = 0.07 * DEG
     bias_walk_rad_s_sqrt_s: float = 0.0
+    warmup_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    warmup_time_s: float = 300.0
     white_noise_density_rad_s_sqrt_hz: float = 0.01 * DEG
     full_scale_rad_s: float = 2000.0 * DEG
     lsb_rad_s: float = 2000.0 * DEG / 32768.0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.warmup_time_s) and self.warmup_time_s > 0.0):
+            raise ValueError(f"gyro warm-up time must be > 0 s, got {self.warmup_time_s}")
 
 
 @dataclass(frozen=True)
@@ -713,8 +723,9 @@ def autopilot_lowpass(x: np.ndarray, cutoff_hz: float, rate_hz: float) -> np.nda
 def measure(motion: Motion, model: ImuErrorModel, seed: int) -> ImuMeasurements:
     """Sensor readings of ``motion`` through ``model``; noise from ``seed``.
 
-    * gyro ``(1 + s)·ω + b + b_w + d + w``, b_w the bias's random walk, d the AR drift, w white with std
-      ``density·√(fs/2)`` (:func:`white_noise_std`), fs the mean sample rate;
+    * gyro ``(1 + s)·ω + b + b_t + b_w + d + w``, b_t the warm-up drift, b_w the bias's random walk,
+      d the AR drift, w white with std ``density·√(fs/2)`` (:func:`white_noise_std`), fs the mean
+      sample rate;
     * accel ``(1 + s)·f + b + w``; mag ``m + offset + w``;
     * then each is saturated and quantized (:class:`GyroErrorParams` and siblings).
 
@@ -737,8 +748,9 @@ def measure(motion: Motion, model: ImuErrorModel, seed: int) -> ImuMeasurements:
         rng_gyro.standard_normal((n, 3)))
     steps = g.bias_walk_rad_s_sqrt_s * np.sqrt(np.diff(t, prepend=t[0]) * 1e-6)[:, None]
     bias_walk = np.cumsum(steps * rng_walk.standard_normal((n, 3)), axis=0)
+    warmup = np.asarray(g.warmup_rad_s) * -np.expm1(-(t - t[0])[:, None] * 1e-6 / g.warmup_time_s)
     gyro = ((1.0 + np.asarray(g.scale_error)) * motion.omega_b_rad_s + np.asarray(g.bias_rad_s)
-            + bias_walk + drift + gyro_white)
+            + warmup + bias_walk + drift + gyro_white)
 
     accel_white = white_noise_std(a.noise_density_m_s2_sqrt_hz, rate_hz) * (
         rng_accel.standard_normal((n, 3)))

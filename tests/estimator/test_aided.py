@@ -77,7 +77,8 @@ def messy_receiver(f: Flight) -> GnssFixes:
     return fx.take(~((t > 20.0) & (t < 26.0)))
 
 
-CLIPPED = {"accel_bias_clip_m_s2": 0.02, "gyro_bias_clip_deg_s": 0.02}  # below the flight's biases
+CLIPPED = {"accel_bias_clip_m_s2": 0.02, "gyro_bias_clip_deg_s": 0.02,  # below the flight's biases
+           "gyro_bias_rate_clip_deg_s_min": 1e-3}  # and below the bias rate its noise makes it learn
 
 
 @pytest.mark.parametrize("tuning", [{}, {"gnss_lag_sigma_s": 0.0}, CLIPPED], ids=["lag learned", "lag held", "clipped"])
@@ -110,6 +111,31 @@ def test_compiled_engine_matches_the_reference(tuning: dict) -> None:
     np.testing.assert_allclose(ev_c.vel_innovation_var, ev_r.vel_innovation_var, rtol=1e-9, atol=0)
     assert est_c.gnss_counts == est_r.gnss_counts
     assert est_c.gnss_counts.fixes_used > 100
+
+
+def test_a_warming_gyro_drifts_at_a_rate_the_filter_learns() -> None:
+    """A gyro whose bias moves by Δ·(1 − exp(−t/τ)) as its board warms (0.4, −0.3, 0.3 °/s over
+    τ = 5 min): after a 150 s flight the filter's bias rate is the drift's rate then, within 30 %
+    on every axis, and its heading (which only the gyro carries between compass updates) is
+    better than with the rate held at zero (no prior, no walk), which follows the drift a step
+    behind with the bias's random walk alone."""
+    field = simu.earth_field_at()
+    motion = simu.flight(duration_s=150.0, rate_hz=RATE_HZ, seed=4, circle_s=25.0, field_ned_gauss=field.ned_gauss)
+    model = simu.ImuErrorModel.mpu9250()
+    delta, tau = np.radians([0.4, -0.3, 0.3]), 300.0
+    model = dataclasses.replace(model, gyro=dataclasses.replace(model.gyro, warmup_rad_s=tuple(delta),
+                                                                warmup_time_s=tau))
+    f = Flight(motion, simu.measure(motion, model, seed=4), simu.measure_gnss(motion, simu.GnssReceiverParams(),
+                                                                              seed=4).fixes,
+               math.radians(field.declination_deg))
+    est, res = run(f, params(f))
+    t_end = (f.meas.t_usec[-1] - f.meas.t_usec[0]) * 1e-6
+    np.testing.assert_allclose(est._phase2._aided.bias_rate_rad_s2, delta / tau * math.exp(-t_end / tau), rtol=0.3)
+    held = aided.AidedParams(gyro_bias_rate_sigma_deg_s_min=0.0, gyro_bias_rate_walk_rad_s2_sqrt_s=0.0)
+    est_held, res_held = run(f, params(f, aided=held))
+    assert not est_held._phase2._aided.bias_rate_rad_s2.any()
+    heading, heading_held = (inclination_heading_rms_deg(f, r.q_nb, 30.0)[1] for r in (res, res_held))
+    assert heading < 0.9 * heading_held
 
 
 def test_the_engines_agree_while_they_learn_the_noise() -> None:
@@ -210,12 +236,7 @@ def test_structured_covariance_prediction_is_phi_p_phi_t(seed: int, is_aided: bo
     q = quat.normalize(rng.normal(size=4))
     dv = rng.normal(size=3)
     R = quat.to_dcm(q)
-    F = np.eye(aided.N_STATES)
-    F[0:3, 9:12] = -R * T
-    if is_aided:
-        F[3:6, 0:3] = -aided.skew(dv)
-        F[3:6, 12:15] = -R * T
-        F[6:9, 3:6] = np.eye(3) * T
+    F = aided.transition(R, dv, T, is_aided)
     M = P.copy()
     aided_batch.phi_left(M, R, dv, T, is_aided)
     W = np.ascontiguousarray(M.T)
@@ -352,7 +373,9 @@ def frozen_run(monkeypatch, f: Flight, log_scales, lag_s: float = 0.0) -> aided.
     """The reference filter over ``f`` with its process noise scales held at ``log_scales``
     (θ = (ln λ, ln μ)) and the receiver's lag correction at ``lag_s`` from the start, and the
     other learners (the receiver's and the heading's noise) held at their starting values: what
-    the derivatives it carries are derivatives of."""
+    the derivatives it carries are derivatives of. The gyro bias's rate is held at zero (no prior,
+    no walk): it takes up the slow part of the bias's wander, and the walk's sensitivities, 20
+    times smaller with it, would be below the finite differences' own nonlinearity."""
     start = aided.AidedFilter.start
 
     def held_start(self, s, t_usec):
@@ -363,7 +386,8 @@ def frozen_run(monkeypatch, f: Flight, log_scales, lag_s: float = 0.0) -> aided.
     with monkeypatch.context() as m:
         m.setattr(aided.AidedFilter, "start", held_start)
         m.setattr(aided, "learned_scales", lambda theta, info, *_: (theta, info))
-        held = aided.AidedParams(gnss_vel_noise_window_s=1e12, mag_noise_window_s=1e12, gnss_lag_sigma_s=0.0)
+        held = aided.AidedParams(gnss_vel_noise_window_s=1e12, mag_noise_window_s=1e12, gnss_lag_sigma_s=0.0,
+                                 gyro_bias_rate_sigma_deg_s_min=0.0, gyro_bias_rate_walk_rad_s2_sqrt_s=0.0)
         # each fix taken at its own sample time: the filter's ∂ν/∂θ is the current estimate's
         est, _ = run(f, params(f, aided=held), dataclasses.replace(f.fixes, t_arrival_usec=f.fixes.t_usec),
                      engine="reference")

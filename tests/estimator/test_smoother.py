@@ -18,14 +18,6 @@ TH = aided.TH
 NS = aided.N_STATES
 
 
-def dense_phi(R, dv, T, is_aided) -> np.ndarray:
-    F = np.eye(NS)
-    F[TH, aided.BG] = -R * T
-    if is_aided:
-        F[aided.VEL, TH] = -aided.skew(dv)
-        F[aided.VEL, aided.BA] = -R * T
-        F[aided.POS, aided.VEL] = np.eye(3) * T
-    return F
 
 
 @given(st.integers(0, 2**31), st.floats(1e-3, 0.2), st.booleans())
@@ -37,11 +29,11 @@ def test_transposed_transition_is_the_transpose(seed: int, T: float, is_aided: b
     M = rng.normal(size=(NS, 7))
     out = M.copy()
     smoother.phi_t_left(out, R, dv, T, is_aided)
-    np.testing.assert_allclose(out, dense_phi(R, dv, T, is_aided).T @ M, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(out, aided.transition(R, dv, T, is_aided).T @ M, rtol=1e-12, atol=1e-12)
     # and the forward transition it is the transpose of
     fwd = np.eye(NS)
     aided_batch.phi_left(fwd, R, dv, T, is_aided)
-    np.testing.assert_allclose(fwd, dense_phi(R, dv, T, is_aided), atol=1e-15)
+    np.testing.assert_allclose(fwd, aided.transition(R, dv, T, is_aided), atol=1e-15)
 
 
 class LoggedFilter(aided.AidedFilter):
@@ -57,7 +49,7 @@ class LoggedFilter(aided.AidedFilter):
         if T <= 0.0:
             return super()._predict()
         entry = {"t": self.t_usec, "P_before": self.P.copy(),
-                 "Phi": dense_phi(quat.to_dcm(self.q), self.epoch_dv.copy(), T, self.aided), "dx": np.zeros(NS)}
+                 "Phi": aided.transition(quat.to_dcm(self.q), self.epoch_dv.copy(), T, self.aided), "dx": np.zeros(NS)}
         super()._predict()
         entry["P_after"] = self.P.copy()
         self.log.append(entry)
@@ -140,7 +132,7 @@ def test_backward_pass_is_the_batch_least_squares_solution(seed: int) -> None:
         R = quat.to_dcm(quat.normalize(rng.normal(size=4)))
         dv, T, is_aided = rng.normal(size=3), float(rng.uniform(0.01, 0.5)), bool(rng.integers(2))
         phis.append((R, dv, T, is_aided))
-        x_true.append(dense_phi(R, dv, T, is_aided) @ x_true[-1] + rng.multivariate_normal(np.zeros(NS), Qd))
+        x_true.append(aided.transition(R, dv, T, is_aided) @ x_true[-1] + rng.multivariate_normal(np.zeros(NS), Qd))
         rows = []
         for _ in range(int(rng.integers(0, 4))):
             if rng.integers(2):
@@ -161,7 +153,7 @@ def test_backward_pass_is_the_batch_least_squares_solution(seed: int) -> None:
         row[smoother.EP_R:smoother.EP_R + 9] = R.ravel()
         row[smoother.EP_DV:smoother.EP_DV + 3] = dv
         row[smoother.EP_P:smoother.EP_P + 3 * NS] = P[0:3].ravel()
-        F = dense_phi(R, dv, T, is_aided)
+        F = aided.transition(R, dv, T, is_aided)
         x, P = F @ x, F @ P @ F.T + Qd
         x_pred = x.copy()
         for idx, hv, r, z in rows:
@@ -191,7 +183,7 @@ def test_backward_pass_is_the_batch_least_squares_solution(seed: int) -> None:
     H[blk(0), blk(0)] += np.linalg.inv(P0)
     Qi = np.linalg.inv(Qd)
     for k, ((R, dv, T, is_aided), rows) in enumerate(zip(phis, meas, strict=True)):
-        F = dense_phi(R, dv, T, is_aided)
+        F = aided.transition(R, dv, T, is_aided)
         A = np.zeros((NS, n))
         A[:, blk(k + 1)] = np.eye(NS)
         A[:, blk(k)] = -F

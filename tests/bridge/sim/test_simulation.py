@@ -244,6 +244,19 @@ def test_the_bias_walk_grows_as_the_square_root_of_time() -> None:
     assert np.all(np.ptp(still - motion.omega_b_rad_s, axis=0) == 0.0)
 
 
+def test_the_warm_up_drift_is_an_exponential_approach() -> None:
+    """A board warming after power-on: the gyro's error is Δ·(1 − exp(−t/τ)) per axis from the
+    first sample, its rate Δ/τ at the start; a warm-up time of 0 is refused."""
+    motion = sim.stationary(duration_s=200.0, rate_hz=50.0)
+    delta, tau = (0.004, -0.002, 0.0), 60.0
+    err = sim.measure(motion, only(warmup_rad_s=delta, warmup_time_s=tau), seed=2).gyro_rad_s - motion.omega_b_rad_s
+    t = (motion.t_usec - motion.t_usec[0]) * 1e-6
+    np.testing.assert_allclose(err, np.outer(1.0 - np.exp(-t / tau), delta), atol=1e-12)
+    np.testing.assert_allclose((err[1] - err[0]) / (t[1] - t[0]), np.array(delta) / tau, rtol=1e-3)
+    with pytest.raises(ValueError, match="warm-up time"):
+        sim.GyroErrorParams(warmup_time_s=0.0)
+
+
 def test_scale_error_multiplies_the_rate(short_flight: sim.Motion) -> None:
     meas = sim.measure(short_flight, only(scale_error=(0.01, 0.0, -0.02)), seed=0)
     np.testing.assert_allclose(meas.gyro_rad_s, short_flight.omega_b_rad_s * [1.01, 1.0, 0.98],
