@@ -32,10 +32,10 @@ experiments, e.g. ``--aided accel_noise_m_s2_sqrt_hz=0.005``; everything else as
 A second table says what those shares rest on, flight by flight: the share, the RMS of
 error/σ (1 for an honest σ); how many independent values the errors hold (an error that
 wanders for a minute is a few values, not thousands of samples, and 100 % of five within 2σ
-proves little); and how much of each error is timing rather than attitude: the time offset that best explains the errors as the estimate
-running ahead of the truth (their least-squares regression on the truth's Euler-angle rates),
-and the share within 2σ and RMS with that part taken off. It is a diagnosis of the comparison,
-not a correction: the figures above stand.
+proves little); and how much of each error is timing rather than attitude: the time offset
+that best explains the errors as the estimate running ahead of the truth (their least-squares
+regression on the truth's Euler-angle rates), and the share within 2σ and RMS with that part
+taken off. It is a diagnosis of the comparison, not a correction: the figures above stand.
 
 Usage:  python bench/sigma_coverage.py [--seeds 4] [--durations 120,360] [--walk 5e-5]
         [--aided NAME=VALUE ...] [--imu-delay-ms MS] [--gnss-delay-ms MS]
