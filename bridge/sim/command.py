@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 
 import numpy as np
@@ -112,7 +113,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "receiver without position or velocity errors or delay jitter")
     parser.add_argument("--gyro-bias-walk", type=float, default=0.0, metavar="RAD_S_SQRT_S",
                         help="the gyro bias's random walk, rad/s/sqrt(s), each axis (default: 0, a bias "
-                        "that stays put; ArduPilot SITL's drifts at about 5e-5)")
+                        "that stays put)")
+    parser.add_argument("--gyro-warmup", default="0,0,0", metavar="X,Y,Z",
+                        help="a board warming after power-on: the gyro bias moves by this much (deg/s per "
+                        "axis) as 1 - exp(-t/T), T = --gyro-warmup-time-s (default: 0,0,0, none)")
+    parser.add_argument("--gyro-warmup-time-s", type=float, default=300.0, metavar="S",
+                        help="the warm-up's time constant, s (default: 300)")
     parser.add_argument("--no-mag", action="store_true",
                         help="send zeros as the magnetometer (a vehicle without compass)")
     parser.add_argument("--gnss", action=argparse.BooleanOptionalAction, default=None,
@@ -173,6 +179,17 @@ def gnss_for(args: argparse.Namespace, motion: Motion) -> GnssMeasurements | Non
         return None
     return simulation.measure_gnss(motion, params, args.seed, home=place_for(args),
                                    date_unix_s=EPOCH_USEC / 1e6)
+
+
+def _warmup_rad_s(text: str) -> tuple[float, float, float]:
+    """``--gyro-warmup X,Y,Z`` (deg/s) in rad/s; ConfigError unless three finite numbers."""
+    try:
+        values = tuple(math.radians(float(v)) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise ConfigError(f"--gyro-warmup must be three numbers X,Y,Z in deg/s, got {text!r}")
+    return values
 
 
 def motion_for(args: argparse.Namespace) -> Motion:
@@ -416,9 +433,14 @@ def run(args: argparse.Namespace) -> int:
     walk = args.gyro_bias_walk
     if not (np.isfinite(walk) and walk >= 0.0):
         raise ConfigError(f"--gyro-bias-walk must be a rate >= 0, got {walk:g}")
+    warmup = _warmup_rad_s(getattr(args, "gyro_warmup", "0,0,0"))
+    warmup_time = getattr(args, "gyro_warmup_time_s", 300.0)
+    if not (np.isfinite(warmup_time) and warmup_time > 0.0):
+        raise ConfigError(f"--gyro-warmup-time-s must be > 0, got {warmup_time:g}")
     motion = motion_for(args)
     model = ImuErrorModel.ideal() if args.ideal else ImuErrorModel.mpu9250()
-    model = dataclasses.replace(model, gyro=dataclasses.replace(model.gyro, bias_walk_rad_s_sqrt_s=walk))
+    model = dataclasses.replace(model, gyro=dataclasses.replace(
+        model.gyro, bias_walk_rad_s_sqrt_s=walk, warmup_rad_s=warmup, warmup_time_s=warmup_time))
     meas = simulation.measure(motion, model, args.seed)
     if args.no_mag:
         meas = dataclasses.replace(meas, mag_gauss=np.zeros_like(meas.mag_gauss))

@@ -167,6 +167,22 @@ def test_a_wandering_gyro_bias(tmp_path: Path) -> None:
             write(tmp_path, "--scenario", "stationary", "--duration", "1", f"--gyro-bias-walk={bad}")
 
 
+def test_a_warming_gyro(tmp_path: Path) -> None:
+    """--gyro-warmup: at rest, the ideal gyro's RAW_IMU reading (mrad/s) follows the warm-up curve,
+    Δ·(1 − exp(−t/T)) from the first sample; a malformed drift or a time constant of 0 is refused
+    in one line."""
+    path, _ = write(tmp_path, "--scenario", "stationary", "--duration", "60", "--rate-hz", "20", "--ideal",
+                    "--gyro-warmup", "2,-1,0", "--gyro-warmup-time-s", "30")
+    raw = [m for _, m in read(path) if m.get_type() == "RAW_IMU"]
+    t = np.array([m.time_usec for m in raw]) * 1e-6
+    gyro = np.array([(m.xgyro, m.ygyro, m.zgyro) for m in raw], dtype=float)
+    expected = np.outer(1.0 - np.exp(-(t - t[0]) / 30.0), np.radians([2.0, -1.0, 0.0]) * 1e3)
+    np.testing.assert_allclose(gyro, expected, atol=1.0)  # RAW_IMU's mrad/s, truncated to integers
+    for flag in ("--gyro-warmup=1,2", "--gyro-warmup=a,b,c", "--gyro-warmup-time-s=0"):
+        with pytest.raises(ConfigError, match=flag.split("=")[0]):
+            write(tmp_path, "--scenario", "stationary", "--duration", "1", flag)
+
+
 def test_pymavlink_reads_the_log(tmp_path: Path) -> None:
     path, _ = write(tmp_path, "--scenario", "stationary", "--duration", "2.5", "--rate-hz", "40")
     conn = mavutil.mavlink_connection(str(path))
