@@ -80,8 +80,10 @@ def independent_errors(z: np.ndarray) -> float:
     """How many independent values a series (N,) of errors holds: N over its integrated
     autocorrelation time in samples, 1 + 2·Σρ_k summed until ρ first drops below 0 (a simple
     window; the airborne stretches joined end to end). An error that wanders for a minute is a
-    few values, not thousands."""
-    x = z - z.mean()
+    few values, not thousands. The correlation is taken about zero, the error's own origin, not
+    about the series' mean: a flight's constant error (the tilt its accelerometer bias makes) is
+    one draw, however many samples carry it."""
+    x = np.asarray(z, dtype=float)
     n = x.size
     spectrum = np.fft.rfft(x, 2 * n)
     acf = np.fft.irfft(spectrum * np.conj(spectrum))[:n]
@@ -159,17 +161,24 @@ def pooled(flights_: list[dict]) -> dict[str, dict]:
 
 def drawn_accel_bias(seed: int) -> tuple[float, float, float]:
     """A simulated flight's turn-on accelerometer bias (m/s²), drawn per axis from the aided
-    filter's default prior on it: a check of the σ samples the world from the distribution the
-    filter assumes (a Monte Carlo consistency test: Bar-Shalom, Li & Kirubarajan, *Estimation
-    with Applications to Tracking and Navigation*, 2001, §5.4). One bias for every seed would
-    test the σ on one draw of it: in a hover the tilt and that bias are one unknown, so a bias a
-    third of the prior's σ (the simulated MPU-9250's) keeps every error well inside 2σ."""
-    sigma = aided.AidedParams().accel_bias_sigma_m_s2
+    filter's default prior on it, as a Monte Carlo consistency test draws the initial state
+    (Bar-Shalom, Li & Kirubarajan, *Estimation with Applications to Tracking and Navigation*,
+    2001, §5.4). One bias for every seed would test the σ on one draw of it: in a hover the tilt
+    and that bias are one unknown, so a bias a third of the prior's σ (the simulated MPU-9250's)
+    keeps every error well inside 2σ. Only this state is drawn: the gyro's turn-on bias is fixed
+    (the alignment measures it at rest), its rate is zero, and the filter's process noise is its
+    own cautious model, not the simulator's — so the rows test that the σ is not too small, and
+    by how much it is too large, more than they test an exact match. Seed s draws the same bias
+    in every kind and length: those rows are paired, not independent."""
+    sigma = aided.AidedParams().accel_bias_sigma_m_s2  # the default's: the same flights whatever --aided sets
     return tuple(float(v) for v in np.random.default_rng([seed, 0xACCE1]).normal(0.0, sigma, 3))
 
 
-def _span(values: list[float]) -> str:
-    lo, hi = min(values), max(values)
+def _span(values: list[float | None]) -> str:
+    known = [v for v in values if v is not None]
+    if not known:
+        return "—"
+    lo, hi = min(known), max(known)
     return f"{lo:.3g}" if lo == hi else f"{lo:.3g}–{hi:.3g}"
 
 
@@ -178,8 +187,7 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=4, help="simulated flights per kind and length")
     ap.add_argument("--durations", default="120,360", help="the simulated flights' lengths, s, comma-separated")
     ap.add_argument("--bias-deg-s", type=float, default=1.5, help="simulated turn-on gyro bias per axis")
-    ap.add_argument("--walk", type=float, default=5e-5,
-                    help="the wandering simulated gyro's bias walk, rad/s/√s (default: about ArduPilot SITL's)")
+    ap.add_argument("--walk", type=float, default=5e-5, help="the wandering simulated gyro's bias walk, rad/s/√s")
     flights.add_tuning_argument(ap)
     args = ap.parse_args()
     flights.apply_tuning(args)
@@ -191,15 +199,16 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for duration in (float(d) for d in args.durations.split(",")):
             for walk in (0.0, args.walk):
+                kind = f"gyro bias walk {walk:g} rad/s/√s" if walk else "gyro bias still"
                 group = []
                 for seed in range(args.seeds):
                     path = flights.sim_flight_log(Path(tmp), seed, args.bias_deg_s, walk, drawn_accel_bias(seed),
                                                   duration)
                     group.append(coverage(path, everything_airborne=True))
-                    kind = f"gyro bias walk {walk:g} rad/s/√s" if walk else "gyro bias still"
                     detail.append((f"sim {duration:g} s, {kind}, seed {seed}", group[-1]))
                     path.unlink()
-                rows.append((f"sim, {args.seeds} flights of {duration:g} s, {kind}", pooled(group), group))
+                if group:
+                    rows.append((f"sim, {args.seeds} flights of {duration:g} s, {kind}", pooled(group), group))
     print("Aided estimate, airborne: share of errors within 2σ (goal 90–98 %) and its 95 % interval from the\n"
           "independent values the errors hold, error RMS / median σ (deg); causal, and smoothed (non-causal,\n"
           "replay --smooth). Simulated flights pooled per kind and length, each with its own accelerometer\n"
@@ -213,7 +222,7 @@ def main() -> int:
         checks = [_span([f[key] for f in sources]) for key in ("velocity_nis", "walk", "lag")]
         for name in ("causal", "smoothed"):
             r = both[name]
-            cells = [f"{100 * v:.1f} % ({100 * lo:.0f}–{100 * hi:.0f})"
+            cells = [f"{100 * v:.1f} % ({100 * lo:.1f}–{100 * hi:.1f})"
                      for v, (lo, hi) in zip(r["inside"], r["interval"], strict=True)]
             cells += [" / ".join(f"{v:.2f}" for v in r["scale"])]
             cells += [f"{e:.2f} / {s:.2f}" for e, s in zip(r["rms_deg"], r["sigma_deg"], strict=True)]

@@ -74,6 +74,7 @@ from estimator import gnss as gnss_mod
 from estimator import quaternion as quat
 
 DEG = math.pi / 180.0
+DEG_S_PER_MIN = DEG / 60.0  # one °/s per minute in rad/s² (the gyro bias rate's unit in AidedParams)
 N_STATES = 21
 HISTORY_MAX = 4096  # samples of state history at most (the compiled engine's ring)
 LEARN_STEP_MAX_S = 1.0  # the noise learns from at most this much time per fix (a gap is no information)
@@ -532,7 +533,7 @@ class AidedFilter:
             P[0:2, BA] = A @ P[BA, BA]
             P[BA, 0:2] = P[0:2, BA].T
         P[BM, BM] = np.eye(3) * p.mag_offset_sigma**2
-        P[RG, RG] = np.eye(3) * (p.gyro_bias_rate_sigma_deg_s_min * DEG / 60.0) ** 2
+        P[RG, RG] = np.eye(3) * (p.gyro_bias_rate_sigma_deg_s_min * DEG_S_PER_MIN) ** 2
         self.rg = np.zeros(3)
         self.P = P
         # the learned process noise scales θ = (ln λ, ln μ), the information on them, and the
@@ -722,7 +723,7 @@ class AidedFilter:
         self.bg = np.clip(self.bg + dx[BG], -clip_g, clip_g)
         self.ba = np.clip(self.ba + dx[BA], -p.accel_bias_clip_m_s2, p.accel_bias_clip_m_s2)
         self.bm = np.clip(self.bm + dx[BM], -p.mag_offset_clip, p.mag_offset_clip)
-        clip_r = p.gyro_bias_rate_clip_deg_s_min * DEG / 60.0
+        clip_r = p.gyro_bias_rate_clip_deg_s_min * DEG_S_PER_MIN
         self.rg = np.clip(self.rg + dx[RG], -clip_r, clip_r)
         for blk, value, clip in ((BG, self.bg, clip_g), (BA, self.ba, p.accel_bias_clip_m_s2),
                                  (BM, self.bm, p.mag_offset_clip), (RG, self.rg, clip_r)):

@@ -249,7 +249,7 @@ def _predict(nom, P, M, xi, sc, prm, R, work, ep, rn):  # pragma: no cover - com
 @numba.njit(cache=True, nogil=True)
 def _scalar(P, M, xi, dx, h, idx, y, r, ph, k, ep, up, rn, prm, acc, scored, rcv=-1,
             direct=0.0):  # pragma: no cover - compiled
-    """One scalar measurement of the sequence (aided.AidedFilter._update): h a row (18,), or the
+    """One scalar measurement of the sequence (aided.AidedFilter._update): h a row (N,), or the
     state ``idx`` ≥ 0 alone. Updates the error state dx, P (expanded Joseph form) and the
     derivatives M, ξ in place; ``scored``: adds its score and information on the process noise
     scales to ``acc`` (aided.scale_scores); ``rcv`` (−1: none) the receiver whose fix this is,
@@ -354,7 +354,7 @@ def _inject(nom, xi, dx, prm, hist, hs, ep, rn):  # pragma: no cover - compiled
     clip_g = prm[P_BG_CLIP] * DEG
     clip_a = prm[P_BA_CLIP]
     clip_m = prm[P_BM_CLIP]
-    clip_r = prm[P_RG_CLIP] * DEG / 60.0
+    clip_r = prm[P_RG_CLIP] * aided.DEG_S_PER_MIN
     for i in range(3):
         nom[10 + i] = min(max(nom[10 + i] + dx[9 + i], -clip_g), clip_g)
         nom[13 + i] = min(max(nom[13 + i] + dx[12 + i], -clip_a), clip_a)

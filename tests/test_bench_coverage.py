@@ -40,6 +40,15 @@ def test_independent_errors_count_the_values_not_the_samples() -> None:
     assert sigma_coverage.independent_errors(ar) == pytest.approx(20000 / 39, rel=0.35)
 
 
+def test_a_constant_error_is_one_draw() -> None:
+    """A flight's constant error (the tilt its accelerometer bias makes) is one value however many
+    samples carry it: 1.5σ of offset under 0.3σ of white noise holds a few values, not the
+    thousands the noise alone would."""
+    noise = 0.3 * np.random.default_rng(5).standard_normal(2000)
+    assert sigma_coverage.independent_errors(noise) > 1500
+    assert sigma_coverage.independent_errors(1.5 + noise) < 5
+
+
 @pytest.mark.parametrize(("successes", "n"), [(95, 100), (30, 30), (0, 12), (7, 9)])
 def test_the_coverage_interval_is_wilsons(successes: int, n: int) -> None:
     """The interval on a share of independent values is the Wilson score interval, as scipy
@@ -55,24 +64,24 @@ def test_the_coverage_interval_is_wilsons(successes: int, n: int) -> None:
 
 
 def test_flights_pool_into_one_ensemble() -> None:
-    """Pooling takes every sample of every flight and adds their independent values: two
-    flights, one with every error inside 2σ and one with half, give three quarters; the RMS of
-    error/σ is that of all samples together."""
-    sig = np.full((1000, 3), 1.0)
+    """Pooling takes every sample of every flight and adds their independent values: a flight of
+    1000 samples all inside 2σ and one of 3000 with half inside give 5/8 (not the mean of the
+    two shares, 3/4); the RMS of error/σ is that of all samples together."""
     inside = np.full((1000, 3), 0.5)
-    half = np.where(np.arange(1000)[:, None] % 2 == 0, 0.5, 3.0) * np.ones((1, 3))
+    half = np.where(np.arange(3000)[:, None] % 2 == 0, 0.5, 3.0) * np.ones((1, 3))
     flights_ = []
     for err in (inside, half):
+        sig = np.ones_like(err)
         both = {name: sigma_coverage.shares(err, sig, err, [40.0, 20.0, 10.0]) for name in ("causal", "smoothed")}
         for r in both.values():
             r["offset_ms"] = np.zeros(3)
         flights_.append(both)
     pool = sigma_coverage.pooled(flights_)["causal"]
-    np.testing.assert_allclose(pool["inside"], 0.75)
+    np.testing.assert_allclose(pool["inside"], 2500 / 4000)
     np.testing.assert_allclose(pool["independent"], [80.0, 40.0, 20.0])
-    np.testing.assert_allclose(pool["z_rms"], np.sqrt((0.25 * 1500 + 9.0 * 500) / 2000))
-    assert pool["samples"] == 2000
-    assert pool["interval"][0][0] < 0.75 < pool["interval"][0][1]
+    np.testing.assert_allclose(pool["z_rms"], np.sqrt((0.25 * 2500 + 9.0 * 1500) / 4000))
+    assert pool["samples"] == 4000
+    assert pool["interval"][0][0] < 2500 / 4000 < pool["interval"][0][1]
 
 
 def test_each_simulated_flight_draws_its_accelerometer_bias_from_the_prior() -> None:

@@ -434,13 +434,14 @@ def run(args: argparse.Namespace) -> int:
     if not (np.isfinite(walk) and walk >= 0.0):
         raise ConfigError(f"--gyro-bias-walk must be a rate >= 0, got {walk:g}")
     warmup = _warmup_rad_s(getattr(args, "gyro_warmup", "0,0,0"))
-    warmup_time = getattr(args, "gyro_warmup_time_s", 300.0)
-    if not (np.isfinite(warmup_time) and warmup_time > 0.0):
-        raise ConfigError(f"--gyro-warmup-time-s must be > 0, got {warmup_time:g}")
-    motion = motion_for(args)
     model = ImuErrorModel.ideal() if args.ideal else ImuErrorModel.mpu9250()
-    model = dataclasses.replace(model, gyro=dataclasses.replace(
-        model.gyro, bias_walk_rad_s_sqrt_s=walk, warmup_rad_s=warmup, warmup_time_s=warmup_time))
+    try:
+        model = dataclasses.replace(model, gyro=dataclasses.replace(
+            model.gyro, bias_walk_rad_s_sqrt_s=walk, warmup_rad_s=warmup,
+            warmup_time_s=getattr(args, "gyro_warmup_time_s", 300.0)))
+    except ValueError as exc:
+        raise ConfigError(f"--gyro-warmup-time-s: {exc}") from None
+    motion = motion_for(args)
     meas = simulation.measure(motion, model, args.seed)
     if args.no_mag:
         meas = dataclasses.replace(meas, mag_gauss=np.zeros_like(meas.mag_gauss))

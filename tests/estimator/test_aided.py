@@ -30,12 +30,17 @@ class Flight:
 
 
 @cache
-def flight(duration_s: float = 90.0, seed: int = 3, circle_s: float = 25.0) -> Flight:
-    """A simulated multicopter flight with a sustained turn, its IMU and its receiver, in the WMM field at home."""
+def flight(duration_s: float = 90.0, seed: int = 3, circle_s: float = 25.0,
+           warmup_deg_s: tuple[float, float, float] = (0.0, 0.0, 0.0), warmup_time_s: float = 300.0) -> Flight:
+    """A simulated multicopter flight with a sustained turn, its IMU (its gyro warming by
+    ``warmup_deg_s`` over ``warmup_time_s``) and its receiver, in the WMM field at home."""
     field = simu.earth_field_at()
     motion = simu.flight(duration_s=duration_s, rate_hz=RATE_HZ, seed=seed, circle_s=circle_s,
                          field_ned_gauss=field.ned_gauss)
-    meas = simu.measure(motion, simu.ImuErrorModel.mpu9250(), seed=seed)
+    model = simu.ImuErrorModel.mpu9250()
+    model = dataclasses.replace(model, gyro=dataclasses.replace(
+        model.gyro, warmup_rad_s=tuple(np.radians(warmup_deg_s)), warmup_time_s=warmup_time_s))
+    meas = simu.measure(motion, model, seed=seed)
     fixes = simu.measure_gnss(motion, simu.GnssReceiverParams(), seed=seed).fixes
     return Flight(motion, meas, fixes, math.radians(field.declination_deg))
 
@@ -115,22 +120,17 @@ def test_compiled_engine_matches_the_reference(tuning: dict) -> None:
 
 def test_a_warming_gyro_drifts_at_a_rate_the_filter_learns() -> None:
     """A gyro whose bias moves by Δ·(1 − exp(−t/τ)) as its board warms (0.4, −0.3, 0.3 °/s over
-    τ = 5 min): after a 150 s flight the filter's bias rate is the drift's rate then, within 30 %
-    on every axis, and its heading (which only the gyro carries between compass updates) is
-    better than with the rate held at zero (no prior, no walk), which follows the drift a step
-    behind with the bias's random walk alone."""
-    field = simu.earth_field_at()
-    motion = simu.flight(duration_s=150.0, rate_hz=RATE_HZ, seed=4, circle_s=25.0, field_ned_gauss=field.ned_gauss)
-    model = simu.ImuErrorModel.mpu9250()
-    delta, tau = np.radians([0.4, -0.3, 0.3]), 300.0
-    model = dataclasses.replace(model, gyro=dataclasses.replace(model.gyro, warmup_rad_s=tuple(delta),
-                                                                warmup_time_s=tau))
-    f = Flight(motion, simu.measure(motion, model, seed=4), simu.measure_gnss(motion, simu.GnssReceiverParams(),
-                                                                              seed=4).fixes,
-               math.radians(field.declination_deg))
+    τ = 5 min): after a 150 s flight the filter's bias rate is the drift's rate then, within 40 %
+    on every axis (measured on seeds 3–6: 0.81–1.36 of it; seed 4 here, 0.87–1.07), and its
+    heading (which only the gyro carries between compass updates) is better than with the rate
+    held at zero (no prior, no walk), which follows the drift a step behind with the bias's
+    random walk alone (0.70–0.78 of it on those seeds)."""
+    delta, tau = (0.4, -0.3, 0.3), 300.0
+    f = flight(150.0, seed=4, warmup_deg_s=delta, warmup_time_s=tau)
     est, res = run(f, params(f))
     t_end = (f.meas.t_usec[-1] - f.meas.t_usec[0]) * 1e-6
-    np.testing.assert_allclose(est._phase2._aided.bias_rate_rad_s2, delta / tau * math.exp(-t_end / tau), rtol=0.3)
+    np.testing.assert_allclose(est._phase2._aided.bias_rate_rad_s2, np.radians(delta) / tau * math.exp(-t_end / tau),
+                               rtol=0.4)
     held = aided.AidedParams(gyro_bias_rate_sigma_deg_s_min=0.0, gyro_bias_rate_walk_rad_s2_sqrt_s=0.0)
     est_held, res_held = run(f, params(f, aided=held))
     assert not est_held._phase2._aided.bias_rate_rad_s2.any()
@@ -369,13 +369,14 @@ def test_a_fix_that_reports_a_worse_accuracy_is_weighted_by_it(engine: str) -> N
     assert np.median(ev.vel_innovation_var[used, 0][-100:]) == pytest.approx(floor**2, rel=0.2)
 
 
-def frozen_run(monkeypatch, f: Flight, log_scales, lag_s: float = 0.0) -> aided.AidedFilter:
+def frozen_run(monkeypatch, f: Flight, log_scales, lag_s: float = 0.0, rate: bool = False) -> aided.AidedFilter:
     """The reference filter over ``f`` with its process noise scales held at ``log_scales``
     (θ = (ln λ, ln μ)) and the receiver's lag correction at ``lag_s`` from the start, and the
     other learners (the receiver's and the heading's noise) held at their starting values: what
-    the derivatives it carries are derivatives of. The gyro bias's rate is held at zero (no prior,
-    no walk): it takes up the slow part of the bias's wander, and the walk's sensitivities, 20
-    times smaller with it, would be below the finite differences' own nonlinearity."""
+    the derivatives it carries are derivatives of. Unless ``rate``, the gyro bias's rate is held
+    at zero (no prior, no walk): it takes up the slow part of the bias's wander, and the walk's
+    sensitivities, 20 times smaller with it, would be below the finite differences' own
+    nonlinearity."""
     start = aided.AidedFilter.start
 
     def held_start(self, s, t_usec):
@@ -386,34 +387,40 @@ def frozen_run(monkeypatch, f: Flight, log_scales, lag_s: float = 0.0) -> aided.
     with monkeypatch.context() as m:
         m.setattr(aided.AidedFilter, "start", held_start)
         m.setattr(aided, "learned_scales", lambda theta, info, *_: (theta, info))
-        held = aided.AidedParams(gnss_vel_noise_window_s=1e12, mag_noise_window_s=1e12, gnss_lag_sigma_s=0.0,
-                                 gyro_bias_rate_sigma_deg_s_min=0.0, gyro_bias_rate_walk_rad_s2_sqrt_s=0.0)
+        held = aided.AidedParams(gnss_vel_noise_window_s=1e12, mag_noise_window_s=1e12, gnss_lag_sigma_s=0.0)
+        if not rate:
+            held = dataclasses.replace(held, gyro_bias_rate_sigma_deg_s_min=0.0, gyro_bias_rate_walk_rad_s2_sqrt_s=0.0)
         # each fix taken at its own sample time: the filter's ∂ν/∂θ is the current estimate's
         est, _ = run(f, params(f, aided=held), dataclasses.replace(f.fixes, t_arrival_usec=f.fixes.t_usec),
                      engine="reference")
     return est._phase2._aided
 
 
-def test_the_sensitivities_are_the_derivatives_of_the_filter(monkeypatch) -> None:
+@pytest.mark.parametrize(("rate", "scales", "tol"), [(False, (0, 1), 0.05), (True, (0,), 0.08)],
+                         ids=["bias rate held", "bias rate on"])
+def test_the_sensitivities_are_the_derivatives_of_the_filter(monkeypatch, rate, scales, tol) -> None:
     """M_j and ξ_j, moved with the filter, equal the central differences of its covariance and
     its estimate (error-state coordinates: a global attitude error) between two runs with θ_j
     shifted by ±ε, at the end of a 40 s flight with turns, fixes, heading updates: block by block
-    (attitude, velocity, gyro bias, and attitude against gyro bias), each to 5 % of its largest
-    entry (the filter's own first-order steps, and the heading measurement's dependence on the
-    state, are what is left)."""
+    (attitude, velocity, gyro bias, and attitude against gyro bias; with the bias's rate on, its
+    own blocks too), each to 5 % of its largest entry (the filter's own first-order steps, and
+    the heading measurement's dependence on the state, are what is left). With the rate on, for
+    the IMU noise scale (the walk's sensitivities are then too small to difference; see
+    :func:`frozen_run`), to 8 % (measured on ξ: the attitude's 5.3 %, the rate's 6.9 %)."""
     f = flight(40.0)
     theta, eps = np.log([0.05, 0.2]), 1e-4
-    base = frozen_run(monkeypatch, f, theta)
-    for j in range(aided.N_SCALES):
-        hi, lo = (frozen_run(monkeypatch, f, theta + sign * eps * np.eye(2)[j]) for sign in (1.0, -1.0))
+    base = frozen_run(monkeypatch, f, theta, rate=rate)
+    blocks = (aided.TH, aided.VEL, aided.BG) + ((aided.RG,) if rate else ())
+    for j in scales:
+        hi, lo = (frozen_run(monkeypatch, f, theta + sign * eps * np.eye(2)[j], rate=rate) for sign in (1.0, -1.0))
         dP = (hi.P - lo.P) / (2 * eps)
-        for a, b in ((aided.TH, aided.TH), (aided.VEL, aided.VEL), (aided.BG, aided.BG), (aided.TH, aided.BG)):
-            np.testing.assert_allclose(base.M[j][a, b], dP[a, b], rtol=0.0, atol=0.05 * np.abs(dP[a, b]).max())
+        for a, b in [(blk, blk) for blk in blocks] + [(aided.TH, aided.BG)]:
+            np.testing.assert_allclose(base.M[j][a, b], dP[a, b], rtol=0.0, atol=tol * np.abs(dP[a, b]).max())
         dtheta = quat.log(quat.multiply(hi.q, quat.conjugate(lo.q)))
-        dx = np.concatenate([dtheta, hi.v - lo.v, hi.pos - lo.pos, hi.bg - lo.bg, hi.ba - lo.ba, hi.bm - lo.bm])
-        dx /= 2 * eps
-        for blk in (aided.TH, aided.VEL, aided.BG):
-            np.testing.assert_allclose(base.xi[j, blk], dx[blk], rtol=0.0, atol=0.05 * np.abs(dx[blk]).max() + 1e-12)
+        dx = np.concatenate([dtheta, hi.v - lo.v, hi.pos - lo.pos, hi.bg - lo.bg, hi.ba - lo.ba, hi.bm - lo.bm,
+                             hi.rg - lo.rg]) / (2 * eps)
+        for blk in blocks:
+            np.testing.assert_allclose(base.xi[j, blk], dx[blk], rtol=0.0, atol=tol * np.abs(dx[blk]).max() + 1e-12)
 
 
 def test_the_lag_sensitivity_is_the_derivative_of_the_filter(monkeypatch) -> None:

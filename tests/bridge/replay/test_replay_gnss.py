@@ -161,11 +161,12 @@ def test_sigma_columns_mcap_field_and_summary_agree(sim_log, run_mavatt, tmp_pat
     assert 0.05 < nis["mean"] < 0.5
     assert f"ν²/S mean {nis['mean']} over {nis['terms']} terms" in r.out and "σ conservative on this log" in r.out
     # what it learned: the IMU noise and the gyro bias walk scaled down (the simulated bias does not
-    # wander; in a minute the walk learns less than the IMU noise, for the bias's rate state holds the
-    # slow part of any wander), the receiver held at that floor
+    # wander; the bias's rate takes some of the innovations' information from the walk, so in this
+    # minute it descends more slowly: 0.50 of the ceiling, 0.39 before the rate), the receiver held
+    # at that floor
     learned, p = g["learned_noise"], AidedParams()
     assert p.imu_noise_scale_min <= learned["imu_noise_scale"] < 0.5
-    assert 0.0 < learned["gyro_bias_walk_rad_s_sqrt_s"] < 0.75 * p.gyro_bias_walk_rad_s_sqrt_s
+    assert 0.0 < learned["gyro_bias_walk_rad_s_sqrt_s"] < 0.6 * p.gyro_bias_walk_rad_s_sqrt_s
     assert learned["vel_sigma_m_s"] == p.gnss_vel_sigma_floor_m_s and learned["vel_d_sigma_m_s"] is None
     assert (f"IMU white noise ×{learned['imu_noise_scale']} of the defaults' variance; "
             f"gyro bias walk {learned['gyro_bias_walk_rad_s_sqrt_s']} rad/s/√s") in r.out
