@@ -12,8 +12,8 @@ scale says by how much: the factor that would put 95 % of the errors within 2σ 
 percentile of |error|/σ, halved), 1 for an honest σ, 0.25 for one four times too wide.
 
 The simulated flights are a Monte Carlo ensemble, pooled per kind and length: each seed draws
-its own accelerometer bias from the filter's prior (:func:`drawn_accel_bias`), as a consistency
-test must, and its own flight and noise. Every share comes with its 95 % interval from the
+its own accelerometer bias from the filter's prior (:func:`drawn_accel_bias`, which says what
+that tests and what it does not), and its own flight and noise. Every share comes with its 95 % interval from the
 number of independent values the errors hold (a flight's errors wander: a few dozen values,
 not thousands of samples), so a 100 % of 30 values can be told from a 100 % of 300.
 
@@ -155,7 +155,6 @@ def pooled(flights_: list[dict]) -> dict[str, dict]:
         signed, sig, untimed = (np.concatenate([p[i] for p in parts]) for i in range(3))
         independent = list(np.sum([f[name]["independent"] for f in flights_], axis=0))
         out[name] = shares(signed, sig, untimed, independent)
-        out[name]["offset_ms"] = np.mean([f[name]["offset_ms"] for f in flights_], axis=0)
     return out
 
 

@@ -72,10 +72,8 @@ def test_flights_pool_into_one_ensemble() -> None:
     flights_ = []
     for err in (inside, half):
         sig = np.ones_like(err)
-        both = {name: sigma_coverage.shares(err, sig, err, [40.0, 20.0, 10.0]) for name in ("causal", "smoothed")}
-        for r in both.values():
-            r["offset_ms"] = np.zeros(3)
-        flights_.append(both)
+        flights_.append({name: sigma_coverage.shares(err, sig, err, [40.0, 20.0, 10.0])
+                         for name in ("causal", "smoothed")})
     pool = sigma_coverage.pooled(flights_)["causal"]
     np.testing.assert_allclose(pool["inside"], 2500 / 4000)
     np.testing.assert_allclose(pool["independent"], [80.0, 40.0, 20.0])

@@ -369,6 +369,12 @@ def test_a_fix_that_reports_a_worse_accuracy_is_weighted_by_it(engine: str) -> N
     assert np.median(ev.vel_innovation_var[used, 0][-100:]) == pytest.approx(floor**2, rel=0.2)
 
 
+def state_difference(a: aided.AidedFilter, b: aided.AidedFilter) -> np.ndarray:
+    """a's estimate less b's in error-state coordinates (N_STATES,): a global attitude error."""
+    dtheta = quat.log(quat.multiply(a.q, quat.conjugate(b.q)))
+    return np.concatenate([dtheta, a.v - b.v, a.pos - b.pos, a.bg - b.bg, a.ba - b.ba, a.bm - b.bm, a.rg - b.rg])
+
+
 def frozen_run(monkeypatch, f: Flight, log_scales, lag_s: float = 0.0, rate: bool = False) -> aided.AidedFilter:
     """The reference filter over ``f`` with its process noise scales held at ``log_scales``
     (θ = (ln λ, ln μ)) and the receiver's lag correction at ``lag_s`` from the start, and the
@@ -416,9 +422,7 @@ def test_the_sensitivities_are_the_derivatives_of_the_filter(monkeypatch, rate, 
         dP = (hi.P - lo.P) / (2 * eps)
         for a, b in [(blk, blk) for blk in blocks] + [(aided.TH, aided.BG)]:
             np.testing.assert_allclose(base.M[j][a, b], dP[a, b], rtol=0.0, atol=tol * np.abs(dP[a, b]).max())
-        dtheta = quat.log(quat.multiply(hi.q, quat.conjugate(lo.q)))
-        dx = np.concatenate([dtheta, hi.v - lo.v, hi.pos - lo.pos, hi.bg - lo.bg, hi.ba - lo.ba, hi.bm - lo.bm,
-                             hi.rg - lo.rg]) / (2 * eps)
+        dx = state_difference(hi, lo) / (2 * eps)
         for blk in blocks:
             np.testing.assert_allclose(base.xi[j, blk], dx[blk], rtol=0.0, atol=tol * np.abs(dx[blk]).max() + 1e-12)
 
@@ -435,9 +439,7 @@ def test_the_lag_sensitivity_is_the_derivative_of_the_filter(monkeypatch) -> Non
     theta, lag, eps = np.log([0.05, 0.2]), 0.005, 1e-3  # each fix against the state 4–6 ms before it
     base = frozen_run(monkeypatch, f, theta, lag)
     hi, lo = (frozen_run(monkeypatch, f, theta, lag + sign * eps) for sign in (1.0, -1.0))
-    dtheta = quat.log(quat.multiply(hi.q, quat.conjugate(lo.q)))
-    dx = np.concatenate([dtheta, hi.v - lo.v, hi.pos - lo.pos, hi.bg - lo.bg, hi.ba - lo.ba, hi.bm - lo.bm])
-    dx /= 2 * eps
+    dx = state_difference(hi, lo) / (2 * eps)
     xi = base.xi[aided.N_SCALES]
     for blk in (slice(0, 2), aided.VEL, aided.BA):
         assert np.abs(dx[blk]).max() > 1e-3
