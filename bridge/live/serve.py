@@ -91,6 +91,8 @@ DEFAULT_GCS = "udpout:127.0.0.1:14550"
 DEFAULT_MODE = "auto"  # aided, unless --no-gnss (a played tlog: aided when it has a 3-D fix), as replay
 SERVE_MODES = ("auto", *MODES)
 MAX_HELD_FIXES = 64  # fixes waiting for the next IMU sample (the IMU stream not chosen yet, or stopped)
+INTERVAL_SAMPLES = 50  # the running mean of the IMU stream's sample interval: its memory, in samples
+INTERVAL_GAP_S = 1.0  # a longer step between IMU samples is a gap, not the stream's interval
 _GNSS_MSGIDS = gnss_messages.GNSS_MSGIDS  # GPS_RAW_INT, GPS2_RAW, SYSTEM_TIME
 HEARTBEAT_PERIOD_S = 1.0
 TICK_S = 0.05
@@ -133,7 +135,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--imu-delay-ms", type=float, metavar="MS",
                    help="how late the vehicle's gyro and accelerometer are, from its low-pass before it sends them "
                         "(default: from ArduPilot's INS_GYRO_FILTER and INS_ACCEL_FILTER when the vehicle sends "
-                        "them, else ArduPilot's defaults for an ArduPilot, else 0; 0 turns it off; see replay)")
+                        "them, else ArduPilot's defaults for an ArduPilot, each less half the stream's sample "
+                        "interval; else 0; 0 turns it off; see replay)")
     p.add_argument("--gnss-delay-ms", type=float, metavar="MS",
                    help="how much older a receiver fix is than its stamp (default: an ArduPilot's GPS1_DELAY_MS "
                         "when set, else its u-blox driver's 120 ms; else 0; see replay)")
@@ -386,6 +389,9 @@ class Vehicle:
     _no_declination_said: bool = False
     autopilot: tuple[int, int] | None = None  # (MAV_AUTOPILOT, MAV_TYPE) from its HEARTBEAT, once seen
     delays: SensorDelays = NO_DELAY  # how late its IMU samples and fixes are (bridge.logs.delays)
+    sample_interval_s: float = 0.0  # the IMU stream's interval: the rate asked for, then the samples' (below)
+    _interval_steps: int = 0  # the steps between accepted samples its running mean has taken
+    _delays_interval_s: float = 0.0  # the interval the delays were last worked out with
 
     # ------------------------------------------------------------------ declination
     def declination_now(self) -> tuple[float, str]:
@@ -422,7 +428,9 @@ class Vehicle:
     def refresh_delays(self) -> None:
         autopilots = {self.sysid: self.autopilot} if self.autopilot is not None else {}
         cfg = self.config
-        delays = sensor_delays(cfg.imu_delay_ms, cfg.gnss_delay_ms, self.autopilot_params, autopilots, self.sysid)
+        delays = sensor_delays(cfg.imu_delay_ms, cfg.gnss_delay_ms, self.autopilot_params, autopilots, self.sysid,
+                               self.sample_interval_s)
+        self._delays_interval_s = self.sample_interval_s
         if delays != self.delays:
             self.delays = delays
             logger.info("system %d: IMU %.1f ms late (%s): our attitude carried forward over it; receiver fixes "
@@ -551,6 +559,7 @@ class Vehicle:
                 self._last_fix_time.clear()
             self._new_estimator()
             self.last_emit_t = None
+        self._track_interval(s.t_usec, verdict)
         self.imu_t_usec = s.t_usec
         gnss = None
         if held:  # only when a fix came since the last sample: nothing is built for the others
@@ -580,6 +589,24 @@ class Vehicle:
         if est.aligned and not self.alignment_said:
             self._say_alignment()
         return est
+
+    def _track_interval(self, t_usec: int, verdict: Verdict) -> None:
+        """The stream's sample interval (the IMU delay takes half of it off ArduPilot's point
+        samples, :mod:`bridge.logs.delays`): the rate asked for until two samples came, then a
+        running mean of the steps between accepted samples (over about ``INTERVAL_SAMPLES``, gaps
+        over ``INTERVAL_GAP_S`` left out); the delays worked out again when it has moved by a
+        tenth since they were."""
+        if verdict == Verdict.RESET or self.imu_t_usec <= 0:
+            return
+        step = (t_usec - self.imu_t_usec) * 1e-6
+        if not 0.0 < step <= INTERVAL_GAP_S:
+            return
+        mean = self.sample_interval_s
+        self.sample_interval_s = step if self._interval_steps == 0 else mean + (step - mean) / INTERVAL_SAMPLES
+        self._interval_steps += 1
+        used = self._delays_interval_s
+        if used == 0.0 or abs(self.sample_interval_s - used) > 0.1 * used:
+            self.refresh_delays()
 
     def _new_estimator(self) -> None:
         old = self.estimator
@@ -823,7 +850,7 @@ class Service:
                 gnss_planner.sending = self._fc_writable
             params = EstimatorParams(mode=mode, literal_tuning=cfg.literal_tuning, use_mag=use_mag)
             v = Vehicle(sysid, planner, params, cfg, gnss_planner=gnss_planner, scale=units.raw_scale(cfg.calibration),
-                        from_log=look is not None)
+                        from_log=look is not None, sample_interval_s=1.0 / cfg.imu_rate_hz)
             if look is not None:
                 v.given = declination.given_declination(cfg.declination_deg, cfg.calibration, look.params, sysid)
                 v.autopilot_params.update(look.params)

@@ -6,12 +6,22 @@ logs or sends them.
 1. ``--imu-delay-ms`` when given (0 turns the compensation off).
 2. ArduPilot's cutoffs in the log (INS_GYRO_FILTER, INS_ACCEL_FILTER, Hz; 0: no filter), each a
    2nd-order Butterworth. Its logged IMU and its RAW_IMU, SCALED_IMU and HIGHRES_IMU are the
-   filtered values.
+   filtered values, less half the stream's sample interval (below).
 3. An ArduPilot log without them (a telemetry log recorded after the parameters were fetched):
    ArduPilot's defaults by vehicle (AP_InertialSensor: a rover or boat 4 Hz gyro and 10 Hz
    accelerometer, every other vehicle 20 and 20), labelled as assumed.
 4. Anything else: no delay. PX4's logged sensor_combined integrates the raw samples (its
    low-pass feeds only the rate controller); an unknown source is taken as unfiltered.
+
+ArduPilot's values are **point samples**: the filtered rate and specific force at the instant
+the loop logs or sends them, stamped with that instant (AP_InertialSensor's ``get_gyro()`` under
+``AP_HAL::micros64()`` in ``Write_IMU`` and the GCS's ``send_raw_imu``). The estimator integrates
+each sample over the interval before its stamp (the mean rate of that interval, as PX4's
+integrated samples are), so a point sample is taken half an interval early and the attitude
+runs that much ahead: 1.25 ms at 400 Hz, 2.5 ms at 200 Hz, 10 ms in a 50 Hz telemetry stream (on
+ArduPilot SITL's logs the estimate led its truth by 1.3–1.5 ms in the 400 Hz onboard log and
+2.3–2.5 ms in the 200 Hz telemetry log). So the filter's delay is carried less half the stream's
+sample interval (none below zero); ``--imu-delay-ms`` is carried as given.
 
 **The receiver**: ArduPilot stamps a fix (GPS_RAW_INT ``time_usec``, DataFlash GPA ``SMS``) when
 its driver receives it, after the receiver has computed and sent it; its own EKF takes the fix
@@ -65,14 +75,19 @@ NO_DELAY = SensorDelays()
 
 
 def sensor_delays(imu_delay_ms: float | None, gnss_delay_ms: float | None, params: dict[tuple[int, str], float],
-                  autopilots: dict[int, tuple[int, int]], sysid: int) -> SensorDelays:
-    """The delays of system ``sysid``'s IMU and receiver (see the module's docstring for the order)."""
+                  autopilots: dict[int, tuple[int, int]], sysid: int, sample_interval_s: float = 0.0) -> SensorDelays:
+    """The delays of system ``sysid``'s IMU and receiver (see the module's docstring for the order);
+    ``sample_interval_s``: the IMU stream's (0 or not finite: unknown, none taken off)."""
     for flag, value in (("--imu-delay-ms", imu_delay_ms), ("--gnss-delay-ms", gnss_delay_ms)):
         if value is not None and not (0.0 <= value <= MAX_DELAY_MS):
             raise ConfigError(f"{flag} must be in 0..{MAX_DELAY_MS:g}, got {value:g}")
     autopilot, vehicle_type = autopilots.get(sysid, (None, 0))
     ardupilot = autopilot == AUTOPILOT_ARDUPILOT
     gyro_s, accel_s, source = _imu(imu_delay_ms, params, ardupilot, vehicle_type, sysid)
+    half = 0.5 * sample_interval_s if math.isfinite(sample_interval_s) and sample_interval_s > 0.0 else 0.0
+    if imu_delay_ms is None and source != "none" and half > 0.0:
+        gyro_s, accel_s = max(gyro_s - half, 0.0), max(accel_s - half, 0.0)
+        source += f", less half its {2e3 * half:.3g} ms sample interval, as point samples"
     if gnss_delay_ms is not None:
         receiver_s, receiver_source = gnss_delay_ms * 1e-3, "--gnss-delay-ms"
     elif ardupilot:

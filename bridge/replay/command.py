@@ -84,8 +84,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="how late the logged gyro and accelerometer are, from the autopilot's low-pass before "
                         "it logs them; the estimate is carried forward over it and fixes are compared with the "
                         "state that saw their instant (default: from ArduPilot's INS_GYRO_FILTER and "
-                        "INS_ACCEL_FILTER in the log, else ArduPilot's defaults for an ArduPilot log, else 0; "
-                        "0 turns it off)")
+                        "INS_ACCEL_FILTER in the log, else ArduPilot's defaults for an ArduPilot log, each less "
+                        "half the IMU's sample interval, as ArduPilot's samples are the filtered values at their "
+                        "stamp rather than means over the interval before it; else 0; 0 turns it off; a value "
+                        "given is carried as it is)")
     p.add_argument("--gnss-delay-ms", type=float, metavar="MS",
                    help="how much older a receiver fix is than its stamp (aided mode; default: ArduPilot's "
                         "GPS1_DELAY_MS when set, else its u-blox driver's 120 ms for an ArduPilot log, whose "

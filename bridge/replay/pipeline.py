@@ -70,7 +70,7 @@ def _prepare(path: str, args: argparse.Namespace, cal: Calibration | None, progr
     params = EstimatorParams(mode=mode, literal_tuning=args.literal_tuning, use_mag=setup.use_mag,
                              declination_rad=math.radians(declination_deg), declination_known=declination_known)
     delays = sensor_delays(getattr(args, "imu_delay_ms", None), getattr(args, "gnss_delay_ms", None),
-                           log.prefix.params, log.prefix.autopilots, setup.sysid)
+                           log.prefix.params, log.prefix.autopilots, setup.sysid, setup.interval_usec * 1e-6)
     log.forget_prefix()
     return _Prepared(log, setup, mode, scale, params, declination_deg, declination_source, delays)
 

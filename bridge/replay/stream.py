@@ -163,6 +163,7 @@ class Setup:
     magnetometer_factor: float
     use_mag: bool
     tolerance_usec: float
+    interval_usec: float  # the stream's median sample interval on the log's first part (NaN: none)
     truth_kind: str | None  # the key of the truth track (its name in the summary: the track's kind)
     kind_names: dict[str, str]  # reference key → name as the log calls it (onboard logs: ATT, …)
 
@@ -187,7 +188,7 @@ def choose(log: logscan.StreamedLog, imu: str, no_mag: bool, scale: units.RawSca
     truth = prefix.truth(sysid)
     truth_key = next((k for k in contents.TRUTH_PRIORITY if prefix.references.get((sysid, k)) is truth), None)
     names = {key: track.kind for (sid, key), track in prefix.references.items() if sid == sysid}
-    return Setup(sysid, stream.source, factor, not no_mag and samples.has_mag, tolerance, truth_key, names)
+    return Setup(sysid, stream.source, factor, not no_mag and samples.has_mag, tolerance, interval, truth_key, names)
 
 
 def needed_msgids(setup: Setup) -> set[int]:

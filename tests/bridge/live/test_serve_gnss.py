@@ -189,10 +189,12 @@ def test_each_fix_goes_to_the_estimator_with_the_next_imu_sample(recording) -> N
     assert sorted(fed) == [51, 101, 201]  # each with the sample after it arrived; no array for the others
     assert [c[0] for c in first.calls] == t
     # An ArduPilot that sends no INS_GYRO_FILTER or GPS1_DELAY_MS: its IMU is late by its default
-    # 20 Hz low-pass, its fixes older than their stamps by its u-blox driver's 120 ms; each fix is
-    # compared with the state that saw its instant (bridge.logs.delays).
+    # 20 Hz low-pass less half the 100 Hz stream's interval (its samples are points), its fixes
+    # older than their stamps by its u-blox driver's 120 ms; each fix is compared with the state
+    # that saw its instant (bridge.logs.delays).
     lag = v.delays.fix_shift_usec
-    assert lag == 11254 - 120_000 and "default" in v.delays.source and "u-blox" in v.delays.receiver_source
+    assert lag == 11254 - 5_000 - 120_000 and "default" in v.delays.source and "u-blox" in v.delays.receiver_source
+    assert "less half its 10 ms sample interval" in v.delays.source and v.sample_interval_s == pytest.approx(0.01)
     g = fed[51]
     assert len(g) == 1 and int(g.t_arrival_usec[0]) == t[50] and int(g.t_usec[0]) == t[50] - 200_000 + lag
     assert int(g.receiver[0]) == 0 and int(g.utc_usec[0]) == UNIX_AT_BOOT_USEC + t[50] - 200_000  # SYSTEM_TIME
@@ -418,9 +420,9 @@ def test_a_played_tlog_with_a_receiver_runs_as_replay_decides(tmp_path) -> None:
 
 
 def test_the_delays_follow_the_autopilots_parameters_and_the_flags() -> None:
-    """An ArduPilot that answers INS_GYRO_FILTER 40 Hz and GPS1_DELAY_MS 80: its IMU is half as late
-    as the default's, its fixes 80 ms old; the flags win (and nothing is asked). The status line
-    and the closing summary say so."""
+    """An ArduPilot that answers INS_GYRO_FILTER 40 Hz and GPS1_DELAY_MS 80: its IMU is late by half
+    the default's filter delay less half the stream's interval, its fixes 80 ms old; the flags win
+    as given (and nothing is asked). The status line and the closing summary say so."""
     async def one(**cfg) -> tuple[serve.Vehicle, list, str]:
         service, vehicle, gcs = await start_service(imu="raw_imu", **cfg)
         ap = Autopilot(vehicle)
@@ -445,10 +447,12 @@ def test_the_delays_follow_the_autopilots_parameters_and_the_flags() -> None:
 
     v, asked, said = run(one())
     assert {"INS_GYRO_FILTER", "INS_ACCEL_FILTER", "GPS1_DELAY_MS", "GPS_DELAY_MS"} <= set(asked)
-    assert v.delays.gyro_s == pytest.approx(latency.butterworth_delay_s(40.0))
-    assert v.delays.accel_s == pytest.approx(latency.butterworth_delay_s(20.0))  # INS_ACCEL_FILTER: the default
+    half = 0.005  # of the 100 Hz stream's interval: its samples are points
+    assert v.delays.gyro_s == pytest.approx(latency.butterworth_delay_s(40.0) - half)
+    assert v.delays.accel_s == pytest.approx(latency.butterworth_delay_s(20.0) - half)  # INS_ACCEL_FILTER: the default
     assert v.delays.receiver_s == pytest.approx(0.080)
-    state = "IMU 5.6 ms late (INS_GYRO_FILTER 40 Hz), fixes 80 ms old (GPS1_DELAY_MS 80 ms)"
+    state = ("IMU 0.6 ms late (INS_GYRO_FILTER 40 Hz, less half its 10 ms sample interval, as point samples), "
+             "fixes 80 ms old (GPS1_DELAY_MS 80 ms)")
     assert v.delays_state() == state and said.count(state) == 2
     v, asked, said = run(one(imu_delay_ms=5.0, gnss_delay_ms=0.0))
     assert not {"INS_GYRO_FILTER", "GPS1_DELAY_MS"} & set(asked)

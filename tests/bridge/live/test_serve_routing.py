@@ -38,12 +38,14 @@ RAW = imu_messages.BY_NAME["raw_imu"]
 
 def batch_estimate(msgs: list[mav.MAVLink_message]) -> np.ndarray:
     """What replay computes for these RAW_IMU messages of an ArduPilot quadrotor (one run, no
-    calibration, mag used, carried forward over the default low-pass's delay)."""
+    calibration, mag used, carried forward over the default low-pass's delay less half the
+    stream's interval)."""
     rows = [imu_messages.sample_row(m, RAW) for m in msgs]
     stream = imu_messages.RawStream(1, RAW, [r[0] for r in rows], [r[1] for r in rows], list(range(len(rows))))
     s = imu_messages.to_si(stream)
     res = estimate_batch(s.t_usec, s.gyro_rad_s, s.accel_m_s2, s.mag_gauss, EstimatorParams())
-    delay = sensor_delays(None, None, {}, {1: (AUTOPILOT_ARDUPILOT, mav.MAV_TYPE_QUADROTOR)}, 1)
+    interval_s = float(np.median(np.diff(s.t_usec))) * 1e-6
+    delay = sensor_delays(None, None, {}, {1: (AUTOPILOT_ARDUPILOT, mav.MAV_TYPE_QUADROTOR)}, 1, interval_s)
     assert delay.gyro_s > 0.0
     return latency.advance(res.q_nb, res.rate_rad_s, delay.gyro_s)
 

@@ -55,6 +55,24 @@ def test_px4_and_unknown_sources_are_taken_as_unfiltered_and_the_flag_wins():
             sensor_delays(None, bad, {}, {}, 1)
 
 
+def test_an_ardupilots_point_samples_take_half_their_interval_off_its_filters_delay():
+    """ArduPilot's samples are its filtered values at their stamp, integrated over the interval
+    before it: half an interval early. Off the filters' delay (both), never below zero; not off a
+    delay given by the flag, nor where no filter is known (PX4's integrated samples, unknown
+    sources); an unknown interval takes nothing off."""
+    d = sensor_delays(None, None, {}, ARDUCOPTER, 1, 0.005)
+    assert d.gyro_s == pytest.approx(BUTTERWORTH_20_HZ_S - 0.0025) and d.accel_s == pytest.approx(d.gyro_s)
+    assert d.source.endswith(", less half its 5 ms sample interval, as point samples")
+    assert d.fix_shift_usec == 11254 - 2500 - 120_000
+    fast = sensor_delays(None, None, {(1, "INS_GYRO_FILTER"): 80.0}, ARDUCOPTER, 1, 0.02)
+    assert fast.gyro_s == 0.0 and fast.accel_s == pytest.approx(BUTTERWORTH_20_HZ_S - 0.01)  # 80 Hz: 2.8 ms < 10
+    assert sensor_delays(7.5, None, {}, ARDUCOPTER, 1, 0.02).gyro_s == pytest.approx(0.0075)
+    assert sensor_delays(None, None, {}, {1: (AUTOPILOT_PX4, 0)}, 1, 0.004).gyro_s == 0.0
+    assert sensor_delays(None, None, {}, {}, 1, 0.004).source == "none"
+    for unknown in (0.0, math.nan, -0.01):
+        assert sensor_delays(None, None, {}, ARDUCOPTER, 1, unknown) == sensor_delays(None, None, {}, ARDUCOPTER, 1)
+
+
 def test_an_ardupilots_fixes_are_older_than_their_stamps():
     """Stamped when the driver has them: GPS1_DELAY_MS (or GPS_DELAY_MS) when set, else 120 ms;
     the fix moves by the accelerometer's delay less that lag onto the IMU's clock."""
@@ -82,12 +100,16 @@ def test_the_autopilot_is_the_flight_controllers_heartbeat_in_both_scans(tmp_pat
 
 
 def test_replay_compensates_the_delay_and_is_closer_to_the_truth(tmp_path: Path):
-    """The sample flight went through the simulated ArduPilot's 20 Hz low-pass and its fixes are
-    stamped 120 ms after their instant (its log says INS_GYRO_FILTER 20, GPS1_DELAY_MS 120):
-    compensated, the attitude is closer to the truth than without; without, the filter learns
-    most of the receiver's lag from the log itself."""
+    """The sample flight went through the simulated ArduPilot's 20 Hz low-pass, its 50 Hz RAW_IMU
+    are point samples, and its fixes are stamped 120 ms after their instant (its log says
+    INS_GYRO_FILTER 20, GPS1_DELAY_MS 120): compensated (the filter's 11.25 ms less half the 20 ms
+    interval, and the receiver's lag), the attitude is closer to the truth than with the filter's
+    delay alone (11.25 ms, the point samples taken for interval means) and than with nothing
+    compensated; without, the filter learns most of the receiver's lag from the log itself."""
     errors, learned_lag_ms = {}, {}
-    for label, flags in (("compensated", ()), ("off", ("--imu-delay-ms", "0", "--gnss-delay-ms", "0"))):
+    runs = (("compensated", ()), ("filter only", ("--imu-delay-ms", "11.25")),
+            ("off", ("--imu-delay-ms", "0", "--gnss-delay-ms", "0")))
+    for label, flags in runs:
         out = tmp_path / f"{label}.json"
         rc, text = main_quiet("replay", SAMPLE_FLIGHT, "--no-progress", "--summary-json", out, *flags)
         assert rc == 0
@@ -95,13 +117,18 @@ def test_replay_compensates_the_delay_and_is_closer_to_the_truth(tmp_path: Path)
         errors[label] = s["compare"]["truth"]
         learned_lag_ms[label] = s["gnss"]["learned_noise"]["receiver_lag_correction_ms"]
         if label == "compensated":
-            assert s["delays"] == {"gyro_ms": 11.25, "accel_ms": 11.25, "source": "INS_GYRO_FILTER 20 Hz",
+            assert s["delays"] == {"gyro_ms": 1.25, "accel_ms": 1.25,
+                                   "source": "INS_GYRO_FILTER 20 Hz, less half its 20 ms sample interval, as point "
+                                             "samples",
                                    "receiver_ms": 120.0, "receiver_source": "GPS1_DELAY_MS 120 ms"}
-            assert "delays     gyro 11.25 ms, accelerometer 11.25 ms late" in text
+            assert "delays     gyro 1.25 ms, accelerometer 1.25 ms late" in text
             assert "receiver fixes 120.0 ms older than their stamps (GPS1_DELAY_MS 120 ms)" in text
-        else:
+        elif label == "off":
             assert s["delays"]["gyro_ms"] == s["delays"]["receiver_ms"] == 0.0 and "delays " not in text
-    assert errors["compensated"]["roll_rms_deg"] < errors["off"]["roll_rms_deg"]
-    for axis in ("pitch_rms_deg", "total_rms_deg"):
-        assert errors["compensated"][axis] < 0.8 * errors["off"][axis], axis
+    best, filter_only = errors["compensated"], errors["filter only"]
+    # measured: roll 0.102 against 0.137°, pitch 0.107 against 0.162°, total 0.417 against 0.527°
+    assert best["roll_rms_deg"] < 0.9 * filter_only["roll_rms_deg"]
+    assert best["pitch_rms_deg"] < 0.8 * filter_only["pitch_rms_deg"]
+    assert best["total_rms_deg"] < 0.9 * filter_only["total_rms_deg"]
+    assert best["total_rms_deg"] < 0.6 * errors["off"]["total_rms_deg"]
     assert abs(learned_lag_ms["compensated"]) < 15.0 and learned_lag_ms["off"] > 60.0

@@ -217,12 +217,13 @@ def test_a_misstated_receiver_lag_is_learned_and_reported(sim_log, run_mavatt, t
     assert s["delays"]["receiver_ms"] == 70.0 and 25.0 < correction < 60.0
     assert f"receiver lag {70.0 + correction:.1f} ms (70 assumed)" in r.out
     table, fleet = tmp_path / "fleet.csv", tmp_path / "fleet.json"  # a fleet's replay takes the flags too
-    r = run_mavatt("replay", log, log, "--gnss-delay-ms", "70", "--imu-delay-ms", "11.25", "--summary-table", table,
+    r = run_mavatt("replay", log, log, "--gnss-delay-ms", "70", "--imu-delay-ms", "6.25", "--summary-table", table,
                    "--summary-json", fleet, "--no-progress")
     assert r.rc == 0, r.err
     logs = json.loads(fleet.read_text())["logs"]
-    # 11.25 ms is a hair off the 20 Hz filter's own delay (11.254 ms): the same lag to the
-    # printed digit or nearly, and the table rounds what each log learned
+    # 6.25 ms is a hair off the default, the 20 Hz filter's own delay less half the 100 Hz point
+    # samples' interval (6.254 ms): the same lag to the printed digit or nearly, and the table
+    # rounds what each log learned
     fleet_corrections = [row["summary"]["gnss"]["learned_noise"]["receiver_lag_correction_ms"] for row in logs]
     assert fleet_corrections == pytest.approx([correction] * 2, abs=0.2)
     with open(table, newline="") as f:
@@ -230,7 +231,7 @@ def test_a_misstated_receiver_lag_is_learned_and_reported(sim_log, run_mavatt, t
                                                                                      for c in fleet_corrections]
     for row in logs:
         d = row["summary"]["delays"]
-        assert (d["receiver_source"], d["source"], d["gyro_ms"]) == ("--gnss-delay-ms", "--imu-delay-ms", 11.25)
+        assert (d["receiver_source"], d["source"], d["gyro_ms"]) == ("--gnss-delay-ms", "--imu-delay-ms", 6.25)
 
 
 def test_after_a_reboot_the_next_run_takes_its_own_fixes(sim_log, run_mavatt, tmp_path: Path) -> None:

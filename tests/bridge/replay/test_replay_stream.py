@@ -40,7 +40,8 @@ def whole_log(path: Path, mode: str) -> tuple[np.ndarray, dict]:
     params = EstimatorParams(mode=mode, use_mag=s.has_mag, declination_rad=decl)
     rec = np.asarray(vi.stream.record_index)
     t_all = s.t_usec
-    delay_s = sensor_delays(None, None, log.params, log.autopilots, vi.sysid).gyro_s
+    interval_s = float(np.median(np.concatenate([np.diff(t_all[vi.valid[run]]) for run in vi.runs]))) * 1e-6
+    delay_s = sensor_delays(None, None, log.params, log.autopilots, vi.sysid, interval_s).gyro_s
     assert delay_s > 0.0  # the sample is an ArduPilot vehicle's: its IMU is low-passed
     q_parts, t_parts, aligned_parts, rec_first = [], [], [], []
     for run in vi.runs:

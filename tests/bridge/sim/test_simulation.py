@@ -584,12 +584,18 @@ def test_gauss_markov_is_stationary_from_the_start() -> None:
 
 @pytest.mark.parametrize("rate_hz", [50.0, 200.0, 400.0])
 def test_autopilot_lowpass_delays_by_the_filters_own_delay_at_any_output_rate(rate_hz: float) -> None:
-    """A turn at a constant rate comes out late by the 20 Hz filter's delay (11.3 ms), as from an
-    autopilot that filters at its sensor rate and reports at ``rate_hz``, not 4.6 ms (the same
-    filter run at a 50 Hz output rate)."""
-    t = np.arange(0.0, 3.0, 1.0 / rate_hz)
-    ramp = np.column_stack([0.5 * t, -0.2 * t, np.zeros_like(t)])
-    out = sim.autopilot_lowpass(ramp, 20.0, rate_hz)
-    late = t > 1.0
-    delay = (ramp[late, 0] - out[late, 0]) / 0.5
-    np.testing.assert_allclose(delay, latency.butterworth_delay_s(20.0), rtol=0.02)
+    """A rate that ramps, given as each sample's mean over the interval before it (as the motion's
+    rates are), comes out as the filtered rate at the sample's instant — a point sample, as
+    ArduPilot reports it: late by the 20 Hz filter's delay (11.3 ms) on the rate at t_k, as from an
+    autopilot that filters at its sensor rate and reports at ``rate_hz``; not 4.6 ms (the same
+    filter run at a 50 Hz output rate), nor the delay plus half an interval (the interval mean
+    taken for the rate at its end)."""
+    t = np.arange(1, 3 * int(rate_hz) + 1) / rate_hz
+    mean = t - 0.5 / rate_hz  # the interval means of a rate t
+    out = sim.autopilot_lowpass(np.column_stack([0.5 * mean, -0.2 * mean, np.zeros_like(t)]), 20.0, rate_hz)
+    assert out.shape == (t.size, 3)
+    late = (t > 1.0) & (t < t[-1])  # the last: the input beyond its interval's middle is held
+    delay = (0.5 * t[late] - out[late, 0]) / 0.5
+    np.testing.assert_allclose(delay, latency.butterworth_delay_s(20.0), rtol=0.04)
+    np.testing.assert_allclose(np.mean(delay), latency.butterworth_delay_s(20.0), rtol=0.005)
+    np.testing.assert_allclose(out[late, 1] / out[late, 0], -0.4)
