@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import tomllib
@@ -10,7 +11,7 @@ from typing import Any
 import tomli_w
 
 from bridge.errors import ConfigError
-from calib.model import Calibration, RawUnits
+from calib.model import Calibration, NoiseStart, RawUnits
 from estimator.ar_model import GyroAxisModel
 from estimator.attitude import GyroModel
 
@@ -62,8 +63,8 @@ def load(path: str | os.PathLike[str]) -> Calibration:
         raise ConfigError(f"calibration file {name} is not valid TOML: {exc}") from exc
     meta = doc.get("meta", {})
     gyro = doc.get("gyro", {})
-    for section, value in (("meta", meta), ("gyro", gyro), ("accel", doc.get("accel", {})),
-                           ("mag", doc.get("mag", {})), ("units", doc.get("units", {}))):
+    for section, value in (("meta", meta), ("gyro", gyro), ("accel", doc.get("accel", {})), ("mag", doc.get("mag", {})),
+                           ("units", doc.get("units", {})), ("aided", doc.get("aided", {}))):
         if not isinstance(value, dict):
             raise ConfigError(f"{name}: [{section}] must be a table")
     axes = {}
@@ -74,6 +75,7 @@ def load(path: str | os.PathLike[str]) -> Calibration:
         axes[axis] = _axis(table, f"gyro.{axis}")
     mag = doc.get("mag", {})
     units = doc.get("units", {})
+    aided = doc.get("aided")
     return Calibration(
         source=str(meta.get("source", "")),
         imu=str(meta.get("imu", "")),
@@ -87,7 +89,48 @@ def load(path: str | os.PathLike[str]) -> Calibration:
             gyro_rad_s_per_count=_number(units, "gyro_rad_s_per_count", "units"),
             mag_gauss_per_count=_number(units, "mag_gauss_per_count", "units"),
         ),
+        noise_start=None if aided is None else _noise_start(aided),
     )
+
+
+def _noise_start(table: dict[str, Any]) -> NoiseStart:
+    """``[aided]``: both numbers, λ in (0, 1] and a positive walk."""
+    scale = _number(table, "imu_noise_scale", "aided")
+    walk = _number(table, "gyro_bias_walk_rad_s_sqrt_s", "aided")
+    if scale is None or walk is None:
+        raise ConfigError("[aided] needs imu_noise_scale and gyro_bias_walk_rad_s_sqrt_s")
+    if not 0.0 < scale <= 1.0:
+        raise ConfigError(f"aided.imu_noise_scale must be in (0, 1] (a scale of the noise ceilings), not {scale!r}")
+    if walk <= 0.0:
+        raise ConfigError(f"aided.gyro_bias_walk_rad_s_sqrt_s must be positive, not {walk!r}")
+    return NoiseStart(scale, walk, str(table.get("source", "")))
+
+
+def _noise_table(start: NoiseStart) -> dict[str, Any]:
+    return {"source": start.source, "imu_noise_scale": start.imu_noise_scale,
+            "gyro_bias_walk_rad_s_sqrt_s": start.gyro_bias_walk_rad_s_sqrt_s}
+
+
+def save_noise_start(path: str | os.PathLike[str], start: NoiseStart) -> None:
+    """Write ``start`` as the ``[aided]`` table of the calibration file ``path``: into it when it
+    exists (checked first, everything else in it kept as it is), else as a file of that table
+    alone. Written whole to a temporary file beside it, then moved over it."""
+    name = os.fspath(path)
+    doc: dict[str, Any] = {}
+    if os.path.exists(name):
+        load(name)  # a file that is not a calibration is reported, not overwritten
+        with open(name, "rb") as f:
+            doc = tomllib.load(f)
+    doc["aided"] = _noise_table(start)
+    tmp = f"{name}.tmp{os.getpid()}"
+    try:
+        with open(tmp, "w") as f:
+            f.write(tomli_w.dumps(doc))
+        os.replace(tmp, name)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise ConfigError(f"cannot write calibration file {name}: {exc.strerror or exc}") from exc
 
 
 def dumps(cal: Calibration) -> str:
@@ -112,4 +155,6 @@ def dumps(cal: Calibration) -> str:
     units = {k: v for k, v in vars(cal.units).items() if v is not None}
     if units:
         doc["units"] = units
+    if cal.noise_start is not None:
+        doc["aided"] = _noise_table(cal.noise_start)
     return tomli_w.dumps(doc)

@@ -6,9 +6,11 @@ what the estimator needs from it.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
-from estimator.attitude import GyroModel
+from estimator.aided import AidedParams
+from estimator.attitude import EstimatorParams, GyroModel
 
 
 @dataclass(frozen=True)
@@ -26,6 +28,24 @@ class RawUnits:
 
 
 @dataclass(frozen=True)
+class NoiseStart:
+    """What the aided filter learned of a vehicle's process noise over an earlier flight
+    (``[aided]``; ``replay --save-learned``), for its next flights to start from: the IMU white
+    noise scale λ (of the variance ceilings, ``AidedParams``) and the gyro bias walk (rad/s/√s)."""
+
+    imu_noise_scale: float
+    gyro_bias_walk_rad_s_sqrt_s: float
+    source: str = ""
+
+    def aided_params(self, base: AidedParams) -> AidedParams:
+        """``base`` with its noise learning started here: λ as is, the walk as a scale of
+        ``base``'s ceiling (both then held within their bounds by the filter)."""
+        return dataclasses.replace(
+            base, imu_noise_scale_start=self.imu_noise_scale,
+            gyro_bias_walk_scale_start=self.gyro_bias_walk_rad_s_sqrt_s / base.gyro_bias_walk_rad_s_sqrt_s)
+
+
+@dataclass(frozen=True)
 class Calibration:
     """Everything a calibration file says. SI units; angles in degrees where the key says so."""
 
@@ -37,4 +57,12 @@ class Calibration:
     mag_offset_gauss: tuple[float, float, float] = (0.0, 0.0, 0.0)
     declination_deg: float | None = None
     units: RawUnits = field(default_factory=RawUnits)
+    noise_start: NoiseStart | None = None
+
+    def tuned(self, params: EstimatorParams) -> EstimatorParams:
+        """``params`` with what this calibration sets beyond the gyro model: aided mode's noise
+        learning started at ``noise_start`` (the rest of ``params.aided`` kept)."""
+        if self.noise_start is None:
+            return params
+        return dataclasses.replace(params, aided=self.noise_start.aided_params(params.aided))
 

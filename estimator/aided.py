@@ -173,8 +173,10 @@ class AidedParams:
         fix it learned from, of any receiver, at most ``LEARN_STEP_MAX_S``, none across an
         outage), beside a ``PRIOR_INFO`` that does not fade: it bounds the step where the log
         tells little, and on a short flight (a minute of fixes adds 0.2–2) sets the pace. A scale
-        held at its bound by a slope pushing past it does not move the other's step. λ = μ = 1
-        at the start: cautious until the log shows otherwise. The
+        held at its bound by a slope pushing past it does not move the other's step.
+        ``imu_noise_scale_start``, ``gyro_bias_walk_scale_start``: λ and μ at the start (within
+        their bounds); 1, cautious until the log shows otherwise, unless a vehicle's calibration
+        file carries what an earlier flight of it learned (``[aided]``, SPEC §6). The
         innovations' size alone cannot tell the three noises apart (a mean ν²/S below 1 says
         only that the filter expected more error than it met); how each would change the
         innovations, in size and in the estimate they come from, can.
@@ -250,6 +252,8 @@ class AidedParams:
     gnss_vel_noise_window_s: float = 5.0
     imu_noise_scale_min: float = 0.01
     gyro_bias_walk_scale_min: float = 0.001
+    imu_noise_scale_start: float = 1.0
+    gyro_bias_walk_scale_start: float = 1.0
     process_noise_window_s: float = 60.0
     gnss_lag_sigma_s: float = 0.05
     gnss_lag_max_s: float = 0.15
@@ -538,7 +542,7 @@ class AidedFilter:
         self.P = P
         # the learned process noise scales θ = (ln λ, ln μ), the information on them, and the
         # derivatives of P and of the estimate (error-state coordinates) by each
-        self.log_scales = np.zeros(N_SCALES)
+        self.log_scales = start_log_scales(p)
         self.scale_info = np.eye(N_SCALES) * PRIOR_INFO
         self.M = np.zeros((N_SCALES, N_STATES, N_STATES))
         self.xi = np.zeros((N_SCALES + 2, N_STATES))  # and, rows N_SCALES + r, by receiver r's lag correction δ
@@ -1030,6 +1034,13 @@ def scale_scores(nu: float, s: float, hmh: NDArray[np.float64], d_nu: NDArray[np
     nis = min(nu * nu / s, p.gnss_gate_sigmas**2)
     z = math.copysign(math.sqrt(nis), nu) / math.sqrt(s)  # ν/s, ν clipped as ν²/s
     return 0.5 * g * (nis - 1.0) - z * d_nu, 0.5 * np.outer(g, g) + np.outer(d_nu, d_nu) / s
+
+
+def start_log_scales(p: AidedParams) -> NDArray[np.float64]:
+    """θ = (ln λ, ln μ) at the start: ``imu_noise_scale_start`` and ``gyro_bias_walk_scale_start``
+    within their bounds (see ``AidedParams``)."""
+    low = np.log([p.imu_noise_scale_min, p.gyro_bias_walk_scale_min])
+    return np.clip(np.log([p.imu_noise_scale_start, p.gyro_bias_walk_scale_start]), low, 0.0)
 
 
 def learned_scales(log_scales: NDArray[np.float64], info: NDArray[np.float64], score: NDArray[np.float64],

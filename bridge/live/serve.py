@@ -849,6 +849,8 @@ class Service:
                 gnss_planner = stream_rates.GnssStreamPlanner(label=label)
                 gnss_planner.sending = self._fc_writable
             params = EstimatorParams(mode=mode, literal_tuning=cfg.literal_tuning, use_mag=use_mag)
+            if cfg.calibration is not None:
+                params = cfg.calibration.tuned(params)
             v = Vehicle(sysid, planner, params, cfg, gnss_planner=gnss_planner, scale=units.raw_scale(cfg.calibration),
                         from_log=look is not None, sample_interval_s=1.0 / cfg.imu_rate_hz)
             if look is not None:

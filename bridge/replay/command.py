@@ -34,6 +34,7 @@ from bridge import calibfile
 from bridge.errors import ConfigError, InputError, MavattError
 from bridge.logs import imu_messages, logformat
 from bridge.replay import outputs, pipeline
+from calib.model import NoiseStart
 from estimator.attitude import MODES
 
 logger = logging.getLogger(__name__)
@@ -54,7 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plot", metavar="FILE.png",
                    help="plot our attitude against the vehicle's, raw and filtered rates and the bias "
                         "estimate (needs mavatt[plot]); in a batch: png, written per log into --out-dir")
-    p.add_argument("--calib", metavar="FILE", help="calibration file (TOML) from `mavatt calib`")
+    p.add_argument("--calib", metavar="FILE",
+                   help="calibration file (TOML) from `mavatt calib`; its [aided] table (--save-learned) "
+                        "starts the aided filter's noise learning where an earlier flight of the vehicle ended")
     p.add_argument("--mode", choices=CLI_MODES, default="auto",
                    help="auto (default): aided when the log has a 3-D GNSS fix, else fused; "
                         "aided: GNSS-aided error-state filter (the receiver's own fixes: GPS_RAW_INT, "
@@ -93,6 +96,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "GPS1_DELAY_MS when set, else its u-blox driver's 120 ms for an ArduPilot log, whose "
                         "fixes are stamped when the autopilot receives them; else 0)")
     p.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
+    p.add_argument("--save-learned", metavar="FILE.toml",
+                   help="write the process noise the aided filter learned over this log (its IMU white noise "
+                        "scale and gyro bias walk, the summary's `learned` line) as the [aided] table of "
+                        "calibration file FILE (created if absent, its other tables kept): the vehicle's next "
+                        "replay or serve with --calib FILE starts from it, its σ honest from the first fixes "
+                        "instead of cautious for minutes; one log, aided mode")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     g = p.add_argument_group("batches of logs")
     g.add_argument("--out-dir", metavar="DIR", help="per-log outputs (-o FORMAT, --plot png) go here as "
@@ -160,11 +169,14 @@ def format_summary(s: dict) -> str:
                 return "—" if v is None else f"{v} m/s"
             lag = pipeline.learned_receiver_lag_ms(s)
             lag_text = "—" if lag is None else f"{lag:.1f} ms"
+            start = s.get("noise_start")
+            started = ("" if not start else f"; started from ×{start['imu_noise_scale']} and "
+                       f"{start['gyro_bias_walk_rad_s_sqrt_s']} rad/s/√s, the calibration's [aided]")
             lines.append(f"  learned    IMU white noise ×{learned['imu_noise_scale']} of the defaults' variance; "
                          f"gyro bias walk {learned['gyro_bias_walk_rad_s_sqrt_s']} rad/s/√s; "
                          f"receiver velocity 1σ {ms(learned['vel_sigma_m_s'])} horizontal, "
                          f"{ms(learned['vel_d_sigma_m_s'])} vertical; receiver lag {lag_text} "
-                         f"({pipeline.assumed_receiver_lag_ms(s):g} assumed) (last run)")
+                         f"({pipeline.assumed_receiver_lag_ms(s):g} assumed) (last run){started}")
     for k, run in enumerate(s["runs"]):
         label = f"  run {k + 1}    " if len(s["runs"]) > 1 else "  alignment  "
         if not run["aligned"]:
@@ -224,6 +236,8 @@ def _is_batch(args: argparse.Namespace) -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
+    if _is_batch(args) and args.save_learned:
+        raise ConfigError("--save-learned takes one log: each flight learns its own noise")
     if _is_batch(args):
         from bridge.replay import batch
 
@@ -254,4 +268,17 @@ def run(args: argparse.Namespace) -> int:
                 f.write("\n")
         except OSError as exc:
             raise MavattError(f"cannot write {args.summary_json}: {exc.strerror or exc}") from exc
+    if args.save_learned:
+        save_learned(args.save_learned, path, summary)
     return 0
+
+
+def save_learned(target: str, path: str, summary: dict) -> None:
+    """``--save-learned``: the summary's learned process noise into ``target``'s ``[aided]``."""
+    learned = (summary.get("gnss") or {}).get("learned_noise")
+    if not learned:
+        raise ConfigError(f"--save-learned: {path} taught the aided filter nothing (mode {summary['mode']}"
+                          f"{'' if summary['mode'] != 'aided' else ', no fix used'}); {target} not written")
+    calibfile.save_noise_start(target, NoiseStart(learned["imu_noise_scale"], learned["gyro_bias_walk_rad_s_sqrt_s"],
+                                                  os.path.basename(path)))
+    print(f"  saved      the learned noise as [aided] of {target}")

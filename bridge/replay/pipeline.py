@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import logging
 import math
 import os
@@ -69,6 +70,8 @@ def _prepare(path: str, args: argparse.Namespace, cal: Calibration | None, progr
         declination_known = True
     params = EstimatorParams(mode=mode, literal_tuning=args.literal_tuning, use_mag=setup.use_mag,
                              declination_rad=math.radians(declination_deg), declination_known=declination_known)
+    if cal is not None:
+        params = cal.tuned(params)
     delays = sensor_delays(getattr(args, "imu_delay_ms", None), getattr(args, "gnss_delay_ms", None),
                            log.prefix.params, log.prefix.autopilots, setup.sysid, setup.interval_usec * 1e-6)
     log.forget_prefix()
@@ -167,6 +170,7 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
         "declination_source": declination_source,
         "delays": _delays(prep.delays, mode),
         "calibration": args.calib,
+        "noise_start": None if cal is None or cal.noise_start is None else dataclasses.asdict(cal.noise_start),
         "gnss": gnss,
         "smoothed": numbers["smoothed"],
         "runs": numbers["runs"],

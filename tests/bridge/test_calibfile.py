@@ -9,9 +9,10 @@ import pytest
 
 from bridge import calibfile
 from bridge.errors import ConfigError
-from calib.model import Calibration, RawUnits
+from calib.model import Calibration, NoiseStart, RawUnits
+from estimator.aided import AidedParams
 from estimator.ar_model import GyroAxisModel
-from estimator.attitude import GyroModel
+from estimator.attitude import EstimatorParams, GyroModel
 
 FULL = Calibration(
     source="stationary.tlog",
@@ -121,6 +122,16 @@ BAD_FILES = {
     "section not a table": ("meta = 5\n", "[meta] must be a table"),
     "axis not a table": ("gyro = {x = 3}\n", "[gyro.x] must be a table"),
     "bad unit": ("[units]\ngyro_rad_s_per_count = 'fast'\n", "units.gyro_rad_s_per_count must be a finite number"),
+    "aided not a table": ("aided = 0.5\n", "[aided] must be a table"),
+    "aided without its walk": ("[aided]\nimu_noise_scale = 0.5\n", "[aided] needs imu_noise_scale and"),
+    "aided scale zero": ("[aided]\nimu_noise_scale = 0.0\ngyro_bias_walk_rad_s_sqrt_s = 1e-5\n",
+                         "aided.imu_noise_scale must be in (0, 1]"),
+    "aided scale above the ceiling": ("[aided]\nimu_noise_scale = 1.5\ngyro_bias_walk_rad_s_sqrt_s = 1e-5\n",
+                                      "aided.imu_noise_scale must be in (0, 1]"),
+    "aided walk negative": ("[aided]\nimu_noise_scale = 0.5\ngyro_bias_walk_rad_s_sqrt_s = -1e-5\n",
+                            "aided.gyro_bias_walk_rad_s_sqrt_s must be positive"),
+    "aided walk text": ("[aided]\nimu_noise_scale = 0.5\ngyro_bias_walk_rad_s_sqrt_s = 'slow'\n",
+                        "aided.gyro_bias_walk_rad_s_sqrt_s must be a finite number"),
 }
 
 
@@ -143,3 +154,37 @@ def test_a_missing_file_or_a_directory_is_a_config_error(tmp_path: Path) -> None
 def test_a_binary_file_is_a_config_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="not valid TOML"):
         calibfile.load(write(tmp_path, b"\xff\xfe\x00[gyro.x]\n"))
+
+
+def test_the_learned_noise_round_trips_and_starts_the_aided_filter(tmp_path: Path) -> None:
+    """``[aided]``: λ as is, the walk in rad/s/√s, which the filter starts from as a scale of its
+    own ceiling; a calibration without it leaves a caller's tuning alone."""
+    cal = Calibration(declination_deg=None, noise_start=NoiseStart(0.02, 3e-5, "flight.tlog"))
+    assert calibfile.load(write(tmp_path, calibfile.dumps(cal))) == cal
+    assert tomllib.loads(calibfile.dumps(cal))["aided"] == {"source": "flight.tlog", "imu_noise_scale": 0.02,
+                                                            "gyro_bias_walk_rad_s_sqrt_s": 3e-5}
+    base = EstimatorParams(mode="aided", aided=AidedParams(gyro_bias_walk_rad_s_sqrt_s=1e-4, cov_epoch_s=0.01))
+    p = cal.tuned(base).aided
+    assert p.imu_noise_scale_start == 0.02 and p.gyro_bias_walk_scale_start == pytest.approx(0.3)
+    assert p.cov_epoch_s == 0.01 and cal.tuned(base).mode == "aided"  # the rest of the tuning kept
+    assert FULL.tuned(base) is base
+
+
+def test_the_learned_noise_is_saved_into_a_calibration_and_keeps_the_rest(tmp_path: Path) -> None:
+    """Into an existing file: only ``[aided]`` changes (a second save replaces the first); a missing
+    file gets that table alone; a file that is not a calibration is reported and left as it was."""
+    path = write(tmp_path, calibfile.dumps(FULL))
+    calibfile.save_noise_start(path, NoiseStart(0.5, 1e-4, "a.tlog"))
+    calibfile.save_noise_start(path, NoiseStart(0.03, 2e-5, "b.tlog"))
+    assert calibfile.load(path) == Calibration(**{**vars(FULL), "noise_start": NoiseStart(0.03, 2e-5, "b.tlog")})
+    fresh = tmp_path / "new.toml"
+    calibfile.save_noise_start(fresh, NoiseStart(0.1, 5e-5))
+    assert set(tomllib.loads(fresh.read_text())) == {"aided"}
+    assert calibfile.load(fresh) == Calibration(declination_deg=None, noise_start=NoiseStart(0.1, 5e-5))
+    broken = write(tmp_path, "[gyro.x\n", "broken.toml")
+    with pytest.raises(ConfigError, match="is not valid TOML"):
+        calibfile.save_noise_start(broken, NoiseStart(0.1, 5e-5))
+    assert broken.read_text() == "[gyro.x\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["broken.toml", "calib.toml", "new.toml"]  # no temporaries
+    with pytest.raises(ConfigError, match="cannot write calibration file"):
+        calibfile.save_noise_start(tmp_path / "no" / "such" / "dir.toml", NoiseStart(0.1, 5e-5))

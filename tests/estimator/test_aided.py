@@ -86,7 +86,11 @@ CLIPPED = {"accel_bias_clip_m_s2": 0.02, "gyro_bias_clip_deg_s": 0.02,  # below 
            "gyro_bias_rate_clip_deg_s_min": 1e-3}  # and below the bias rate its noise makes it learn
 
 
-@pytest.mark.parametrize("tuning", [{}, {"gnss_lag_sigma_s": 0.0}, CLIPPED], ids=["lag learned", "lag held", "clipped"])
+STARTED = {"imu_noise_scale_start": 0.05, "gyro_bias_walk_scale_start": 0.1}  # an earlier flight's learned noise
+
+
+@pytest.mark.parametrize("tuning", [{}, {"gnss_lag_sigma_s": 0.0}, CLIPPED, STARTED],
+                         ids=["lag learned", "lag held", "clipped", "noise started lower"])
 def test_compiled_engine_matches_the_reference(tuning: dict) -> None:
     """The compiled engine against the numpy reference, through every branch a receiver can take
     them down: aided, gated, repeated, no fix, the outage (unaided) and the restart; with the
@@ -116,6 +120,40 @@ def test_compiled_engine_matches_the_reference(tuning: dict) -> None:
     np.testing.assert_allclose(ev_c.vel_innovation_var, ev_r.vel_innovation_var, rtol=1e-9, atol=0)
     assert est_c.gnss_counts == est_r.gnss_counts
     assert est_c.gnss_counts.fixes_used > 100
+
+
+def test_the_noise_learning_starts_where_it_is_told_within_its_bounds() -> None:
+    """θ = (ln λ, ln μ) starts at the start values given, each held within its bounds."""
+    p = aided.AidedParams(imu_noise_scale_start=0.2, gyro_bias_walk_scale_start=0.05)
+    np.testing.assert_allclose(aided.start_log_scales(p), np.log([0.2, 0.05]))
+    np.testing.assert_array_equal(aided.start_log_scales(aided.AidedParams()), [0.0, 0.0])  # the cautious ceiling
+    out = aided.AidedParams(imu_noise_scale_start=1e-9, gyro_bias_walk_scale_start=3.0)
+    np.testing.assert_allclose(aided.start_log_scales(out), [np.log(out.imu_noise_scale_min), 0.0])
+
+
+def test_a_flight_started_from_an_earlier_flights_learned_noise_is_surer_and_still_honest() -> None:
+    """The noise one flight learned (its summary's `learned` line, a calibration's [aided]) starts
+    another flight of the same vehicle: over the second flight's first 45 s its tilt σ is at least
+    10 % tighter than from the cautious ceiling (measured on seeds 4–7: 0.76–0.83 of it), and every
+    error still lies within 2σ there."""
+    first = flight(90.0, seed=3)
+    learned = run(first, params(first))[0].gnss_learned_noise
+    p0 = aided.AidedParams()
+    started = dataclasses.replace(p0, imu_noise_scale_start=learned.imu_noise_scale,
+                                  gyro_bias_walk_scale_start=learned.gyro_bias_walk_rad_s_sqrt_s
+                                  / p0.gyro_bias_walk_rad_s_sqrt_s)
+    second = flight(90.0, seed=5)
+    t = (second.meas.t_usec - second.meas.t_usec[0]) * 1e-6
+    sigma, inside = [], []
+    for p in (p0, started):
+        res = run(second, params(second, aided=p))[1]
+        keep = np.isfinite(res.attitude_cov[:, 0]) & (t > 15.0) & (t < 45.0)
+        s = uncertainty.euler_sigma(res.q_nb[keep], res.attitude_cov[keep])
+        e = uncertainty.euler_errors(res.q_nb[keep], second.motion.q_nb[keep])
+        sigma.append(np.median(s, axis=0))
+        inside.append(np.mean(np.abs(e) <= 2.0 * s, axis=0))
+    assert np.all(sigma[1][:2] < 0.9 * sigma[0][:2]) and sigma[1][2] < sigma[0][2]
+    np.testing.assert_array_equal(inside[1], 1.0)
 
 
 def test_a_warming_gyro_drifts_at_a_rate_the_filter_learns() -> None:

@@ -265,3 +265,37 @@ def test_where_nothing_measures_the_heading_the_summary_and_the_mcap_say_so(sim_
     assert with_mag["gnss"]["heading_unobservable"] == {"intervals": 0, "seconds": 0.0}
     r = run_mavatt("replay", log, "--no-progress", "--no-mag")
     assert f"heading unobservable {blind['intervals']}× ({blind['seconds']} s)" in r.out
+
+
+def test_the_learned_noise_is_saved_and_starts_the_next_replay(sim_log, run_mavatt, tmp_path: Path) -> None:
+    """--save-learned writes the summary's learned λ and walk as [aided] of a calibration file,
+    keeping what is in it; --calib with it starts the next replay there (the summary says so) and
+    the filter learns on from it. A batch, or a log that teaches the filter nothing, is refused in
+    one line without writing the file."""
+    from bridge import calibfile
+
+    log = sim_log("gnss_flight", *FLIGHT)
+    cal = tmp_path / "vehicle.toml"
+    cal.write_text('[mag]\ndeclination_deg = 12.5\n')
+    out = tmp_path / "first.json"
+    r = run_mavatt("replay", log, "--no-progress", "--summary-json", out, "--save-learned", cal)
+    assert r.rc == 0, r.err
+    assert f"saved      the learned noise as [aided] of {cal}" in r.out
+    learned = json.loads(out.read_text())["gnss"]["learned_noise"]
+    saved = calibfile.load(cal)
+    assert saved.declination_deg == 12.5 and saved.noise_start.source == log.name
+    assert (saved.noise_start.imu_noise_scale, saved.noise_start.gyro_bias_walk_rad_s_sqrt_s) == (
+        learned["imu_noise_scale"], learned["gyro_bias_walk_rad_s_sqrt_s"])
+    again = summary(run_mavatt, log, tmp_path, "again", "--calib", cal)
+    assert again["noise_start"] == {"imu_noise_scale": learned["imu_noise_scale"],
+                                    "gyro_bias_walk_rad_s_sqrt_s": learned["gyro_bias_walk_rad_s_sqrt_s"],
+                                    "source": log.name}
+    assert again["gnss"]["learned_noise"] != learned  # it learned on from there
+    text = run_mavatt("replay", log, "--no-progress", "--calib", cal).out
+    assert f"started from ×{learned['imu_noise_scale']} and" in text
+    before = cal.read_text()
+    for logs, args, message in (((log,), ("--no-gnss",), "taught the aided filter nothing (mode fused)"),
+                                ((log, log), (), "--save-learned takes one log")):
+        r = run_mavatt("replay", *logs, "--no-progress", "--save-learned", cal, *args)
+        assert r.rc == 2 and message in r.err and len(r.err.strip().splitlines()) == 1, r.err
+    assert cal.read_text() == before
