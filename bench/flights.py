@@ -51,6 +51,7 @@ from bridge.replay import command as replay  # noqa: E402
 from bridge.replay import compare, pipeline  # noqa: E402
 from bridge.sim import command as sim  # noqa: E402
 from bridge.sim import simulation as simu  # noqa: E402
+from calib.model import Calibration  # noqa: E402
 from estimator import aided, attitude  # noqa: E402
 from estimator import quaternion as quat  # noqa: E402
 from estimator.gnss import to_local_ned  # noqa: E402
@@ -91,12 +92,13 @@ def vqf_9d(t_usec, gyro, accel, mag, declination_rad: float) -> np.ndarray:
 REPLAY_FLAGS: list[str] = []  # the delay what-ifs (:func:`apply_tuning`), passed to every replay
 
 
-def replay_run(path: Path, mode: str):
-    """The replay in ``mode``; aided mode with --smooth (its causal outputs are the same)."""
+def replay_run(path: Path, mode: str, cal: Calibration | None = None):
+    """The replay in ``mode``; aided mode with --smooth (its causal outputs are the same); with the
+    calibration ``cal`` as ``--calib`` gives it."""
     parser = argparse.ArgumentParser()
     replay.add_arguments(parser)
     flags = [str(path), "--mode", mode, "--no-progress"] + (["--smooth"] if mode == "aided" else []) + REPLAY_FLAGS
-    return pipeline.replay_file(str(path), parser.parse_args(flags), None)
+    return pipeline.replay_file(str(path), parser.parse_args(flags), cal)
 
 
 def airborne_mask(path: Path, t_usec: np.ndarray, sysid: int, everything: bool) -> np.ndarray:
@@ -176,19 +178,24 @@ def score_log(path: Path, modes: list[str], everything_airborne: bool = False) -
 
 
 def sim_flight_log(tmp: Path, seed: int, bias_deg_s: float, walk_rad_s_sqrt_s: float = 0.0,
-                   accel_bias_m_s2: tuple[float, float, float] | None = None, duration_s: float = 120.0) -> Path:
+                   accel_bias_m_s2: tuple[float, float, float] | None = None, duration_s: float = 120.0,
+                   gyro_warmup: tuple[tuple[float, float, float], float] | None = None) -> Path:
     """A simulated flight of ``duration_s`` with a receiver: turn-on gyro bias ±``bias_deg_s`` per
-    axis, the bias wandering at ``walk_rad_s_sqrt_s`` (0: not at all); the accelerometer's bias
-    ``accel_bias_m_s2`` (None: the simulated MPU-9250's, the same for every seed)."""
+    axis, the bias wandering at ``walk_rad_s_sqrt_s`` (0: not at all) and warming by
+    ``gyro_warmup`` (its total drift, rad/s per axis, and time constant, s: ``mavatt sim
+    --gyro-warmup``; None: not at all); the accelerometer's bias ``accel_bias_m_s2`` (None: the
+    simulated MPU-9250's, the same for every seed)."""
     model = simu.ImuErrorModel.mpu9250()
     b = np.deg2rad(bias_deg_s)
     accel = model.accel if accel_bias_m_s2 is None else dataclasses.replace(model.accel, bias_m_s2=accel_bias_m_s2)
+    warmup = {} if gyro_warmup is None else {"warmup_rad_s": gyro_warmup[0], "warmup_time_s": gyro_warmup[1]}
     model = dataclasses.replace(model, accel=accel, gyro=dataclasses.replace(
-        model.gyro, bias_rad_s=(b, -b, b), bias_walk_rad_s_sqrt_s=walk_rad_s_sqrt_s))
+        model.gyro, bias_rad_s=(b, -b, b), bias_walk_rad_s_sqrt_s=walk_rad_s_sqrt_s, **warmup))
     field = simu.earth_field_at()
     motion = simu.flight(duration_s=duration_s, rate_hz=200.0, seed=seed, field_ned_gauss=field.ned_gauss)
     gnss = simu.measure_gnss(motion, simu.GnssReceiverParams(), seed=seed)
-    tags = (f"_{duration_s:g}s" if duration_s != 120.0 else "") + ("_walk" if walk_rad_s_sqrt_s else "")
+    tags = ((f"_{duration_s:g}s" if duration_s != 120.0 else "") + ("_walk" if walk_rad_s_sqrt_s else "")
+            + ("_warm" if gyro_warmup is not None else ""))
     path = tmp / f"flight_{seed}{tags}{'_accel' if accel_bias_m_s2 is not None else ''}.tlog"
     sim.write_tlog(path, motion, simu.measure(motion, model, seed=seed), imu="raw_imu", gnss=gnss)
     return path

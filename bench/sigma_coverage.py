@@ -12,8 +12,9 @@ scale says by how much: the factor that would put 95 % of the errors within 2σ 
 percentile of |error|/σ, halved), 1 for an honest σ, 0.25 for one four times too wide.
 
 The simulated flights are a Monte Carlo ensemble, pooled per kind and length: each seed draws
-its own accelerometer bias from the filter's prior (:func:`drawn_accel_bias`, which says what
-that tests and what it does not), and its own flight and noise. Every share comes with its 95 % interval from the
+its own accelerometer bias and gyro warm-up from the filter's prior (:func:`drawn_accel_bias`,
+which says what that tests and what it does not; :func:`drawn_gyro_warmup`), and its own
+flight and noise. Every share comes with its 95 % interval from the
 number of independent values the errors hold (a flight's errors wander: a few dozen values,
 not thousands of samples), so a 100 % of 30 values can be told from a 100 % of 300.
 
@@ -29,6 +30,12 @@ With ``--aided NAME=VALUE`` (repeatable) the aided filter runs with that
 experiments, e.g. ``--aided accel_noise_m_s2_sqrt_hz=0.005``; everything else as a user's replay.
 ``--imu-delay-ms`` and ``--gnss-delay-ms`` pass the replay's flags of those names to every log.
 
+A vehicle's later flights start from what its earlier ones learned (``replay --save-learned``,
+``--calib``): the rows "each started from the previous one's learned noise" replay seeds 1… of
+each kind and length again, each from the noise the flight before it learned (seed 1 from seed
+0's cautious run, seed 2 from seed 1's started one, …), as one vehicle flown in turn
+(``--no-chained``: without them).
+
 A second table says what those shares rest on, flight by flight: the share, the RMS of
 error/σ (1 for an honest σ); how many independent values the errors hold (an error that
 wanders for a minute is a few values, not thousands of samples, and 100 % of five within 2σ
@@ -37,7 +44,7 @@ that best explains the errors as the estimate running ahead of the truth (their 
 regression on the truth's Euler-angle rates), and the share within 2σ and RMS with that part
 taken off. It is a diagnosis of the comparison, not a correction: the figures above stand.
 
-Usage:  python bench/sigma_coverage.py [--seeds 4] [--durations 120,360] [--walk 5e-5]
+Usage:  python bench/sigma_coverage.py [--seeds 4] [--durations 120,360] [--walk 5e-5] [--no-chained]
         [--aided NAME=VALUE ...] [--imu-delay-ms MS] [--gnss-delay-ms MS]
 """
 
@@ -57,6 +64,7 @@ sys.path.insert(0, str(ROOT))
 import flights  # noqa: E402
 
 from bridge.replay import compare, pipeline  # noqa: E402
+from calib.model import Calibration, NoiseStart  # noqa: E402
 from estimator import aided, uncertainty  # noqa: E402
 from estimator import quaternion as quat  # noqa: E402
 
@@ -120,10 +128,11 @@ def shares(signed: np.ndarray, sig: np.ndarray, untimed: np.ndarray, independent
             "errors": (signed, sig, untimed)}
 
 
-def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
+def coverage(path: Path, everything_airborne: bool = False, cal: Calibration | None = None) -> dict[str, dict]:
     """Causal and smoothed: :func:`shares` of the airborne samples' errors against the truth, and
-    the time offset that best explains them (:func:`time_offset`, ms)."""
-    res = flights.replay_run(path, "aided")  # with --smooth
+    the time offset that best explains them (:func:`time_offset`, ms); and the noise the filter
+    learned (``learned``, a :class:`NoiseStart` for the next flight). ``cal``: as ``--calib``."""
+    res = flights.replay_run(path, "aided", cal)  # with --smooth
     ref = res.truth
     t_ref = np.asarray(ref.t_usec)
     euler_ref = np.unwrap(np.stack(quat.to_euler(np.asarray(ref.q_nb))), axis=1)
@@ -133,9 +142,11 @@ def coverage(path: Path, everything_airborne: bool = False) -> dict[str, dict]:
             & flights.airborne_mask(path, res.t_usec[i_est], res.sysid, everything_airborne))
     i_est, i_ref = i_est[keep], i_ref[keep]
     gnss = res.summary["gnss"]
+    learned = gnss["learned_noise"]
     out = {"velocity_nis": gnss["velocity_nis"]["mean"],
-           "walk": gnss["learned_noise"]["gyro_bias_walk_rad_s_sqrt_s"],
-           "lag": pipeline.learned_receiver_lag_ms(res.summary)}
+           "walk": learned["gyro_bias_walk_rad_s_sqrt_s"],
+           "lag": pipeline.learned_receiver_lag_ms(res.summary),
+           "learned": NoiseStart(learned["imu_noise_scale"], learned["gyro_bias_walk_rad_s_sqrt_s"], path.name)}
     for name, q, sigma in (("causal", res.q_nb, res.sigma_rad), ("smoothed", res.smoothed_q_nb,
                                                                   res.smoothed_sigma_rad)):
         signed = uncertainty.euler_errors(q[i_est], np.asarray(ref.q_nb)[i_ref])
@@ -164,13 +175,29 @@ def drawn_accel_bias(seed: int) -> tuple[float, float, float]:
     (Bar-Shalom, Li & Kirubarajan, *Estimation with Applications to Tracking and Navigation*,
     2001, §5.4). One bias for every seed would test the σ on one draw of it: in a hover the tilt
     and that bias are one unknown, so a bias a third of the prior's σ (the simulated MPU-9250's)
-    keeps every error well inside 2σ. Only this state is drawn: the gyro's turn-on bias is fixed
-    (the alignment measures it at rest), its rate is zero, and the filter's process noise is its
-    own cautious model, not the simulator's — so the rows test that the σ is not too small, and
-    by how much it is too large, more than they test an exact match. Seed s draws the same bias
-    in every kind and length: those rows are paired, not independent."""
+    keeps every error well inside 2σ. This state and the gyro bias's rate
+    (:func:`drawn_gyro_warmup`) are drawn; the gyro's turn-on bias is fixed (the alignment
+    measures it at rest), and the filter's process noise is its own cautious model, not the
+    simulator's — so the rows test that the σ is not too small, and by how much it is too large,
+    more than they test an exact match. Seed s draws the same bias in every kind and length:
+    those rows are paired, not independent."""
     sigma = aided.AidedParams().accel_bias_sigma_m_s2  # the default's: the same flights whatever --aided sets
     return tuple(float(v) for v in np.random.default_rng([seed, 0xACCE1]).normal(0.0, sigma, 3))
+
+
+WARMUP_TIME_S = 300.0  # a board's thermal time constant: its warm-up slows over minutes
+
+
+def drawn_gyro_warmup(seed: int) -> tuple[tuple[float, float, float], float]:
+    """A simulated flight's gyro warm-up (``mavatt sim --gyro-warmup``: the total drift per axis,
+    rad/s, and its time constant, s) whose rate at power-on is drawn per axis from the aided
+    filter's default prior on the bias's rate (1σ ``gyro_bias_rate_sigma_deg_s_min``), as
+    :func:`drawn_accel_bias` draws that bias: a gyro that does not warm at all sits at the prior's
+    centre. The drift slows as a board's temperature settles (``WARMUP_TIME_S``), which the
+    filter meets as the rate's walk."""
+    sigma = aided.AidedParams().gyro_bias_rate_sigma_deg_s_min * aided.DEG_S_PER_MIN  # rad/s²
+    rate = np.random.default_rng([seed, 0x4A7E]).normal(0.0, sigma, 3)
+    return tuple(float(v) for v in rate * WARMUP_TIME_S), WARMUP_TIME_S
 
 
 def _span(values: list[float | None]) -> str:
@@ -187,6 +214,9 @@ def main() -> int:
     ap.add_argument("--durations", default="120,360", help="the simulated flights' lengths, s, comma-separated")
     ap.add_argument("--bias-deg-s", type=float, default=1.5, help="simulated turn-on gyro bias per axis")
     ap.add_argument("--walk", type=float, default=5e-5, help="the wandering simulated gyro's bias walk, rad/s/√s")
+    ap.add_argument("--no-chained", dest="chained", action="store_false",
+                    help="without the rows of one vehicle's flights in turn, seeds 1… each replayed again started "
+                         "from the noise the flight before it learned (replay --save-learned, --calib)")
     flights.add_tuning_argument(ap)
     args = ap.parse_args()
     flights.apply_tuning(args)
@@ -199,15 +229,23 @@ def main() -> int:
         for duration in (float(d) for d in args.durations.split(",")):
             for walk in (0.0, args.walk):
                 kind = f"gyro bias walk {walk:g} rad/s/√s" if walk else "gyro bias still"
-                group = []
+                group, chained = [], []
                 for seed in range(args.seeds):
                     path = flights.sim_flight_log(Path(tmp), seed, args.bias_deg_s, walk, drawn_accel_bias(seed),
-                                                  duration)
+                                                  duration, drawn_gyro_warmup(seed))
                     group.append(coverage(path, everything_airborne=True))
                     detail.append((f"sim {duration:g} s, {kind}, seed {seed}", group[-1]))
+                    if seed and args.chained:  # one vehicle's flights in turn: each from the last one's noise
+                        last = chained[-1] if chained else group[0]
+                        chained.append(coverage(path, True, Calibration(noise_start=last["learned"])))
+                        detail.append((f"sim {duration:g} s, {kind}, seed {seed}, from seed {seed - 1}'s noise",
+                                       chained[-1]))
                     path.unlink()
                 if group:
                     rows.append((f"sim, {args.seeds} flights of {duration:g} s, {kind}", pooled(group), group))
+                if chained:
+                    rows.append((f"sim, {len(chained)} flights of {duration:g} s, {kind}, each started from the "
+                                 "previous one's learned noise (--calib)", pooled(chained), chained))
     print("Aided estimate, airborne: share of errors within 2σ (goal 90–98 %) and its 95 % interval from the\n"
           "independent values the errors hold, error RMS / median σ (deg); causal, and smoothed (non-causal,\n"
           "replay --smooth). Simulated flights pooled per kind and length, each with its own accelerometer\n"

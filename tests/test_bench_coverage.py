@@ -92,3 +92,43 @@ def test_each_simulated_flight_draws_its_accelerometer_bias_from_the_prior() -> 
     sigma = AidedParams().accel_bias_sigma_m_s2
     np.testing.assert_allclose(draws.std(axis=0), sigma, rtol=0.06)
     np.testing.assert_allclose(draws.mean(axis=0), 0.0, atol=4 * sigma / np.sqrt(2000))
+
+
+def test_each_simulated_flight_draws_its_gyro_warm_up_rate_from_the_prior() -> None:
+    """The warm-up's rate at power-on (total drift over its time constant) scatters per axis as the
+    aided filter's prior on the bias's rate says, centred on zero; the same seed, the same draw."""
+    from estimator.aided import DEG_S_PER_MIN, AidedParams
+
+    assert sigma_coverage.drawn_gyro_warmup(5) == sigma_coverage.drawn_gyro_warmup(5)
+    draws = [sigma_coverage.drawn_gyro_warmup(seed) for seed in range(2000)]
+    rates = np.array([drift for drift, _ in draws]) / np.array([[tau] for _, tau in draws])
+    sigma = AidedParams().gyro_bias_rate_sigma_deg_s_min * DEG_S_PER_MIN
+    np.testing.assert_allclose(rates.std(axis=0), sigma, rtol=0.06)
+    np.testing.assert_allclose(rates.mean(axis=0), 0.0, atol=4 * sigma / np.sqrt(2000))
+    # not the accelerometer's draw scaled: the two are independent
+    accel = np.array([sigma_coverage.drawn_accel_bias(seed) for seed in range(2000)])
+    assert abs(np.corrcoef(accel[:, 0], rates[:, 0])[0, 1]) < 0.1
+
+
+def test_a_simulated_flight_warms_its_gyro_as_asked(tmp_path) -> None:
+    """``flights.sim_flight_log``'s warm-up reaches the logged gyro: against the same flight without
+    it, every RAW_IMU reading differs by Δ·(1 − exp(−t/T)) within its two milliradian/s roundings."""
+    import flights
+    from pymavlink import mavutil
+
+    drift, tau = (0.05, -0.1, 0.2), 10.0
+    cold = flights.sim_flight_log(tmp_path, 1, 1.5, duration_s=60.0)
+    warm = flights.sim_flight_log(tmp_path, 1, 1.5, duration_s=60.0, gyro_warmup=(drift, tau))
+
+    def gyro(path):
+        log, rows = mavutil.mavlink_connection(str(path)), []
+        while (msg := log.recv_match(type="RAW_IMU")) is not None:
+            rows.append((msg.time_usec, msg.xgyro, msg.ygyro, msg.zgyro))
+        return np.array(rows, dtype=float)
+
+    a, b = gyro(cold), gyro(warm)
+    assert a.shape == b.shape and a.shape[0] > 10000
+    np.testing.assert_array_equal(a[:, 0], b[:, 0])
+    t = (a[:, 0] - a[0, 0]) * 1e-6
+    expected = np.array(drift) * -np.expm1(-t[:, None] / tau)
+    np.testing.assert_allclose((b[:, 1:] - a[:, 1:]) * 1e-3, expected, atol=2.5e-3)
