@@ -31,10 +31,10 @@ experiments, e.g. ``--aided accel_noise_m_s2_sqrt_hz=0.005``; everything else as
 ``--imu-delay-ms`` and ``--gnss-delay-ms`` pass the replay's flags of those names to every log.
 
 A vehicle's later flights start from what its earlier ones learned (``replay --save-learned``,
-``--calib``): the rows "each started from the previous one's learned noise" replay seeds 1… of
-each kind and length again, each from the noise the flight before it learned (seed 1 from seed
-0's cautious run, seed 2 from seed 1's started one, …), as one vehicle flown in turn
-(``--no-chained``: without them).
+``--calib``): the rows "each started from the noise the one before it learned" replay the same
+flights of each kind and length again, seed s from the noise seed s − 1 learned from its
+cautious start (seed 0 from the last seed's), as other flights of one vehicle (``--no-started``:
+without them). Paired with the row above them: the same flights, only the start differs.
 
 A second table says what those shares rest on, flight by flight: the share, the RMS of
 error/σ (1 for an honest σ); how many independent values the errors hold (an error that
@@ -44,7 +44,7 @@ that best explains the errors as the estimate running ahead of the truth (their 
 regression on the truth's Euler-angle rates), and the share within 2σ and RMS with that part
 taken off. It is a diagnosis of the comparison, not a correction: the figures above stand.
 
-Usage:  python bench/sigma_coverage.py [--seeds 4] [--durations 120,360] [--walk 5e-5] [--no-chained]
+Usage:  python bench/sigma_coverage.py [--seeds 4] [--durations 120,360] [--walk 5e-5] [--no-started]
         [--aided NAME=VALUE ...] [--imu-delay-ms MS] [--gnss-delay-ms MS]
 """
 
@@ -214,9 +214,9 @@ def main() -> int:
     ap.add_argument("--durations", default="120,360", help="the simulated flights' lengths, s, comma-separated")
     ap.add_argument("--bias-deg-s", type=float, default=1.5, help="simulated turn-on gyro bias per axis")
     ap.add_argument("--walk", type=float, default=5e-5, help="the wandering simulated gyro's bias walk, rad/s/√s")
-    ap.add_argument("--no-chained", dest="chained", action="store_false",
-                    help="without the rows of one vehicle's flights in turn, seeds 1… each replayed again started "
-                         "from the noise the flight before it learned (replay --save-learned, --calib)")
+    ap.add_argument("--no-started", dest="started", action="store_false",
+                    help="without the rows of the same flights replayed again, each started from the noise the "
+                         "seed before it learned (seed 0 from the last seed's; replay --save-learned, --calib)")
     flights.add_tuning_argument(ap)
     args = ap.parse_args()
     flights.apply_tuning(args)
@@ -229,23 +229,21 @@ def main() -> int:
         for duration in (float(d) for d in args.durations.split(",")):
             for walk in (0.0, args.walk):
                 kind = f"gyro bias walk {walk:g} rad/s/√s" if walk else "gyro bias still"
-                group, chained = [], []
-                for seed in range(args.seeds):
-                    path = flights.sim_flight_log(Path(tmp), seed, args.bias_deg_s, walk, drawn_accel_bias(seed),
-                                                  duration, drawn_gyro_warmup(seed))
-                    group.append(coverage(path, everything_airborne=True))
-                    detail.append((f"sim {duration:g} s, {kind}, seed {seed}", group[-1]))
-                    if seed and args.chained:  # one vehicle's flights in turn: each from the last one's noise
-                        last = chained[-1] if chained else group[0]
-                        chained.append(coverage(path, True, Calibration(noise_start=last["learned"])))
-                        detail.append((f"sim {duration:g} s, {kind}, seed {seed}, from seed {seed - 1}'s noise",
-                                       chained[-1]))
-                    path.unlink()
+                paths = [flights.sim_flight_log(Path(tmp), seed, args.bias_deg_s, walk, drawn_accel_bias(seed),
+                                                duration, drawn_gyro_warmup(seed)) for seed in range(args.seeds)]
+                group = [coverage(path, everything_airborne=True) for path in paths]
+                detail += [(f"sim {duration:g} s, {kind}, seed {seed}", c) for seed, c in enumerate(group)]
                 if group:
                     rows.append((f"sim, {args.seeds} flights of {duration:g} s, {kind}", pooled(group), group))
-                if chained:
-                    rows.append((f"sim, {len(chained)} flights of {duration:g} s, {kind}, each started from the "
-                                 "previous one's learned noise (--calib)", pooled(chained), chained))
+                if args.started and len(group) > 1:  # each from another flight's learned noise: the seed before
+                    started = [coverage(path, True, Calibration(noise_start=group[seed - 1]["learned"]))
+                               for seed, path in enumerate(paths)]
+                    detail += [(f"sim {duration:g} s, {kind}, seed {seed}, from seed {(seed - 1) % len(paths)}'s "
+                                "noise", c) for seed, c in enumerate(started)]
+                    rows.append((f"sim, the same {args.seeds} flights, each started from the noise the one "
+                                 "before it learned (--calib)", pooled(started), started))
+                for path in paths:
+                    path.unlink()
     print("Aided estimate, airborne: share of errors within 2σ (goal 90–98 %) and its 95 % interval from the\n"
           "independent values the errors hold, error RMS / median σ (deg); causal, and smoothed (non-causal,\n"
           "replay --smooth). Simulated flights pooled per kind and length, each with its own accelerometer\n"
