@@ -146,7 +146,7 @@ def coverage(path: Path, everything_airborne: bool = False, cal: Calibration | N
     out = {"velocity_nis": gnss["velocity_nis"]["mean"],
            "walk": learned["gyro_bias_walk_rad_s_sqrt_s"],
            "lag": pipeline.learned_receiver_lag_ms(res.summary),
-           "learned": NoiseStart(learned["imu_noise_scale"], learned["gyro_bias_walk_rad_s_sqrt_s"], path.name)}
+           "learned": NoiseStart.from_learned(learned, path.name)}
     for name, q, sigma in (("causal", res.q_nb, res.sigma_rad), ("smoothed", res.smoothed_q_nb,
                                                                   res.smoothed_sigma_rad)):
         signed = uncertainty.euler_errors(q[i_est], np.asarray(ref.q_nb)[i_ref])
@@ -247,7 +247,7 @@ def main() -> int:
     print("Aided estimate, airborne: share of errors within 2σ (goal 90–98 %) and its 95 % interval from the\n"
           "independent values the errors hold, error RMS / median σ (deg); causal, and smoothed (non-causal,\n"
           "replay --smooth). Simulated flights pooled per kind and length, each with its own accelerometer\n"
-          "bias drawn from the filter's prior.\n")
+          "bias and gyro warm-up drawn from the filter's prior.\n")
     print("| flight | estimate | samples | " + " | ".join(f"{a} within 2σ" for a in AXES) + " | σ scale r / p / y | "
           + " | ".join(f"{a} RMS / σ" for a in AXES) + " | velocity ν²/S | learned walk rad/s/√s | "
           "learned receiver lag ms |")

@@ -113,8 +113,9 @@ def _noise_table(start: NoiseStart) -> dict[str, Any]:
 
 def save_noise_start(path: str | os.PathLike[str], start: NoiseStart) -> None:
     """Write ``start`` as the ``[aided]`` table of the calibration file ``path``: into it when it
-    exists (checked first, everything else in it kept as it is), else as a file of that table
-    alone. Written whole to a temporary file beside it, then moved over it."""
+    exists (checked first; every other table keeps its values, though not its comments or
+    layout), else as a file of that table alone. Written whole to a temporary file beside it,
+    then moved over it: a failed save leaves the file as it was."""
     name = os.fspath(path)
     doc: dict[str, Any] = {}
     if os.path.exists(name):
@@ -122,15 +123,17 @@ def save_noise_start(path: str | os.PathLike[str], start: NoiseStart) -> None:
         with open(name, "rb") as f:
             doc = tomllib.load(f)
     doc["aided"] = _noise_table(start)
+    text = tomli_w.dumps(doc)
     tmp = f"{name}.tmp{os.getpid()}"
     try:
         with open(tmp, "w") as f:
-            f.write(tomli_w.dumps(doc))
+            f.write(text)
         os.replace(tmp, name)
     except OSError as exc:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
         raise ConfigError(f"cannot write calibration file {name}: {exc.strerror or exc}") from exc
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)  # gone already when the move succeeded
 
 
 def dumps(cal: Calibration) -> str:

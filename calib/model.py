@@ -37,12 +37,18 @@ class NoiseStart:
     gyro_bias_walk_rad_s_sqrt_s: float
     source: str = ""
 
+    @staticmethod
+    def from_learned(learned: dict, source: str = "") -> NoiseStart:
+        """From a replay summary's ``gnss.learned_noise``."""
+        return NoiseStart(learned["imu_noise_scale"], learned["gyro_bias_walk_rad_s_sqrt_s"], source)
+
     def aided_params(self, base: AidedParams) -> AidedParams:
-        """``base`` with its noise learning started here: λ as is, the walk as a scale of
-        ``base``'s ceiling (both then held within their bounds by the filter)."""
+        """``base`` with its noise learning started here: λ as is; μ, which scales the walk's
+        variance, the walk's square over ``base``'s ceiling's (both then held within their
+        bounds by the filter)."""
         return dataclasses.replace(
             base, imu_noise_scale_start=self.imu_noise_scale,
-            gyro_bias_walk_scale_start=self.gyro_bias_walk_rad_s_sqrt_s / base.gyro_bias_walk_rad_s_sqrt_s)
+            gyro_bias_walk_scale_start=(self.gyro_bias_walk_rad_s_sqrt_s / base.gyro_bias_walk_rad_s_sqrt_s) ** 2)
 
 
 @dataclass(frozen=True)

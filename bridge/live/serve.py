@@ -91,8 +91,6 @@ DEFAULT_GCS = "udpout:127.0.0.1:14550"
 DEFAULT_MODE = "auto"  # aided, unless --no-gnss (a played tlog: aided when it has a 3-D fix), as replay
 SERVE_MODES = ("auto", *MODES)
 MAX_HELD_FIXES = 64  # fixes waiting for the next IMU sample (the IMU stream not chosen yet, or stopped)
-INTERVAL_SAMPLES = 50  # the running mean of the IMU stream's sample interval: its memory, in samples
-INTERVAL_GAP_S = 1.0  # a longer step between IMU samples is a gap, not the stream's interval
 _GNSS_MSGIDS = gnss_messages.GNSS_MSGIDS  # GPS_RAW_INT, GPS2_RAW, SYSTEM_TIME
 HEARTBEAT_PERIOD_S = 1.0
 TICK_S = 0.05
@@ -247,6 +245,7 @@ class TlogLook:
     has_mag: bool  # its magnetometer carries data somewhere (replay's use_mag)
     params: dict[tuple[int, str], float]  # the log's PARAM_VALUEs of the system (the last of each)
     place: tuple[float, float, float, int] | None  # the first usable fix, as replay's first_place
+    interval_s: float  # the IMU stream's median step, s (replay's sample interval; 0: unknown)
 
 
 def tlog_lookahead(path: str, imu: str) -> dict[int, TlogLook]:
@@ -319,8 +318,11 @@ def tlog_lookahead(path: str, imu: str) -> dict[int, TlogLook]:
         except InputError as exc:
             logger.warning("%s: %s", path, exc)
             continue
+        steps = np.diff(np.asarray(chosen.t_usec, dtype=np.int64))
+        steps = steps[steps > 0]
         out[sysid] = TlogLook(chosen.source.name, mags[(sysid, chosen.source.name)],
-                              {k: v for k, v in params.items() if k[0] == sysid}, places.get(sysid))
+                              {k: v for k, v in params.items() if k[0] == sysid}, places.get(sysid),
+                              float(np.median(steps)) * 1e-6 if steps.size else 0.0)
     return out
 
 
@@ -389,8 +391,7 @@ class Vehicle:
     _no_declination_said: bool = False
     autopilot: tuple[int, int] | None = None  # (MAV_AUTOPILOT, MAV_TYPE) from its HEARTBEAT, once seen
     delays: SensorDelays = NO_DELAY  # how late its IMU samples and fixes are (bridge.logs.delays)
-    sample_interval_s: float = 0.0  # the IMU stream's interval: the rate asked for, then the samples' (below)
-    _interval_steps: int = 0  # the steps between accepted samples its running mean has taken
+    sample_interval_s: float = 0.0  # the IMU stream's interval: a played log's or the rate asked for, then its own
     _delays_interval_s: float = 0.0  # the interval the delays were last worked out with
 
     # ------------------------------------------------------------------ declination
@@ -559,7 +560,7 @@ class Vehicle:
                 self._last_fix_time.clear()
             self._new_estimator()
             self.last_emit_t = None
-        self._track_interval(s.t_usec, verdict)
+        self._track_interval()
         self.imu_t_usec = s.t_usec
         gnss = None
         if held:  # only when a fix came since the last sample: nothing is built for the others
@@ -590,20 +591,15 @@ class Vehicle:
             self._say_alignment()
         return est
 
-    def _track_interval(self, t_usec: int, verdict: Verdict) -> None:
+    def _track_interval(self) -> None:
         """The stream's sample interval (the IMU delay takes half of it off ArduPilot's point
-        samples, :mod:`bridge.logs.delays`): the rate asked for until two samples came, then a
-        running mean of the steps between accepted samples (over about ``INTERVAL_SAMPLES``, gaps
-        over ``INTERVAL_GAP_S`` left out); the delays worked out again when it has moved by a
-        tenth since they were."""
-        if verdict == Verdict.RESET or self.imu_t_usec <= 0:
+        samples, :mod:`bridge.logs.delays`): the sample clock's median of its recent steps (gaps,
+        duplicates, reordered samples and reboots left out), once it has a few; the delays worked
+        out again when it has moved by a tenth since they were."""
+        typical = self.clock.typical_interval_usec()
+        if typical is None:
             return
-        step = (t_usec - self.imu_t_usec) * 1e-6
-        if not 0.0 < step <= INTERVAL_GAP_S:
-            return
-        mean = self.sample_interval_s
-        self.sample_interval_s = step if self._interval_steps == 0 else mean + (step - mean) / INTERVAL_SAMPLES
-        self._interval_steps += 1
+        self.sample_interval_s = typical * 1e-6
         used = self._delays_interval_s
         if used == 0.0 or abs(self.sample_interval_s - used) > 0.1 * used:
             self.refresh_delays()
@@ -852,7 +848,8 @@ class Service:
             if cfg.calibration is not None:
                 params = cfg.calibration.tuned(params)
             v = Vehicle(sysid, planner, params, cfg, gnss_planner=gnss_planner, scale=units.raw_scale(cfg.calibration),
-                        from_log=look is not None, sample_interval_s=1.0 / cfg.imu_rate_hz)
+                        from_log=look is not None,
+                        sample_interval_s=look.interval_s if look is not None else 1.0 / cfg.imu_rate_hz)
             if look is not None:
                 v.given = declination.given_declination(cfg.declination_deg, cfg.calibration, look.params, sysid)
                 v.autopilot_params.update(look.params)

@@ -236,8 +236,11 @@ def _is_batch(args: argparse.Namespace) -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
-    if _is_batch(args) and args.save_learned:
+    if args.save_learned and _is_batch(args):
         raise ConfigError("--save-learned takes one log: each flight learns its own noise")
+    if args.save_learned and (args.no_gnss or args.mode not in ("auto", "aided")):
+        raise ConfigError(f"--save-learned keeps what aided mode learns: not with "
+                          f"{'--no-gnss' if args.no_gnss else '--mode ' + args.mode}")
     if _is_batch(args):
         from bridge.replay import batch
 
@@ -279,6 +282,5 @@ def save_learned(target: str, path: str, summary: dict) -> None:
     if not learned:
         raise ConfigError(f"--save-learned: {path} taught the aided filter nothing (mode {summary['mode']}"
                           f"{'' if summary['mode'] != 'aided' else ', no fix used'}); {target} not written")
-    calibfile.save_noise_start(target, NoiseStart(learned["imu_noise_scale"], learned["gyro_bias_walk_rad_s_sqrt_s"],
-                                                  os.path.basename(path)))
+    calibfile.save_noise_start(target, NoiseStart.from_learned(learned, os.path.basename(path)))
     print(f"  saved      the learned noise as [aided] of {target}")

@@ -698,30 +698,32 @@ def _adc(x: FloatArray, full_scale: float, lsb: float) -> FloatArray:
 SENSOR_RATE_HZ = 1000.0  # the rate an autopilot samples and low-passes its IMU at, before it reports
 
 
-def autopilot_lowpass(x: np.ndarray, cutoff_hz: float, rate_hz: float) -> np.ndarray:
+def autopilot_lowpass(x: np.ndarray, cutoff_hz: float, rate_hz: float, interval_means: bool = False) -> np.ndarray:
     """2nd-order Butterworth low-pass along axis 0, as an autopilot runs it: at the sensor's rate
     (``SENSOR_RATE_HZ``, at least), then read at each output sample's instant; started in steady
-    state (no transient). ``x[k]`` is the mean over the interval before sample k (the motion's
-    rates are), so it is placed at that interval's middle and the samples linearly interpolated
-    between; the output at sample k is the filtered signal at t_k — a point sample, as ArduPilot
-    logs and sends its filtered IMU (:mod:`bridge.logs.delays`). Its delay is then the filter's own
-    (:func:`estimator.latency.butterworth_delay_s`: 11.3 ms at 20 Hz) on the rate at that instant,
-    whatever the output rate; a filter run at a 50 Hz output rate would delay by less than half
-    that."""
+    state (no transient). ``x[k]`` is the value at t_k (the motion's specific force), or with
+    ``interval_means`` the mean over the interval before it (the motion's rates), which is then
+    placed at that interval's middle; the samples are linearly interpolated between. The output
+    at sample k is the filtered signal at t_k — a point sample, as ArduPilot logs and sends its
+    filtered IMU (:mod:`bridge.logs.delays`). Its delay is then the filter's own
+    (:func:`estimator.latency.butterworth_delay_s`: 11.3 ms at 20 Hz) on the value at that
+    instant, whatever the output rate; a filter run at a 50 Hz output rate would delay by less
+    than half that."""
     if cutoff_hz <= 0:
         return x
-    up = 2 * max(1, math.ceil(SENSOR_RATE_HZ / (2.0 * rate_hz)))  # even: t_k is a point of the fine grid
+    up = 2 * max(1, math.ceil(SENSOR_RATE_HZ / (2.0 * rate_hz)))  # even: t_k − Δ/2 is a point of the fine grid
     fine_rate = up * rate_hz
     if cutoff_hz >= fine_rate / 2:
         return x
-    # fine[j·up] = x[j], at t_j − Δ/2; between them the straight line; after the last, held half
-    # an interval (to reach t_k of the last sample)
+    # fine[j·up] = x[j], at t_j (t_j − Δ/2 for interval means); between them the straight line;
+    # after the last, held as long as it takes to reach the last t_k
+    shift = up // 2 if interval_means else 0
     frac = np.arange(up) / up
     fine = x[:-1, None, :] * (1.0 - frac)[None, :, None] + x[1:, None, :] * frac[None, :, None]
-    fine = np.concatenate([fine.reshape(-1, x.shape[1]), np.repeat(x[-1:], up // 2 + 1, axis=0)])
+    fine = np.concatenate([fine.reshape(-1, x.shape[1]), np.repeat(x[-1:], shift + 1, axis=0)])
     b, a = signal.butter(2, cutoff_hz / (fine_rate / 2))
     zi = signal.lfilter_zi(b, a)[:, None] * fine[:1]
-    return signal.lfilter(b, a, fine, axis=0, zi=zi)[0][up // 2::up][: x.shape[0]]
+    return signal.lfilter(b, a, fine, axis=0, zi=zi)[0][shift::up][: x.shape[0]]
 
 
 def measure(motion: Motion, model: ImuErrorModel, seed: int) -> ImuMeasurements:
@@ -766,7 +768,8 @@ def measure(motion: Motion, model: ImuErrorModel, seed: int) -> ImuMeasurements:
 
     return ImuMeasurements(
         t_usec=t.copy(),
-        gyro_rad_s=autopilot_lowpass(_adc(gyro, g.full_scale_rad_s, g.lsb_rad_s), model.lowpass_hz, rate_hz),
+        gyro_rad_s=autopilot_lowpass(_adc(gyro, g.full_scale_rad_s, g.lsb_rad_s), model.lowpass_hz, rate_hz,
+                                     interval_means=True),
         accel_m_s2=autopilot_lowpass(_adc(accel, a.full_scale_m_s2, a.lsb_m_s2), model.lowpass_hz, rate_hz),
         mag_gauss=_adc(mag, np.inf, m.lsb_gauss),
         gyro_ar_drift_rad_s=drift,

@@ -10,7 +10,8 @@ import pytest
 from bridge import calibfile
 from bridge.errors import ConfigError
 from calib.model import Calibration, NoiseStart, RawUnits
-from estimator.aided import AidedParams
+from estimator import aided
+from estimator.aided import AidedParams, LearnedNoise
 from estimator.ar_model import GyroAxisModel
 from estimator.attitude import EstimatorParams, GyroModel
 
@@ -165,9 +166,12 @@ def test_the_learned_noise_round_trips_and_starts_the_aided_filter(tmp_path: Pat
                                                             "gyro_bias_walk_rad_s_sqrt_s": 3e-5}
     base = EstimatorParams(mode="aided", aided=AidedParams(gyro_bias_walk_rad_s_sqrt_s=1e-4, cov_epoch_s=0.01))
     p = cal.tuned(base).aided
-    assert p.imu_noise_scale_start == 0.02 and p.gyro_bias_walk_scale_start == pytest.approx(0.3)
+    assert p.imu_noise_scale_start == 0.02 and p.gyro_bias_walk_scale_start == pytest.approx(0.09)  # of the variance
     assert p.cov_epoch_s == 0.01 and cal.tuned(base).mode == "aided"  # the rest of the tuning kept
     assert FULL.tuned(base) is base
+    # what the filter starts from is what was saved, as the summary's `learned` line would say it
+    start = LearnedNoise.of(aided.start_log_scales(p), [0.0, 0.0], 0.0, p)
+    assert (start.imu_noise_scale, start.gyro_bias_walk_rad_s_sqrt_s) == pytest.approx((0.02, 3e-5), rel=1e-12)
 
 
 def test_the_learned_noise_is_saved_into_a_calibration_and_keeps_the_rest(tmp_path: Path) -> None:
@@ -185,6 +189,18 @@ def test_the_learned_noise_is_saved_into_a_calibration_and_keeps_the_rest(tmp_pa
     with pytest.raises(ConfigError, match="is not valid TOML"):
         calibfile.save_noise_start(broken, NoiseStart(0.1, 5e-5))
     assert broken.read_text() == "[gyro.x\n"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["broken.toml", "calib.toml", "new.toml"]  # no temporaries
     with pytest.raises(ConfigError, match="cannot write calibration file"):
         calibfile.save_noise_start(tmp_path / "no" / "such" / "dir.toml", NoiseStart(0.1, 5e-5))
+
+
+def test_a_save_that_fails_leaves_the_file_as_it_was_and_no_temporary(tmp_path: Path, monkeypatch) -> None:
+    path = write(tmp_path, calibfile.dumps(FULL))
+    before = path.read_text()
+
+    def refuse(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(calibfile.os, "replace", refuse)
+    with pytest.raises(ConfigError, match="cannot write calibration file .*: No space left on device"):
+        calibfile.save_noise_start(path, NoiseStart(0.1, 5e-5))
+    assert path.read_text() == before and [p.name for p in tmp_path.iterdir()] == ["calib.toml"]

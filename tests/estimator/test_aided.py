@@ -136,12 +136,12 @@ def test_a_flight_started_from_an_earlier_flights_learned_noise_is_surer_and_sti
     another flight of the same vehicle: over the second flight's first 45 s its tilt σ is at least
     10 % tighter than from the cautious ceiling (measured on seeds 4–7: 0.76–0.83 of it), and every
     error still lies within 2σ there."""
+    from calib.model import NoiseStart
+
     first = flight(90.0, seed=3)
     learned = run(first, params(first))[0].gnss_learned_noise
     p0 = aided.AidedParams()
-    started = dataclasses.replace(p0, imu_noise_scale_start=learned.imu_noise_scale,
-                                  gyro_bias_walk_scale_start=learned.gyro_bias_walk_rad_s_sqrt_s
-                                  / p0.gyro_bias_walk_rad_s_sqrt_s)
+    started = NoiseStart(learned.imu_noise_scale, learned.gyro_bias_walk_rad_s_sqrt_s).aided_params(p0)
     second = flight(90.0, seed=5)
     t = (second.meas.t_usec - second.meas.t_usec[0]) * 1e-6
     sigma, inside = [], []

@@ -463,13 +463,15 @@ def test_the_delays_follow_the_autopilots_parameters_and_the_flags() -> None:
 def test_the_imu_delay_follows_the_streams_own_interval() -> None:
     """Asked for 100 Hz, an ArduPilot that sends its RAW_IMU at 50 Hz: the delay takes half of the
     stream's own 20 ms interval off the filter's (point samples), not half of the 10 ms asked for;
-    a flight-controller reboot (its clock starting again) does not count as an interval."""
+    neither a lost second of samples nor a flight-controller reboot (its clock starting again)
+    counts as an interval."""
     async def main() -> serve.Vehicle:
         service, vehicle, gcs = await start_service(imu="raw_imu")
         ap = Autopilot(vehicle)
         ap.heartbeat()
         await vehicle.wait_for(smi_for(27))
-        msgs = raw_imu_messages(120, rate_hz=50.0) + raw_imu_messages(60, rate_hz=50.0, seed=2)  # the reboot
+        first = raw_imu_messages(150, rate_hz=50.0)
+        msgs = first[:60] + first[110:] + raw_imu_messages(60, rate_hz=50.0, seed=2)  # a second lost; the reboot
         for k, m in enumerate(msgs):
             ap.send(m)
             if k % 20 == 19:
@@ -480,6 +482,6 @@ def test_the_imu_delay_follows_the_streams_own_interval() -> None:
         return service.vehicles[1]
 
     v = run(main())
-    assert v.stats.resets == 1 and v.sample_interval_s == pytest.approx(0.02, rel=1e-6)
+    assert v.stats.resets == 1 and v.clock.stats.gaps == 1 and v.sample_interval_s == pytest.approx(0.02, rel=1e-6)
     assert v.delays.gyro_s == pytest.approx(latency.butterworth_delay_s(20.0) - 0.01)
     assert "less half its 20 ms sample interval" in v.delays.source

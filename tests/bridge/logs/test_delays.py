@@ -66,6 +66,9 @@ def test_an_ardupilots_point_samples_take_half_their_interval_off_its_filters_de
     assert d.fix_shift_usec == 11254 - 2500 - 120_000
     fast = sensor_delays(None, None, {(1, "INS_GYRO_FILTER"): 80.0}, ARDUCOPTER, 1, 0.02)
     assert fast.gyro_s == 0.0 and fast.accel_s == pytest.approx(BUTTERWORTH_20_HZ_S - 0.01)  # 80 Hz: 2.8 ms < 10
+    assert fast.source.endswith("as point samples (not below 0)")
+    off = sensor_delays(None, None, {(1, "INS_GYRO_FILTER"): 0.0, (1, "INS_ACCEL_FILTER"): 0.0}, ARDUCOPTER, 1, 0.02)
+    assert off.gyro_s == off.accel_s == 0.0 and off.source == "INS_GYRO_FILTER 0 Hz"  # nothing to take it off
     assert sensor_delays(7.5, None, {}, ARDUCOPTER, 1, 0.02).gyro_s == pytest.approx(0.0075)
     assert sensor_delays(None, None, {}, {1: (AUTOPILOT_PX4, 0)}, 1, 0.004).gyro_s == 0.0
     assert sensor_delays(None, None, {}, {}, 1, 0.004).source == "none"
@@ -126,7 +129,7 @@ def test_replay_compensates_the_delay_and_is_closer_to_the_truth(tmp_path: Path)
         elif label == "off":
             assert s["delays"]["gyro_ms"] == s["delays"]["receiver_ms"] == 0.0 and "delays " not in text
     best, filter_only = errors["compensated"], errors["filter only"]
-    # measured: roll 0.102 against 0.137°, pitch 0.107 against 0.162°, total 0.417 against 0.527°
+    # measured: roll 0.104 against 0.140°, pitch 0.112 against 0.166°, total 0.420 against 0.527°
     assert best["roll_rms_deg"] < 0.9 * filter_only["roll_rms_deg"]
     assert best["pitch_rms_deg"] < 0.8 * filter_only["pitch_rms_deg"]
     assert best["total_rms_deg"] < 0.9 * filter_only["total_rms_deg"]

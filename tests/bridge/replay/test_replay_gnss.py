@@ -294,7 +294,10 @@ def test_the_learned_noise_is_saved_and_starts_the_next_replay(sim_log, run_mava
     text = run_mavatt("replay", log, "--no-progress", "--calib", cal).out
     assert f"started from ×{learned['imu_noise_scale']} and" in text
     before = cal.read_text()
-    for logs, args, message in (((log,), ("--no-gnss",), "taught the aided filter nothing (mode fused)"),
+    no_fix = Path(__file__).resolve().parents[3] / "logs" / "sim_turntable.tlog"
+    for logs, args, message in (((no_fix,), (), "taught the aided filter nothing (mode fused)"),
+                                ((log,), ("--no-gnss",), "not with --no-gnss"),
+                                ((log,), ("--mode", "paper"), "not with --mode paper"),
                                 ((log, log), (), "--save-learned takes one log")):
         r = run_mavatt("replay", *logs, "--no-progress", "--save-learned", cal, *args)
         assert r.rc == 2 and message in r.err and len(r.err.strip().splitlines()) == 1, r.err

@@ -582,19 +582,21 @@ def test_gauss_markov_is_stationary_from_the_start() -> None:
     assert np.mean(x[0] * x[1]) / 4.0 == pytest.approx(np.exp(-0.1), abs=0.05)
 
 
+@pytest.mark.parametrize("means", [True, False], ids=["rates, interval means", "specific force, instants"])
 @pytest.mark.parametrize("rate_hz", [50.0, 200.0, 400.0])
-def test_autopilot_lowpass_delays_by_the_filters_own_delay_at_any_output_rate(rate_hz: float) -> None:
-    """A rate that ramps, given as each sample's mean over the interval before it (as the motion's
-    rates are), comes out as the filtered rate at the sample's instant — a point sample, as
-    ArduPilot reports it: late by the 20 Hz filter's delay (11.3 ms) on the rate at t_k, as from an
-    autopilot that filters at its sensor rate and reports at ``rate_hz``; not 4.6 ms (the same
-    filter run at a 50 Hz output rate), nor the delay plus half an interval (the interval mean
-    taken for the rate at its end)."""
+def test_autopilot_lowpass_delays_by_the_filters_own_delay_at_any_output_rate(rate_hz: float, means: bool) -> None:
+    """A ramp, given as the value at each sample's instant (the motion's specific force) or as its
+    mean over the interval before it (the motion's rates), comes out as the filtered value at the
+    sample's instant — a point sample, as ArduPilot reports it: late by the 20 Hz filter's delay
+    (11.3 ms) on the value at t_k, as from an autopilot that filters at its sensor rate and
+    reports at ``rate_hz``; not 4.6 ms (the same filter run at a 50 Hz output rate), nor, for the
+    means, the delay plus half an interval (the mean taken for the value at the interval's end)."""
     t = np.arange(1, 3 * int(rate_hz) + 1) / rate_hz
-    mean = t - 0.5 / rate_hz  # the interval means of a rate t
-    out = sim.autopilot_lowpass(np.column_stack([0.5 * mean, -0.2 * mean, np.zeros_like(t)]), 20.0, rate_hz)
+    given = t - 0.5 / rate_hz if means else t  # the interval means of a ramp t, or its values
+    out = sim.autopilot_lowpass(np.column_stack([0.5 * given, -0.2 * given, np.zeros_like(t)]), 20.0, rate_hz,
+                                interval_means=means)
     assert out.shape == (t.size, 3)
-    late = (t > 1.0) & (t < t[-1])  # the last: the input beyond its interval's middle is held
+    late = (t > 1.0) & (t < t[-1])  # the last: the input beyond its last value is held
     delay = (0.5 * t[late] - out[late, 0]) / 0.5
     np.testing.assert_allclose(delay, latency.butterworth_delay_s(20.0), rtol=0.04)
     np.testing.assert_allclose(np.mean(delay), latency.butterworth_delay_s(20.0), rtol=0.005)
