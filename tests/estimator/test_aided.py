@@ -134,7 +134,7 @@ def test_the_noise_learning_starts_where_it_is_told_within_its_bounds() -> None:
 def test_a_flight_started_from_an_earlier_flights_learned_noise_is_surer_and_still_honest() -> None:
     """The noise one flight learned (its summary's `learned` line, a calibration's [aided]) starts
     another flight of the same vehicle: over the second flight's first 45 s its tilt σ is at least
-    10 % tighter than from the cautious ceiling (measured on seeds 4–7: 0.76–0.83 of it), and every
+    10 % tighter than from the cautious ceiling (measured on seeds 4–7: 0.71–0.78 of it), and every
     error still lies within 2σ there."""
     from calib.model import NoiseStart
 
