@@ -434,9 +434,10 @@ class Vehicle:
         self._delays_interval_s = self.sample_interval_s
         if delays != self.delays:
             self.delays = delays
-            logger.info("system %d: IMU %.1f ms late (%s): our attitude carried forward over it; receiver fixes "
+            logger.info("system %d: IMU %.1f ms late (%s): our attitude carried %s over it; receiver fixes "
                         "%.0f ms older than their stamps (%s)", self.sysid, delays.gyro_s * 1e3, delays.source,
-                        delays.receiver_s * 1e3, delays.receiver_source)
+                        "forward" if delays.gyro_s >= 0.0 else "back", delays.receiver_s * 1e3,
+                        delays.receiver_source)
 
     def _learn_place(self, fixes: GnssFixes) -> None:
         """The first usable dated fix: the World Magnetic Model's declination there."""

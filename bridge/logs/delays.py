@@ -21,9 +21,9 @@ integrated samples are), so a point sample is taken half an interval early and t
 runs that much ahead: 1.25 ms at 400 Hz, 2.5 ms at 200 Hz, 10 ms in a 50 Hz telemetry stream (on
 ArduPilot SITL's logs the estimate led its truth by 1.3–1.5 ms in the 400 Hz onboard log and
 2.3–2.5 ms in the 200 Hz telemetry log). So the filter's delay is carried less half the stream's
-sample interval, not below zero (a stream slower than about 45 Hz behind a 20 Hz filter, or a
-faster filter, keeps that much of a lead: carrying the estimate back in time is left undone);
-``--imu-delay-ms`` is carried as given.
+sample interval — below zero where the half interval is the larger (a stream slower than about
+45 Hz behind a 20 Hz filter): the attitude is then carried back, q ⊗ exp(ω·τ) with τ < 0, and
+the fixes compared with an earlier state. ``--imu-delay-ms`` is carried as given.
 
 **The receiver**: ArduPilot stamps a fix (GPS_RAW_INT ``time_usec``, DataFlash GPA ``SMS``) when
 its driver receives it, after the receiver has computed and sent it; its own EKF takes the fix
@@ -88,10 +88,8 @@ def sensor_delays(imu_delay_ms: float | None, gnss_delay_ms: float | None, param
     gyro_s, accel_s, source = _imu(imu_delay_ms, params, ardupilot, vehicle_type, sysid)
     half = 0.5 * sample_interval_s if math.isfinite(sample_interval_s) and sample_interval_s > 0.0 else 0.0
     if imu_delay_ms is None and half > 0.0 and (gyro_s > 0.0 or accel_s > 0.0):
-        clamped = min(gyro_s, accel_s) < half
-        gyro_s, accel_s = max(gyro_s - half, 0.0), max(accel_s - half, 0.0)
-        source += (f", less half its {2e3 * half:.3g} ms sample interval, as point samples"
-                   + (" (not below 0)" if clamped else ""))
+        gyro_s, accel_s = gyro_s - half, accel_s - half
+        source += f", less half its {2e3 * half:.3g} ms sample interval, as point samples"
     if gnss_delay_ms is not None:
         receiver_s, receiver_source = gnss_delay_ms * 1e-3, "--gnss-delay-ms"
     elif ardupilot:

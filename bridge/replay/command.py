@@ -134,7 +134,7 @@ def format_summary(s: dict) -> str:
         parts = []
         if d["gyro_ms"]:
             parts.append(f"gyro {d['gyro_ms']} ms, accelerometer {d['accel_ms']} ms late ({d['source']}): the "
-                         "attitude carried forward over it")
+                         f"attitude carried {'forward' if d['gyro_ms'] > 0 else 'back'} over it")
         if d.get("receiver_ms"):
             parts.append(f"receiver fixes {d['receiver_ms']} ms older than their stamps ({d['receiver_source']})")
         lines.append("  delays     " + "; ".join(parts))

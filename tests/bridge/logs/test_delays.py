@@ -57,16 +57,17 @@ def test_px4_and_unknown_sources_are_taken_as_unfiltered_and_the_flag_wins():
 
 def test_an_ardupilots_point_samples_take_half_their_interval_off_its_filters_delay():
     """ArduPilot's samples are its filtered values at their stamp, integrated over the interval
-    before it: half an interval early. Off the filters' delay (both), never below zero; not off a
-    delay given by the flag, nor where no filter is known (PX4's integrated samples, unknown
+    before it: half an interval early. Off the filters' delay (both), below zero where it is the
+    larger; not off a delay given by the flag, nor where no filter is known (PX4's integrated samples, unknown
     sources); an unknown interval takes nothing off."""
     d = sensor_delays(None, None, {}, ARDUCOPTER, 1, 0.005)
     assert d.gyro_s == pytest.approx(BUTTERWORTH_20_HZ_S - 0.0025) and d.accel_s == pytest.approx(d.gyro_s)
     assert d.source.endswith(", less half its 5 ms sample interval, as point samples")
     assert d.fix_shift_usec == 11254 - 2500 - 120_000
+    # an 80 Hz filter's 2.8 ms in a 50 Hz stream: the sample runs 7.2 ms ahead, carried back
     fast = sensor_delays(None, None, {(1, "INS_GYRO_FILTER"): 80.0}, ARDUCOPTER, 1, 0.02)
-    assert fast.gyro_s == 0.0 and fast.accel_s == pytest.approx(BUTTERWORTH_20_HZ_S - 0.01)  # 80 Hz: 2.8 ms < 10
-    assert fast.source.endswith("as point samples (not below 0)")
+    assert fast.gyro_s < 0.0 and fast.gyro_s == pytest.approx(BUTTERWORTH_20_HZ_S / 4 - 0.01)
+    assert fast.accel_s == pytest.approx(BUTTERWORTH_20_HZ_S - 0.01)
     off = sensor_delays(None, None, {(1, "INS_GYRO_FILTER"): 0.0, (1, "INS_ACCEL_FILTER"): 0.0}, ARDUCOPTER, 1, 0.02)
     assert off.gyro_s == off.accel_s == 0.0 and off.source == "INS_GYRO_FILTER 0 Hz"  # nothing to take it off
     assert sensor_delays(7.5, None, {}, ARDUCOPTER, 1, 0.02).gyro_s == pytest.approx(0.0075)
@@ -135,3 +136,23 @@ def test_replay_compensates_the_delay_and_is_closer_to_the_truth(tmp_path: Path)
     assert best["total_rms_deg"] < 0.9 * filter_only["total_rms_deg"]
     assert best["total_rms_deg"] < 0.6 * errors["off"]["total_rms_deg"]
     assert abs(learned_lag_ms["compensated"]) < 15.0 and learned_lag_ms["off"] > 60.0
+
+
+def test_a_slow_stream_is_carried_back_and_is_closer_to_the_truth(sim_log, tmp_path: Path):
+    """A 20 Hz telemetry stream behind the 20 Hz filter: half its 50 ms interval is more than the
+    filter's 11.25 ms, so the attitude is carried back 13.75 ms — closer to the truth than not
+    carried at all (measured on seed 3: total RMS 0.323 against 0.434°, smoothed 0.088 against
+    0.257°)."""
+    log = sim_log("slow_stream", "--scenario", "flight", "--duration", "120", "--rate-hz", "20", "--seed", "3")
+    truth = {}
+    for label, flags in (("carried back", ()), ("not carried", ("--imu-delay-ms", "0"))):
+        out = tmp_path / f"{label}.json"
+        rc, text = main_quiet("replay", log, "--no-progress", "--smooth", "--summary-json", out, *flags)
+        assert rc == 0
+        s = json.loads(out.read_text())
+        truth[label] = (s["compare"]["truth"]["total_rms_deg"], s["smoothed"]["compare"]["truth"]["total_rms_deg"])
+        if label == "carried back":
+            assert s["delays"]["gyro_ms"] == s["delays"]["accel_ms"] == -13.75
+            assert "the attitude carried back over it" in text
+    assert truth["carried back"][0] < 0.85 * truth["not carried"][0]
+    assert truth["carried back"][1] < 0.5 * truth["not carried"][1]
