@@ -42,8 +42,12 @@ Measurements, each as sequential scalar updates (diagonal R), Joseph form:
   resets the position to the receiver's (a receiver that re-initialized).
 * **Magnetometer heading**: the field, less the offset, rotated into NED with the current
   attitude should point at the declination: m_n = R_nb·(m_b − |m_ref|·b_m),
-  z = wrap(declination − atan2(m_n,y, m_n,x)), H = e_z on δθ and, on δb_m, the heading's change
-  with the offset: −|m_ref|·(m_n,x·R_nb[1, :] − m_n,y·R_nb[0, :]) / (m_n,x² + m_n,y²). A calibrated
+  z = wrap(declination − atan2(m_n,y, m_n,x) + ω_turn·τ_m), the heading the field's age τ_m ago
+  (ω_turn the turn rate about the vertical; τ_m learned, see ``AidedParams.mag_lag_s``). H on δθ
+  is e_z and the tilt's share, −m_n,z·(m_n,x, m_n,y)/(m_n,x² + m_n,y²) on δθ_x, δθ_y: the field
+  dips (65° at mid latitudes), and a tilt about the horizontal turns its vertical part into the
+  heading, tan(dip) ≈ 2 times the tilt; on δb_m, the heading's change with the offset:
+  −|m_ref|·(m_n,x·R_nb[1, :] − m_n,y·R_nb[0, :]) / (m_n,x² + m_n,y²). A calibrated
   compass keeps an offset of a percent or two of the field, a heading error of a degree or more
   that turns with the vehicle (it is fixed in the body); turns and the receiver's accelerations
   tell it from the heading. Used at
@@ -81,7 +85,7 @@ LEARN_STEP_MAX_S = 1.0  # the noise learns from at most this much time per fix (
 N_SCALES = 2  # the learned process noise scales θ = (ln λ, ln μ): the IMU white noise's, the gyro bias walk's
 PRIOR_INFO = 1.0  # the information on each θ_j before the first fix (1/ln-units²)
 SCALE_STEP_MAX = 0.5  # the largest change of a θ_j one fix may make
-LAG_STEP_MAX_S = 0.01  # the largest change of a receiver's learned lag one fix may make
+LAG_STEP_MAX_S = 0.01  # the largest change of a learned lag (a receiver's, the compass's) one measurement may make
 TH, VEL, POS, BG, BA, BM, RG = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), slice(15, 18),
                                 slice(18, 21))
 
@@ -128,10 +132,25 @@ class AidedParams:
         ``mag_gate_sigmas`` times the largest σ, squared), bounded to [min, max]², starting at the
         largest. A clean compass earns its weight; a disturbed one (its innovations large, gated
         ones too) keeps the cautious 10°. In quadrature the turn rate about the vertical times
-        ``mag_age_s``, the spread of the field's age against the IMU sample it
-        comes with: a compass sampled slower than the IMU is read as a field held over several
-        samples (10 Hz: up to 0.1 s old), a telemetry stream may send it later still, and a turn
-        rotates the vehicle away from the attitude it was measured at.
+        the field's age beyond the lag τ_m below: ``mag_age_s``, its spread (a compass sampled
+        slower than the IMU is read as a field held over several samples, 10 Hz: up to 0.1 s old;
+        a telemetry stream may send it later still), and a learned τ_m's own 1σ.
+    mag_lag_s, mag_lag_sigma_s, mag_lag_max_s: how much older the field is than the IMU sample it
+        comes with, τ_m — a compass's own filtering and bus, the rate it is read at, a telemetry
+        stream that holds its last value: ArduPilot SITL's field is 90–100 ms old in both its
+        telemetry and its onboard log, and EKF3 assumes 60 ms for any compass. A turn at ω_turn
+        rotates the vehicle by ω_turn·τ_m away from the heading the field was measured at, so the
+        heading update compares the field with the heading then (first order: the turn rate now).
+        τ_m is learned like a receiver's lag (:func:`lag_step`): ∂ν/∂τ_m = ω_turn, a Gauss–Newton
+        step per heading update on the information fading over ``process_noise_window_s`` beside
+        the prior 1/``mag_lag_sigma_s``² (0: not learned), from ``mag_lag_s``, |τ_m| at most
+        ``mag_lag_max_s``. Without turns nothing is learned, and nothing is needed. Off by default
+        (``mag_lag_sigma_s`` 0, τ_m = ``mag_lag_s`` = 0, the whole age in ``mag_age_s``): it learns
+        90–100 ms on both SITL logs and takes their heading RMS from 0.46 to 0.30° (telemetry) and
+        0.18 to 0.13° (onboard), but in a sustained turn a heading error that the turn makes
+        steady reads as a lag too (the sample flight's on-time compass: 30 ms learned in its
+        one long turn, heading 0.38 → 0.43°). A learner that knows how much of a lag error the
+        heading state has already taken (its sensitivity, as for a receiver's lag) would not.
     mag_norm_th, mag_dip_th_deg: a field whose norm differs from the reference by more than
         this fraction, or its dip by more than this, is disturbed and not used.
     mag_gate_sigmas: heading innovation gate; ``mag_reset_s``: rejected this long in a row,
@@ -243,6 +262,9 @@ class AidedParams:
     mag_heading_sigma_min_deg: float = 2.0
     mag_noise_window_s: float = 20.0
     mag_age_s: float = 0.2
+    mag_lag_s: float = 0.0
+    mag_lag_sigma_s: float = 0.0
+    mag_lag_max_s: float = 0.25
     mag_norm_th: float = 0.15
     mag_dip_th_deg: float = 8.0
     mag_gate_sigmas: float = 5.0
@@ -268,20 +290,23 @@ class LearnedNoise:
     scale λ (on the variances); the first receiver's velocity noise 1σ (m/s), horizontal and
     vertical, NaN before two of its successive fixes have been used (a second receiver learns
     its own); the gyro bias walk (rad/s/√s); the first receiver's learned lag correction δ (s:
-    its fixes are that much older than the lag they were stamped with says)."""
+    its fixes are that much older than the lag they were stamped with says); the compass's
+    learned lag τ_m (s; NaN: not learned, ``AidedParams.mag_lag_sigma_s`` 0)."""
 
     imu_noise_scale: float
     vel_sigma_m_s: float
     vel_d_sigma_m_s: float
     gyro_bias_walk_rad_s_sqrt_s: float
     receiver_lag_correction_s: float
+    compass_lag_s: float
 
     @staticmethod
-    def of(log_scales: ArrayLike, vel_var: ArrayLike, lag_s: float, p: AidedParams) -> LearnedNoise:
+    def of(log_scales: ArrayLike, vel_var: ArrayLike, lag_s: float, compass_lag_s: float,
+           p: AidedParams) -> LearnedNoise:
         imu, walk = np.exp(np.asarray(log_scales, dtype=float))
         h, v = np.sqrt(np.asarray(vel_var, dtype=float))
         return LearnedNoise(float(imu), float(h), float(v), p.gyro_bias_walk_rad_s_sqrt_s * math.sqrt(walk),
-                            float(lag_s))
+                            float(lag_s), float(compass_lag_s) if p.mag_lag_sigma_s > 0.0 else math.nan)
 
 
 @dataclass
@@ -570,6 +595,8 @@ class AidedFilter:
         self.last_scale_usec: int | None = None  # the sample time of the last fix the process noise learned from
         self.receiver_lag = np.zeros(2)  # per receiver: the learned lag correction δ (s), and the information on it
         self.lag_info = np.full(2, lag_prior_info(p))
+        self.compass_lag = p.mag_lag_s  # how much older the field is than its sample (s), and the information on it
+        self.compass_lag_info = compass_lag_prior_info(p)
         self.last_mag_usec: int | None = None
         self.last_heading_usec = t_usec if s.has_heading else None  # the last heading update (or the alignment's)
         self.horizontal_accel = 0.0  # the last epoch's mean specific force, horizontal part (m/s²)
@@ -613,7 +640,8 @@ class AidedFilter:
 
     @property
     def learned_noise(self) -> LearnedNoise:
-        return LearnedNoise.of(self.log_scales, self.vel_noise_var[0], float(self.receiver_lag[0]), self.params)
+        return LearnedNoise.of(self.log_scales, self.vel_noise_var[0], float(self.receiver_lag[0]), self.compass_lag,
+                               self.params)
 
     @property
     def status(self) -> int:
@@ -961,6 +989,7 @@ class AidedFilter:
             return
         if self.last_mag_usec is not None and self.t_usec - self.last_mag_usec < 1e6 / p.mag_rate_hz - 1.0:
             return
+        learn_s = learn_step_s(self.last_mag_usec, self.t_usec)
         self.last_mag_usec = self.t_usec
         if self.mag_norm_ref is None:
             self.mag_norm_ref = float(np.linalg.norm(m_b))
@@ -974,7 +1003,8 @@ class AidedFilter:
             self.counts.mag_disturbed += 1
             self.diag.mag_verdict = MagVerdict.DISTURBED
             return
-        y = wrap(self.declination - math.atan2(m_n[1], m_n[0]))
+        # the field is compass_lag older than its sample: the heading then, ψ − turn·lag
+        y = wrap(self.declination - math.atan2(m_n[1], m_n[0]) + turn_rad_s * self.compass_lag)
         if not self.heading_known:
             self.q = quat.normalize(quat.multiply(quat.exp(np.array([0.0, 0.0, y])), self.q))
             self.heading_known = True
@@ -982,17 +1012,25 @@ class AidedFilter:
             self.last_heading_usec = self.t_usec
             self.diag.mag_verdict = MagVerdict.USED
             return
-        age_var = (turn_rad_s * p.mag_age_s) ** 2
+        age_var = turn_rad_s**2 * (p.mag_age_s**2 + compass_lag_var(self.compass_lag_info))
         r = self.mag_noise_var + age_var
         R = quat.to_dcm(self.q)
+        h2 = m_n[0] ** 2 + m_n[1] ** 2
         h = np.zeros(N_STATES)
+        h[0:2] = -m_n[2] * m_n[0:2] / h2  # a tilt turns the dipping field's vertical part into the heading
         h[2] = 1.0
-        h[BM] = -self.mag_norm_ref * (m_n[0] * R[1] - m_n[1] * R[0]) / (m_n[0] ** 2 + m_n[1] ** 2)
+        h[BM] = -self.mag_norm_ref * (m_n[0] * R[1] - m_n[1] * R[0]) / h2
         hph = float(h @ self.P @ h)
         s = hph + r
         self.mag_noise_var = learned_heading_noise(self.mag_noise_var, y, hph + age_var, p)
         self.diag.heading_innovation_rad = y
-        if y * y > p.mag_gate_sigmas**2 * s:
+        gated = y * y > p.mag_gate_sigmas**2 * s
+        if p.mag_lag_sigma_s > 0.0:  # a gated heading teaches nothing, but its interval counts
+            self.compass_lag, self.compass_lag_info = lag_step(
+                self.compass_lag, self.compass_lag_info, np.array([math.nan if gated else y]), np.array([s]),
+                np.array([turn_rad_s]), learn_s / p.process_noise_window_s, compass_lag_prior_info(p),
+                p.mag_lag_max_s, p.mag_gate_sigmas)
+        if gated:
             if self.mag_reject_since is None:
                 self.mag_reject_since = self.t_usec
             if self.t_usec - self.mag_reject_since < p.mag_reset_s * 1e6:
@@ -1073,25 +1111,43 @@ def lag_prior_info(p: AidedParams) -> float:
     return p.gnss_lag_sigma_s**-2 if p.gnss_lag_sigma_s > 0.0 else 0.0
 
 
+def compass_lag_prior_info(p: AidedParams) -> float:
+    """The information (1/s²) on the compass's lag before its first heading update (0: not learned)."""
+    return p.mag_lag_sigma_s**-2 if p.mag_lag_sigma_s > 0.0 else 0.0
+
+
+def compass_lag_var(info: float) -> float:
+    """The variance (s²) of the learned compass lag with the information ``info`` on it (0: none)."""
+    return 1.0 / info if info > 0.0 else 0.0
+
+
 def learned_lag(lag_s: float, info: float, nu: ArrayLike, s: ArrayLike, d_nu: ArrayLike, alpha: float,
                 p: AidedParams) -> tuple[float, float]:
     """A receiver's lag correction δ (s) and the information on it after one more fix (see
     ``AidedParams.gnss_lag_sigma_s``): ``nu`` its velocity innovations (NaN: not measured), ``s``
     their variances, ``d_nu`` how they move with the lag, ∂ν/∂δ (the nominal acceleration at
-    the fix's time less what the state took of it, hᵀξ_δ), ``alpha`` its Δt over the window.
-    Each ν²/s at most the gate's square; a fix whose terms are not finite teaches nothing."""
-    prior = lag_prior_info(p)
-    score = fix_info = 0.0
+    the fix's time less what the state took of it, hᵀξ_δ), ``alpha`` its Δt over the window."""
+    return lag_step(lag_s, info, nu, s, d_nu, alpha, lag_prior_info(p), p.gnss_lag_max_s, p.gnss_gate_sigmas)
+
+
+def lag_step(lag_s: float, info: float, nu: ArrayLike, s: ArrayLike, d_nu: ArrayLike, alpha: float,
+             prior: float, lag_max_s: float, gate_sigmas: float) -> tuple[float, float]:
+    """A learned lag (s) and the information on it after one more measurement: a Gauss–Newton step
+    on the likelihood of its innovations ``nu`` (NaN: not measured) of variances ``s``, which move
+    with the lag by ``d_nu``; the information fades by ``alpha`` (its Δt over the window) beside
+    the ``prior``, each step at most ``LAG_STEP_MAX_S``, the lag within ± ``lag_max_s``. Each ν²/s
+    at most the gate's square; a measurement whose terms are not finite teaches nothing."""
+    score = new_info = 0.0
     for n_i, s_i, a_i in zip(np.asarray(nu, float), np.asarray(s, float), np.asarray(d_nu, float), strict=True):
         if math.isfinite(n_i) and math.isfinite(a_i) and s_i > 0.0:
-            nis = min(n_i * n_i / s_i, p.gnss_gate_sigmas**2)
+            nis = min(n_i * n_i / s_i, gate_sigmas**2)
             score -= math.copysign(math.sqrt(nis), n_i) * a_i / math.sqrt(s_i)
-            fix_info += a_i * a_i / s_i
-    if not (math.isfinite(score) and math.isfinite(fix_info)):
-        score = fix_info = 0.0
-    info = (1.0 - min(alpha, 1.0)) * (info - prior) + prior + fix_info
+            new_info += a_i * a_i / s_i
+    if not (math.isfinite(score) and math.isfinite(new_info)):
+        score = new_info = 0.0
+    info = (1.0 - min(alpha, 1.0)) * (info - prior) + prior + new_info
     step = min(max(score / info, -LAG_STEP_MAX_S), LAG_STEP_MAX_S) if info > 0.0 else 0.0
-    return min(max(lag_s + step, -p.gnss_lag_max_s), p.gnss_lag_max_s), info
+    return min(max(lag_s + step, -lag_max_s), lag_max_s), info
 
 
 def learned_velocity_noise(var: float, steps: list[float], configured: float, floor: float, alpha: float,

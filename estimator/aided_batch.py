@@ -53,7 +53,8 @@ _S_MAG_VAR = 27  # the learned heading noise (aided.learned_heading_noise)
 _S_LOG_SCALES, _S_INFO, _S_VEL_VAR, _S_RESIDUAL, _S_LEARN_T = 28, 30, 34, 38, 44
 _S_SCALE_T = 46  # the sample time of the last fix the process noise scales learned from
 _S_LAG, _S_LAG_INFO = 47, 49  # per receiver (0, 1+): the learned lag correction (s), the information on it
-_N_SCALARS = 51  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
+_S_MAG_LAG, _S_MAG_LAG_INFO = 51, 52  # the compass's learned lag (s), the information on it
+_N_SCALARS = 53  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
 # the scalar updates' scratch (``acc``): the summed score (K), the summed information (K × K), M_j·h (N),
 # hᵀ·M_j·h (K), ∂ν_j (K)
 _A_SCORE, _A_INFO, _A_MH = 0, K, K + K * K
@@ -87,6 +88,7 @@ P_MAG_RATE, P_MAG_SIGMA, P_MAG_NORM, P_MAG_DIP, P_MAG_GATE, P_MAG_RESET = (
     _P["mag_rate_hz"], _P["mag_heading_sigma_deg"], _P["mag_norm_th"], _P["mag_dip_th_deg"], _P["mag_gate_sigmas"],
     _P["mag_reset_s"])
 P_MAG_SIGMA_MIN, P_MAG_WINDOW = _P["mag_heading_sigma_min_deg"], _P["mag_noise_window_s"]
+P_MAG_LAG_SIGMA, P_MAG_LAG_MAX = _P["mag_lag_sigma_s"], _P["mag_lag_max_s"]
 P_TILT_SIGMA, P_TILT_CORR, P_MAG_AGE = _P["tilt_accel_sigma_m_s2"], _P["tilt_corr_s"], _P["mag_age_s"]
 P_BM_WALK, P_BM_CLIP = _P["mag_offset_walk_sqrt_s"], _P["mag_offset_clip"]
 P_BLIND, P_HEADING_ACCEL = _P["heading_blind_s"], _P["heading_accel_m_s2"]
@@ -676,20 +678,34 @@ def _learn_noise(sc, prm, rcv, dt_s, y_vel, r_cfg, vel_ok):  # pragma: no cover 
 def _learn_lag(sc, prm, rcv, nu, s, d_nu, alpha, used):  # pragma: no cover - compiled
     """The receiver's lag correction after one more fix (aided.learned_lag; ``d_nu`` = ∂ν/∂δ);
     ``used``: its velocity passed the gate (else it only fades the information)."""
-    prior = prm[P_LAG_SIGMA] ** -2
-    gate2 = prm[P_GATE] ** 2
     score, fix_info = 0.0, 0.0
     for i in range(3):
-        if used and math.isfinite(nu[i]) and math.isfinite(d_nu[i]) and s[i] > 0.0:
-            nis = min(nu[i] * nu[i] / s[i], gate2)
-            score -= math.copysign(math.sqrt(nis), nu[i]) * d_nu[i] / math.sqrt(s[i])
-            fix_info += d_nu[i] * d_nu[i] / s[i]
-    if not (math.isfinite(score) and math.isfinite(fix_info)):
-        score, fix_info = 0.0, 0.0
-    info = (1.0 - min(alpha, 1.0)) * (sc[_S_LAG_INFO + rcv] - prior) + prior + fix_info
-    sc[_S_LAG_INFO + rcv] = info
+        if used:
+            term, info = _lag_term(nu[i], s[i], d_nu[i], prm[P_GATE])
+            score += term
+            fix_info += info
+    _lag_move(sc, _S_LAG + rcv, _S_LAG_INFO + rcv, prm[P_LAG_SIGMA] ** -2, prm[P_LAG_MAX], score, fix_info, alpha)
+
+
+@numba.njit(cache=True, nogil=True)
+def _lag_term(nu, s, d_nu, gate_sigmas):  # pragma: no cover - compiled
+    """One innovation's score and information on a lag (aided.lag_step): none unless finite."""
+    if math.isfinite(nu) and math.isfinite(d_nu) and s > 0.0:
+        nis = min(nu * nu / s, gate_sigmas**2)
+        return -math.copysign(math.sqrt(nis), nu) * d_nu / math.sqrt(s), d_nu * d_nu / s
+    return 0.0, 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _lag_move(sc, lag, lag_info, prior, lag_max, score, new_info, alpha):  # pragma: no cover - compiled
+    """The lag in ``sc[lag]`` and its information in ``sc[lag_info]`` after a measurement's score and
+    information (aided.lag_step)."""
+    if not (math.isfinite(score) and math.isfinite(new_info)):
+        score, new_info = 0.0, 0.0
+    info = (1.0 - min(alpha, 1.0)) * (sc[lag_info] - prior) + prior + new_info
+    sc[lag_info] = info
     step = min(max(score / info, -LAG_STEP_MAX_S), LAG_STEP_MAX_S) if info > 0.0 else 0.0
-    sc[_S_LAG + rcv] = min(max(sc[_S_LAG + rcv] + step, -prm[P_LAG_MAX]), prm[P_LAG_MAX])
+    sc[lag] = min(max(sc[lag] + step, -lag_max), lag_max)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -731,6 +747,7 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, turn, R, hist, hs,
     t = sc[_S_T]
     if sc[_S_LAST_MAG] == sc[_S_LAST_MAG] and t - sc[_S_LAST_MAG] < 1e6 / prm[P_MAG_RATE] - 1.0:
         return
+    learn_s = _learn_step_s(sc[_S_LAST_MAG], t)
     sc[_S_LAST_MAG] = t
     if sc[_S_NORM_REF] != sc[_S_NORM_REF]:
         sc[_S_NORM_REF] = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
@@ -745,7 +762,7 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, turn, R, hist, hs,
         counts[C_MAG_DISTURBED] += 1
         sc[_S_MAG_VERDICT] = MAG_DISTURBED
         return
-    y = sc[_S_DECL] - math.atan2(n1, n0)
+    y = sc[_S_DECL] - math.atan2(n1, n0) + turn * sc[_S_MAG_LAG]  # the heading the field's age ago
     y = math.atan2(math.sin(y), math.cos(y))
     if sc[_S_HEADING] == 0.0:
         _left_rotate(nom[0:4], 0.0, 0.0, y)
@@ -756,12 +773,15 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, turn, R, hist, hs,
         sc[_S_LAST_HEADING] = t
         sc[_S_MAG_VERDICT] = MAG_USED
         return
-    age_var = (turn * prm[P_MAG_AGE]) ** 2
+    lag_var = 1.0 / sc[_S_MAG_LAG_INFO] if sc[_S_MAG_LAG_INFO] > 0.0 else 0.0
+    age_var = turn * turn * (prm[P_MAG_AGE] ** 2 + lag_var)
     r = sc[_S_MAG_VAR] + age_var
-    # H: e_z on δθ; on δb_m the heading's change with the offset
+    # H: on δθ the tilt's share through the field's dip, and e_z; on δb_m the heading's change with the offset
     _dcm(nom[0:4], R)
     h2 = n0 * n0 + n1 * n1
     h[:] = 0.0
+    h[0] = -n2 * n0 / h2
+    h[1] = -n2 * n1 / h2
     h[2] = 1.0
     for j in range(3):
         h[15 + j] = -ref * (n0 * R[1, j] - n1 * R[0, j]) / h2
@@ -776,7 +796,12 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, turn, R, hist, hs,
     excess = min(y * y, prm[P_MAG_GATE] ** 2 * top) - (hph + age_var)
     var = sc[_S_MAG_VAR] + (excess - sc[_S_MAG_VAR]) / max(prm[P_MAG_WINDOW] * prm[P_MAG_RATE], 1.0)
     sc[_S_MAG_VAR] = min(max(var, (prm[P_MAG_SIGMA_MIN] * DEG) ** 2), top)
-    if y * y > prm[P_MAG_GATE] ** 2 * s:
+    gated = y * y > prm[P_MAG_GATE] ** 2 * s
+    if prm[P_MAG_LAG_SIGMA] > 0.0:  # a gated heading teaches nothing, but its interval counts
+        score, info = (0.0, 0.0) if gated else _lag_term(y, s, turn, prm[P_MAG_GATE])
+        _lag_move(sc, _S_MAG_LAG, _S_MAG_LAG_INFO, prm[P_MAG_LAG_SIGMA] ** -2, prm[P_MAG_LAG_MAX], score, info,
+                  learn_s / prm[P_SCALE_WINDOW])
+    if gated:
         if sc[_S_MAG_REJECT] != sc[_S_MAG_REJECT]:
             sc[_S_MAG_REJECT] = t
         if t - sc[_S_MAG_REJECT] < prm[P_MAG_RESET] * 1e6:
@@ -968,6 +993,8 @@ class AidedState:
         sc[_S_INFO:_S_INFO + K * K] = ref.scale_info.ravel()
         sc[_S_LAG:_S_LAG + 2] = ref.receiver_lag
         sc[_S_LAG_INFO:_S_LAG_INFO + 2] = ref.lag_info
+        sc[_S_MAG_LAG] = ref.compass_lag
+        sc[_S_MAG_LAG_INFO] = ref.compass_lag_info
         self.sc = sc
         self.counts_array = np.zeros(len(_COUNTS), np.int64)
         self.hist = np.zeros((HISTORY, 7))
@@ -1009,7 +1036,8 @@ class AidedState:
     @property
     def learned_noise(self) -> aided.LearnedNoise:
         return aided.LearnedNoise.of(self.sc[_S_LOG_SCALES:_S_LOG_SCALES + K], self.sc[_S_VEL_VAR:_S_VEL_VAR + 2],
-                                     float(self.sc[_S_LAG]), self.params)  # receiver 0's
+                                     float(self.sc[_S_LAG]), float(self.sc[_S_MAG_LAG]),
+                                     self.params)  # receiver 0's
 
     @property
     def bias_rad_s(self) -> NDArray[np.float64]:

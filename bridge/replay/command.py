@@ -172,11 +172,13 @@ def format_summary(s: dict) -> str:
             start = s.get("noise_start")
             started = ("" if not start else f"; started from ×{start['imu_noise_scale']} and "
                        f"{start['gyro_bias_walk_rad_s_sqrt_s']} rad/s/√s, the calibration's [aided]")
+            compass = learned.get("compass_lag_ms")
+            compass_text = "" if compass is None else f"; compass lag {compass} ms"
             lines.append(f"  learned    IMU white noise ×{learned['imu_noise_scale']} of the defaults' variance; "
                          f"gyro bias walk {learned['gyro_bias_walk_rad_s_sqrt_s']} rad/s/√s; "
                          f"receiver velocity 1σ {ms(learned['vel_sigma_m_s'])} horizontal, "
                          f"{ms(learned['vel_d_sigma_m_s'])} vertical; receiver lag {lag_text} "
-                         f"({pipeline.assumed_receiver_lag_ms(s):g} assumed) (last run){started}")
+                         f"({pipeline.assumed_receiver_lag_ms(s):g} assumed){compass_text} (last run){started}")
     for k, run in enumerate(s["runs"]):
         label = f"  run {k + 1}    " if len(s["runs"]) > 1 else "  alignment  "
         if not run["aligned"]:

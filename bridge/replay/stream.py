@@ -526,7 +526,8 @@ def _learned_noise_dict(n: aided.LearnedNoise) -> dict:
     return {"imu_noise_scale": rounded(n.imu_noise_scale, 4), "vel_sigma_m_s": rounded(n.vel_sigma_m_s, 3),
             "vel_d_sigma_m_s": rounded(n.vel_d_sigma_m_s, 3),
             "gyro_bias_walk_rad_s_sqrt_s": float(f"{n.gyro_bias_walk_rad_s_sqrt_s:.3g}"),
-            "receiver_lag_correction_ms": rounded(n.receiver_lag_correction_s * 1e3, 1)}
+            "receiver_lag_correction_ms": rounded(n.receiver_lag_correction_s * 1e3, 1),
+            "compass_lag_ms": rounded(n.compass_lag_s * 1e3, 1)}
 
 
 # The receiver messages each log format holds (receiver 0, receiver 1), as the summary names them.

@@ -828,22 +828,115 @@ def test_a_receiver_without_fix_costs_nothing_while_fused() -> None:
 def test_the_heading_measurement_is_noisier_while_the_vehicle_turns(roll_deg, gyro_body, turn_deg_s) -> None:
     """The heading update's variance is σ² + (turn rate about the vertical × mag_age_s)² (σ held:
     its lower bound at the upper, nothing to learn)."""
-    p = aided.AidedParams(mag_heading_sigma_min_deg=aided.AidedParams().mag_heading_sigma_deg)
-    q0 = quat.from_euler(math.radians(roll_deg), 0.0, 0.0)
-    f = aided.AidedFilter(p)
-    f.start(aided.Start(q0, np.zeros(3), True, True, None, 0.0, True), 0)
-    variances = []
-    update = f._update
-    heading = lambda h: not isinstance(h, int) and h[2] == 1.0 and not h[:2].any()  # noqa: E731 (on δθ: yaw alone)
-    f._update = lambda rows: (variances.extend(r for h, _, r in rows if heading(h)), update(rows))
-    field_n = np.array([0.2, 0.0, 0.4])
-    gyro = np.radians(gyro_body)
-    g_b = quat.rotate(quat.conjugate(q0), [0.0, 0.0, -9.80665])
-    for k in range(1, 30):
-        f.update(k * 10_000, gyro, g_b, quat.rotate(quat.conjugate(f.q), field_n), 0.01)
-    assert variances
-    expected = math.radians(p.mag_heading_sigma_deg) ** 2 + (math.radians(turn_deg_s) * p.mag_age_s) ** 2
-    np.testing.assert_allclose(variances, expected, rtol=1e-6, atol=1e-12)
+    def variances(p: aided.AidedParams) -> list[float]:
+        q0 = quat.from_euler(math.radians(roll_deg), 0.0, 0.0)
+        f = aided.AidedFilter(p)
+        f.start(aided.Start(q0, np.zeros(3), True, True, None, 0.0, True), 0)
+        out = []
+        update = f._update
+        f._update = lambda rows: (out.extend(r for h, _, r in rows if heading_row(h)), update(rows))
+        field_n = np.array([0.2, 0.0, 0.4])
+        gyro = np.radians(gyro_body)
+        g_b = quat.rotate(quat.conjugate(q0), [0.0, 0.0, -9.80665])
+        for k in range(1, 30):
+            f.update(k * 10_000, gyro, g_b, quat.rotate(quat.conjugate(f.q), field_n), 0.01)
+        assert out
+        return out
+
+    held = aided.AidedParams(mag_heading_sigma_min_deg=aided.AidedParams().mag_heading_sigma_deg, mag_lag_sigma_s=0.0)
+    sigma2, turn2 = math.radians(held.mag_heading_sigma_deg) ** 2, math.radians(turn_deg_s) ** 2
+    np.testing.assert_allclose(variances(held), sigma2 + turn2 * held.mag_age_s**2, rtol=1e-6, atol=1e-12)
+    learning = dataclasses.replace(held, mag_lag_sigma_s=0.1)  # the first update: the lag known to its prior's σ
+    first = variances(learning)[0]
+    assert first == pytest.approx(sigma2 + turn2 * (learning.mag_age_s**2 + learning.mag_lag_sigma_s**2), rel=1e-6)
+
+
+def heading_row(h) -> bool:
+    """Whether an update's row is a heading's (1 on δθ_z, the offset's columns set)."""
+    return not isinstance(h, int) and h[2] == 1.0 and bool(h[aided.BM].any())
+
+
+def heading_innovation(q_nb, bm, field_b, norm: float = 0.5, declination: float = 0.2) -> tuple[float, np.ndarray]:
+    """The heading update's innovation and row for the field ``field_b``, the estimate at ``q_nb``
+    with the offset ``bm`` (a fraction of the reference ``norm``)."""
+    f = aided.AidedFilter(aided.AidedParams(mag_norm_th=1.0, mag_dip_th_deg=90.0))
+    f.start(aided.Start(q_nb, np.zeros(3), True, True, None, declination, True), 0)
+    f.bm = np.asarray(bm, dtype=float)
+    f.mag_norm_ref = norm
+    rows = []
+    f._update = rows.extend
+    f._magnetometer(np.asarray(field_b, dtype=float), 0.0)
+    (h, y, _), = rows
+    return y, h
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.floats(-math.pi, math.pi), st.floats(-1.3, 1.3),
+       st.lists(st.floats(-0.03, 0.03), min_size=3, max_size=3))
+def test_the_heading_row_is_the_innovation_s_derivative(roll, pitch, yaw, dip, bm) -> None:
+    """Injecting an error δx into the estimate lowers the heading innovation by H·δx: H is the
+    derivative of the innovation (central differences) on the attitude and the offset, zero on
+    everything else. The tilt's share is the dipping field's: a vertical part n_z, seen through a
+    tilt about the horizontal, turns the heading by −n_z·(n_x·δθ_x + n_y·δθ_y)/(n_x² + n_y²)."""
+    q = quat.from_euler(roll, pitch, yaw)
+    field_n = 0.5 * np.array([math.cos(dip) * math.cos(0.2), math.cos(dip) * math.sin(0.2), math.sin(dip)])
+    field_b = quat.rotate(quat.conjugate(q), field_n) + 0.5 * np.array(bm)  # the offset in the field
+    y0, h = heading_innovation(q, bm, field_b)
+    eps = 1e-6
+    numeric = np.zeros(aided.N_STATES)
+    for i in range(3):
+        step = np.eye(3)[i] * eps
+        plus = heading_innovation(quat.multiply(quat.exp(step), q), bm, field_b)[0]
+        minus = heading_innovation(quat.multiply(quat.exp(-step), q), bm, field_b)[0]
+        numeric[i] = -(plus - minus) / (2 * eps)
+        plus = heading_innovation(q, np.array(bm) + step, field_b)[0]
+        minus = heading_innovation(q, np.array(bm) - step, field_b)[0]
+        numeric[aided.BM][i] = -(plus - minus) / (2 * eps)
+    np.testing.assert_allclose(h, numeric, rtol=1e-5, atol=1e-6)
+    assert abs(y0) < 1e-12  # the estimate is the truth
+
+
+LEARNING_COMPASS_LAG = aided.AidedParams(mag_lag_sigma_s=0.1, mag_age_s=0.1)
+
+
+def delayed_field(f: Flight, lag_s: float) -> Flight:
+    """The flight with its magnetometer ``lag_s`` older than its samples (the first repeated)."""
+    n = round(lag_s * RATE_HZ)
+    mag = np.concatenate([np.repeat(f.meas.mag_gauss[:1], n, axis=0), f.meas.mag_gauss[:f.meas.mag_gauss.shape[0] - n]])
+    return dataclasses.replace(f, meas=dataclasses.replace(f.meas, mag_gauss=mag))
+
+
+@pytest.mark.parametrize(("engine", "lag_ms"), [("compiled", 0.0), ("compiled", 80.0), ("reference", 80.0)])
+def test_the_filter_learns_how_old_the_compass_is(engine: str, lag_ms: float) -> None:
+    """A compass whose field is 80 ms older than the IMU sample it comes with (a slow sensor, a
+    telemetry stream that holds it), or on time: less the simulated IMU's own low-pass delay
+    (11 ms at 20 Hz, which these estimator-level runs do not take off, so an on-time field is
+    11 ms ahead), the filter learns that to within 25 ms (80 ms: 93; the information on the lag
+    over this flight's one sustained turn makes its 1σ 12 ms, and the correction, turn rate now
+    × lag, errs for a lag's length where a turn starts or stops), and its heading is better for
+    it than with the lag held at 0 (0.19° against 0.78° RMS)."""
+    f = delayed_field(flight(), lag_ms * 1e-3)
+    est, learning = run(f, params(f, aided=LEARNING_COMPASS_LAG), engine=engine)
+    imu_delay_ms = latency.butterworth_delay_s(f.meas.lowpass_hz) * 1e3
+    assert est.gnss_learned_noise.compass_lag_s * 1e3 == pytest.approx(lag_ms - imu_delay_ms, abs=25.0)
+    if engine == "compiled" and lag_ms > 0.0:
+        _, held = run(f, params(f))
+        learned_deg, held_deg = (inclination_heading_rms_deg(f, r.q_nb)[1] for r in (learning, held))
+        assert learned_deg < 0.5 * held_deg
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-0.25, 0.25), st.floats(0.0, 1e9), st.one_of(st.floats(-10.0, 10.0), st.just(np.nan)),
+       st.floats(1e-8, 10.0), st.one_of(st.floats(-10.0, 10.0), st.just(np.inf)), st.floats(0.0, 2.0))
+def test_the_compass_lag_learner_stays_in_its_bounds(lag_s, extra_info, nu, s, turn, alpha) -> None:
+    """Whatever the innovation and turn rate, from anywhere in the bound: the lag stays within
+    ±mag_lag_max_s and moves by at most LAG_STEP_MAX_S; its information stays at least the prior's."""
+    p = aided.AidedParams()
+    prior = aided.compass_lag_prior_info(p)
+    lag, info = aided.lag_step(lag_s, prior + extra_info, [nu], [s], [turn], alpha, prior, p.mag_lag_max_s,
+                               p.mag_gate_sigmas)
+    assert math.isfinite(lag) and abs(lag) <= p.mag_lag_max_s and abs(lag - lag_s) <= aided.LAG_STEP_MAX_S + 1e-15
+    assert math.isfinite(info) and info >= prior * (1 - 1e-12)
 
 
 @pytest.mark.parametrize(("noise_deg", "expected_deg"), [(0.2, 2.0), (5.0, 5.0), (40.0, 10.0)])
