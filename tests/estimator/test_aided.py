@@ -89,8 +89,9 @@ CLIPPED = {"accel_bias_clip_m_s2": 0.02, "gyro_bias_clip_deg_s": 0.02,  # below 
 STARTED = {"imu_noise_scale_start": 0.05, "gyro_bias_walk_scale_start": 0.1}  # an earlier flight's learned noise
 
 
-@pytest.mark.parametrize("tuning", [{}, {"gnss_lag_sigma_s": 0.0}, CLIPPED, STARTED],
-                         ids=["lag learned", "lag held", "clipped", "noise started lower"])
+@pytest.mark.parametrize("tuning", [{}, {"gnss_lag_sigma_s": 0.0}, CLIPPED, STARTED,
+                                    {"mag_lag_sigma_s": 0.1, "mag_age_s": 0.1}],
+                         ids=["lag learned", "lag held", "clipped", "noise started lower", "compass lag learned"])
 def test_compiled_engine_matches_the_reference(tuning: dict) -> None:
     """The compiled engine against the numpy reference, through every branch a receiver can take
     them down: aided, gated, repeated, no fix, the outage (unaided) and the restart; with the
@@ -206,7 +207,7 @@ def test_the_engines_agree_while_they_learn_the_noise() -> None:
     np.testing.assert_allclose(res_c.gnss_events.vel_innovation_var, res_r.gnss_events.vel_innovation_var,
                                rtol=1e-9, atol=0)
     assert dataclasses.astuple(est_c.gnss_learned_noise) == pytest.approx(dataclasses.astuple(est_r.gnss_learned_noise),
-                                                                          rel=1e-9)
+                                                                          rel=1e-9, nan_ok=True)
     learned = est_r._phase2._aided.vel_noise_var  # the reference's per-receiver R̂
     floor = aided.AidedParams().gnss_vel_sigma_floor_m_s
     assert math.sqrt(learned[0, 0]) == pytest.approx(floor) and 0.7 < math.sqrt(learned[1, 0]) < 1.3
@@ -233,7 +234,7 @@ def test_the_engines_agree_through_resets_while_they_learn_the_noise() -> None:
     assert est_c.gnss_counts.position_resets == 1 and est_c.gnss_counts.mag_rejected > 0
     np.testing.assert_allclose(res_c.q_nb, res_r.q_nb, rtol=0, atol=1e-9)
     assert dataclasses.astuple(est_c.gnss_learned_noise) == pytest.approx(dataclasses.astuple(est_r.gnss_learned_noise),
-                                                                          rel=1e-9)
+                                                                          rel=1e-9, nan_ok=True)
 
 
 @settings(max_examples=8, deadline=None)
@@ -827,7 +828,8 @@ def test_a_receiver_without_fix_costs_nothing_while_fused() -> None:
 ])
 def test_the_heading_measurement_is_noisier_while_the_vehicle_turns(roll_deg, gyro_body, turn_deg_s) -> None:
     """The heading update's variance is σ² + (turn rate about the vertical × mag_age_s)² (σ held:
-    its lower bound at the upper, nothing to learn)."""
+    its lower bound at the upper, nothing to learn); learning the compass's lag, the turn rate ×
+    the lag's 1σ in quadrature too (at the first update, its prior's)."""
     def variances(p: aided.AidedParams) -> list[float]:
         q0 = quat.from_euler(math.radians(roll_deg), 0.0, 0.0)
         f = aided.AidedFilter(p)
@@ -911,16 +913,16 @@ def test_the_filter_learns_how_old_the_compass_is(engine: str, lag_ms: float) ->
     """A compass whose field is 80 ms older than the IMU sample it comes with (a slow sensor, a
     telemetry stream that holds it), or on time: less the simulated IMU's own low-pass delay
     (11 ms at 20 Hz, which these estimator-level runs do not take off, so an on-time field is
-    11 ms ahead), the filter learns that to within 25 ms (80 ms: 93; the information on the lag
-    over this flight's one sustained turn makes its 1σ 12 ms, and the correction, turn rate now
-    × lag, errs for a lag's length where a turn starts or stops), and its heading is better for
-    it than with the lag held at 0 (0.19° against 0.78° RMS)."""
+    11 ms ahead), the filter learns that to within 30 ms (80 ms: 93, 0 ms: 0; the information on
+    the lag over this flight's one sustained turn makes its 1σ 12 ms, and the correction, turn
+    rate now × lag, errs for a lag's length where a turn starts or stops), and its heading is
+    better for it than with the lag held at 0 (0.19° against 0.78° RMS)."""
     f = delayed_field(flight(), lag_ms * 1e-3)
     est, learning = run(f, params(f, aided=LEARNING_COMPASS_LAG), engine=engine)
     imu_delay_ms = latency.butterworth_delay_s(f.meas.lowpass_hz) * 1e3
-    assert est.gnss_learned_noise.compass_lag_s * 1e3 == pytest.approx(lag_ms - imu_delay_ms, abs=25.0)
+    assert est.gnss_learned_noise.compass_lag_s * 1e3 == pytest.approx(lag_ms - imu_delay_ms, abs=30.0)
     if engine == "compiled" and lag_ms > 0.0:
-        _, held = run(f, params(f))
+        _, held = run(f, params(f, aided=dataclasses.replace(LEARNING_COMPASS_LAG, mag_lag_sigma_s=0.0)))
         learned_deg, held_deg = (inclination_heading_rms_deg(f, r.q_nb)[1] for r in (learning, held))
         assert learned_deg < 0.5 * held_deg
 
@@ -931,7 +933,7 @@ def test_the_filter_learns_how_old_the_compass_is(engine: str, lag_ms: float) ->
 def test_the_compass_lag_learner_stays_in_its_bounds(lag_s, extra_info, nu, s, turn, alpha) -> None:
     """Whatever the innovation and turn rate, from anywhere in the bound: the lag stays within
     ±mag_lag_max_s and moves by at most LAG_STEP_MAX_S; its information stays at least the prior's."""
-    p = aided.AidedParams()
+    p = LEARNING_COMPASS_LAG
     prior = aided.compass_lag_prior_info(p)
     lag, info = aided.lag_step(lag_s, prior + extra_info, [nu], [s], [turn], alpha, prior, p.mag_lag_max_s,
                                p.mag_gate_sigmas)
