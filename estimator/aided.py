@@ -85,6 +85,7 @@ LEARN_STEP_MAX_S = 1.0  # the noise learns from at most this much time per fix (
 N_SCALES = 2  # the learned process noise scales θ = (ln λ, ln μ): the IMU white noise's, the gyro bias walk's
 PRIOR_INFO = 1.0  # the information on each θ_j before the first fix (1/ln-units²)
 SCALE_STEP_MAX = 0.5  # the largest change of a θ_j one fix may make
+XI_COMPASS = N_SCALES + 2  # ξ's row by the compass's lag τ_m (after the two receivers')
 LAG_STEP_MAX_S = 0.01  # the largest change of a learned lag (a receiver's, the compass's) one measurement may make
 TH, VEL, POS, BG, BA, BM, RG = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), slice(15, 18),
                                 slice(18, 21))
@@ -141,16 +142,19 @@ class AidedParams:
         telemetry and its onboard log, and EKF3 assumes 60 ms for any compass. A turn at ω_turn
         rotates the vehicle by ω_turn·τ_m away from the heading the field was measured at, so the
         heading update compares the field with the heading then (first order: the turn rate now).
-        τ_m is learned like a receiver's lag (:func:`lag_step`): ∂ν/∂τ_m = ω_turn, a Gauss–Newton
+        τ_m is learned like a receiver's lag (:func:`lag_step`): ∂ν/∂τ_m = ω_turn − hᵀξ_τ, ξ_τ =
+        ∂x̂/∂τ_m the estimate's sensitivity to it (ξ's row ``XI_COMPASS``, moved as the receivers'
+        rows are: what the heading state has already taken of a lag error, in a sustained turn
+        all of it, is no evidence of the lag), a Gauss–Newton
         step per heading update on the information fading over ``process_noise_window_s`` beside
         the prior 1/``mag_lag_sigma_s``² (0: not learned), from ``mag_lag_s``, |τ_m| at most
         ``mag_lag_max_s``. Without turns nothing is learned, and nothing is needed. Off by default
         (``mag_lag_sigma_s`` 0, τ_m = ``mag_lag_s`` = 0, the whole age in ``mag_age_s``): it learns
-        90–100 ms on both SITL logs and takes their heading RMS from 0.46 to 0.30° (telemetry) and
-        0.18 to 0.13° (onboard), but in a sustained turn a heading error that the turn makes
-        steady reads as a lag too (the sample flight's on-time compass: 30 ms learned in its
-        one long turn, heading 0.38 → 0.43°). A learner that knows how much of a lag error the
-        heading state has already taken (its sensitivity, as for a receiver's lag) would not.
+        94–106 ms on both SITL logs and takes their heading RMS from 0.46 to 0.30° (telemetry) and
+        0.18 to 0.13° (onboard), but a heading error that grows with the turn rate reads as a lag
+        too: the sample flight's compass is on time, and in its one long turn at 29 °/s the gyro's
+        scale error (0.06 %, no state of the filter's) takes the learned lag to 25 ms, heading
+        0.38 → 0.41° causal, 0.19 → 0.27° smoothed.
     mag_norm_th, mag_dip_th_deg: a field whose norm differs from the reference by more than
         this fraction, or its dip by more than this, is disturbed and not used.
     mag_gate_sigmas: heading innovation gate; ``mag_reset_s``: rejected this long in a row,
@@ -570,7 +574,8 @@ class AidedFilter:
         self.log_scales = start_log_scales(p)
         self.scale_info = np.eye(N_SCALES) * PRIOR_INFO
         self.M = np.zeros((N_SCALES, N_STATES, N_STATES))
-        self.xi = np.zeros((N_SCALES + 2, N_STATES))  # and, rows N_SCALES + r, by receiver r's lag correction δ
+        # and, rows N_SCALES + r, by receiver r's lag correction δ; row XI_COMPASS by the compass's lag
+        self.xi = np.zeros((XI_COMPASS + 1, N_STATES))
         self.t_usec = t_usec
         self.aided = False
         self.origin: tuple[float, float, float] | None = None
@@ -1026,9 +1031,10 @@ class AidedFilter:
         self.diag.heading_innovation_rad = y
         gated = y * y > p.mag_gate_sigmas**2 * s
         if p.mag_lag_sigma_s > 0.0:  # a gated heading teaches nothing, but its interval counts
+            d_nu = turn_rad_s - float(self.xi[XI_COMPASS] @ h)  # less what the state already took of the lag
             self.compass_lag, self.compass_lag_info = lag_step(
                 self.compass_lag, self.compass_lag_info, np.array([math.nan if gated else y]), np.array([s]),
-                np.array([turn_rad_s]), learn_s / p.process_noise_window_s, compass_lag_prior_info(p),
+                np.array([d_nu]), learn_s / p.process_noise_window_s, compass_lag_prior_info(p),
                 p.mag_lag_max_s, p.mag_gate_sigmas)
         if gated:
             if self.mag_reject_since is None:
@@ -1041,7 +1047,7 @@ class AidedFilter:
                 self.P[2, 2] = y * y
                 self.M[:, 2, 2] = 0.0
         self.mag_reject_since = None
-        self._update([(h, y, r)])
+        self._update([(h, y, r)], lag=(XI_COMPASS - N_SCALES, [turn_rad_s]))
         self.last_heading_usec = self.t_usec
         self.counts.mag_used += 1
         self.diag.mag_verdict = MagVerdict.USED

@@ -13,7 +13,8 @@ the same numbers), and the algebra written for the structure of the problem:
 
 State: ``nom`` (22,) = q_nb (4), v_n (3), p_n (3), b_g (3), b_a (3), b_m (3), ḃ_g (3); ``P`` (21, 21);
 the derivatives of P and of the estimate by the learned process noise scales, ``M`` (K, 21, 21) and
-``xi`` (K + 2, 21) (K = ``aided.N_SCALES``; its last two rows by each receiver's lag); ``sc`` (the
+``xi`` (K + 3, 21) (K = ``aided.N_SCALES``; rows K, K + 1 by each receiver's lag, K + 2 by the
+compass's); ``sc`` (the
 scalars, layout ``_S_*``); ``counts`` (``aided.AidedCounts`` in field order); the state history
 for late fixes, a ring of ``HISTORY`` rows (time, p_n, v_n).
 
@@ -40,6 +41,7 @@ K = aided.N_SCALES
 SCALE_STEP_MAX = aided.SCALE_STEP_MAX
 PRIOR_INFO = aided.PRIOR_INFO
 LAG_STEP_MAX_S = aided.LAG_STEP_MAX_S
+XI_COMPASS = aided.XI_COMPASS
 
 # scalars
 (_S_T, _S_AIDED, _S_EPOCH_DT, _S_DV, _S_LAST_ACCEPT, _S_POS_REJECT, _S_MAG_REJECT, _S_LAST_MAG, _S_DECL,
@@ -192,6 +194,12 @@ def _learning_lag(prm):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _lag_row_moves(prm, jj):  # pragma: no cover - compiled
+    """Whether ξ's row ``jj`` ≥ K, a lag's, is carried (its lag learned): the receivers', the compass's."""
+    return _learning_lag(prm) if jj < XI_COMPASS else prm[P_MAG_LAG_SIGMA] > 0.0
+
+
+@numba.njit(cache=True, nogil=True)
 def _predict_covariance(C, R, dv, T, aided, work):  # pragma: no cover - compiled
     """C ← Φ·C·Φᵀ, symmetric."""
     phi_left(C, R, dv, T, aided)  # C ← Φ·C
@@ -234,8 +242,8 @@ def _predict(nom, P, M, xi, sc, prm, R, work, ep, rn):  # pragma: no cover - com
             M[0, i, i] += qg
             M[0, 3 + i, 3 + i] += qv
             M[1, 9 + i, 9 + i] += qbg
-    if _learning_lag(prm):  # ξ_δ moves with the state
-        for jj in range(K, K + 2):
+    for jj in range(K, XI_COMPASS + 1):  # ξ_δ moves with the state
+        if _lag_row_moves(prm, jj):
             phi_left(xi[jj].reshape((N, 1)), R, dv, T, aided)
     for i in range(3):
         P[i, i] += qg
@@ -288,8 +296,8 @@ def _scalar(P, M, xi, dx, h, idx, y, r, ph, k, ep, up, rn, prm, acc, scored, rcv
             P[j, i] = v
     if _learning(prm):
         _sensitivities(M, xi, h, idx, innovation, s, k, prm, acc, scored)
-    if _learning_lag(prm):
-        for jj in range(K, K + 2):
+    for jj in range(K, XI_COMPASS + 1):
+        if _lag_row_moves(prm, jj):
             d_nu = direct if jj == K + rcv else 0.0
             if idx >= 0:
                 d_nu -= xi[jj, idx]
@@ -798,7 +806,10 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, turn, R, hist, hs,
     sc[_S_MAG_VAR] = min(max(var, (prm[P_MAG_SIGMA_MIN] * DEG) ** 2), top)
     gated = y * y > prm[P_MAG_GATE] ** 2 * s
     if prm[P_MAG_LAG_SIGMA] > 0.0:  # a gated heading teaches nothing, but its interval counts
-        score, info = (0.0, 0.0) if gated else _lag_term(y, s, turn, prm[P_MAG_GATE])
+        d_nu = turn  # less what the state already took of the lag
+        for i in range(N):
+            d_nu -= h[i] * xi[XI_COMPASS, i]
+        score, info = (0.0, 0.0) if gated else _lag_term(y, s, d_nu, prm[P_MAG_GATE])
         _lag_move(sc, _S_MAG_LAG, _S_MAG_LAG_INFO, prm[P_MAG_LAG_SIGMA] ** -2, prm[P_MAG_LAG_MAX], score, info,
                   learn_s / prm[P_SCALE_WINDOW])
     if gated:
@@ -814,7 +825,7 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, turn, R, hist, hs,
                 M[jj, 2, 2] = 0.0
     sc[_S_MAG_REJECT] = np.nan
     dx[:] = 0.0
-    _scalar(P, M, xi, dx, h, -1, y, r, ph, kk, ep, up, rn, prm, acc, False)
+    _scalar(P, M, xi, dx, h, -1, y, r, ph, kk, ep, up, rn, prm, acc, False, XI_COMPASS - K, turn)
     _inject(nom, xi, dx, prm, hist, hs, ep, rn)
     sc[_S_LAST_HEADING] = t
     counts[C_MAG_USED] += 1

@@ -414,9 +414,11 @@ def state_difference(a: aided.AidedFilter, b: aided.AidedFilter) -> np.ndarray:
     return np.concatenate([dtheta, a.v - b.v, a.pos - b.pos, a.bg - b.bg, a.ba - b.ba, a.bm - b.bm, a.rg - b.rg])
 
 
-def frozen_run(monkeypatch, f: Flight, log_scales, lag_s: float = 0.0, rate: bool = False) -> aided.AidedFilter:
+def frozen_run(monkeypatch, f: Flight, log_scales, lag_s: float = 0.0, rate: bool = False,
+               compass_lag_s: float = 0.0) -> aided.AidedFilter:
     """The reference filter over ``f`` with its process noise scales held at ``log_scales``
-    (θ = (ln λ, ln μ)) and the receiver's lag correction at ``lag_s`` from the start, and the
+    (θ = (ln λ, ln μ)), the receiver's lag correction at ``lag_s`` and the compass's lag at
+    ``compass_lag_s`` from the start, and the
     other learners (the receiver's and the heading's noise) held at their starting values: what
     the derivatives it carries are derivatives of. Unless ``rate``, the gyro bias's rate is held
     at zero (no prior, no walk): it takes up the slow part of the bias's wander, and the walk's
@@ -432,7 +434,8 @@ def frozen_run(monkeypatch, f: Flight, log_scales, lag_s: float = 0.0, rate: boo
     with monkeypatch.context() as m:
         m.setattr(aided.AidedFilter, "start", held_start)
         m.setattr(aided, "learned_scales", lambda theta, info, *_: (theta, info))
-        held = aided.AidedParams(gnss_vel_noise_window_s=1e12, mag_noise_window_s=1e12, gnss_lag_sigma_s=0.0)
+        held = aided.AidedParams(gnss_vel_noise_window_s=1e12, mag_noise_window_s=1e12, gnss_lag_sigma_s=0.0,
+                                 mag_lag_s=compass_lag_s)
         if not rate:
             held = dataclasses.replace(held, gyro_bias_rate_sigma_deg_s_min=0.0, gyro_bias_rate_walk_rad_s2_sqrt_s=0.0)
         # each fix taken at its own sample time: the filter's ∂ν/∂θ is the current estimate's
@@ -483,6 +486,24 @@ def test_the_lag_sensitivity_is_the_derivative_of_the_filter(monkeypatch) -> Non
     for blk in (slice(0, 2), aided.VEL, aided.BA):
         assert np.abs(dx[blk]).max() > 1e-3
         np.testing.assert_allclose(xi[blk], dx[blk], rtol=0.0, atol=0.15 * np.abs(dx[blk]).max())
+
+
+def test_the_compass_lag_sensitivity_is_the_derivative_of_the_filter(monkeypatch) -> None:
+    """ξ_τ, the estimate's sensitivity to the compass's lag, moved with the filter, is the central
+    difference of its estimate between two runs with the lag shifted by ±ε: the attitude, the
+    gyro bias and the compass offset at the end of a flight with a sustained turn, each to 5 % of
+    its largest entry (measured: under 2 %). A
+    heading the filter has already pulled toward a lagged field no longer reads as a lag: the
+    learner steps on ω_turn − hᵀξ_τ, not the turn rate alone."""
+    f = flight(60.0)
+    theta, eps = np.log([0.05, 0.2]), 2e-3
+    base = frozen_run(monkeypatch, f, theta, compass_lag_s=0.02)
+    hi, lo = (frozen_run(monkeypatch, f, theta, compass_lag_s=0.02 + sign * eps) for sign in (1.0, -1.0))
+    dx = state_difference(hi, lo) / (2 * eps)
+    xi = base.xi[aided.XI_COMPASS]
+    for blk, least in ((aided.TH, 1e-2), (aided.BG, 1e-4), (aided.BM, 1e-3)):
+        assert np.abs(dx[blk]).max() > least
+        np.testing.assert_allclose(xi[blk], dx[blk], rtol=0.0, atol=0.05 * np.abs(dx[blk]).max())
 
 
 def test_the_score_is_the_slope_of_the_likelihood(monkeypatch) -> None:
@@ -836,7 +857,7 @@ def test_the_heading_measurement_is_noisier_while_the_vehicle_turns(roll_deg, gy
         f.start(aided.Start(q0, np.zeros(3), True, True, None, 0.0, True), 0)
         out = []
         update = f._update
-        f._update = lambda rows: (out.extend(r for h, _, r in rows if heading_row(h)), update(rows))
+        f._update = lambda rows, **kw: (out.extend(r for h, _, r in rows if heading_row(h)), update(rows, **kw))
         field_n = np.array([0.2, 0.0, 0.4])
         gyro = np.radians(gyro_body)
         g_b = quat.rotate(quat.conjugate(q0), [0.0, 0.0, -9.80665])
@@ -866,7 +887,7 @@ def heading_innovation(q_nb, bm, field_b, norm: float = 0.5, declination: float 
     f.bm = np.asarray(bm, dtype=float)
     f.mag_norm_ref = norm
     rows = []
-    f._update = rows.extend
+    f._update = lambda r, **_: rows.extend(r)
     f._magnetometer(np.asarray(field_b, dtype=float), 0.0)
     (h, y, _), = rows
     return y, h
