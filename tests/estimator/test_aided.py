@@ -934,14 +934,14 @@ def test_the_filter_learns_how_old_the_compass_is(engine: str, lag_ms: float) ->
     """A compass whose field is 80 ms older than the IMU sample it comes with (a slow sensor, a
     telemetry stream that holds it), or on time: less the simulated IMU's own low-pass delay
     (11 ms at 20 Hz, which these estimator-level runs do not take off, so an on-time field is
-    11 ms ahead), the filter learns that to within 30 ms (80 ms: 93, 0 ms: 0; the information on
+    11 ms ahead), the filter learns that to within 20 ms (80 ms: 82, 0 ms: −10; the information on
     the lag over this flight's one sustained turn makes its 1σ 12 ms, and the correction, turn
     rate now × lag, errs for a lag's length where a turn starts or stops), and its heading is
-    better for it than with the lag held at 0 (0.19° against 0.78° RMS)."""
+    better for it than with the lag held at 0 (0.20° against 0.78° RMS)."""
     f = delayed_field(flight(), lag_ms * 1e-3)
     est, learning = run(f, params(f, aided=LEARNING_COMPASS_LAG), engine=engine)
     imu_delay_ms = latency.butterworth_delay_s(f.meas.lowpass_hz) * 1e3
-    assert est.gnss_learned_noise.compass_lag_s * 1e3 == pytest.approx(lag_ms - imu_delay_ms, abs=30.0)
+    assert est.gnss_learned_noise.compass_lag_s * 1e3 == pytest.approx(lag_ms - imu_delay_ms, abs=20.0)
     if engine == "compiled" and lag_ms > 0.0:
         _, held = run(f, params(f, aided=dataclasses.replace(LEARNING_COMPASS_LAG, mag_lag_sigma_s=0.0)))
         learned_deg, held_deg = (inclination_heading_rms_deg(f, r.q_nb)[1] for r in (learning, held))
