@@ -170,7 +170,7 @@ def test_the_learned_noise_round_trips_and_starts_the_aided_filter(tmp_path: Pat
     assert p.cov_epoch_s == 0.01 and cal.tuned(base).mode == "aided"  # the rest of the tuning kept
     assert FULL.tuned(base) is base
     # what the filter starts from is what was saved, as the summary's `learned` line would say it
-    start = LearnedNoise.of(aided.start_log_scales(p), [0.0, 0.0], 0.0, p)
+    start = LearnedNoise.of(aided.start_log_scales(p), [0.0, 0.0], 0.0, 0.0, p)
     assert (start.imu_noise_scale, start.gyro_bias_walk_rad_s_sqrt_s) == pytest.approx((0.02, 3e-5), rel=1e-12)
 
 
