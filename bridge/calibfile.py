@@ -54,13 +54,22 @@ def _axis(table: dict[str, Any], where: str) -> GyroAxisModel:
 def load(path: str | os.PathLike[str]) -> Calibration:
     """Read a calibration file; raise :class:`ConfigError` with one line on any problem."""
     name = os.fspath(path)
+    return _calibration(_read(name), name)
+
+
+def _read(name: str) -> dict[str, Any]:
+    """The TOML document of the file ``name``."""
     try:
         with open(name, "rb") as f:
-            doc = tomllib.load(f)
+            return tomllib.load(f)
     except OSError as exc:
         raise ConfigError(f"cannot read calibration file {name}: {exc.strerror or exc}") from exc
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"calibration file {name} is not valid TOML: {exc}") from exc
+
+
+def _calibration(doc: dict[str, Any], name: str) -> Calibration:
+    """The calibration the document ``doc`` of the file ``name`` says, checked."""
     meta = doc.get("meta", {})
     gyro = doc.get("gyro", {})
     for section, value in (("meta", meta), ("gyro", gyro), ("accel", doc.get("accel", {})), ("mag", doc.get("mag", {})),
@@ -119,9 +128,8 @@ def save_noise_start(path: str | os.PathLike[str], start: NoiseStart) -> None:
     name = os.fspath(path)
     doc: dict[str, Any] = {}
     if os.path.exists(name):
-        load(name)  # a file that is not a calibration is reported, not overwritten
-        with open(name, "rb") as f:
-            doc = tomllib.load(f)
+        doc = _read(name)
+        _calibration(doc, name)  # a file that is not a calibration is reported, not overwritten
     doc["aided"] = _noise_table(start)
     text = tomli_w.dumps(doc)
     tmp = f"{name}.tmp{os.getpid()}"
