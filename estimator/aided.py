@@ -42,8 +42,9 @@ Measurements, each as sequential scalar updates (diagonal R), Joseph form:
   resets the position to the receiver's (a receiver that re-initialized).
 * **Magnetometer heading**: the field, less the offset, rotated into NED with the current
   attitude should point at the declination: m_n = R_nb·(m_b − |m_ref|·b_m),
-  z = wrap(declination − atan2(m_n,y, m_n,x) + ω_turn·τ_m), the heading the field's age τ_m ago
-  (ω_turn the turn rate about the vertical; τ_m learned, see ``AidedParams.mag_lag_s``). H on δθ
+  z = wrap(declination − atan2(m_n,y, m_n,x) + ω_h·(τ_m − τ_imu)), the heading when the field was
+  measured (τ_m its age, learned; τ_imu the IMU's delay; ω_h the field's heading rate, h_θ·ω_n:
+  see ``AidedParams.mag_lag_s``). H on δθ
   is e_z and the tilt's share, −m_n,z·(m_n,x, m_n,y)/(m_n,x² + m_n,y²) on δθ_x, δθ_y: the field
   dips (65° at mid latitudes), and a tilt about the horizontal turns its vertical part into the
   heading, tan(dip) ≈ 2 times the tilt; on δb_m, the heading's change with the offset:
@@ -132,29 +133,28 @@ class AidedParams:
         ``mag_noise_window_s`` of updates (an exponential window; each ν² at most
         ``mag_gate_sigmas`` times the largest σ, squared), bounded to [min, max]², starting at the
         largest. A clean compass earns its weight; a disturbed one (its innovations large, gated
-        ones too) keeps the cautious 10°. In quadrature the turn rate about the vertical times
-        the field's age beyond the lag τ_m below: ``mag_age_s``, its spread (a compass sampled
-        slower than the IMU is read as a field held over several samples, 10 Hz: up to 0.1 s old;
-        a telemetry stream may send it later still), and a learned τ_m's own 1σ.
-    mag_lag_s, mag_lag_sigma_s, mag_lag_max_s: how much older the field is than the IMU sample it
-        comes with, τ_m — a compass's own filtering and bus, the rate it is read at, a telemetry
-        stream that holds its last value: ArduPilot SITL's field is 90–100 ms old in both its
-        telemetry and its onboard log, and EKF3 assumes 60 ms for any compass. A turn at ω_turn
-        rotates the vehicle by ω_turn·τ_m away from the heading the field was measured at, so the
-        heading update compares the field with the heading then (first order: the turn rate now).
-        τ_m is learned like a receiver's lag (:func:`lag_step`): ∂ν/∂τ_m = ω_turn − hᵀξ_τ, ξ_τ =
-        ∂x̂/∂τ_m the estimate's sensitivity to it (ξ's row ``XI_COMPASS``, moved as the receivers'
-        rows are: what the heading state has already taken of a lag error, in a sustained turn
-        all of it, is no evidence of the lag), a Gauss–Newton
-        step per heading update on the information fading over ``process_noise_window_s`` beside
-        the prior 1/``mag_lag_sigma_s``² (0: not learned), from ``mag_lag_s``, |τ_m| at most
-        ``mag_lag_max_s``. Without turns nothing is learned, and nothing is needed. Off by default
-        (``mag_lag_sigma_s`` 0, τ_m = ``mag_lag_s`` = 0, the whole age in ``mag_age_s``): it learns
-        94–106 ms on both SITL logs and takes their heading RMS from 0.46 to 0.30° (telemetry) and
-        0.18 to 0.13° (onboard), but a heading error that grows with the turn rate reads as a lag
-        too: the sample flight's compass is on time, and in its one long turn at 29 °/s the gyro's
-        scale error (0.06 %, no state of the filter's) takes the learned lag to 25 ms, heading
-        0.38 → 0.41° causal, 0.19 → 0.27° smoothed.
+        ones too) keeps the cautious 10°. In quadrature the field's heading rate ω_h (below)
+        times the field's age beyond the lag τ_m below: ``mag_age_s``, its spread (a compass read
+        at 10–20 Hz into a faster stream is a field held for up to 50–100 ms), and a learned τ_m's
+        own 1σ.
+    mag_lag_s, mag_lag_sigma_s, mag_lag_max_s: how much older the field is than its stamp, τ_m —
+        a compass's own filtering and bus, the rate it is read at, a telemetry stream that holds
+        its last value: ArduPilot SITL's field is about 100 ms old in both its telemetry and its
+        onboard log, and EKF3 assumes 60 ms for any compass. The IMU is late too, by its low-pass
+        (:meth:`AidedFilter.set_imu_delay`), and the state with it, so the field is compared with
+        the heading τ_m − that delay before the state's: ν gains ω_h·(τ_m − delay). ω_h = h_θ·ω_n,
+        the heading row's attitude part (below) times the vehicle's rate (NED): how fast the
+        rotation moves the field's heading — the turn rate about the vertical, and, through the
+        tilt's share, a roll or pitch rate too (a vehicle rolling at 50 °/s behind a 9 ms low-pass
+        reads its dipping field 0.9° off in heading). τ_m is learned like a receiver's lag
+        (:func:`lag_step`): ∂ν/∂τ_m = ω_h − hᵀξ_τ, ξ_τ = ∂x̂/∂τ_m the estimate's sensitivity to it
+        (ξ's row ``XI_COMPASS``, moved as the receivers' rows are: what the heading state has
+        already taken of a lag error, in a sustained turn all of it, is no evidence of the lag),
+        a Gauss–Newton step per heading update on the information fading over
+        ``process_noise_window_s`` beside the prior 1/``mag_lag_sigma_s``² (0: not learned), from
+        ``mag_lag_s``, |τ_m| at most ``mag_lag_max_s``. Without rotation nothing is learned, and
+        nothing is needed. It learns 105 and 98 ms on the SITL telemetry and onboard logs, 3 ms on
+        the bundled sample flight and −3 to 3 ms on simulated ones, whose compasses are on time.
     mag_norm_th, mag_dip_th_deg: a field whose norm differs from the reference by more than
         this fraction, or its dip by more than this, is disturbed and not used.
     mag_gate_sigmas: heading innovation gate; ``mag_reset_s``: rejected this long in a row,
@@ -265,9 +265,9 @@ class AidedParams:
     mag_heading_sigma_deg: float = 10.0
     mag_heading_sigma_min_deg: float = 2.0
     mag_noise_window_s: float = 20.0
-    mag_age_s: float = 0.2
+    mag_age_s: float = 0.05
     mag_lag_s: float = 0.0
-    mag_lag_sigma_s: float = 0.0
+    mag_lag_sigma_s: float = 0.1
     mag_lag_max_s: float = 0.25
     mag_norm_th: float = 0.15
     mag_dip_th_deg: float = 8.0
@@ -541,6 +541,7 @@ class AidedFilter:
         self.fallback_decimal_year = decimal_year
         self.counts = AidedCounts()
         self.diag = AidedDiagnostics()
+        self.imu_delay_s = 0.0  # how late the IMU is against its stamps (:meth:`set_imu_delay`)
 
     # ------------------------------------------------------------------ start
     def start(self, s: Start, t_usec: int) -> None:
@@ -640,8 +641,7 @@ class AidedFilter:
         if self.epoch_dt >= p.cov_epoch_s:
             self._end_epoch()
             if self.use_mag and mag is not None:
-                turn = float(quat.rotate(self.q, gyro - self.bg)[2])
-                self._magnetometer(np.asarray(mag, dtype=float), turn)
+                self._magnetometer(np.asarray(mag, dtype=float), quat.rotate(self.q, gyro - self.bg))
 
     @property
     def learned_noise(self) -> LearnedNoise:
@@ -927,6 +927,13 @@ class AidedFilter:
                                                                                  floor, alpha, p)
         self.vel_residual[receiver] = np.nan  # until this fix's update sets it
 
+    def set_imu_delay(self, delay_s: float) -> None:
+        """The IMU's gyro and accelerometer are ``delay_s`` late against their stamps (an
+        autopilot's low-pass, :mod:`estimator.latency`) and the field is not: the state at a stamp
+        is the vehicle's that much earlier, so the field is compared with the heading it had then
+        (as a compass lag of −``delay_s`` beside the learned τ_m)."""
+        self.imu_delay_s = float(delay_s)
+
     def datable(self, utc_usec: int) -> bool:
         """Whether a fix with this UTC (0: unknown) can date the World Magnetic Model."""
         return utc_usec > 0 or self.fallback_decimal_year is not None
@@ -987,8 +994,8 @@ class AidedFilter:
         self.xi[N_SCALES + receiver, POS] = vel_then  # the fix's p − p̂(t − δ) moves with δ by v(t − δ)
         self.P[POS, POS] = np.diag(np.square(sig_pos))
 
-    def _magnetometer(self, m_b: NDArray[np.float64], turn_rad_s: float) -> None:
-        """A heading update from the field ``m_b``, the vehicle turning about the vertical at ``turn_rad_s``."""
+    def _magnetometer(self, m_b: NDArray[np.float64], rate_n: NDArray[np.float64]) -> None:
+        """A heading update from the field ``m_b``, the vehicle rotating at ``rate_n`` (rad/s, NED)."""
         p = self.params
         if not (np.all(np.isfinite(m_b)) and np.any(m_b)):
             return
@@ -1008,8 +1015,10 @@ class AidedFilter:
             self.counts.mag_disturbed += 1
             self.diag.mag_verdict = MagVerdict.DISTURBED
             return
-        # the field is compass_lag older than its sample: the heading then, ψ − turn·lag
-        y = wrap(self.declination - math.atan2(m_n[1], m_n[0]) + turn_rad_s * self.compass_lag)
+        h_theta = heading_row(m_n)
+        rate_h = float(h_theta @ rate_n)  # the field's heading rate ω_h
+        # the field is compass_lag older than its stamp, the state imu_delay: the heading then
+        y = wrap(self.declination - math.atan2(m_n[1], m_n[0]) + rate_h * (self.compass_lag - self.imu_delay_s))
         if not self.heading_known:
             self.q = quat.normalize(quat.multiply(quat.exp(np.array([0.0, 0.0, y])), self.q))
             self.heading_known = True
@@ -1017,13 +1026,12 @@ class AidedFilter:
             self.last_heading_usec = self.t_usec
             self.diag.mag_verdict = MagVerdict.USED
             return
-        age_var = turn_rad_s**2 * (p.mag_age_s**2 + compass_lag_var(self.compass_lag_info))
+        age_var = rate_h**2 * (p.mag_age_s**2 + compass_lag_var(self.compass_lag_info))
         r = self.mag_noise_var + age_var
         R = quat.to_dcm(self.q)
         h2 = m_n[0] ** 2 + m_n[1] ** 2
         h = np.zeros(N_STATES)
-        h[0:2] = -m_n[2] * m_n[0:2] / h2  # a tilt turns the dipping field's vertical part into the heading
-        h[2] = 1.0
+        h[TH] = h_theta
         h[BM] = -self.mag_norm_ref * (m_n[0] * R[1] - m_n[1] * R[0]) / h2
         hph = float(h @ self.P @ h)
         s = hph + r
@@ -1031,7 +1039,7 @@ class AidedFilter:
         self.diag.heading_innovation_rad = y
         gated = y * y > p.mag_gate_sigmas**2 * s
         if p.mag_lag_sigma_s > 0.0:  # a gated heading teaches nothing, but its interval counts
-            d_nu = turn_rad_s - float(self.xi[XI_COMPASS] @ h)  # less what the state already took of the lag
+            d_nu = rate_h - float(self.xi[XI_COMPASS] @ h)  # less what the state already took of the lag
             self.compass_lag, self.compass_lag_info = lag_step(
                 self.compass_lag, self.compass_lag_info, np.array([math.nan if gated else y]), np.array([s]),
                 np.array([d_nu]), learn_s / p.process_noise_window_s, compass_lag_prior_info(p),
@@ -1047,10 +1055,19 @@ class AidedFilter:
                 self.P[2, 2] = y * y
                 self.M[:, 2, 2] = 0.0
         self.mag_reject_since = None
-        self._update([(h, y, r)], lag=(XI_COMPASS - N_SCALES, [turn_rad_s]))
+        self._update([(h, y, r)], lag=(XI_COMPASS - N_SCALES, [rate_h]))
         self.last_heading_usec = self.t_usec
         self.counts.mag_used += 1
         self.diag.mag_verdict = MagVerdict.USED
+
+
+def heading_row(m_n: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The heading innovation's derivative by the attitude error δθ, the field ``m_n`` in NED:
+    e_z, and the tilt's share −m_z·(m_x, m_y)/(m_x² + m_y²) — a tilt about the horizontal turns
+    the dipping field's vertical part into heading. A rotation ω_n (rad/s, NED) moves the field's
+    heading at ``heading_row(m_n) @ ω_n``: the field's heading rate ω_h."""
+    h2 = m_n[0] ** 2 + m_n[1] ** 2
+    return np.array([-m_n[2] * m_n[0] / h2, -m_n[2] * m_n[1] / h2, 1.0])
 
 
 def learned_heading_noise(var: float, innovation: float, predicted_var: float, p: AidedParams) -> float:

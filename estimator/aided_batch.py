@@ -56,7 +56,8 @@ _S_LOG_SCALES, _S_INFO, _S_VEL_VAR, _S_RESIDUAL, _S_LEARN_T = 28, 30, 34, 38, 44
 _S_SCALE_T = 46  # the sample time of the last fix the process noise scales learned from
 _S_LAG, _S_LAG_INFO = 47, 49  # per receiver (0, 1+): the learned lag correction (s), the information on it
 _S_MAG_LAG, _S_MAG_LAG_INFO = 51, 52  # the compass's learned lag (s), the information on it
-_N_SCALARS = 53  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
+_S_IMU_DELAY = 53  # how late the IMU is against its stamps (s; aided.AidedFilter.set_imu_delay)
+_N_SCALARS = 54  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
 # the scalar updates' scratch (``acc``): the summed score (K), the summed information (K × K), M_j·h (N),
 # hᵀ·M_j·h (K), ∂ν_j (K)
 _A_SCORE, _A_INFO, _A_MH = 0, K, K + K * K
@@ -747,9 +748,9 @@ def _learn_scales(sc, prm, acc, alpha):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, turn, R, hist, hs, dx, h, ph, kk, acc, ep, up,
+def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, w0, w1, w2, R, hist, hs, dx, h, ph, kk, acc, ep, up,
                   rn):  # pragma: no cover - compiled
-    """A heading update from the field (aided.AidedFilter._magnetometer)."""
+    """A heading update from the field, the vehicle rotating at (w0, w1, w2) (NED) (aided.AidedFilter._magnetometer)."""
     if not (math.isfinite(m0) and math.isfinite(m1) and math.isfinite(m2)) or (m0 == 0.0 and m1 == 0.0 and m2 == 0.0):
         return
     t = sc[_S_T]
@@ -770,7 +771,9 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, turn, R, hist, hs,
         counts[C_MAG_DISTURBED] += 1
         sc[_S_MAG_VERDICT] = MAG_DISTURBED
         return
-    y = sc[_S_DECL] - math.atan2(n1, n0) + turn * sc[_S_MAG_LAG]  # the heading the field's age ago
+    h2 = n0 * n0 + n1 * n1
+    rate_h = w2 - n2 * (n0 * w0 + n1 * w1) / h2  # the field's heading rate (aided.heading_row)
+    y = sc[_S_DECL] - math.atan2(n1, n0) + rate_h * (sc[_S_MAG_LAG] - sc[_S_IMU_DELAY])  # the heading then
     y = math.atan2(math.sin(y), math.cos(y))
     if sc[_S_HEADING] == 0.0:
         _left_rotate(nom[0:4], 0.0, 0.0, y)
@@ -782,11 +785,10 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, turn, R, hist, hs,
         sc[_S_MAG_VERDICT] = MAG_USED
         return
     lag_var = 1.0 / sc[_S_MAG_LAG_INFO] if sc[_S_MAG_LAG_INFO] > 0.0 else 0.0
-    age_var = turn * turn * (prm[P_MAG_AGE] ** 2 + lag_var)
+    age_var = rate_h * rate_h * (prm[P_MAG_AGE] ** 2 + lag_var)
     r = sc[_S_MAG_VAR] + age_var
     # H: on δθ the tilt's share through the field's dip, and e_z; on δb_m the heading's change with the offset
     _dcm(nom[0:4], R)
-    h2 = n0 * n0 + n1 * n1
     h[:] = 0.0
     h[0] = -n2 * n0 / h2
     h[1] = -n2 * n1 / h2
@@ -806,7 +808,7 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, turn, R, hist, hs,
     sc[_S_MAG_VAR] = min(max(var, (prm[P_MAG_SIGMA_MIN] * DEG) ** 2), top)
     gated = y * y > prm[P_MAG_GATE] ** 2 * s
     if prm[P_MAG_LAG_SIGMA] > 0.0:  # a gated heading teaches nothing, but its interval counts
-        d_nu = turn  # less what the state already took of the lag
+        d_nu = rate_h  # less what the state already took of the lag
         for i in range(N):
             d_nu -= h[i] * xi[XI_COMPASS, i]
         score, info = (0.0, 0.0) if gated else _lag_term(y, s, d_nu, prm[P_MAG_GATE])
@@ -825,7 +827,7 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, turn, R, hist, hs,
                 M[jj, 2, 2] = 0.0
     sc[_S_MAG_REJECT] = np.nan
     dx[:] = 0.0
-    _scalar(P, M, xi, dx, h, -1, y, r, ph, kk, ep, up, rn, prm, acc, False, XI_COMPASS - K, turn)
+    _scalar(P, M, xi, dx, h, -1, y, r, ph, kk, ep, up, rn, prm, acc, False, XI_COMPASS - K, rate_h)
     _inject(nom, xi, dx, prm, hist, hs, ep, rn)
     sc[_S_LAST_HEADING] = t
     counts[C_MAG_USED] += 1
@@ -942,9 +944,9 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, M, xi, sc, counts, hi
             if sc[_S_AIDED] == 0.0:
                 _tilt(nom, P, M, xi, sc, prm, f0, f1, f2, T, R, hist, hs, dx, h, ph, kk, acc, ep, up, rn)
             if use_mag:
-                turn = _rotate(q, gyro[k, 0] - nom[10], gyro[k, 1] - nom[11], gyro[k, 2] - nom[12])[2]
-                _magnetometer(nom, P, M, xi, sc, counts, prm, mag[k, 0], mag[k, 1], mag[k, 2], turn, R, hist, hs, dx,
-                              h, ph, kk, acc, ep, up, rn)
+                w0, w1, w2 = _rotate(q, gyro[k, 0] - nom[10], gyro[k, 1] - nom[11], gyro[k, 2] - nom[12])
+                _magnetometer(nom, P, M, xi, sc, counts, prm, mag[k, 0], mag[k, 1], mag[k, 2], w0, w1, w2, R, hist, hs,
+                              dx, h, ph, kk, acc, ep, up, rn)
         while j < n_fix and f_arr[j] < t[k]:
             _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, f_lon, f_alt, f_vel, f_hacc,
                  f_vacc, f_sacc, j, field_at, rec_out[j], R, work, dx, h, ph, kk, acc, ep, up, rn)
@@ -1006,6 +1008,7 @@ class AidedState:
         sc[_S_LAG_INFO:_S_LAG_INFO + 2] = ref.lag_info
         sc[_S_MAG_LAG] = ref.compass_lag
         sc[_S_MAG_LAG_INFO] = ref.compass_lag_info
+        sc[_S_IMU_DELAY] = ref.imu_delay_s
         self.sc = sc
         self.counts_array = np.zeros(len(_COUNTS), np.int64)
         self.hist = np.zeros((HISTORY, 7))
@@ -1065,6 +1068,10 @@ class AidedState:
     @property
     def declination_rad(self) -> float:
         return float(self.sc[_S_DECL])
+
+    def set_imu_delay(self, delay_s: float) -> None:
+        """As :meth:`aided.AidedFilter.set_imu_delay`."""
+        self.sc[_S_IMU_DELAY] = float(delay_s)
 
     def place(self, lat_deg: float, lon_deg: float, alt_m: float, utc_usec: int) -> None:
         """The earth field now (as :meth:`aided.AidedFilter.place`)."""

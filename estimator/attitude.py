@@ -269,10 +269,20 @@ class AttitudeEstimator:
         # Phase 2, from the end of the window.
         self._phase2: _CompiledPhase2 | _ReferencePhase2 | None = None
         self._one = _OneSample()
+        self._imu_delay_s = 0.0
 
     @property
     def aligned(self) -> bool:
         return self.summary is not None
+
+    def set_imu_delay(self, delay_s: float) -> None:
+        """How late the gyro and accelerometer are against their stamps (an autopilot's low-pass,
+        :mod:`estimator.latency`; 0 by default), which the magnetometer is not: aided mode compares
+        the field with the heading the vehicle had at the state's instant
+        (:meth:`aided.AidedFilter.set_imu_delay`). The other modes take no note of it."""
+        self._imu_delay_s = float(delay_s)
+        if isinstance(self._phase2, _AidedPhase2):
+            self._phase2.set_imu_delay(self._imu_delay_s)
 
     @property
     def bias_rad_s(self) -> NDArray[np.float64]:
@@ -506,6 +516,7 @@ class AttitudeEstimator:
             self._phase2 = _AidedPhase2(p, self.model, self.summary, mag_mean, self.declination_rad,
                                         p.declination_known or self._place is not None, self._place, self.engine,
                                         self.record_smoother)
+            self._phase2.set_imu_delay(self._imu_delay_s)
             self._phase2.receive(self._pending)
             self._pending = GnssFixes.empty()
             return
@@ -637,6 +648,7 @@ class _AidedPhase2:
         self._mag_norm_dip = (aided.field_norm_dip(quat.rotate(al.q_nb, mag_mean))
                               if mag_mean is not None and np.any(mag_mean) else None)
         self._aided: aided.AidedFilter | aided_batch.AidedState | None = None
+        self._imu_delay_s = 0.0
         self._pending: list[GnssFixes] = []  # fixes received while fused, from the first usable one on
         self._no_fix_while_fused = 0
         self._alignment_at_rest = summary.bias_from_rest and not summary.ended_by_motion
@@ -671,6 +683,11 @@ class _AidedPhase2:
         if self._aided is None:
             return self._declination
         return self._aided.declination_rad if self._compiled else self._aided.declination
+
+    def set_imu_delay(self, delay_s: float) -> None:
+        self._imu_delay_s = delay_s
+        if self._aided is not None:
+            self._aided.set_imu_delay(delay_s)
 
     def receive(self, gnss: GnssFixes) -> None:
         if not len(gnss):
@@ -759,6 +776,7 @@ class _AidedPhase2:
         else:
             self._aided = aided.AidedFilter(p.aided, p.use_mag, p.gravity_m_s2, p.decimal_year)
             self._aided.start(start, t_usec)
+        self._aided.set_imu_delay(self._imu_delay_s)
         if self._place is not None:
             self._aided.place(*self._place)
         if self._compiled:

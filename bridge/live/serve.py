@@ -434,6 +434,8 @@ class Vehicle:
         self._delays_interval_s = self.sample_interval_s
         if delays != self.delays:
             self.delays = delays
+            if self.estimator is not None:
+                self.estimator.set_imu_delay(delays.gyro_s)
             logger.info("system %d: IMU %.1f ms late (%s): our attitude carried %s over it; receiver fixes "
                         "%.0f ms older than their stamps (%s)", self.sysid, delays.gyro_s * 1e3, delays.source,
                         "forward" if delays.gyro_s >= 0.0 else "back", delays.receiver_s * 1e3,
@@ -624,6 +626,7 @@ class Vehicle:
         params = dataclasses.replace(p, declination_rad=dec, declination_known=known)
         model = self.config.calibration.gyro if self.config.calibration is not None else None
         self.estimator = AttitudeEstimator(params, model)
+        self.estimator.set_imu_delay(self.delays.gyro_s)
         self._refresh_yaw_fix()
         self.alignment_said = False
 

@@ -369,6 +369,7 @@ class StreamReplay:
                 stretch.end_run()
         estimator = AttitudeEstimator(self.params, self.model,
                                       record_smoother=self._record_to is not None and self._aided)
+        estimator.set_imu_delay(self._delays.gyro_s)
         self._runs.append(_Run(estimator, t_usec, 0, t_usec))
         if self._smoothed_from is not None:
             self._runs[-1].smoothed = self._smoothed_from.run(len(self._runs) - 1)

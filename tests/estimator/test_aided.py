@@ -50,8 +50,10 @@ def params(f: Flight, **kw) -> EstimatorParams:
                            **kw)
 
 
-def run(f: Flight, p: EstimatorParams, fixes: GnssFixes | None = None, engine: str = "compiled"):
+def run(f: Flight, p: EstimatorParams, fixes: GnssFixes | None = None, engine: str = "compiled",
+        imu_delay_s: float = 0.0):
     est = AttitudeEstimator(p, engine=engine)
+    est.set_imu_delay(imu_delay_s)
     m = f.meas
     res = est.update_batch(m.t_usec, m.gyro_rad_s, m.accel_m_s2, m.mag_gauss, f.fixes if fixes is None else fixes)
     return est, res
@@ -89,9 +91,9 @@ CLIPPED = {"accel_bias_clip_m_s2": 0.02, "gyro_bias_clip_deg_s": 0.02,  # below 
 STARTED = {"imu_noise_scale_start": 0.05, "gyro_bias_walk_scale_start": 0.1}  # an earlier flight's learned noise
 
 
-@pytest.mark.parametrize("tuning", [{}, {"gnss_lag_sigma_s": 0.0}, CLIPPED, STARTED,
-                                    {"mag_lag_sigma_s": 0.1, "mag_age_s": 0.1}],
-                         ids=["lag learned", "lag held", "clipped", "noise started lower", "compass lag learned"])
+@pytest.mark.parametrize("tuning", [{}, {"gnss_lag_sigma_s": 0.0}, CLIPPED, STARTED, {"mag_lag_sigma_s": 0.0}],
+                         ids=["lags learned", "receiver lag held", "clipped", "noise started lower",
+                              "compass lag held"])
 def test_compiled_engine_matches_the_reference(tuning: dict) -> None:
     """The compiled engine against the numpy reference, through every branch a receiver can take
     them down: aided, gated, repeated, no fix, the outage (unaided) and the restart; with the
@@ -100,8 +102,9 @@ def test_compiled_engine_matches_the_reference(tuning: dict) -> None:
     f = flight(40.0, seed=1, circle_s=10.0)
     p = params(f, aided=aided.AidedParams(**tuning))
     fixes = messy_receiver(f)
-    est_c, res_c = run(f, p, fixes)
-    est_r, res_r = run(f, p, fixes, engine="reference")
+    delay_s = latency.butterworth_delay_s(f.meas.lowpass_hz)
+    est_c, res_c = run(f, p, fixes, imu_delay_s=delay_s)
+    est_r, res_r = run(f, p, fixes, engine="reference", imu_delay_s=delay_s)
     c = est_c.gnss_counts
     assert (c.gnss_restarts, c.fixes_repeated, c.fixes_no_fix) == (2, 1, 1) and c.fixes_rejected >= 1
     assert est_r.gnss_counts == c
@@ -435,7 +438,7 @@ def frozen_run(monkeypatch, f: Flight, log_scales, lag_s: float = 0.0, rate: boo
         m.setattr(aided.AidedFilter, "start", held_start)
         m.setattr(aided, "learned_scales", lambda theta, info, *_: (theta, info))
         held = aided.AidedParams(gnss_vel_noise_window_s=1e12, mag_noise_window_s=1e12, gnss_lag_sigma_s=0.0,
-                                 mag_lag_s=compass_lag_s)
+                                 mag_lag_s=compass_lag_s, mag_lag_sigma_s=0.0)
         if not rate:
             held = dataclasses.replace(held, gyro_bias_rate_sigma_deg_s_min=0.0, gyro_bias_rate_walk_rad_s2_sqrt_s=0.0)
         # each fix taken at its own sample time: the filter's ∂ν/∂θ is the current estimate's
@@ -494,7 +497,7 @@ def test_the_compass_lag_sensitivity_is_the_derivative_of_the_filter(monkeypatch
     gyro bias and the compass offset at the end of a flight with a sustained turn, each to 5 % of
     its largest entry (measured: under 2 %). A
     heading the filter has already pulled toward a lagged field no longer reads as a lag: the
-    learner steps on ω_turn − hᵀξ_τ, not the turn rate alone."""
+    learner steps on ω_h − hᵀξ_τ, not the field's heading rate alone."""
     f = flight(60.0)
     theta, eps = np.log([0.05, 0.2]), 2e-3
     base = frozen_run(monkeypatch, f, theta, compass_lag_s=0.02)
@@ -845,11 +848,13 @@ def test_a_receiver_without_fix_costs_nothing_while_fused() -> None:
 @pytest.mark.parametrize(("roll_deg", "gyro_body", "turn_deg_s"), [
     (0.0, (0.0, 0.0, 50.0), 50.0),  # level, turning about the vertical
     (90.0, (0.0, 50.0, 0.0), 50.0),  # on its side: body y points down, so a pitch rate is a turn
-    (90.0, (0.0, 0.0, 50.0), 0.0),  # on its side: body z is horizontal, no turn
+    (90.0, (0.0, 0.0, 50.0), 0.0),  # on its side: body z points west, across a field with no east part
+    (0.0, (50.0, 0.0, 0.0), 100.0),  # level, rolling about north: the tilt's share, tan(dip) = 2 times it
 ])
 def test_the_heading_measurement_is_noisier_while_the_vehicle_turns(roll_deg, gyro_body, turn_deg_s) -> None:
-    """The heading update's variance is σ² + (turn rate about the vertical × mag_age_s)² (σ held:
-    its lower bound at the upper, nothing to learn); learning the compass's lag, the turn rate ×
+    """The heading update's variance is σ² + (the field's heading rate ω_h × mag_age_s)² (σ held:
+    its lower bound at the upper, nothing to learn; ω_h the turn rate about the vertical, and a
+    roll or pitch rate through the tilt's share of H); the lag not learned. Learning it, ω_h ×
     the lag's 1σ in quadrature too (at the first update, its prior's)."""
     def variances(p: aided.AidedParams) -> list[float]:
         q0 = quat.from_euler(math.radians(roll_deg), 0.0, 0.0)
@@ -868,10 +873,11 @@ def test_the_heading_measurement_is_noisier_while_the_vehicle_turns(roll_deg, gy
 
     held = aided.AidedParams(mag_heading_sigma_min_deg=aided.AidedParams().mag_heading_sigma_deg, mag_lag_sigma_s=0.0)
     sigma2, turn2 = math.radians(held.mag_heading_sigma_deg) ** 2, math.radians(turn_deg_s) ** 2
-    np.testing.assert_allclose(variances(held), sigma2 + turn2 * held.mag_age_s**2, rtol=1e-6, atol=1e-12)
+    # (to 10⁻³: the field is fed for the attitude before each sample, one step's roll from the filter's after it)
+    np.testing.assert_allclose(variances(held), sigma2 + turn2 * held.mag_age_s**2, rtol=1e-3, atol=1e-12)
     learning = dataclasses.replace(held, mag_lag_sigma_s=0.1)  # the first update: the lag known to its prior's σ
     first = variances(learning)[0]
-    assert first == pytest.approx(sigma2 + turn2 * (learning.mag_age_s**2 + learning.mag_lag_sigma_s**2), rel=1e-6)
+    assert first == pytest.approx(sigma2 + turn2 * (learning.mag_age_s**2 + learning.mag_lag_sigma_s**2), rel=1e-3)
 
 
 def heading_row(h) -> bool:
@@ -879,16 +885,19 @@ def heading_row(h) -> bool:
     return not isinstance(h, int) and h[2] == 1.0 and bool(h[aided.BM].any())
 
 
-def heading_innovation(q_nb, bm, field_b, norm: float = 0.5, declination: float = 0.2) -> tuple[float, np.ndarray]:
+def heading_innovation(q_nb, bm, field_b, norm: float = 0.5, declination: float = 0.2, rate_n=(0.0, 0.0, 0.0),
+                       lag_s: float = 0.0, imu_delay_s: float = 0.0) -> tuple[float, np.ndarray]:
     """The heading update's innovation and row for the field ``field_b``, the estimate at ``q_nb``
-    with the offset ``bm`` (a fraction of the reference ``norm``)."""
-    f = aided.AidedFilter(aided.AidedParams(mag_norm_th=1.0, mag_dip_th_deg=90.0))
+    with the offset ``bm`` (a fraction of the reference ``norm``), rotating at ``rate_n`` (NED),
+    the compass ``lag_s`` and the IMU ``imu_delay_s`` late against their stamps."""
+    f = aided.AidedFilter(aided.AidedParams(mag_norm_th=1.0, mag_dip_th_deg=90.0, mag_lag_s=lag_s))
     f.start(aided.Start(q_nb, np.zeros(3), True, True, None, declination, True), 0)
+    f.set_imu_delay(imu_delay_s)
     f.bm = np.asarray(bm, dtype=float)
     f.mag_norm_ref = norm
     rows = []
     f._update = lambda r, **_: rows.extend(r)
-    f._magnetometer(np.asarray(field_b, dtype=float), 0.0)
+    f._magnetometer(np.asarray(field_b, dtype=float), np.asarray(rate_n, dtype=float))
     (h, y, _), = rows
     return y, h
 
@@ -919,7 +928,31 @@ def test_the_heading_row_is_the_innovation_s_derivative(roll, pitch, yaw, dip, b
     assert abs(y0) < 1e-12  # the estimate is the truth
 
 
-LEARNING_COMPASS_LAG = aided.AidedParams(mag_lag_sigma_s=0.1, mag_age_s=0.1)
+@settings(max_examples=100, deadline=None)
+@given(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.floats(-math.pi, math.pi), st.floats(-1.2, 1.2),
+       st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3), st.floats(-5e-4, 5e-4), st.floats(-3e-4, 3e-4))
+def test_a_late_field_is_compared_with_the_heading_it_was_measured_at(roll, pitch, yaw, dip, rate_b, lag_s,
+                                                                      imu_delay_s) -> None:
+    """The vehicle rotates at ``rate_b`` (rad/s, body); its field is measured ``lag_s`` before its
+    stamp and its state ``imu_delay_s`` before its stamp, so the field is as the body read it
+    lag − delay before the state's instant. Without a correction the innovation of a true state
+    is ω_h·(lag − delay) to first order, ω_h the field's heading rate (H's attitude part times the
+    rate, NED): a roll or a pitch moves a dipping field's heading too. Compared with the heading
+    it had then, the innovation is zero to second order in the rotation between them (here under
+    1.5 mrad, so the first-order terms, up to 4 mrad, stand well above the bound)."""
+    q = quat.from_euler(roll, pitch, yaw)
+    field_n = 0.5 * np.array([math.cos(dip) * math.cos(0.2), math.cos(dip) * math.sin(0.2), math.sin(dip)])
+    rate_b = np.array(rate_b)
+    age = lag_s - imu_delay_s
+    q_then = quat.multiply(q, quat.exp(-rate_b * age))  # the body's attitude when its field was read
+    field_b = quat.rotate(quat.conjugate(q_then), field_n)
+    rate_n = quat.rotate(q, rate_b)
+    second_order = 20.0 * (np.linalg.norm(rate_b) * age) ** 2 + 1e-12  # tan(dip) ≤ 2.6 and its derivatives
+    y, _ = heading_innovation(q, np.zeros(3), field_b, rate_n=rate_n, lag_s=lag_s, imu_delay_s=imu_delay_s)
+    assert abs(y) <= second_order
+    uncorrected, _ = heading_innovation(q, np.zeros(3), field_b, rate_n=rate_n)
+    rate_h = aided.heading_row(quat.rotate(q, field_b)) @ rate_n
+    assert uncorrected == pytest.approx(-rate_h * age, abs=second_order)
 
 
 def delayed_field(f: Flight, lag_s: float) -> Flight:
@@ -931,19 +964,18 @@ def delayed_field(f: Flight, lag_s: float) -> Flight:
 
 @pytest.mark.parametrize(("engine", "lag_ms"), [("compiled", 0.0), ("compiled", 80.0), ("reference", 80.0)])
 def test_the_filter_learns_how_old_the_compass_is(engine: str, lag_ms: float) -> None:
-    """A compass whose field is 80 ms older than the IMU sample it comes with (a slow sensor, a
-    telemetry stream that holds it), or on time: less the simulated IMU's own low-pass delay
-    (11 ms at 20 Hz, which these estimator-level runs do not take off, so an on-time field is
-    11 ms ahead), the filter learns that to within 20 ms (80 ms: 82, 0 ms: −10; the information on
-    the lag over this flight's one sustained turn makes its 1σ 12 ms, and the correction, turn
-    rate now × lag, errs for a lag's length where a turn starts or stops), and its heading is
-    better for it than with the lag held at 0 (0.20° against 0.78° RMS)."""
+    """A compass whose field is 80 ms older than its stamp (a slow sensor, a telemetry stream that
+    holds it), or on time, beside an IMU 11 ms late behind its 20 Hz low-pass (the filter told so):
+    the filter learns the compass's lag to within 20 ms (80 ms: 87, 0 ms: 6; the
+    information on the lag over this flight's one sustained turn makes its 1σ about 12 ms, and the
+    correction, the rate now × lag, errs for a lag's length where a turn starts or stops), and its
+    heading is better for it than with the lag held at 0 (0.16° against 0.94° RMS)."""
     f = delayed_field(flight(), lag_ms * 1e-3)
-    est, learning = run(f, params(f, aided=LEARNING_COMPASS_LAG), engine=engine)
-    imu_delay_ms = latency.butterworth_delay_s(f.meas.lowpass_hz) * 1e3
-    assert est.gnss_learned_noise.compass_lag_s * 1e3 == pytest.approx(lag_ms - imu_delay_ms, abs=20.0)
+    delay_s = latency.butterworth_delay_s(f.meas.lowpass_hz)
+    est, learning = run(f, params(f), engine=engine, imu_delay_s=delay_s)
+    assert est.gnss_learned_noise.compass_lag_s * 1e3 == pytest.approx(lag_ms, abs=20.0)
     if engine == "compiled" and lag_ms > 0.0:
-        _, held = run(f, params(f, aided=dataclasses.replace(LEARNING_COMPASS_LAG, mag_lag_sigma_s=0.0)))
+        _, held = run(f, params(f, aided=aided.AidedParams(mag_lag_sigma_s=0.0)), imu_delay_s=delay_s)
         learned_deg, held_deg = (inclination_heading_rms_deg(f, r.q_nb)[1] for r in (learning, held))
         assert learned_deg < 0.5 * held_deg
 
@@ -954,7 +986,7 @@ def test_the_filter_learns_how_old_the_compass_is(engine: str, lag_ms: float) ->
 def test_the_compass_lag_learner_stays_in_its_bounds(lag_s, extra_info, nu, s, turn, alpha) -> None:
     """Whatever the innovation and turn rate, from anywhere in the bound: the lag stays within
     ±mag_lag_max_s and moves by at most LAG_STEP_MAX_S; its information stays at least the prior's."""
-    p = LEARNING_COMPASS_LAG
+    p = aided.AidedParams()
     prior = aided.compass_lag_prior_info(p)
     lag, info = aided.lag_step(lag_s, prior + extra_info, [nu], [s], [turn], alpha, prior, p.mag_lag_max_s,
                                p.mag_gate_sigmas)

@@ -234,6 +234,25 @@ def test_a_misstated_receiver_lag_is_learned_and_reported(sim_log, run_mavatt, t
         assert (d["receiver_source"], d["source"], d["gyro_ms"]) == ("--gnss-delay-ms", "--imu-delay-ms", 6.25)
 
 
+def test_the_compass_lag_is_learned_against_the_stamps_whatever_the_imu_delay(sim_log, run_mavatt,
+                                                                              tmp_path: Path) -> None:
+    """The simulated field is read at its stamp, the IMU behind its 20 Hz low-pass (6.25 ms at
+    these 100 Hz point samples): the replay tells the filter, which compares the field with the
+    heading the state had then, and learns the compass on time (within 3 ms). Told the IMU is on
+    time, the filter sees the field 6.25 ms ahead of its state, and the lag it learns moves by
+    that much; told 20 ms, by 20 (within 1.5 ms: the same flight, the same noise)."""
+    log = sim_log("gnss_flight", *FLIGHT)
+    lags = {}
+    for delay in (None, 0.0, 20.0):
+        flags = () if delay is None else ("--imu-delay-ms", str(delay))
+        s = summary(run_mavatt, log, tmp_path, f"delay{delay}", *flags)
+        lags[delay] = (s["delays"]["gyro_ms"], s["gnss"]["learned_noise"]["compass_lag_ms"])
+    (told, on_time), (_, at_zero), (_, at_20) = lags[None], lags[0.0], lags[20.0]
+    assert told == pytest.approx(6.25, abs=0.01) and abs(on_time) < 3.0
+    assert on_time - at_zero == pytest.approx(told, abs=1.5)
+    assert at_20 - at_zero == pytest.approx(20.0, abs=1.5)
+
+
 def test_after_a_reboot_the_next_run_takes_its_own_fixes(sim_log, run_mavatt, tmp_path: Path) -> None:
     """The receiver's times start over with the IMU's: the fixes after the jump back are the new run's
     (not taken for the old run's alignment), and both runs are aided."""
