@@ -179,15 +179,19 @@ def score_log(path: Path, modes: list[str], everything_airborne: bool = False) -
 
 def sim_flight_log(tmp: Path, seed: int, bias_deg_s: float, walk_rad_s_sqrt_s: float = 0.0,
                    accel_bias_m_s2: tuple[float, float, float] | None = None, duration_s: float = 120.0,
-                   gyro_warmup: tuple[tuple[float, float, float], float] | None = None) -> Path:
+                   gyro_warmup: tuple[tuple[float, float, float], float] | None = None,
+                   mag_offset_gauss: tuple[float, float, float] | None = None) -> Path:
     """A simulated flight of ``duration_s`` with a receiver: turn-on gyro bias ±``bias_deg_s`` per
     axis, the bias wandering at ``walk_rad_s_sqrt_s`` (0: not at all) and warming by
     ``gyro_warmup`` (its total drift, rad/s per axis, and time constant, s: ``mavatt sim
     --gyro-warmup``; None: not at all); the accelerometer's bias ``accel_bias_m_s2`` (None: the
-    simulated MPU-9250's, the same for every seed)."""
+    simulated MPU-9250's, the same for every seed); the compass's residual offset ``mag_offset_gauss``
+    (None: the simulated AK8963's, the same for every seed)."""
     model = simu.ImuErrorModel.mpu9250()
     b = np.deg2rad(bias_deg_s)
     accel = model.accel if accel_bias_m_s2 is None else dataclasses.replace(model.accel, bias_m_s2=accel_bias_m_s2)
+    if mag_offset_gauss is not None:
+        model = dataclasses.replace(model, mag=dataclasses.replace(model.mag, offset_gauss=mag_offset_gauss))
     warmup = {} if gyro_warmup is None else {"warmup_rad_s": gyro_warmup[0], "warmup_time_s": gyro_warmup[1]}
     model = dataclasses.replace(model, accel=accel, gyro=dataclasses.replace(
         model.gyro, bias_rad_s=(b, -b, b), bias_walk_rad_s_sqrt_s=walk_rad_s_sqrt_s, **warmup))
@@ -195,7 +199,7 @@ def sim_flight_log(tmp: Path, seed: int, bias_deg_s: float, walk_rad_s_sqrt_s: f
     motion = simu.flight(duration_s=duration_s, rate_hz=200.0, seed=seed, field_ned_gauss=field.ned_gauss)
     gnss = simu.measure_gnss(motion, simu.GnssReceiverParams(), seed=seed)
     tags = ((f"_{duration_s:g}s" if duration_s != 120.0 else "") + ("_walk" if walk_rad_s_sqrt_s else "")
-            + ("_warm" if gyro_warmup is not None else ""))
+            + ("_warm" if gyro_warmup is not None else "") + ("_mag" if mag_offset_gauss is not None else ""))
     path = tmp / f"flight_{seed}{tags}{'_accel' if accel_bias_m_s2 is not None else ''}.tlog"
     sim.write_tlog(path, motion, simu.measure(motion, model, seed=seed), imu="raw_imu", gnss=gnss)
     return path

@@ -12,11 +12,12 @@ scale says by how much: the factor that would put 95 % of the errors within 2σ 
 percentile of |error|/σ, halved), 1 for an honest σ, 0.25 for one four times too wide.
 
 The simulated flights are a Monte Carlo ensemble, pooled per kind and length: each seed draws
-its own accelerometer bias and gyro warm-up from the filter's prior (:func:`drawn_accel_bias`,
-which says what that tests and what it does not; :func:`drawn_gyro_warmup`), and its own
-flight and noise. Every share comes with its 95 % interval from the
-number of independent values the errors hold (a flight's errors wander: a few dozen values,
-not thousands of samples), so a 100 % of 30 values can be told from a 100 % of 300.
+its own accelerometer bias, gyro warm-up and compass offset from the filter's prior
+(:func:`drawn_accel_bias`, which says what that tests and what it does not;
+:func:`drawn_gyro_warmup`, :func:`drawn_mag_offset`), and its own flight and noise. Every share
+comes with its 95 % interval from the number of independent values the errors hold (a flight's
+errors wander: a few dozen values, not thousands of samples), so a 100 % of 30 values can be told
+from a 100 % of 300.
 
 Beside it, the filter's own check that needs no truth (the summary's ``consistency`` line): the
 mean ν²/S of its GNSS velocity innovations, 1 when its noise model fits the log; and the gyro
@@ -64,6 +65,7 @@ sys.path.insert(0, str(ROOT))
 import flights  # noqa: E402
 
 from bridge.replay import compare, pipeline  # noqa: E402
+from bridge.sim import simulation as simu  # noqa: E402
 from calib.model import Calibration, NoiseStart  # noqa: E402
 from estimator import aided, uncertainty  # noqa: E402
 from estimator import quaternion as quat  # noqa: E402
@@ -175,14 +177,23 @@ def drawn_accel_bias(seed: int) -> tuple[float, float, float]:
     (Bar-Shalom, Li & Kirubarajan, *Estimation with Applications to Tracking and Navigation*,
     2001, §5.4). One bias for every seed would test the σ on one draw of it: in a hover the tilt
     and that bias are one unknown, so a bias a third of the prior's σ (the simulated MPU-9250's)
-    keeps every error well inside 2σ. This state and the gyro bias's rate
-    (:func:`drawn_gyro_warmup`) are drawn; the gyro's turn-on bias is fixed (the alignment
-    measures it at rest), and the filter's process noise is its own cautious model, not the
-    simulator's — so the rows test that the σ is not too small, and by how much it is too large,
-    more than they test an exact match. Seed s draws the same bias in every kind and length:
+    keeps every error well inside 2σ. This state, the gyro bias's rate (:func:`drawn_gyro_warmup`)
+    and the compass offset (:func:`drawn_mag_offset`) are drawn; the gyro's turn-on bias is fixed
+    (the alignment measures it at rest), and the filter's process noise is its own cautious model,
+    not the simulator's — so the rows test that the σ is not too small, and by how much it is too
+    large, more than they test an exact match. Seed s draws the same bias in every kind and length:
     those rows are paired, not independent."""
     sigma = aided.AidedParams().accel_bias_sigma_m_s2  # the default's: the same flights whatever --aided sets
     return tuple(float(v) for v in np.random.default_rng([seed, 0xACCE1]).normal(0.0, sigma, 3))
+
+
+def drawn_mag_offset(seed: int) -> tuple[float, float, float]:
+    """A simulated flight's residual compass offset (gauss, body), drawn per axis from the aided
+    filter's default prior on it (1σ ``mag_offset_sigma`` of the field's norm at the simulated
+    home), as :func:`drawn_accel_bias` draws that bias: the simulated AK8963's fixed (4, −3, 6) mG
+    is a fixed 0.5–1σ draw."""
+    sigma = aided.AidedParams().mag_offset_sigma * float(np.linalg.norm(simu.earth_field_at().ned_gauss))
+    return tuple(float(v) for v in np.random.default_rng([seed, 0x3A6]).normal(0.0, sigma, 3))
 
 
 WARMUP_TIME_S = 300.0  # a board's thermal time constant: its warm-up slows over minutes
@@ -230,7 +241,8 @@ def main() -> int:
             for walk in (0.0, args.walk):
                 kind = f"gyro bias walk {walk:g} rad/s/√s" if walk else "gyro bias still"
                 paths = [flights.sim_flight_log(Path(tmp), seed, args.bias_deg_s, walk, drawn_accel_bias(seed),
-                                                duration, drawn_gyro_warmup(seed)) for seed in range(args.seeds)]
+                                                duration, drawn_gyro_warmup(seed), drawn_mag_offset(seed))
+                         for seed in range(args.seeds)]
                 group = [coverage(path, everything_airborne=True) for path in paths]
                 detail += [(f"sim {duration:g} s, {kind}, seed {seed}", c) for seed, c in enumerate(group)]
                 if group:
@@ -247,7 +259,7 @@ def main() -> int:
     print("Aided estimate, airborne: share of errors within 2σ (goal 90–98 %) and its 95 % interval from the\n"
           "independent values the errors hold, error RMS / median σ (deg); causal, and smoothed (non-causal,\n"
           "replay --smooth). Simulated flights pooled per kind and length, each with its own accelerometer\n"
-          "bias and gyro warm-up drawn from the filter's prior.\n")
+          "bias, gyro warm-up and compass offset drawn from the filter's prior.\n")
     print("| flight | estimate | samples | " + " | ".join(f"{a} within 2σ" for a in AXES) + " | σ scale r / p / y | "
           + " | ".join(f"{a} RMS / σ" for a in AXES) + " | velocity ν²/S | learned walk rad/s/√s | "
           "learned receiver lag ms |")

@@ -82,16 +82,25 @@ def test_flights_pool_into_one_ensemble() -> None:
     assert pool["interval"][0][0] < 2500 / 4000 < pool["interval"][0][1]
 
 
-def test_each_simulated_flight_draws_its_accelerometer_bias_from_the_prior() -> None:
-    """The same seed gives the same bias; over many seeds the biases scatter as the aided
-    filter's prior says (1σ per axis), centred on zero."""
+@pytest.mark.parametrize("drawn", ["accel bias", "compass offset"])
+def test_each_simulated_flight_draws_its_accelerometer_bias_and_compass_offset_from_the_prior(drawn) -> None:
+    """The same seed gives the same draw; over many seeds the draws scatter as the aided filter's
+    prior says (1σ per axis: the accelerometer bias's; the compass offset's fraction of the
+    simulated home's field), centred on zero, and the two are independent."""
+    from bridge.sim import simulation
     from estimator.aided import AidedParams
 
-    assert sigma_coverage.drawn_accel_bias(3) == sigma_coverage.drawn_accel_bias(3)
-    draws = np.array([sigma_coverage.drawn_accel_bias(seed) for seed in range(2000)])
-    sigma = AidedParams().accel_bias_sigma_m_s2
+    p = AidedParams()
+    draw, sigma = {"accel bias": (sigma_coverage.drawn_accel_bias, p.accel_bias_sigma_m_s2),
+                   "compass offset": (sigma_coverage.drawn_mag_offset, p.mag_offset_sigma * float(
+                       np.linalg.norm(simulation.earth_field_at().ned_gauss)))}[drawn]
+    assert draw(3) == draw(3)
+    draws = np.array([draw(seed) for seed in range(2000)])
     np.testing.assert_allclose(draws.std(axis=0), sigma, rtol=0.06)
     np.testing.assert_allclose(draws.mean(axis=0), 0.0, atol=4 * sigma / np.sqrt(2000))
+    other = np.array([sigma_coverage.drawn_mag_offset(seed) if drawn == "accel bias" else
+                      sigma_coverage.drawn_accel_bias(seed) for seed in range(2000)])
+    assert abs(np.corrcoef(draws[:, 0], other[:, 0])[0, 1]) < 0.1
 
 
 def test_each_simulated_flight_draws_its_gyro_warm_up_rate_from_the_prior() -> None:
@@ -110,25 +119,34 @@ def test_each_simulated_flight_draws_its_gyro_warm_up_rate_from_the_prior() -> N
     assert abs(np.corrcoef(accel[:, 0], rates[:, 0])[0, 1]) < 0.1
 
 
-def test_a_simulated_flight_warms_its_gyro_as_asked(tmp_path) -> None:
-    """``flights.sim_flight_log``'s warm-up reaches the logged gyro: against the same flight without
-    it, every RAW_IMU reading differs by Δ·(1 − exp(−t/T)) within its two milliradian/s roundings."""
+def test_a_simulated_flight_warms_its_gyro_and_offsets_its_compass_as_asked(tmp_path) -> None:
+    """``flights.sim_flight_log``'s warm-up and compass offset reach the logged IMU: against the same
+    flight without them, every RAW_IMU gyro reading differs by Δ·(1 − exp(−t/T)) within its two
+    milliradian/s roundings, every field reading by the offset's change from the simulated
+    AK8963's within its roundings (the sensor's 1.5 mG and RAW_IMU's 1 mG), 0.1 mG on the mean."""
     import flights
     from pymavlink import mavutil
 
-    drift, tau = (0.05, -0.1, 0.2), 10.0
-    cold = flights.sim_flight_log(tmp_path, 1, 1.5, duration_s=60.0)
-    warm = flights.sim_flight_log(tmp_path, 1, 1.5, duration_s=60.0, gyro_warmup=(drift, tau))
+    from bridge.sim import simulation
 
-    def gyro(path):
+    drift, tau, offset = (0.05, -0.1, 0.2), 10.0, (0.004, -0.006, 0.002)
+    plain = flights.sim_flight_log(tmp_path, 1, 1.5, duration_s=60.0)
+    changed = flights.sim_flight_log(tmp_path, 1, 1.5, duration_s=60.0, gyro_warmup=(drift, tau),
+                                     mag_offset_gauss=offset)
+
+    def imu(path):
         log, rows = mavutil.mavlink_connection(str(path)), []
         while (msg := log.recv_match(type="RAW_IMU")) is not None:
-            rows.append((msg.time_usec, msg.xgyro, msg.ygyro, msg.zgyro))
+            rows.append((msg.time_usec, msg.xgyro, msg.ygyro, msg.zgyro, msg.xmag, msg.ymag, msg.zmag))
         return np.array(rows, dtype=float)
 
-    a, b = gyro(cold), gyro(warm)
+    a, b = imu(plain), imu(changed)
     assert a.shape == b.shape and a.shape[0] > 10000
     np.testing.assert_array_equal(a[:, 0], b[:, 0])
     t = (a[:, 0] - a[0, 0]) * 1e-6
     expected = np.array(drift) * -np.expm1(-t[:, None] / tau)
-    np.testing.assert_allclose((b[:, 1:] - a[:, 1:]) * 1e-3, expected, atol=2.5e-3)
+    np.testing.assert_allclose((b[:, 1:4] - a[:, 1:4]) * 1e-3, expected, atol=2.5e-3)
+    field = b[:, 4:] - a[:, 4:]  # mG, in place of the simulated AK8963's own offset
+    moved = (np.array(offset) - simulation.MagErrorParams().offset_gauss) * 1e3
+    np.testing.assert_allclose(field, np.broadcast_to(moved, field.shape), atol=2.5)
+    np.testing.assert_allclose(field.mean(axis=0), moved, atol=0.1)
