@@ -42,9 +42,9 @@ Measurements, each as sequential scalar updates (diagonal R), Joseph form:
   resets the position to the receiver's (a receiver that re-initialized).
 * **Magnetometer heading**: the field, less the offset, rotated into NED with the current
   attitude should point at the declination: m_n = R_nb·(m_b − |m_ref|·b_m),
-  z = wrap(declination − atan2(m_n,y, m_n,x) + ω_h·(τ_m − τ_imu)), the heading when the field was
-  measured (τ_m its age, learned; τ_imu the IMU's delay; ω_h the field's heading rate, h_θ·ω_n:
-  see ``AidedParams.mag_lag_s``). H on δθ
+  z = wrap(declination − atan2(m_n,y, m_n,x) + ω_h·(τ_m + t_h − τ_imu)), the heading when the field
+  was measured (τ_m its age, learned; t_h how long it has been held unchanged; τ_imu the IMU's
+  delay; ω_h the field's heading rate, h_θ·ω_n: see ``AidedParams.mag_lag_s``). H on δθ
   is e_z and the tilt's share, −m_n,z·(m_n,x, m_n,y)/(m_n,x² + m_n,y²) on δθ_x, δθ_y: the field
   dips (65° at mid latitudes), and a tilt about the horizontal turns its vertical part into the
   heading, tan(dip) ≈ 2 times the tilt; on δb_m, the heading's change with the offset:
@@ -87,6 +87,7 @@ N_SCALES = 2  # the learned process noise scales θ = (ln λ, ln μ): the IMU wh
 PRIOR_INFO = 1.0  # the information on each θ_j before the first fix (1/ln-units²)
 SCALE_STEP_MAX = 0.5  # the largest change of a θ_j one fix may make
 XI_COMPASS = N_SCALES + 2  # ξ's row by the compass's lag τ_m (after the two receivers')
+MAG_HOLD_MAX_S = 0.25  # a field held longer than this counts as this old (a compass that reads the same, at rest)
 LAG_STEP_MAX_S = 0.01  # the largest change of a learned lag (a receiver's, the compass's) one measurement may make
 TH, VEL, POS, BG, BA, BM, RG = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), slice(15, 18),
                                 slice(18, 21))
@@ -134,15 +135,18 @@ class AidedParams:
         ``mag_gate_sigmas`` times the largest σ, squared), bounded to [min, max]², starting at the
         largest. A clean compass earns its weight; a disturbed one (its innovations large, gated
         ones too) keeps the cautious 10°. In quadrature the field's heading rate ω_h (below)
-        times the field's age beyond the lag τ_m below: ``mag_age_s``, its spread (a compass read
-        at 10–20 Hz into a faster stream is a field held for up to 50–100 ms), and a learned τ_m's
-        own 1σ.
-    mag_lag_s, mag_lag_sigma_s, mag_lag_max_s: how much older the field is than its stamp, τ_m —
-        a compass's own filtering and bus, the rate it is read at, a telemetry stream that holds
-        its last value: ArduPilot SITL's field is about 100 ms old in both its telemetry and its
-        onboard log, and EKF3 assumes 60 ms for any compass. The IMU is late too, by its low-pass
-        (:meth:`AidedFilter.set_imu_delay`), and the state with it, so the field is compared with
-        the heading τ_m − that delay before the state's: ν gains ω_h·(τ_m − delay). ω_h = h_θ·ω_n,
+        times the field's age beyond what is known of it below: ``mag_age_s``, its spread (a
+        compass's own timing, which varies), and a learned τ_m's own 1σ.
+    mag_lag_s, mag_lag_sigma_s, mag_lag_max_s: how much older the field is than the sample it is
+        first given with, τ_m — a compass's own filtering and bus: ArduPilot SITL's field is 50 ms
+        old in both its telemetry and its onboard log (bench/compass_lag.py measures it against the
+        simulator's truth), and EKF3 assumes 60 ms for any compass. A stream that carries a slower
+        compass repeats its field over several samples (a 10 Hz MAG held over 40 samples of a
+        400 Hz DataFlash log, HIGHRES_IMU over 20), and the filter notes when it changes: a field
+        given t_h ago and not since is t_h older again (at most ``MAG_HOLD_MAX_S``). The IMU is
+        late too, by its low-pass (:meth:`AidedFilter.set_imu_delay`), and the state with it, so
+        the field is compared with the heading τ_m + t_h − that delay before the state's: ν gains
+        ω_h·(τ_m + t_h − delay). ω_h = h_θ·ω_n,
         the heading row's attitude part (below) times the vehicle's rate (NED): how fast the
         rotation moves the field's heading — the turn rate about the vertical, and, through the
         tilt's share, a roll or pitch rate too (a vehicle rolling at 50 °/s behind a 9 ms low-pass
@@ -153,7 +157,7 @@ class AidedParams:
         a Gauss–Newton step per heading update on the information fading over
         ``process_noise_window_s`` beside the prior 1/``mag_lag_sigma_s``² (0: not learned), from
         ``mag_lag_s``, |τ_m| at most ``mag_lag_max_s``. Without rotation nothing is learned, and
-        nothing is needed. It learns 105 and 98 ms on the SITL telemetry and onboard logs, 3 ms on
+        nothing is needed. It learns 53 and 49 ms on the SITL telemetry and onboard logs, 3 ms on
         the bundled sample flight and −3 to 3 ms on simulated ones, whose compasses are on time.
     mag_norm_th, mag_dip_th_deg: a field whose norm differs from the reference by more than
         this fraction, or its dip by more than this, is disturbed and not used.
@@ -604,6 +608,8 @@ class AidedFilter:
         self.compass_lag = p.mag_lag_s  # how much older the field is than its sample (s), and the information on it
         self.compass_lag_info = compass_lag_prior_info(p)
         self.last_mag_usec: int | None = None
+        self.mag_held: NDArray[np.float64] | None = None  # the field as last given, and since when (µs)
+        self.mag_fresh_usec = t_usec
         self.last_heading_usec = t_usec if s.has_heading else None  # the last heading update (or the alignment's)
         self.horizontal_accel = 0.0  # the last epoch's mean specific force, horizontal part (m/s²)
         self.epoch_dt = 0.0
@@ -638,6 +644,8 @@ class AidedFilter:
             self.history.popleft()
         if self.aided and t_usec - self.last_accept_usec > p.gnss_timeout_s * 1e6:
             self._go_unaided()
+        if self.use_mag and mag is not None:
+            self._hold(np.asarray(mag, dtype=float))
         if self.epoch_dt >= p.cov_epoch_s:
             self._end_epoch()
             if self.use_mag and mag is not None:
@@ -994,6 +1002,16 @@ class AidedFilter:
         self.xi[N_SCALES + receiver, POS] = vel_then  # the fix's p − p̂(t − δ) moves with δ by v(t − δ)
         self.P[POS, POS] = np.diag(np.square(sig_pos))
 
+    def _hold(self, m_b: NDArray[np.float64]) -> None:
+        """Note when the field changes: a stream that carries a slower compass repeats its last
+        field over several IMU samples (a DataFlash MAG at 10 Hz held for 40 samples, HIGHRES_IMU
+        for 20), and that field is as old as the repetition, besides the compass's own lag."""
+        if not (np.all(np.isfinite(m_b)) and np.any(m_b)):
+            return
+        if self.mag_held is None or np.any(m_b != self.mag_held):
+            self.mag_held = m_b.copy()
+            self.mag_fresh_usec = self.t_usec
+
     def _magnetometer(self, m_b: NDArray[np.float64], rate_n: NDArray[np.float64]) -> None:
         """A heading update from the field ``m_b``, the vehicle rotating at ``rate_n`` (rad/s, NED)."""
         p = self.params
@@ -1017,8 +1035,10 @@ class AidedFilter:
             return
         h_theta = heading_row(m_n)
         rate_h = float(h_theta @ rate_n)  # the field's heading rate ω_h
-        # the field is compass_lag older than its stamp, the state imu_delay: the heading then
-        y = wrap(self.declination - math.atan2(m_n[1], m_n[0]) + rate_h * (self.compass_lag - self.imu_delay_s))
+        # the field is compass_lag older than when it was first given, and held since; the state imu_delay
+        held_s = min((self.t_usec - self.mag_fresh_usec) * 1e-6, MAG_HOLD_MAX_S)
+        y = wrap(self.declination - math.atan2(m_n[1], m_n[0])
+                 + rate_h * (self.compass_lag + held_s - self.imu_delay_s))
         if not self.heading_known:
             self.q = quat.normalize(quat.multiply(quat.exp(np.array([0.0, 0.0, y])), self.q))
             self.heading_known = True

@@ -42,6 +42,7 @@ SCALE_STEP_MAX = aided.SCALE_STEP_MAX
 PRIOR_INFO = aided.PRIOR_INFO
 LAG_STEP_MAX_S = aided.LAG_STEP_MAX_S
 XI_COMPASS = aided.XI_COMPASS
+MAG_HOLD_MAX_S = aided.MAG_HOLD_MAX_S
 
 # scalars
 (_S_T, _S_AIDED, _S_EPOCH_DT, _S_DV, _S_LAST_ACCEPT, _S_POS_REJECT, _S_MAG_REJECT, _S_LAST_MAG, _S_DECL,
@@ -57,7 +58,8 @@ _S_SCALE_T = 46  # the sample time of the last fix the process noise scales lear
 _S_LAG, _S_LAG_INFO = 47, 49  # per receiver (0, 1+): the learned lag correction (s), the information on it
 _S_MAG_LAG, _S_MAG_LAG_INFO = 51, 52  # the compass's learned lag (s), the information on it
 _S_IMU_DELAY = 53  # how late the IMU is against its stamps (s; aided.AidedFilter.set_imu_delay)
-_N_SCALARS = 54  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
+_S_MAG_HELD, _S_MAG_FRESH = 54, 57  # the field as last given (3), and since when (µs) (aided.AidedFilter._hold)
+_N_SCALARS = 58  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
 # the scalar updates' scratch (``acc``): the summed score (K), the summed information (K × K), M_j·h (N),
 # hᵀ·M_j·h (K), ∂ν_j (K)
 _A_SCORE, _A_INFO, _A_MH = 0, K, K + K * K
@@ -748,6 +750,16 @@ def _learn_scales(sc, prm, acc, alpha):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _hold(sc, m0, m1, m2):  # pragma: no cover - compiled
+    """Note when the field changes (aided.AidedFilter._hold); NaN held: none yet."""
+    if not (math.isfinite(m0) and math.isfinite(m1) and math.isfinite(m2)) or (m0 == 0.0 and m1 == 0.0 and m2 == 0.0):
+        return
+    if not (m0 == sc[_S_MAG_HELD] and m1 == sc[_S_MAG_HELD + 1] and m2 == sc[_S_MAG_HELD + 2]):
+        sc[_S_MAG_HELD], sc[_S_MAG_HELD + 1], sc[_S_MAG_HELD + 2] = m0, m1, m2
+        sc[_S_MAG_FRESH] = sc[_S_T]
+
+
+@numba.njit(cache=True, nogil=True)
 def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, w0, w1, w2, R, hist, hs, dx, h, ph, kk, acc, ep, up,
                   rn):  # pragma: no cover - compiled
     """A heading update from the field, the vehicle rotating at (w0, w1, w2) (NED) (aided.AidedFilter._magnetometer)."""
@@ -773,7 +785,8 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, w0, w1, w2, R, his
         return
     h2 = n0 * n0 + n1 * n1
     rate_h = w2 - n2 * (n0 * w0 + n1 * w1) / h2  # the field's heading rate (aided.heading_row)
-    y = sc[_S_DECL] - math.atan2(n1, n0) + rate_h * (sc[_S_MAG_LAG] - sc[_S_IMU_DELAY])  # the heading then
+    held = min((t - sc[_S_MAG_FRESH]) * 1e-6, MAG_HOLD_MAX_S)  # the field given this long ago, unchanged
+    y = sc[_S_DECL] - math.atan2(n1, n0) + rate_h * (sc[_S_MAG_LAG] + held - sc[_S_IMU_DELAY])  # the heading then
     y = math.atan2(math.sin(y), math.cos(y))
     if sc[_S_HEADING] == 0.0:
         _left_rotate(nom[0:4], 0.0, 0.0, y)
@@ -936,6 +949,8 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, M, xi, sc, counts, hi
                 _decouple(C, 6)
             for jj in range(xi.shape[0]):
                 xi[jj, 3] = xi[jj, 4] = xi[jj, 5] = 0.0
+        if use_mag:
+            _hold(sc, mag[k, 0], mag[k, 1], mag[k, 2])
         if sc[_S_EPOCH_DT] >= prm[P_EPOCH]:
             T = sc[_S_EPOCH_DT]
             f0, f1, f2 = sc[_S_DV] / T, sc[_S_DV + 1] / T, sc[_S_DV + 2] / T
@@ -1009,6 +1024,7 @@ class AidedState:
         sc[_S_MAG_LAG] = ref.compass_lag
         sc[_S_MAG_LAG_INFO] = ref.compass_lag_info
         sc[_S_IMU_DELAY] = ref.imu_delay_s
+        sc[_S_MAG_FRESH] = float(ref.mag_fresh_usec)
         self.sc = sc
         self.counts_array = np.zeros(len(_COUNTS), np.int64)
         self.hist = np.zeros((HISTORY, 7))

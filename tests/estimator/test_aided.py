@@ -980,6 +980,27 @@ def test_the_filter_learns_how_old_the_compass_is(engine: str, lag_ms: float) ->
         assert learned_deg < 0.5 * held_deg
 
 
+def held_field(f: Flight, n: int) -> Flight:
+    """The flight with each n-th field repeated over the n samples from it (a slower compass in a
+    faster stream, each field given when it is read)."""
+    mag = f.meas.mag_gauss
+    return dataclasses.replace(f, meas=dataclasses.replace(f.meas, mag_gauss=mag[(np.arange(len(mag)) // n) * n]))
+
+
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+def test_a_field_held_over_samples_is_as_old_as_its_hold(engine: str) -> None:
+    """A stream that carries a slower compass repeats its last field (a 10 Hz compass in a 100 Hz
+    stream: each field over 10 samples, 90 ms old by the last of them): the filter counts the
+    repetition into the field's age, and learns the compass's own 30 ms lag as from a field given
+    fresh at every sample (37 against 37 ms; taken as new at every sample, the held field would
+    read as half its hold, 45 ms, older)."""
+    f = delayed_field(flight(), 0.03)
+    delay_s = latency.butterworth_delay_s(f.meas.lowpass_hz)
+    fresh, _ = run(f, params(f), engine=engine, imu_delay_s=delay_s)
+    held, _ = run(held_field(f, 10), params(f), engine=engine, imu_delay_s=delay_s)
+    assert held.gnss_learned_noise.compass_lag_s == pytest.approx(fresh.gnss_learned_noise.compass_lag_s, abs=0.005)
+
+
 @settings(max_examples=200, deadline=None)
 @given(st.floats(-0.25, 0.25), st.floats(0.0, 1e9), st.one_of(st.floats(-10.0, 10.0), st.just(np.nan)),
        st.floats(1e-8, 10.0), st.one_of(st.floats(-10.0, 10.0), st.just(np.inf)), st.floats(0.0, 2.0))
