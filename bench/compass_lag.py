@@ -7,7 +7,8 @@ first compass's MAG message, the field the simulator's true attitude (SIM's quat
 τ before the stamp, interpolated) would give, m_b = R_bnᵀ·m_n + b, with the earth field m_n and a
 body offset b fitted by least squares for each τ of a grid; the RMS of what is left, and the τ
 where it is least (a parabola through the grid's three best). Beside it the simulator's own
-SIM_MAG_DELAY and the age the filter learned from the same log.
+SIM_MAG_DELAY and the age the filter learned from the same log (the filter's is against the first
+IMU sample that carries the field, up to one IMU interval after the MAG stamp: 2.5 ms at 400 Hz).
 
 Usage:  python bench/compass_lag.py [LOG.bin]   (default: ../shared/data/sitl/sitl_copter_flight.bin)
 """

@@ -43,8 +43,9 @@ Measurements, each as sequential scalar updates (diagonal R), Joseph form:
 * **Magnetometer heading**: the field, less the offset, rotated into NED with the current
   attitude should point at the declination: m_n = R_nb·(m_b − |m_ref|·b_m),
   z = wrap(declination − atan2(m_n,y, m_n,x) + ω_h·(τ_m + t_h − τ_imu)), the heading when the field
-  was measured (τ_m its age, learned; t_h how long it has been held unchanged; τ_imu the IMU's
-  delay; ω_h the field's heading rate, h_θ·ω_n: see ``AidedParams.mag_lag_s``). H on δθ
+  was measured (τ_m the compass's own lag, learned; t_h how long the field has been given
+  unchanged; τ_imu how late the state is; ω_h the field's heading rate, h_θ·ω_n: see
+  ``AidedParams.mag_lag_s``). H on δθ
   is e_z and the tilt's share, −m_n,z·(m_n,x, m_n,y)/(m_n,x² + m_n,y²) on δθ_x, δθ_y: the field
   dips (65° at mid latitudes), and a tilt about the horizontal turns its vertical part into the
   heading, tan(dip) ≈ 2 times the tilt; on δb_m, the heading's change with the offset:
@@ -149,8 +150,8 @@ class AidedParams:
         ω_h·(τ_m + t_h − delay). ω_h = h_θ·ω_n,
         the heading row's attitude part (below) times the vehicle's rate (NED): how fast the
         rotation moves the field's heading — the turn rate about the vertical, and, through the
-        tilt's share, a roll or pitch rate too (a vehicle rolling at 50 °/s behind a 9 ms low-pass
-        reads its dipping field 0.9° off in heading). τ_m is learned like a receiver's lag
+        tilt's share, a roll or pitch rate too (a vehicle rolling at 50 °/s, its state 9 ms late,
+        reads its field dipping at 65° about 1° off in heading). τ_m is learned like a receiver's lag
         (:func:`lag_step`): ∂ν/∂τ_m = ω_h − hᵀξ_τ, ξ_τ = ∂x̂/∂τ_m the estimate's sensitivity to it
         (ξ's row ``XI_COMPASS``, moved as the receivers' rows are: what the heading state has
         already taken of a lag error, in a sustained turn all of it, is no evidence of the lag),
@@ -608,8 +609,8 @@ class AidedFilter:
         self.compass_lag = p.mag_lag_s  # how much older the field is than its sample (s), and the information on it
         self.compass_lag_info = compass_lag_prior_info(p)
         self.last_mag_usec: int | None = None
-        self.mag_held: NDArray[np.float64] | None = None  # the field as last given, and since when (µs)
-        self.mag_fresh_usec = t_usec
+        self.mag_last: NDArray[np.float64] | None = None  # the field as last given, and since when (µs)
+        self.mag_changed_usec = t_usec
         self.last_heading_usec = t_usec if s.has_heading else None  # the last heading update (or the alignment's)
         self.horizontal_accel = 0.0  # the last epoch's mean specific force, horizontal part (m/s²)
         self.epoch_dt = 0.0
@@ -645,7 +646,7 @@ class AidedFilter:
         if self.aided and t_usec - self.last_accept_usec > p.gnss_timeout_s * 1e6:
             self._go_unaided()
         if self.use_mag and mag is not None:
-            self._hold(np.asarray(mag, dtype=float))
+            self._note_field(np.asarray(mag, dtype=float))
         if self.epoch_dt >= p.cov_epoch_s:
             self._end_epoch()
             if self.use_mag and mag is not None:
@@ -936,10 +937,10 @@ class AidedFilter:
         self.vel_residual[receiver] = np.nan  # until this fix's update sets it
 
     def set_imu_delay(self, delay_s: float) -> None:
-        """The IMU's gyro and accelerometer are ``delay_s`` late against their stamps (an
-        autopilot's low-pass, :mod:`estimator.latency`) and the field is not: the state at a stamp
-        is the vehicle's that much earlier, so the field is compared with the heading it had then
-        (as a compass lag of −``delay_s`` beside the learned τ_m)."""
+        """The state at a stamp is the vehicle's ``delay_s`` earlier (``SensorDelays.gyro_s`` of
+        :mod:`bridge.logs.delays`: an autopilot's low-pass less half the interval of its point
+        samples; below zero, ahead) and the field is not: the field is compared with the heading
+        the vehicle had then (a compass lag of −``delay_s`` beside the learned τ_m)."""
         self.imu_delay_s = float(delay_s)
 
     def datable(self, utc_usec: int) -> bool:
@@ -1002,15 +1003,15 @@ class AidedFilter:
         self.xi[N_SCALES + receiver, POS] = vel_then  # the fix's p − p̂(t − δ) moves with δ by v(t − δ)
         self.P[POS, POS] = np.diag(np.square(sig_pos))
 
-    def _hold(self, m_b: NDArray[np.float64]) -> None:
+    def _note_field(self, m_b: NDArray[np.float64]) -> None:
         """Note when the field changes: a stream that carries a slower compass repeats its last
         field over several IMU samples (a DataFlash MAG at 10 Hz held for 40 samples, HIGHRES_IMU
         for 20), and that field is as old as the repetition, besides the compass's own lag."""
         if not (np.all(np.isfinite(m_b)) and np.any(m_b)):
             return
-        if self.mag_held is None or np.any(m_b != self.mag_held):
-            self.mag_held = m_b.copy()
-            self.mag_fresh_usec = self.t_usec
+        if self.mag_last is None or np.any(m_b != self.mag_last):
+            self.mag_last = m_b.copy()
+            self.mag_changed_usec = self.t_usec
 
     def _magnetometer(self, m_b: NDArray[np.float64], rate_n: NDArray[np.float64]) -> None:
         """A heading update from the field ``m_b``, the vehicle rotating at ``rate_n`` (rad/s, NED)."""
@@ -1036,9 +1037,9 @@ class AidedFilter:
         h_theta = heading_row(m_n)
         rate_h = float(h_theta @ rate_n)  # the field's heading rate ω_h
         # the field is compass_lag older than when it was first given, and held since; the state imu_delay
-        held_s = min((self.t_usec - self.mag_fresh_usec) * 1e-6, MAG_HOLD_MAX_S)
+        hold_s = min((self.t_usec - self.mag_changed_usec) * 1e-6, MAG_HOLD_MAX_S)
         y = wrap(self.declination - math.atan2(m_n[1], m_n[0])
-                 + rate_h * (self.compass_lag + held_s - self.imu_delay_s))
+                 + rate_h * (self.compass_lag + hold_s - self.imu_delay_s))
         if not self.heading_known:
             self.q = quat.normalize(quat.multiply(quat.exp(np.array([0.0, 0.0, y])), self.q))
             self.heading_known = True
@@ -1049,10 +1050,9 @@ class AidedFilter:
         age_var = rate_h**2 * (p.mag_age_s**2 + compass_lag_var(self.compass_lag_info))
         r = self.mag_noise_var + age_var
         R = quat.to_dcm(self.q)
-        h2 = m_n[0] ** 2 + m_n[1] ** 2
         h = np.zeros(N_STATES)
         h[TH] = h_theta
-        h[BM] = -self.mag_norm_ref * (m_n[0] * R[1] - m_n[1] * R[0]) / h2
+        h[BM] = -self.mag_norm_ref * (m_n[0] * R[1] - m_n[1] * R[0]) / (m_n[0] ** 2 + m_n[1] ** 2)
         hph = float(h @ self.P @ h)
         s = hph + r
         self.mag_noise_var = learned_heading_noise(self.mag_noise_var, y, hph + age_var, p)

@@ -58,8 +58,8 @@ _S_SCALE_T = 46  # the sample time of the last fix the process noise scales lear
 _S_LAG, _S_LAG_INFO = 47, 49  # per receiver (0, 1+): the learned lag correction (s), the information on it
 _S_MAG_LAG, _S_MAG_LAG_INFO = 51, 52  # the compass's learned lag (s), the information on it
 _S_IMU_DELAY = 53  # how late the IMU is against its stamps (s; aided.AidedFilter.set_imu_delay)
-_S_MAG_HELD, _S_MAG_FRESH = 54, 57  # the field as last given (3), and since when (µs) (aided.AidedFilter._hold)
-_N_SCALARS = 58  # _S_LAST_FIX: the sample time of receiver 0's and receiver 1+'s last fix
+_S_MAG_LAST, _S_MAG_CHANGED = 54, 57  # the field as last given (3), and since when (µs): AidedFilter._note_field
+_N_SCALARS = 58
 # the scalar updates' scratch (``acc``): the summed score (K), the summed information (K × K), M_j·h (N),
 # hᵀ·M_j·h (K), ∂ν_j (K)
 _A_SCORE, _A_INFO, _A_MH = 0, K, K + K * K
@@ -750,13 +750,13 @@ def _learn_scales(sc, prm, acc, alpha):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _hold(sc, m0, m1, m2):  # pragma: no cover - compiled
-    """Note when the field changes (aided.AidedFilter._hold); NaN held: none yet."""
+def _note_field(sc, m0, m1, m2):  # pragma: no cover - compiled
+    """Note when the field changes (aided.AidedFilter._note_field); NaN held: none yet."""
     if not (math.isfinite(m0) and math.isfinite(m1) and math.isfinite(m2)) or (m0 == 0.0 and m1 == 0.0 and m2 == 0.0):
         return
-    if not (m0 == sc[_S_MAG_HELD] and m1 == sc[_S_MAG_HELD + 1] and m2 == sc[_S_MAG_HELD + 2]):
-        sc[_S_MAG_HELD], sc[_S_MAG_HELD + 1], sc[_S_MAG_HELD + 2] = m0, m1, m2
-        sc[_S_MAG_FRESH] = sc[_S_T]
+    if not (m0 == sc[_S_MAG_LAST] and m1 == sc[_S_MAG_LAST + 1] and m2 == sc[_S_MAG_LAST + 2]):
+        sc[_S_MAG_LAST], sc[_S_MAG_LAST + 1], sc[_S_MAG_LAST + 2] = m0, m1, m2
+        sc[_S_MAG_CHANGED] = sc[_S_T]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -784,9 +784,10 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, w0, w1, w2, R, his
         sc[_S_MAG_VERDICT] = MAG_DISTURBED
         return
     h2 = n0 * n0 + n1 * n1
-    rate_h = w2 - n2 * (n0 * w0 + n1 * w1) / h2  # the field's heading rate (aided.heading_row)
-    held = min((t - sc[_S_MAG_FRESH]) * 1e-6, MAG_HOLD_MAX_S)  # the field given this long ago, unchanged
-    y = sc[_S_DECL] - math.atan2(n1, n0) + rate_h * (sc[_S_MAG_LAG] + held - sc[_S_IMU_DELAY])  # the heading then
+    tilt0, tilt1 = -n2 * n0 / h2, -n2 * n1 / h2  # H's tilt share (aided.heading_row)
+    rate_h = tilt0 * w0 + tilt1 * w1 + w2  # the field's heading rate
+    hold_s = min((t - sc[_S_MAG_CHANGED]) * 1e-6, MAG_HOLD_MAX_S)  # the field given this long ago, unchanged
+    y = sc[_S_DECL] - math.atan2(n1, n0) + rate_h * (sc[_S_MAG_LAG] + hold_s - sc[_S_IMU_DELAY])  # the heading then
     y = math.atan2(math.sin(y), math.cos(y))
     if sc[_S_HEADING] == 0.0:
         _left_rotate(nom[0:4], 0.0, 0.0, y)
@@ -803,8 +804,8 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, w0, w1, w2, R, his
     # H: on δθ the tilt's share through the field's dip, and e_z; on δb_m the heading's change with the offset
     _dcm(nom[0:4], R)
     h[:] = 0.0
-    h[0] = -n2 * n0 / h2
-    h[1] = -n2 * n1 / h2
+    h[0] = tilt0
+    h[1] = tilt1
     h[2] = 1.0
     for j in range(3):
         h[15 + j] = -ref * (n0 * R[1, j] - n1 * R[0, j]) / h2
@@ -950,7 +951,7 @@ def _kernel(t, gyro, accel, mag, use_mag, dt, prm, nom, P, M, xi, sc, counts, hi
             for jj in range(xi.shape[0]):
                 xi[jj, 3] = xi[jj, 4] = xi[jj, 5] = 0.0
         if use_mag:
-            _hold(sc, mag[k, 0], mag[k, 1], mag[k, 2])
+            _note_field(sc, mag[k, 0], mag[k, 1], mag[k, 2])
         if sc[_S_EPOCH_DT] >= prm[P_EPOCH]:
             T = sc[_S_EPOCH_DT]
             f0, f1, f2 = sc[_S_DV] / T, sc[_S_DV + 1] / T, sc[_S_DV + 2] / T
@@ -1024,7 +1025,7 @@ class AidedState:
         sc[_S_MAG_LAG] = ref.compass_lag
         sc[_S_MAG_LAG_INFO] = ref.compass_lag_info
         sc[_S_IMU_DELAY] = ref.imu_delay_s
-        sc[_S_MAG_FRESH] = float(ref.mag_fresh_usec)
+        sc[_S_MAG_CHANGED] = float(ref.mag_changed_usec)
         self.sc = sc
         self.counts_array = np.zeros(len(_COUNTS), np.int64)
         self.hist = np.zeros((HISTORY, 7))

@@ -276,10 +276,11 @@ class AttitudeEstimator:
         return self.summary is not None
 
     def set_imu_delay(self, delay_s: float) -> None:
-        """How late the gyro and accelerometer are against their stamps (an autopilot's low-pass,
-        :mod:`estimator.latency`; 0 by default), which the magnetometer is not: aided mode compares
-        the field with the heading the vehicle had at the state's instant
-        (:meth:`aided.AidedFilter.set_imu_delay`). The other modes take no note of it."""
+        """How late the state from the gyro and accelerometer is against their stamps
+        (``SensorDelays.gyro_s``: an autopilot's low-pass less half the interval of its point
+        samples; 0 by default), which the magnetometer is not: aided mode compares the field with
+        the heading the vehicle had at the state's instant (:meth:`aided.AidedFilter.set_imu_delay`).
+        The other modes take no note of it."""
         self._imu_delay_s = float(delay_s)
         if isinstance(self._phase2, _AidedPhase2):
             self._phase2.set_imu_delay(self._imu_delay_s)
@@ -685,7 +686,8 @@ class _AidedPhase2:
         return self._aided.declination_rad if self._compiled else self._aided.declination
 
     def set_imu_delay(self, delay_s: float) -> None:
-        self._imu_delay_s = delay_s
+        """As :meth:`AttitudeEstimator.set_imu_delay`: now, or when the aided filter starts."""
+        self._imu_delay_s = float(delay_s)
         if self._aided is not None:
             self._aided.set_imu_delay(delay_s)
 

@@ -13,10 +13,12 @@ sensor's 1–8 kHz) has the same τ. Every estimate built on such samples descri
 earlier than the samples' stamps: a 30 °/s turn puts it 0.34° behind the truth, more than the
 rest of an aided filter's error.
 
-The two corrections (:mod:`bridge.logs.delays` decides τ from the log): a receiver's fix, whose
+The corrections (:mod:`bridge.logs.delays` decides τ from the log): a receiver's fix, whose
 sample time is the true one, is compared with the filter's state τ_accel later (the state that
-saw the motion of the fix's instant); and the attitude of the sample stamped t is carried
-forward to t with the body rate, q(t) = q(t − τ) ⊗ exp(ω·τ). τ there is the filter's delay less
+saw the motion of the fix's instant); the compass's field, which the low-pass does not delay,
+with the heading the vehicle had τ_gyro before the state's stamp
+(:meth:`estimator.aided.AidedFilter.set_imu_delay`); and the attitude of the sample stamped t is
+carried forward to t with the body rate, q(t) = q(t − τ) ⊗ exp(ω·τ). τ there is the filter's delay less
 half the sample interval for an ArduPilot's samples, which are points (the filtered value at the
 stamp) while the integration takes each for the mean over the interval before it: taken so, a
 point sample runs half an interval ahead (:mod:`bridge.logs.delays`).

@@ -16,15 +16,19 @@ import compass_lag  # noqa: E402
 
 def test_the_age_that_fits_best_is_the_age_the_fields_were_given() -> None:
     """Fields read 60 ms before their stamps from a vehicle turning and rocking (truth at 10 Hz,
-    as SITL's SIM), with an offset and a little noise: the misfit is least at 60 ms (within 3),
-    the interpolated truth between the samples being a constant rate's."""
+    as SITL's SIM), with an offset and a little noise: the misfit is least at 60 ms (within 3), the
+    truth between its samples interpolated at a constant rate."""
     rng = np.random.default_rng(4)
+
+    def attitude(t_usec):  # the truth, in closed form
+        s = np.asarray(t_usec) * 1e-6
+        return quat.from_euler(0.3 * np.sin(0.7 * s), 0.2 * np.sin(0.5 * s + 1.0), 0.9 * s)
+
     t_truth = np.arange(0.0, 60e6, 1e5)
-    s = t_truth * 1e-6
-    q = quat.from_euler(0.3 * np.sin(0.7 * s), 0.2 * np.sin(0.5 * s + 1.0), 0.9 * s)
+    q = attitude(t_truth)
     t_mag = t_truth[5:-5]
     field_n = np.array([230.0, 50.0, -520.0])  # mG, a southern field's dip
-    q_then = compass_lag.attitude_at(t_truth, q, t_mag - 60e3)
+    q_then = attitude(t_mag - 60e3)
     offset = np.array([5.0, 13.0, -18.0])
     mag = quat.rotate(quat.conjugate(q_then), field_n) + offset + rng.normal(0.0, 0.3, (len(t_mag), 3))
     rms, best = compass_lag.best_age_ms(t_truth, q, t_mag, mag)

@@ -45,6 +45,12 @@ def flight(duration_s: float = 90.0, seed: int = 3, circle_s: float = 25.0,
     return Flight(motion, meas, fixes, math.radians(field.declination_deg))
 
 
+def imu_delay_s(f: Flight) -> float:
+    """How late the flight's state is against its stamps, as a replay would tell the estimator: the
+    simulated autopilot's low-pass less half the interval of its point samples."""
+    return latency.butterworth_delay_s(f.meas.lowpass_hz) - 0.5 / RATE_HZ
+
+
 def params(f: Flight, **kw) -> EstimatorParams:
     return EstimatorParams(mode=kw.pop("mode", "aided"), declination_rad=kw.pop("declination_rad", f.declination_rad),
                            **kw)
@@ -91,18 +97,35 @@ CLIPPED = {"accel_bias_clip_m_s2": 0.02, "gyro_bias_clip_deg_s": 0.02,  # below 
 STARTED = {"imu_noise_scale_start": 0.05, "gyro_bias_walk_scale_start": 0.1}  # an earlier flight's learned noise
 
 
-@pytest.mark.parametrize("tuning", [{}, {"gnss_lag_sigma_s": 0.0}, CLIPPED, STARTED, {"mag_lag_sigma_s": 0.0}],
+def stale_compass(f: Flight) -> Flight:
+    """The flight's field held over 10 samples (a 10 Hz compass in its 100 Hz stream), frozen for
+    0.6 s (longer than ``MAG_HOLD_MAX_S``) and missing (zeros) for 0.3 s after that."""
+    f = held_field(f, 10)
+    mag = f.meas.mag_gauss.copy()
+    t = (f.meas.t_usec - f.meas.t_usec[0]) * 1e-6
+    mag[(t >= 20.0) & (t < 20.6)] = mag[np.searchsorted(t, 20.0)]
+    mag[(t >= 20.6) & (t < 20.9)] = 0.0
+    return dataclasses.replace(f, meas=dataclasses.replace(f.meas, mag_gauss=mag))
+
+
+@pytest.mark.parametrize(("tuning", "compass"), [({}, None), ({"gnss_lag_sigma_s": 0.0}, None), (CLIPPED, None),
+                                                 (STARTED, None), ({"mag_lag_sigma_s": 0.0}, None),
+                                                 ({}, stale_compass)],
                          ids=["lags learned", "receiver lag held", "clipped", "noise started lower",
-                              "compass lag held"])
-def test_compiled_engine_matches_the_reference(tuning: dict) -> None:
+                              "compass lag held", "compass held, frozen, missing"])
+def test_compiled_engine_matches_the_reference(tuning: dict, compass) -> None:
     """The compiled engine against the numpy reference, through every branch a receiver can take
     them down: aided, gated, repeated, no fix, the outage (unaided) and the restart; with the
-    receiver's lag learned (and the estimate's sensitivity to it carried), held, and learned
-    with the biases held at bounds they reach (which the sensitivities no longer move)."""
+    receiver's lag and the compass's learned (and the estimate's sensitivities to them carried),
+    each held, and learned with the biases held at bounds they reach (which the sensitivities no
+    longer move); the state told its IMU delay; and a compass whose field the stream holds over
+    samples, freezes past the longest hold counted and drops."""
     f = flight(40.0, seed=1, circle_s=10.0)
+    if compass is not None:
+        f = compass(f)
     p = params(f, aided=aided.AidedParams(**tuning))
     fixes = messy_receiver(f)
-    delay_s = latency.butterworth_delay_s(f.meas.lowpass_hz)
+    delay_s = imu_delay_s(f)
     est_c, res_c = run(f, p, fixes, imu_delay_s=delay_s)
     est_r, res_r = run(f, p, fixes, engine="reference", imu_delay_s=delay_s)
     c = est_c.gnss_counts
@@ -124,6 +147,8 @@ def test_compiled_engine_matches_the_reference(tuning: dict) -> None:
     np.testing.assert_allclose(ev_c.vel_innovation_var, ev_r.vel_innovation_var, rtol=1e-9, atol=0)
     assert est_c.gnss_counts == est_r.gnss_counts
     assert est_c.gnss_counts.fixes_used > 100
+    learned_c, learned_r = (dataclasses.astuple(e.gnss_learned_noise) for e in (est_c, est_r))
+    assert learned_c == pytest.approx(learned_r, rel=1e-9, nan_ok=True)
 
 
 def test_the_noise_learning_starts_where_it_is_told_within_its_bounds() -> None:
@@ -862,7 +887,7 @@ def test_the_heading_measurement_is_noisier_while_the_vehicle_turns(roll_deg, gy
         f.start(aided.Start(q0, np.zeros(3), True, True, None, 0.0, True), 0)
         out = []
         update = f._update
-        f._update = lambda rows, **kw: (out.extend(r for h, _, r in rows if heading_row(h)), update(rows, **kw))
+        f._update = lambda rows, **kw: (out.extend(r for h, _, r in rows if is_heading_row(h)), update(rows, **kw))
         field_n = np.array([0.2, 0.0, 0.4])
         gyro = np.radians(gyro_body)
         g_b = quat.rotate(quat.conjugate(q0), [0.0, 0.0, -9.80665])
@@ -873,14 +898,15 @@ def test_the_heading_measurement_is_noisier_while_the_vehicle_turns(roll_deg, gy
 
     held = aided.AidedParams(mag_heading_sigma_min_deg=aided.AidedParams().mag_heading_sigma_deg, mag_lag_sigma_s=0.0)
     sigma2, turn2 = math.radians(held.mag_heading_sigma_deg) ** 2, math.radians(turn_deg_s) ** 2
-    # (to 10⁻³: the field is fed for the attitude before each sample, one step's roll from the filter's after it)
-    np.testing.assert_allclose(variances(held), sigma2 + turn2 * held.mag_age_s**2, rtol=1e-3, atol=1e-12)
+    # rolling, to 10⁻³: the field is fed for the attitude before each sample, a step's roll from the filter's after it
+    tol = 1e-3 if gyro_body[0] else 1e-6
+    np.testing.assert_allclose(variances(held), sigma2 + turn2 * held.mag_age_s**2, rtol=tol, atol=1e-12)
     learning = dataclasses.replace(held, mag_lag_sigma_s=0.1)  # the first update: the lag known to its prior's σ
     first = variances(learning)[0]
-    assert first == pytest.approx(sigma2 + turn2 * (learning.mag_age_s**2 + learning.mag_lag_sigma_s**2), rel=1e-3)
+    assert first == pytest.approx(sigma2 + turn2 * (learning.mag_age_s**2 + learning.mag_lag_sigma_s**2), rel=tol)
 
 
-def heading_row(h) -> bool:
+def is_heading_row(h) -> bool:
     """Whether an update's row is a heading's (1 on δθ_z, the offset's columns set)."""
     return not isinstance(h, int) and h[2] == 1.0 and bool(h[aided.BM].any())
 
@@ -965,15 +991,16 @@ def delayed_field(f: Flight, lag_s: float) -> Flight:
 @pytest.mark.parametrize(("engine", "lag_ms"), [("compiled", 0.0), ("compiled", 80.0), ("reference", 80.0)])
 def test_the_filter_learns_how_old_the_compass_is(engine: str, lag_ms: float) -> None:
     """A compass whose field is 80 ms older than its stamp (a slow sensor, a telemetry stream that
-    holds it), or on time, beside an IMU 11 ms late behind its 20 Hz low-pass (the filter told so):
-    the filter learns the compass's lag to within 20 ms (80 ms: 87, 0 ms: 6; the
-    information on the lag over this flight's one sustained turn makes its 1σ about 12 ms, and the
-    correction, the rate now × lag, errs for a lag's length where a turn starts or stops), and its
-    heading is better for it than with the lag held at 0 (0.16° against 0.94° RMS)."""
+    holds it), or on time, beside a state 6.25 ms late (the 20 Hz low-pass's 11.25 ms less half
+    the interval of these 100 Hz point samples; the filter told so, as a replay tells it): the
+    filter learns the compass's lag to within 10 ms (80 ms: 81.5, 0 ms: 0.4; the information on
+    the lag over this flight's one sustained turn makes its 1σ about 12 ms, and the correction,
+    the rate now × lag, errs for a lag's length where a turn starts or stops), and its heading is
+    better for it than with the lag held at 0 (0.16° against 0.90° RMS)."""
     f = delayed_field(flight(), lag_ms * 1e-3)
-    delay_s = latency.butterworth_delay_s(f.meas.lowpass_hz)
+    delay_s = imu_delay_s(f)
     est, learning = run(f, params(f), engine=engine, imu_delay_s=delay_s)
-    assert est.gnss_learned_noise.compass_lag_s * 1e3 == pytest.approx(lag_ms, abs=20.0)
+    assert est.gnss_learned_noise.compass_lag_s * 1e3 == pytest.approx(lag_ms, abs=10.0)
     if engine == "compiled" and lag_ms > 0.0:
         _, held = run(f, params(f, aided=aided.AidedParams(mag_lag_sigma_s=0.0)), imu_delay_s=delay_s)
         learned_deg, held_deg = (inclination_heading_rms_deg(f, r.q_nb)[1] for r in (learning, held))
@@ -990,15 +1017,16 @@ def held_field(f: Flight, n: int) -> Flight:
 @pytest.mark.parametrize("engine", ["compiled", "reference"])
 def test_a_field_held_over_samples_is_as_old_as_its_hold(engine: str) -> None:
     """A stream that carries a slower compass repeats its last field (a 10 Hz compass in a 100 Hz
-    stream: each field over 10 samples, 90 ms old by the last of them): the filter counts the
-    repetition into the field's age, and learns the compass's own 30 ms lag as from a field given
-    fresh at every sample (37 against 37 ms; taken as new at every sample, the held field would
-    read as half its hold, 45 ms, older)."""
+    stream: each field over 10 samples, its last 90 ms after the first, 120 ms after the compass
+    read it): the filter counts the repetition into the field's age, and learns the compass's own
+    30 ms lag as from a field given fresh at every sample (32.2 against 31.7 ms, within 2 ms;
+    taken as new at every sample, the held field would read as half its hold, 45 ms, older)."""
     f = delayed_field(flight(), 0.03)
-    delay_s = latency.butterworth_delay_s(f.meas.lowpass_hz)
+    delay_s = imu_delay_s(f)
     fresh, _ = run(f, params(f), engine=engine, imu_delay_s=delay_s)
     held, _ = run(held_field(f, 10), params(f), engine=engine, imu_delay_s=delay_s)
-    assert held.gnss_learned_noise.compass_lag_s == pytest.approx(fresh.gnss_learned_noise.compass_lag_s, abs=0.005)
+    assert held.gnss_learned_noise.compass_lag_s == pytest.approx(fresh.gnss_learned_noise.compass_lag_s, abs=0.002)
+    assert fresh.gnss_learned_noise.compass_lag_s == pytest.approx(0.03, abs=0.005)
 
 
 @settings(max_examples=200, deadline=None)
