@@ -1007,7 +1007,7 @@ class AidedFilter:
         """Note when the field changes: a stream that carries a slower compass repeats its last
         field over several IMU samples (a DataFlash MAG at 10 Hz held for 40 samples, HIGHRES_IMU
         for 20), and that field is as old as the repetition, besides the compass's own lag."""
-        if not (np.all(np.isfinite(m_b)) and np.any(m_b)):
+        if not usable_field(m_b):
             return
         if self.mag_last is None or np.any(m_b != self.mag_last):
             self.mag_last = m_b.copy()
@@ -1016,7 +1016,7 @@ class AidedFilter:
     def _magnetometer(self, m_b: NDArray[np.float64], rate_n: NDArray[np.float64]) -> None:
         """A heading update from the field ``m_b``, the vehicle rotating at ``rate_n`` (rad/s, NED)."""
         p = self.params
-        if not (np.all(np.isfinite(m_b)) and np.any(m_b)):
+        if not usable_field(m_b):
             return
         if self.last_mag_usec is not None and self.t_usec - self.last_mag_usec < 1e6 / p.mag_rate_hz - 1.0:
             return
@@ -1079,6 +1079,11 @@ class AidedFilter:
         self.last_heading_usec = self.t_usec
         self.counts.mag_used += 1
         self.diag.mag_verdict = MagVerdict.USED
+
+
+def usable_field(m_b: NDArray[np.float64]) -> bool:
+    """Whether a magnetometer sample is a field: finite, and not the zeros of a vehicle without one."""
+    return bool(np.all(np.isfinite(m_b)) and np.any(m_b))
 
 
 def heading_row(m_n: NDArray[np.float64]) -> NDArray[np.float64]:

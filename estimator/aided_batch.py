@@ -750,9 +750,15 @@ def _learn_scales(sc, prm, acc, alpha):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _usable_field(m0, m1, m2):  # pragma: no cover - compiled
+    """Whether a magnetometer sample is a field (aided.usable_field)."""
+    return math.isfinite(m0) and math.isfinite(m1) and math.isfinite(m2) and not (m0 == 0.0 and m1 == 0.0 and m2 == 0.0)
+
+
+@numba.njit(cache=True, nogil=True)
 def _note_field(sc, m0, m1, m2):  # pragma: no cover - compiled
     """Note when the field changes (aided.AidedFilter._note_field); NaN held: none yet."""
-    if not (math.isfinite(m0) and math.isfinite(m1) and math.isfinite(m2)) or (m0 == 0.0 and m1 == 0.0 and m2 == 0.0):
+    if not _usable_field(m0, m1, m2):
         return
     if not (m0 == sc[_S_MAG_LAST] and m1 == sc[_S_MAG_LAST + 1] and m2 == sc[_S_MAG_LAST + 2]):
         sc[_S_MAG_LAST], sc[_S_MAG_LAST + 1], sc[_S_MAG_LAST + 2] = m0, m1, m2
@@ -763,7 +769,7 @@ def _note_field(sc, m0, m1, m2):  # pragma: no cover - compiled
 def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, w0, w1, w2, R, hist, hs, dx, h, ph, kk, acc, ep, up,
                   rn):  # pragma: no cover - compiled
     """A heading update from the field, the vehicle rotating at (w0, w1, w2) (NED) (aided.AidedFilter._magnetometer)."""
-    if not (math.isfinite(m0) and math.isfinite(m1) and math.isfinite(m2)) or (m0 == 0.0 and m1 == 0.0 and m2 == 0.0):
+    if not _usable_field(m0, m1, m2):
         return
     t = sc[_S_T]
     if sc[_S_LAST_MAG] == sc[_S_LAST_MAG] and t - sc[_S_LAST_MAG] < 1e6 / prm[P_MAG_RATE] - 1.0:
