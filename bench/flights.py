@@ -180,13 +180,17 @@ def score_log(path: Path, modes: list[str], everything_airborne: bool = False) -
 def sim_flight_log(tmp: Path, seed: int, bias_deg_s: float, walk_rad_s_sqrt_s: float = 0.0,
                    accel_bias_m_s2: tuple[float, float, float] | None = None, duration_s: float = 120.0,
                    gyro_warmup: tuple[tuple[float, float, float], float] | None = None,
-                   mag_offset_gauss: tuple[float, float, float] | None = None) -> Path:
+                   mag_offset_gauss: tuple[float, float, float] | None = None,
+                   declination_error_deg: float = 0.0) -> Path:
     """A simulated flight of ``duration_s`` with a receiver: turn-on gyro bias ±``bias_deg_s`` per
     axis, the bias wandering at ``walk_rad_s_sqrt_s`` (0: not at all) and warming by
     ``gyro_warmup`` (its total drift, rad/s per axis, and time constant, s: ``mavatt sim
     --gyro-warmup``; None: not at all); the accelerometer's bias ``accel_bias_m_s2`` (None: the
     simulated MPU-9250's, the same for every seed); the compass's residual offset ``mag_offset_gauss``
-    (None: the simulated AK8963's, the same for every seed)."""
+    (None: the simulated AK8963's, the same for every seed); ``declination_error_deg``: how far east
+    of the World Magnetic Model's the simulated field's declination is (the crustal field the model
+    leaves out), which the filter, taking the model's, cannot know; the log then carries no
+    declination (COMPASS_AUTODEC 1, as ArduPilot's default)."""
     model = simu.ImuErrorModel.mpu9250()
     b = np.deg2rad(bias_deg_s)
     accel = model.accel if accel_bias_m_s2 is None else dataclasses.replace(model.accel, bias_m_s2=accel_bias_m_s2)
@@ -196,12 +200,17 @@ def sim_flight_log(tmp: Path, seed: int, bias_deg_s: float, walk_rad_s_sqrt_s: f
     model = dataclasses.replace(model, accel=accel, gyro=dataclasses.replace(
         model.gyro, bias_rad_s=(b, -b, b), bias_walk_rad_s_sqrt_s=walk_rad_s_sqrt_s, **warmup))
     field = simu.earth_field_at()
-    motion = simu.flight(duration_s=duration_s, rate_hz=200.0, seed=seed, field_ned_gauss=field.ned_gauss)
+    field_ned = quat.rotate(quat.exp(np.array([0.0, 0.0, np.radians(declination_error_deg)])), field.ned_gauss)
+    motion = simu.flight(duration_s=duration_s, rate_hz=200.0, seed=seed, field_ned_gauss=field_ned)
     gnss = simu.measure_gnss(motion, simu.GnssReceiverParams(), seed=seed)
     tags = ((f"_{duration_s:g}s" if duration_s != 120.0 else "") + ("_walk" if walk_rad_s_sqrt_s else "")
-            + ("_warm" if gyro_warmup is not None else "") + ("_mag" if mag_offset_gauss is not None else ""))
+            + ("_warm" if gyro_warmup is not None else "") + ("_mag" if mag_offset_gauss is not None else "")
+            + ("_decl" if declination_error_deg else ""))
     path = tmp / f"flight_{seed}{tags}{'_accel' if accel_bias_m_s2 is not None else ''}.tlog"
-    sim.write_tlog(path, motion, simu.measure(motion, model, seed=seed), imu="raw_imu", gnss=gnss)
+    # an autopilot that takes its declination from its own tables of the model, as ArduPilot does by
+    # default (COMPASS_AUTODEC 1), logs none: the reader takes the model's, off by the error
+    sim.write_tlog(path, motion, simu.measure(motion, model, seed=seed), imu="raw_imu", gnss=gnss,
+                   compass_autodec=bool(declination_error_deg))
     return path
 
 

@@ -14,7 +14,8 @@ percentile of |error|/σ, halved), 1 for an honest σ, 0.25 for one four times t
 The simulated flights are a Monte Carlo ensemble, pooled per kind and length: each seed draws
 its own accelerometer bias, gyro warm-up and compass offset from the filter's prior
 (:func:`drawn_accel_bias`, which says what that tests and what it does not;
-:func:`drawn_gyro_warmup`, :func:`drawn_mag_offset`), and its own flight and noise. Every share
+:func:`drawn_gyro_warmup`, :func:`drawn_mag_offset`), its field's declination from the World
+Magnetic Model's own error (:func:`drawn_declination_error`), and its own flight and noise. Every share
 comes with its 95 % interval from the number of independent values the errors hold (a flight's
 errors wander: a few dozen values, not thousands of samples), so a 100 % of 30 values can be told
 from a 100 % of 300.
@@ -178,7 +179,8 @@ def drawn_accel_bias(seed: int) -> tuple[float, float, float]:
     2001, §5.4). One bias for every seed would test the σ on one draw of it: in a hover the tilt
     and that bias are one unknown, so a bias a third of the prior's σ (the simulated MPU-9250's)
     keeps every error well inside 2σ. This state, the gyro bias's rate (:func:`drawn_gyro_warmup`)
-    and the compass offset (:func:`drawn_mag_offset`) are drawn; the gyro's turn-on bias is fixed
+    the compass offset (:func:`drawn_mag_offset`) and the declination's error
+    (:func:`drawn_declination_error`) are drawn; the gyro's turn-on bias is fixed
     (the alignment measures it at rest), and the filter's process noise is its own cautious model,
     not the simulator's — so the rows test that the σ is not too small, and by how much it is too
     large, more than they test an exact match. Seed s draws the same bias in every kind and length:
@@ -194,6 +196,15 @@ def drawn_mag_offset(seed: int) -> tuple[float, float, float]:
     is a fixed 0.5–1σ draw."""
     sigma = aided.AidedParams().mag_offset_sigma * float(np.linalg.norm(simu.earth_field_at().ned_gauss))
     return tuple(float(v) for v in np.random.default_rng([seed, 0x3A6]).normal(0.0, sigma, 3))
+
+
+def drawn_declination_error(seed: int) -> float:
+    """How far (degrees, east) a simulated flight's field's declination is from the World Magnetic
+    Model's, drawn from the model's own error at the simulated home (``declination_sigma_deg``,
+    0.35° there), as :func:`drawn_accel_bias` draws that bias: a real field differs from the model
+    by its crustal part, which the filter cannot tell from the heading (its σ carries it)."""
+    sigma = simu.earth_field_at().declination_sigma_deg
+    return float(np.random.default_rng([seed, 0xDEC1]).normal(0.0, sigma))
 
 
 WARMUP_TIME_S = 300.0  # a board's thermal time constant: its warm-up slows over minutes
@@ -241,7 +252,8 @@ def main() -> int:
             for walk in (0.0, args.walk):
                 kind = f"gyro bias walk {walk:g} rad/s/√s" if walk else "gyro bias still"
                 paths = [flights.sim_flight_log(Path(tmp), seed, args.bias_deg_s, walk, drawn_accel_bias(seed),
-                                                duration, drawn_gyro_warmup(seed), drawn_mag_offset(seed))
+                                                duration, drawn_gyro_warmup(seed), drawn_mag_offset(seed),
+                                                drawn_declination_error(seed))
                          for seed in range(args.seeds)]
                 group = [coverage(path, everything_airborne=True) for path in paths]
                 detail += [(f"sim {duration:g} s, {kind}, seed {seed}", c) for seed, c in enumerate(group)]

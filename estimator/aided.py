@@ -589,6 +589,7 @@ class AidedFilter:
         self.field_known = False
         self.declination = s.declination_rad
         self.declination_known = s.declination_known
+        self.declination_sigma = 0.0  # the model's error (rad, 1σ) in the declination it gave; 0: given
         self.expected_dip: float | None = None
         self.mag_norm_ref: float | None = None
         if s.mag_norm_dip is not None:
@@ -958,6 +959,7 @@ class AidedFilter:
         self.expected_dip = math.radians(ef.inclination_deg)
         if not self.declination_known:
             self.set_declination(math.radians(ef.declination_deg))
+            self.declination_sigma = math.radians(ef.declination_sigma_deg)
 
     def set_declination(self, declination_rad: float) -> None:
         """A new declination: the heading (magnetic + declination) turns by the change."""

@@ -1005,6 +1005,7 @@ class AidedState:
         self.M = ref.M.copy()
         self.xi = ref.xi.copy()
         self.params = params
+        self.declination_sigma = ref.declination_sigma
         nan = math.nan
         sc = np.full(_N_SCALARS, nan)
         sc[_S_T] = float(t_usec)
@@ -1106,6 +1107,8 @@ class AidedState:
         if ef is not None:
             self.sc[_S_PLACE_DIP] = math.radians(ef.inclination_deg)
             self.sc[_S_PLACE_DECL] = math.radians(ef.declination_deg)
+            if not self.sc[_S_DECL_KNOWN]:
+                self.declination_sigma = math.radians(ef.declination_sigma_deg)
 
     def receive(self, gnss: GnssFixes) -> None:
         """Queue fixes (arrival order), as the kernel's arrays (made once here, not per call). While

@@ -265,6 +265,7 @@ class AttitudeEstimator:
         self._pending = GnssFixes.empty()
         self._place: tuple[float, float, float, int] | None = None
         self.declination_rad = p.declination_rad
+        self._declination_sigma_rad = 0.0  # the model's error in a declination from it (1σ); 0: given
         self.gnss_fixes_during_alignment = 0
         # Phase 2, from the end of the window.
         self._phase2: _CompiledPhase2 | _ReferencePhase2 | None = None
@@ -298,6 +299,17 @@ class AttitudeEstimator:
         if self.params.mode == "aided" and self._phase2 is not None:
             return self._phase2.declination_rad
         return self.declination_rad
+
+    @property
+    def declination_sigma_rad(self) -> float:
+        """1σ of the declination in use (rad): the World Magnetic Model's own error where it came from
+        the model at the first fix (:attr:`geomag.EarthField.declination_sigma_deg`), 0 where it was
+        given. Nothing in a flight tells it from the heading (the receiver's accelerations measure
+        the heading to tenths of a degree at best), so the heading is that uncertain about true north
+        besides the filter's own σ."""
+        if self.params.mode == "aided" and self._phase2 is not None and not self._declination_sigma_rad:
+            return self._phase2.declination_sigma_rad
+        return self._declination_sigma_rad
 
     @property
     def gnss_counts(self) -> aided.AidedCounts | None:
@@ -450,9 +462,10 @@ class AttitudeEstimator:
                 i = int(usable[0])
                 self._place = (float(pend.lat_deg[i]), float(pend.lon_deg[i]), float(pend.alt_m[i]),
                                int(pend.utc_usec[i]))
-                dec = aided.declination_at(self._place, self.params.decimal_year)
-                if dec is not None and not self.params.declination_known:
-                    self.declination_rad = dec
+                ef = aided.earth_field_at(self._place, self.params.decimal_year)
+                if ef is not None and not self.params.declination_known:
+                    self.declination_rad = math.radians(ef.declination_deg)
+                    self._declination_sigma_rad = math.radians(ef.declination_sigma_deg)
                     changed = int(pend.t_arrival_usec[i])
         self.gnss_fixes_during_alignment += n
         self._pending = pend.take(slice(n, None))
@@ -684,6 +697,10 @@ class _AidedPhase2:
         if self._aided is None:
             return self._declination
         return self._aided.declination_rad if self._compiled else self._aided.declination
+
+    @property
+    def declination_sigma_rad(self) -> float:
+        return 0.0 if self._aided is None else self._aided.declination_sigma
 
     def set_imu_delay(self, delay_s: float) -> None:
         """As :meth:`AttitudeEstimator.set_imu_delay`: now, or when the aided filter starts."""

@@ -20,6 +20,12 @@ value means. The coefficients come from the package's Python modules (`pygeomag.
 files, so nothing is read from disk here; each model is built once, on first use (`functools.cache`), and the
 package itself is imported only then (importing this module costs about 2-3 ms beyond numpy).
 
+The model's own error, 1σ, is given with each field (``declination_sigma_deg``): the WMM technical reports' error
+model (WMM2025 report §3.4; Chulliat et al. 2020, 2025), δD = √(a² + (b/H)²) degrees, H the horizontal intensity in
+nT — the crustal field the model leaves out and its drift over the epoch, growing toward the magnetic poles where H is
+weak. a, b: 0.23°, 5430 nT (WMM2015, also used for WMM2010, whose report gives no such formula), 0.26°, 5625 nT
+(WMM2020) and 0.26°, 5417 nT (WMM2025): about 0.3-0.4° at mid latitudes, 0.35° at ArduPilot SITL's home.
+
 Height: pass height above the WGS-84 ellipsoid or above mean sea level (the 10-100 m between them changes the field
 by well under 0.1 nT); the model is defined from -1 km to 850 km. Declination is unreliable where the horizontal
 field is weak (within a few hundred km of the magnetic poles: H < 2000 nT is NOAA's blackout zone).
@@ -46,12 +52,13 @@ NT_PER_GAUSS = 1e5
 MIN_ALT_M = -1_000.0  # the model's documented height range
 MAX_ALT_M = 850_000.0
 
-# (name, pygeomag.wmm module, attribute in it, epoch): each valid from epoch to epoch + 5 years.
-_MODELS: tuple[tuple[str, str, str, float], ...] = (
-    ("WMM2010", "wmm_2010", "WMM_2010", 2010.0),
-    ("WMM2015v2", "wmm_2015v2", "WMM_2015v2", 2015.0),
-    ("WMM2020", "wmm_2020", "WMM_2020", 2020.0),
-    ("WMM2025", "wmm_2025", "WMM_2025", 2025.0),
+# (name, pygeomag.wmm module, attribute in it, epoch, declination error model (a deg, b nT)): each valid from
+# epoch to epoch + 5 years.
+_MODELS: tuple[tuple[str, str, str, float, tuple[float, float]], ...] = (
+    ("WMM2010", "wmm_2010", "WMM_2010", 2010.0, (0.23, 5430.0)),
+    ("WMM2015v2", "wmm_2015v2", "WMM_2015v2", 2015.0, (0.23, 5430.0)),
+    ("WMM2020", "wmm_2020", "WMM_2020", 2020.0, (0.26, 5625.0)),
+    ("WMM2025", "wmm_2025", "WMM_2025", 2025.0, (0.26, 5417.0)),
 )
 _LIFE_SPAN_YEARS = 5.0
 
@@ -106,6 +113,7 @@ class EarthField:
     model: str  # e.g. "WMM2025"
     decimal_year: float
     extrapolated: bool  # date outside every shipped model's validity span (nearest model used)
+    declination_sigma_deg: float  # the model's own error, 1σ (the reports' error model, see the module's docstring)
 
 
 def earth_field(lat_deg: float, lon_deg: float, alt_m: float, decimal_year: float) -> EarthField:
@@ -136,7 +144,15 @@ def earth_field(lat_deg: float, lon_deg: float, alt_m: float, decimal_year: floa
         model=_MODELS[index][0],
         decimal_year=year,
         extrapolated=extrapolated,
+        declination_sigma_deg=declination_sigma_deg(_MODELS[index][0], math.hypot(result.x, result.y)),
     )
+
+
+def declination_sigma_deg(model: str, horizontal_nt: float) -> float:
+    """The model's declination error, 1σ (degrees), where the horizontal field is ``horizontal_nt``:
+    √(a² + (b/H)²) (see the module's docstring); infinite where there is no horizontal field."""
+    a, b = next(m[4] for m in _MODELS if m[0] == model)
+    return math.hypot(a, b / horizontal_nt) if horizontal_nt > 0.0 else math.inf
 
 
 def decimal_year_from_unix(unix_s: float) -> float:
@@ -176,7 +192,7 @@ def _model_index(year: float) -> tuple[int, bool]:
     first_epoch, last_epoch = _MODELS[0][3], _MODELS[-1][3]
     if year < first_epoch:
         return 0, True
-    index = max(i for i, (_, _, _, epoch) in enumerate(_MODELS) if epoch <= year)
+    index = max(i for i, (_, _, _, epoch, _) in enumerate(_MODELS) if epoch <= year)
     return index, index == len(_MODELS) - 1 and year > last_epoch + _LIFE_SPAN_YEARS
 
 
@@ -185,7 +201,7 @@ def _loaded_model(index: int) -> tuple[GeoMag, threading.Lock]:
     """Model `index` of _MODELS, its Schmidt-normalized coefficients prepared once (pygeomag imported here, lazily)."""
     from pygeomag import GeoMag
 
-    name, module, attribute, epoch = _MODELS[index]
+    name, module, attribute, epoch, _ = _MODELS[index]
     data = getattr(importlib.import_module(f"pygeomag.wmm.{module}"), attribute)
     if data[0][0] != epoch:
         raise RuntimeError(f"pygeomag's {module} has epoch {data[0][0]}, expected {epoch} for {name}")

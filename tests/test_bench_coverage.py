@@ -150,3 +150,34 @@ def test_a_simulated_flight_warms_its_gyro_and_offsets_its_compass_as_asked(tmp_
     moved = (np.array(offset) - simulation.MagErrorParams().offset_gauss) * 1e3
     np.testing.assert_allclose(field, np.broadcast_to(moved, field.shape), atol=2.5)
     np.testing.assert_allclose(field.mean(axis=0), moved, atol=0.1)
+
+
+def test_the_declination_error_is_drawn_from_the_models_own():
+    sigma = simulation_home_declination_sigma()
+    draws = np.array([sigma_coverage.drawn_declination_error(seed) for seed in range(2000)])
+    assert 0.3 < sigma < 0.4
+    assert draws.std() == pytest.approx(sigma, rel=0.06) and abs(draws.mean()) < 4 * sigma / np.sqrt(2000)
+    assert draws[0] == sigma_coverage.drawn_declination_error(0)  # the same flight every run
+
+
+def simulation_home_declination_sigma() -> float:
+    from bridge.sim import simulation
+
+    return simulation.earth_field_at().declination_sigma_deg
+
+
+def test_a_simulated_flight_off_the_models_declination_logs_none_and_reads_its_field_turned(tmp_path) -> None:
+    """A field whose declination is δ east of the model's: the replay takes the model's (the log has
+    no declination, as an autopilot that learns its own logs none), so the compass reads the heading
+    δ low. The receiver's accelerations pull it back toward the truth, most of the way on this
+    flight: its smoothed heading sits a quarter of δ low, where the same flight with the model's
+    field is within a few hundredths of a degree."""
+    import flights
+
+    def median_yaw_error_deg(delta: float) -> float:
+        log = flights.sim_flight_log(tmp_path, 2, 0.5, duration_s=60.0, declination_error_deg=delta)
+        assert ("_decl" in log.name) == bool(delta)
+        return float(np.degrees(np.median(sigma_coverage.coverage(log, True)["smoothed"]["errors"][0][:, 2])))
+
+    plain, off = median_yaw_error_deg(0.0), median_yaw_error_deg(1.5)
+    assert abs(plain) < 0.1 and -0.8 < off < -0.2

@@ -127,7 +127,8 @@ def format_summary(s: dict) -> str:
         f"{s['duplicates']} duplicates, {s['reordered']} reordered dropped; "
         f"{s['gaps']} gaps (longest {s['longest_gap_s']} s); {s['resets']} resets",
         f"  mode       {s['mode']}{' (auto)' if s.get('mode_requested') == 'auto' else ''}; magnetometer "
-        f"{s['magnetometer']}; declination {s['declination_deg']}° ({s['declination_source']})",
+        f"{s['magnetometer']}; declination {s['declination_deg']}°{_plus_minus(s['declination_sigma_deg'])} "
+        f"({s['declination_source']})",
     ]
     d = s.get("delays")
     if d is not None and (d["gyro_ms"] or d.get("receiver_ms")):
@@ -205,6 +206,11 @@ def format_summary(s: dict) -> str:
                         else ""))
         lines += _compare_lines(sm["compare"], "smoothed ")
     return "\n".join(lines)
+
+
+def _plus_minus(sigma_deg: float | None) -> str:
+    """" ± σ°" for a declination the model gave (its own error), nothing for one given or unknown."""
+    return f" ± {sigma_deg}°" if sigma_deg else ""
 
 
 def _compare_lines(compare: dict, prefix: str) -> list[str]:

@@ -43,6 +43,7 @@ class _Prepared:
     params: EstimatorParams
     declination_deg: float
     declination_source: str
+    declination_sigma_deg: float | None  # 1σ: the model's error in its declination, 0 given, None unknown
     delays: SensorDelays
 
 
@@ -60,13 +61,14 @@ def _prepare(path: str, args: argparse.Namespace, cal: Calibration | None, progr
     given = given_declination(args.declination_deg, cal, log.prefix.params, setup.sysid)
     declination_known = given is not None
     if given is not None:
-        declination_deg, declination_source = given
+        (declination_deg, declination_source), declination_sigma_deg = given, 0.0
     elif mode == "aided":  # the estimator takes it from the model at the first fix, causally
-        declination_deg, declination_source = 0.0, WMM_AT_FIX
+        declination_deg, declination_source, declination_sigma_deg = 0.0, WMM_AT_FIX, None
     else:
-        dec = aided.declination_at(place, None) if place is not None else None
-        declination_deg, declination_source = ((math.degrees(dec), WMM_AT_FIX) if dec is not None
+        ef = aided.earth_field_at(place, None) if place is not None else None
+        declination_deg, declination_source = ((ef.declination_deg, WMM_AT_FIX) if ef is not None
                                                else (0.0, NO_DECLINATION))
+        declination_sigma_deg = ef.declination_sigma_deg if ef is not None else None
         declination_known = True
     params = EstimatorParams(mode=mode, literal_tuning=args.literal_tuning, use_mag=setup.use_mag,
                              declination_rad=math.radians(declination_deg), declination_known=declination_known)
@@ -75,7 +77,8 @@ def _prepare(path: str, args: argparse.Namespace, cal: Calibration | None, progr
     delays = sensor_delays(getattr(args, "imu_delay_ms", None), getattr(args, "gnss_delay_ms", None),
                            log.prefix.params, log.prefix.autopilots, setup.sysid, setup.interval_usec * 1e-6)
     log.forget_prefix()
-    return _Prepared(log, setup, mode, scale, params, declination_deg, declination_source, delays)
+    return _Prepared(log, setup, mode, scale, params, declination_deg, declination_source, declination_sigma_deg,
+                     delays)
 
 
 def _halves(progress, second: bool, size: int):
@@ -126,6 +129,7 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
         prep = _prepare(path, args, cal, progress, decide_bytes, chunk_bytes)
         log, setup, mode = prep.log, prep.setup, prep.mode
         declination_deg, declination_source = prep.declination_deg, prep.declination_source
+        declination_sigma_deg = prep.declination_sigma_deg
         numbers = replay_stream.StreamReplay(log, setup, prep.params, model, cal, prep.scale, sinks,
                                              smoothed_from=smoothing, delays=prep.delays).run()
         if numbers["samples_used"] == 0:
@@ -143,7 +147,7 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
     if declination_source == WMM_AT_FIX and mode == "aided":
         if gnss is not None and gnss["declination_deg"] is not None and (gnss["fixes_used"] or
                                                                          gnss["during_alignment"]):
-            declination_deg = gnss["declination_deg"]
+            declination_deg, declination_sigma_deg = gnss["declination_deg"], gnss["declination_sigma_deg"]
         else:
             declination_source = NO_DECLINATION
     if declination_source == NO_DECLINATION and setup.use_mag:
@@ -168,6 +172,7 @@ def replay_into(path: str, args: argparse.Namespace, cal: Calibration | None, si
                          else ("used" if setup.use_mag else "not used")),
         "declination_deg": round(declination_deg, 4),
         "declination_source": declination_source,
+        "declination_sigma_deg": None if declination_sigma_deg is None else round(declination_sigma_deg, 3),
         "delays": _delays(prep.delays, mode),
         "calibration": args.calib,
         "noise_start": None if cal is None or cal.noise_start is None else dataclasses.asdict(cal.noise_start),

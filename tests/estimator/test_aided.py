@@ -714,6 +714,19 @@ def test_declination_comes_from_the_world_magnetic_model_at_the_first_fix() -> N
     assert inclination_heading_rms_deg(f, res.q_nb)[1] < 1.0
 
 
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+@pytest.mark.parametrize("first_fix_s", [0.0, 20.0])  # during the alignment; after it, in the aided filter
+def test_a_declination_from_the_model_carries_the_models_error(engine: str, first_fix_s: float) -> None:
+    f = flight()
+    fixes = f.fixes.take(f.fixes.t_usec >= f.meas.t_usec[0] + first_fix_s * 1e6)
+    est, _ = run(f, params(f, declination_rad=0.0, declination_known=False), fixes, engine=engine)
+    ef = aided.earth_field_at((float(fixes.lat_deg[0]), float(fixes.lon_deg[0]), float(fixes.alt_m[0]),
+                               int(fixes.utc_usec[0])), None)
+    assert est.declination_sigma_rad == pytest.approx(math.radians(ef.declination_sigma_deg), rel=1e-3)
+    given, _ = run(f, params(f), fixes, engine=engine)
+    assert given.declination_sigma_rad == 0.0
+
+
 # --------------------------------------------------------------------------- bad receiver data
 def with_fixes(f: Flight, **changes) -> GnssFixes:
     return dataclasses.replace(f.fixes, **{k: v.copy() for k, v in changes.items()})

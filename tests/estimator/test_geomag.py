@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from estimator.geomag import (
     EarthField,
     decimal_year_from_unix,
+    declination_sigma_deg,
     earth_field,
     unix_from_gps,
 )
@@ -94,6 +95,29 @@ def test_ned_vector_matches_angles_and_intensity(lat, lon, alt_m, year):
     assert float(np.linalg.norm(field.ned_gauss)) == pytest.approx(f, rel=1e-12)
     assert 0.12 < f < 0.7  # 0.22-0.67 G at the surface, about (6371 / 7221)^3 of that at 850 km
     assert -180 <= field.declination_deg <= 180 and -90 <= field.inclination_deg <= 90
+
+
+@settings(max_examples=100, deadline=None, derandomize=True)
+@given(lat=st.floats(-89, 89), lon=st.floats(-180, 180), alt_m=st.floats(0, 10_000), year=st.floats(2015.0, 2029.99))
+def test_declination_error_is_the_reports_error_model(lat, lon, alt_m, year):
+    # an independent implementation of the WMM2015/2020/2025 reports' error models: pygeomag's own
+    from pygeomag import GeoMag
+    from pygeomag.wmm import wmm_2015v2, wmm_2020, wmm_2025
+
+    field = earth_field(lat, lon, alt_m, year)
+    coefficients = {"WMM2015v2": wmm_2015v2.WMM_2015v2, "WMM2020": wmm_2020.WMM_2020, "WMM2025": wmm_2025.WMM_2025}
+    result = GeoMag(coefficients_data=coefficients[field.model]).calculate(
+        glat=lat, glon=lon, alt=alt_m / 1000.0, time=year, allow_date_outside_lifespan=True)
+    assert field.declination_sigma_deg == pytest.approx(result.calculate_uncertainty().d, rel=1e-9)
+
+
+def test_declination_error_grows_toward_the_poles():
+    # the WMM2025 report's figures: 0.29° where H is strongest (41,875 nT), about 5417 nT / H where it is weak
+    assert declination_sigma_deg("WMM2025", 41_875.0) == pytest.approx(0.29, abs=0.005)
+    assert declination_sigma_deg("WMM2025", 500.0) == pytest.approx(5417.0 / 500.0, rel=1e-3)
+    assert declination_sigma_deg("WMM2025", 0.0) == math.inf
+    sitl_home = earth_field(-35.363261, 149.165230, 584.0, 2026.0)
+    assert 0.3 < sitl_home.declination_sigma_deg < 0.4
 
 
 def test_field_is_frozen_and_vector_read_only():
