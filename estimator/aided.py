@@ -9,15 +9,16 @@ correlations a tilt error builds up (a tilt δθ makes the velocity drift at g·
 Nominal state: q_nb (body FRD → NED), v_n (m/s), p_n (m, north-east-down of the first fix),
 gyro bias b_g (rad/s) and its rate of change ḃ_g (rad/s²), accelerometer bias b_a (m/s²), the
 magnetometer's residual hard-iron offset b_m (body FRD, as a fraction of the reference field's
-norm). Error state (21,), in this order:
+norm) and the declination's error d (rad: the true declination less the one in use). Error state
+(22,), in this order:
 
-    δx = [δθ (3, NED), δv (3), δp (3), δb_g (3), δb_a (3), δb_m (3), δḃ_g (3)],   R_true = (I + [δθ]×)·R_nb
+    δx = [δθ (3, NED), δv (3), δp (3), δb_g (3), δb_a (3), δb_m (3), δḃ_g (3), δd],   R_true = (I + [δθ]×)·R_nb
 
 (a "global" attitude error, Groves 2013 §14.2; Solà 2017 §7). Continuous error dynamics:
 
     δθ' = −R_nb·δb_g − R_nb·n_g
     δv' = −[R_nb·f_b]×·δθ − R_nb·δb_a − R_nb·n_a
-    δp' = δv,   δb_g' = δḃ_g + n_bg,   δḃ_g' = n_ḃg,   δb_a' = n_ba,   δb_m' = n_bm
+    δp' = δv,   δb_g' = δḃ_g + n_bg,   δḃ_g' = n_ḃg,   δb_a' = n_ba,   δb_m' = n_bm,   δd' = 0
 
 A gyro's bias moves mostly with its temperature, smoothly, for minutes after power-on and as the
 motors warm the board: a drift at a rate that itself changes slowly. ḃ_g carries that rate (the
@@ -42,14 +43,19 @@ Measurements, each as sequential scalar updates (diagonal R), Joseph form:
   resets the position to the receiver's (a receiver that re-initialized).
 * **Magnetometer heading**: the field, less the offset, rotated into NED with the current
   attitude should point at the declination: m_n = R_nb·(m_b − |m_ref|·b_m),
-  z = wrap(declination − atan2(m_n,y, m_n,x) + ω_h·(τ_m + t_h − τ_imu)), the heading when the field
+  z = wrap(declination + d − atan2(m_n,y, m_n,x) + ω_h·(τ_m + t_h − τ_imu)), the heading when the field
   was measured (τ_m the compass's own lag, learned; t_h how long the field has been given
   unchanged; τ_imu how late the state is; ω_h the field's heading rate, h_θ·ω_n: see
   ``AidedParams.mag_lag_s``). H on δθ
   is e_z and the tilt's share, −m_n,z·(m_n,x, m_n,y)/(m_n,x² + m_n,y²) on δθ_x, δθ_y: the field
   dips (65° at mid latitudes), and a tilt about the horizontal turns its vertical part into the
   heading, tan(dip) ≈ 2 times the tilt; on δb_m, the heading's change with the offset:
-  −|m_ref|·(m_n,x·R_nb[1, :] − m_n,y·R_nb[0, :]) / (m_n,x² + m_n,y²). A calibrated
+  −|m_ref|·(m_n,x·R_nb[1, :] − m_n,y·R_nb[0, :]) / (m_n,x² + m_n,y²); on δd, −1. A declination from
+  the World Magnetic Model is off by the crustal field the model leaves out (its report's 1σ, 0.3–0.4°
+  at mid latitudes: ``geomag.EarthField.declination_sigma_deg``): d starts there with that variance,
+  and the receiver's accelerations, which measure true heading, tell it from the compass's as the
+  vehicle manoeuvres (P's δθ_z then carries what they have not told). A given declination is exact:
+  δd's variance stays 0. A calibrated
   compass keeps an offset of a percent or two of the field, a heading error of a degree or more
   that turns with the vehicle (it is fixed in the body); turns and the receiver's accelerations
   tell it from the heading. Used at
@@ -81,7 +87,7 @@ from estimator import quaternion as quat
 
 DEG = math.pi / 180.0
 DEG_S_PER_MIN = DEG / 60.0  # one °/s per minute in rad/s² (the gyro bias rate's unit in AidedParams)
-N_STATES = 21
+N_STATES = 22
 HISTORY_MAX = 4096  # samples of state history at most (the compiled engine's ring)
 LEARN_STEP_MAX_S = 1.0  # the noise learns from at most this much time per fix (a gap is no information)
 N_SCALES = 2  # the learned process noise scales θ = (ln λ, ln μ): the IMU white noise's, the gyro bias walk's
@@ -92,6 +98,7 @@ MAG_HOLD_MAX_S = 0.25  # a field held longer than this counts as this old (a com
 LAG_STEP_MAX_S = 0.01  # the largest change of a learned lag (a receiver's, the compass's) one measurement may make
 TH, VEL, POS, BG, BA, BM, RG = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), slice(15, 18),
                                 slice(18, 21))
+DECL = 21  # the declination's error δd
 
 
 @dataclass(frozen=True)
@@ -119,6 +126,9 @@ class AidedParams:
         and ``gyro_bias_clip_deg_s`` bound the estimates.
     mag_offset_sigma, mag_offset_walk_sqrt_s, mag_offset_clip: the magnetometer's residual offset
         as a fraction of the field's norm: 1σ at the start, random walk, bound.
+    declination_sigma_scale, declination_error_clip_deg: the declination's error d starts with the
+        World Magnetic Model's own 1σ there times this (0: the model's declination taken as exact),
+        at most the bound, which also bounds d.
     gnss_pos_sigma_floor_m / _default_m, gnss_alt_sigma_floor_m / _default_m,
     gnss_vel_sigma_floor_m_s / _default_m_s: 1σ of a fix's horizontal position, altitude and
         velocity: the receiver's reported accuracy when it gives one, never below the floor;
@@ -255,6 +265,8 @@ class AidedParams:
     mag_offset_sigma: float = 0.01
     mag_offset_walk_sqrt_s: float = 1e-4
     mag_offset_clip: float = 0.3
+    declination_sigma_scale: float = 1.0
+    declination_error_clip_deg: float = 5.0
     gnss_pos_sigma_floor_m: float = 0.5
     gnss_pos_sigma_default_m: float = 2.0
     gnss_alt_sigma_floor_m: float = 1.0
@@ -530,6 +542,7 @@ class Start:
     mag_norm_dip: tuple[float, float] | None  # the reference field's norm (any unit) and dip (rad)
     declination_rad: float
     declination_known: bool  # False: take it from the World Magnetic Model at the first fix
+    declination_sigma_rad: float = 0.0  # the model's error in a declination it gave (0: given, exact)
     bias_cov: NDArray[np.float64] | None = None  # (3, 3) (rad/s)² of the bias, when known (else from the params)
     at_rest: bool = False  # the vehicle is at rest: the tilt is the accelerometer's (AidedParams.tilt_sigma_rest_deg)
 
@@ -573,7 +586,9 @@ class AidedFilter:
             P[BA, 0:2] = P[0:2, BA].T
         P[BM, BM] = np.eye(3) * p.mag_offset_sigma**2
         P[RG, RG] = np.eye(3) * (p.gyro_bias_rate_sigma_deg_s_min * DEG_S_PER_MIN) ** 2
+        P[DECL, DECL] = declination_error_var(s.declination_sigma_rad, p)
         self.rg = np.zeros(3)
+        self.decl_error = 0.0  # d (the declination_correction)
         self.P = P
         # the learned process noise scales θ = (ln λ, ln μ), the information on them, and the
         # derivatives of P and of the estimate (error-state coordinates) by each
@@ -589,7 +604,7 @@ class AidedFilter:
         self.field_known = False
         self.declination = s.declination_rad
         self.declination_known = s.declination_known
-        self.declination_sigma = 0.0  # the model's error (rad, 1σ) in the declination it gave; 0: given
+        self.declination_sigma = s.declination_sigma_rad  # the model's error (1σ) in its declination; 0: given
         self.expected_dip: float | None = None
         self.mag_norm_ref: float | None = None
         if s.mag_norm_dip is not None:
@@ -772,8 +787,11 @@ class AidedFilter:
         self.bm = np.clip(self.bm + dx[BM], -p.mag_offset_clip, p.mag_offset_clip)
         clip_r = p.gyro_bias_rate_clip_deg_s_min * DEG_S_PER_MIN
         self.rg = np.clip(self.rg + dx[RG], -clip_r, clip_r)
+        clip_d = p.declination_error_clip_deg * DEG
+        self.decl_error = min(max(self.decl_error + dx[DECL], -clip_d), clip_d)
         for blk, value, clip in ((BG, self.bg, clip_g), (BA, self.ba, p.accel_bias_clip_m_s2),
-                                 (BM, self.bm, p.mag_offset_clip), (RG, self.rg, clip_r)):
+                                 (BM, self.bm, p.mag_offset_clip), (RG, self.rg, clip_r),
+                                 (slice(DECL, DECL + 1), np.array([self.decl_error]), clip_d)):
             self.xi[:, blk] = np.where(np.abs(value) >= clip, 0.0, self.xi[:, blk])  # held at the bound
         # The history moves with the state, so the next late fix compares against corrected values.
         for _, pos, vel in self.history:
@@ -960,6 +978,15 @@ class AidedFilter:
         if not self.declination_known:
             self.set_declination(math.radians(ef.declination_deg))
             self.declination_sigma = math.radians(ef.declination_sigma_deg)
+            self.P[DECL, :] = self.P[:, DECL] = 0.0
+            self.P[DECL, DECL] = declination_error_var(self.declination_sigma, self.params)
+            self.M[:, DECL, :] = self.M[:, :, DECL] = 0.0
+            self.xi[:, DECL] = 0.0
+
+    @property
+    def declination_correction(self) -> float:
+        """The declination's error d (rad) as learned so far."""
+        return self.decl_error
 
     def set_declination(self, declination_rad: float) -> None:
         """A new declination: the heading (magnetic + declination) turns by the change."""
@@ -1040,7 +1067,7 @@ class AidedFilter:
         rate_h = float(h_theta @ rate_n)  # the field's heading rate ω_h
         # the field is compass_lag older than when it was first given, and held since; the state imu_delay
         hold_s = min((self.t_usec - self.mag_changed_usec) * 1e-6, MAG_HOLD_MAX_S)
-        y = wrap(self.declination - math.atan2(m_n[1], m_n[0])
+        y = wrap(self.declination + self.decl_error - math.atan2(m_n[1], m_n[0])
                  + rate_h * (self.compass_lag + hold_s - self.imu_delay_s))
         if not self.heading_known:
             self.q = quat.normalize(quat.multiply(quat.exp(np.array([0.0, 0.0, y])), self.q))
@@ -1055,6 +1082,7 @@ class AidedFilter:
         h = np.zeros(N_STATES)
         h[TH] = h_theta
         h[BM] = -self.mag_norm_ref * (m_n[0] * R[1] - m_n[1] * R[0]) / (m_n[0] ** 2 + m_n[1] ** 2)
+        h[DECL] = -1.0
         hph = float(h @ self.P @ h)
         s = hph + r
         self.mag_noise_var = learned_heading_noise(self.mag_noise_var, y, hph + age_var, p)
@@ -1081,6 +1109,12 @@ class AidedFilter:
         self.last_heading_usec = self.t_usec
         self.counts.mag_used += 1
         self.diag.mag_verdict = MagVerdict.USED
+
+
+def declination_error_var(sigma_rad: float, p: AidedParams) -> float:
+    """The declination error's variance at the start (rad²): the model's 1σ ``sigma_rad`` (0: a
+    given declination) scaled by ``declination_sigma_scale``, at most its bound."""
+    return min(p.declination_sigma_scale * sigma_rad, p.declination_error_clip_deg * DEG) ** 2
 
 
 def usable_field(m_b: NDArray[np.float64]) -> bool:

@@ -59,7 +59,8 @@ _S_LAG, _S_LAG_INFO = 47, 49  # per receiver (0, 1+): the learned lag correction
 _S_MAG_LAG, _S_MAG_LAG_INFO = 51, 52  # the compass's learned lag (s), the information on it
 _S_IMU_DELAY = 53  # how late the IMU is against its stamps (s; aided.AidedFilter.set_imu_delay)
 _S_MAG_LAST, _S_MAG_CHANGED = 54, 57  # the field as last given (3), and since when (µs): AidedFilter._note_field
-_N_SCALARS = 58
+_S_PLACE_DECL_SIGMA = 58  # the model's error (1σ, rad) in the declination looked up for the placing fix
+_N_SCALARS = 59
 # the scalar updates' scratch (``acc``): the summed score (K), the summed information (K × K), M_j·h (N),
 # hᵀ·M_j·h (K), ∂ν_j (K)
 _A_SCORE, _A_INFO, _A_MH = 0, K, K + K * K
@@ -96,6 +97,9 @@ P_MAG_SIGMA_MIN, P_MAG_WINDOW = _P["mag_heading_sigma_min_deg"], _P["mag_noise_w
 P_MAG_LAG_SIGMA, P_MAG_LAG_MAX = _P["mag_lag_sigma_s"], _P["mag_lag_max_s"]
 P_TILT_SIGMA, P_TILT_CORR, P_MAG_AGE = _P["tilt_accel_sigma_m_s2"], _P["tilt_corr_s"], _P["mag_age_s"]
 P_BM_WALK, P_BM_CLIP = _P["mag_offset_walk_sqrt_s"], _P["mag_offset_clip"]
+P_DECL_SCALE, P_DECL_CLIP = _P["declination_sigma_scale"], _P["declination_error_clip_deg"]
+DECL = aided.DECL  # δd's index in the error state; the nominal d is nom[NOM_DECL]
+NOM_DECL = 22
 P_BLIND, P_HEADING_ACCEL = _P["heading_blind_s"], _P["heading_accel_m_s2"]
 P_VEL_WINDOW, P_IMU_SCALE_MIN, P_WALK_SCALE_MIN, P_SCALE_WINDOW = (
     _P["gnss_vel_noise_window_s"], _P["imu_noise_scale_min"], _P["gyro_bias_walk_scale_min"],
@@ -368,6 +372,11 @@ def _inject(nom, xi, dx, prm, hist, hs, ep, rn):  # pragma: no cover - compiled
     clip_a = prm[P_BA_CLIP]
     clip_m = prm[P_BM_CLIP]
     clip_r = prm[P_RG_CLIP] * aided.DEG_S_PER_MIN
+    clip_d = prm[P_DECL_CLIP] * DEG
+    nom[NOM_DECL] = min(max(nom[NOM_DECL] + dx[DECL], -clip_d), clip_d)
+    if abs(nom[NOM_DECL]) >= clip_d:
+        for jj in range(xi.shape[0]):
+            xi[jj, DECL] = 0.0
     for i in range(3):
         nom[10 + i] = min(max(nom[10 + i] + dx[9 + i], -clip_g), clip_g)
         nom[13 + i] = min(max(nom[13 + i] + dx[12 + i], -clip_a), clip_a)
@@ -489,14 +498,21 @@ def _set_declination(nom, sc, declination, rn):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _apply_field(nom, sc, rn):  # pragma: no cover - compiled
+def _apply_field(nom, P, M, xi, sc, prm, rn):  # pragma: no cover - compiled
     """The earth field looked up for the placing fix (aided.AidedFilter.place): expected dip and,
-    unless given, the declination."""
+    unless given, the declination, and its error's variance afresh."""
     sc[_S_FIELD_KNOWN] = 1.0
     if sc[_S_PLACE_DIP] == sc[_S_PLACE_DIP]:
         sc[_S_DIP] = sc[_S_PLACE_DIP]
     if sc[_S_DECL_KNOWN] == 0.0 and sc[_S_PLACE_DECL] == sc[_S_PLACE_DECL]:
         _set_declination(nom, sc, sc[_S_PLACE_DECL], rn)
+        for i in range(N):
+            P[DECL, i] = P[i, DECL] = 0.0
+            for jj in range(K):
+                M[jj, DECL, i] = M[jj, i, DECL] = 0.0
+        for jj in range(xi.shape[0]):
+            xi[jj, DECL] = 0.0
+        P[DECL, DECL] = min(prm[P_DECL_SCALE] * sc[_S_PLACE_DECL_SIGMA], prm[P_DECL_CLIP] * DEG) ** 2
 
 
 @numba.njit(cache=True, nogil=True)
@@ -519,7 +535,7 @@ def _fix(nom, P, M, xi, sc, counts, prm, hist, hs, f_t, f_usable, f_rcv, f_lat, 
     if sc[_S_ORIGIN] != sc[_S_ORIGIN]:  # the first usable fix is the origin of the local position
         sc[_S_ORIGIN], sc[_S_ORIGIN + 1], sc[_S_ORIGIN + 2] = lat, lon, alt
     if j == field_at:
-        _apply_field(nom, sc, rn)
+        _apply_field(nom, P, M, xi, sc, prm, rn)
     # the state at the fix's own time (its stamp less the learned lag), from the history; unaided,
     # velocity and position stand still: any time will do
     size = hist.shape[0]
@@ -793,7 +809,8 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, w0, w1, w2, R, his
     tilt0, tilt1 = -n2 * n0 / h2, -n2 * n1 / h2  # H's tilt share (aided.heading_row)
     rate_h = tilt0 * w0 + tilt1 * w1 + w2  # the field's heading rate
     hold_s = min((t - sc[_S_MAG_CHANGED]) * 1e-6, MAG_HOLD_MAX_S)  # the field given this long ago, unchanged
-    y = sc[_S_DECL] - math.atan2(n1, n0) + rate_h * (sc[_S_MAG_LAG] + hold_s - sc[_S_IMU_DELAY])  # the heading then
+    y = (sc[_S_DECL] + nom[NOM_DECL] - math.atan2(n1, n0)
+         + rate_h * (sc[_S_MAG_LAG] + hold_s - sc[_S_IMU_DELAY]))  # the heading then
     y = math.atan2(math.sin(y), math.cos(y))
     if sc[_S_HEADING] == 0.0:
         _left_rotate(nom[0:4], 0.0, 0.0, y)
@@ -815,6 +832,7 @@ def _magnetometer(nom, P, M, xi, sc, counts, prm, m0, m1, m2, w0, w1, w2, R, his
     h[2] = 1.0
     for j in range(3):
         h[15 + j] = -ref * (n0 * R[1, j] - n1 * R[0, j]) / h2
+    h[DECL] = -1.0
     hph = 0.0
     for i in range(N):
         if h[i] != 0.0:
@@ -1000,7 +1018,7 @@ class AidedState:
         ref.start(start, t_usec)
         self.use_mag = use_mag
         self.prm = np.array([float(getattr(params, name)) for name in _PARAMS])
-        self.nom = np.concatenate([ref.q, ref.v, ref.pos, ref.bg, ref.ba, ref.bm, ref.rg])
+        self.nom = np.concatenate([ref.q, ref.v, ref.pos, ref.bg, ref.ba, ref.bm, ref.rg, [ref.decl_error]])
         self.P = ref.P.copy()
         self.M = ref.M.copy()
         self.xi = ref.xi.copy()
@@ -1093,6 +1111,11 @@ class AidedState:
     def declination_rad(self) -> float:
         return float(self.sc[_S_DECL])
 
+    @property
+    def declination_correction(self) -> float:
+        """As :attr:`aided.AidedFilter.declination_correction`."""
+        return float(self.nom[NOM_DECL])
+
     def set_imu_delay(self, delay_s: float) -> None:
         """As :meth:`aided.AidedFilter.set_imu_delay`."""
         self.sc[_S_IMU_DELAY] = float(delay_s)
@@ -1100,13 +1123,14 @@ class AidedState:
     def place(self, lat_deg: float, lon_deg: float, alt_m: float, utc_usec: int) -> None:
         """The earth field now (as :meth:`aided.AidedFilter.place`)."""
         self._look_up_field((lat_deg, lon_deg, alt_m, utc_usec))
-        _apply_field(self.nom, self.sc, self.rn)
+        _apply_field(self.nom, self.P, self.M, self.xi, self.sc, self.prm, self.rn)
 
     def _look_up_field(self, place: tuple[float, float, float, int]) -> None:
         ef = aided.earth_field_at(place, self._decimal_year)
         if ef is not None:
             self.sc[_S_PLACE_DIP] = math.radians(ef.inclination_deg)
             self.sc[_S_PLACE_DECL] = math.radians(ef.declination_deg)
+            self.sc[_S_PLACE_DECL_SIGMA] = math.radians(ef.declination_sigma_deg)
             if not self.sc[_S_DECL_KNOWN]:
                 self.declination_sigma = math.radians(ef.declination_sigma_deg)
 

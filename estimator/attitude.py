@@ -304,12 +304,18 @@ class AttitudeEstimator:
     def declination_sigma_rad(self) -> float:
         """1σ of the declination in use (rad): the World Magnetic Model's own error where it came from
         the model at the first fix (:attr:`geomag.EarthField.declination_sigma_deg`), 0 where it was
-        given. Nothing in a flight tells it from the heading (the receiver's accelerations measure
-        the heading to tenths of a degree at best), so the heading is that uncertain about true north
-        besides the filter's own σ."""
+        given. The aided filter starts its declination error there (:data:`aided.DECL`)."""
         if self.params.mode == "aided" and self._phase2 is not None and not self._declination_sigma_rad:
             return self._phase2.declination_sigma_rad
         return self._declination_sigma_rad
+
+    @property
+    def declination_correction_rad(self) -> float:
+        """How far east of the declination in use the aided filter has found the true one (rad;
+        :data:`aided.DECL`): 0 where the declination was given, or before the aided filter."""
+        if self.params.mode == "aided" and self._phase2 is not None:
+            return self._phase2.declination_correction_rad
+        return 0.0
 
     @property
     def gnss_counts(self) -> aided.AidedCounts | None:
@@ -529,7 +535,7 @@ class AttitudeEstimator:
         if p.mode == "aided":
             self._phase2 = _AidedPhase2(p, self.model, self.summary, mag_mean, self.declination_rad,
                                         p.declination_known or self._place is not None, self._place, self.engine,
-                                        self.record_smoother)
+                                        self.record_smoother, self._declination_sigma_rad)
             self._phase2.set_imu_delay(self._imu_delay_s)
             self._phase2.receive(self._pending)
             self._pending = GnssFixes.empty()
@@ -643,7 +649,8 @@ class _AidedPhase2:
 
     def __init__(self, p: EstimatorParams, model: GyroModel, summary: AlignmentSummary,
                  mag_mean: NDArray[np.float64] | None, declination_rad: float, declination_known: bool,
-                 place: tuple[float, float, float, int] | None, engine: str, record: bool = False) -> None:
+                 place: tuple[float, float, float, int] | None, engine: str, record: bool = False,
+                 declination_sigma_rad: float = 0.0) -> None:
         self._p = p
         self._record = record
         self._compiled = engine == "compiled"
@@ -656,6 +663,7 @@ class _AidedPhase2:
             self._filters = [kalman.AxisFilter(d) for d in p.designs(model)]
         self._declination = declination_rad
         self._declination_known = declination_known
+        self._declination_sigma = declination_sigma_rad
         self._place = place
         self._bias_from_rest = summary.bias_from_rest
         al = summary.alignment
@@ -701,6 +709,10 @@ class _AidedPhase2:
     @property
     def declination_sigma_rad(self) -> float:
         return 0.0 if self._aided is None else self._aided.declination_sigma
+
+    @property
+    def declination_correction_rad(self) -> float:
+        return 0.0 if self._aided is None else self._aided.declination_correction
 
     def set_imu_delay(self, delay_s: float) -> None:
         """As :meth:`AttitudeEstimator.set_imu_delay`: now, or when the aided filter starts."""
@@ -787,7 +799,8 @@ class _AidedPhase2:
         at_rest = rest_s >= min(p.fusion.rest_min_s, elapsed_s) and (elapsed_s >= p.fusion.rest_min_s
                                                                        or self._alignment_at_rest)
         start = aided.Start(q_nb.copy(), bias_rad_s.copy(), heading_known, self._bias_from_rest, self._mag_norm_dip,
-                            self._declination, self._declination_known, bias_cov, bool(at_rest))
+                            self._declination, self._declination_known, self._declination_sigma, bias_cov,
+                            bool(at_rest))
         if self._compiled:
             self._aided = aided_batch.AidedState(p.aided, p.use_mag, p.gravity_m_s2, p.decimal_year, start, t_usec)
             if self._record:

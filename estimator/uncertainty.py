@@ -26,16 +26,13 @@ from numpy.typing import ArrayLike, NDArray
 from estimator import quaternion as quat
 
 
-def euler_sigma(q_nb: ArrayLike, cov6: ArrayLike, heading_var: float = 0.0) -> NDArray[np.float64]:
+def euler_sigma(q_nb: ArrayLike, cov6: ArrayLike) -> NDArray[np.float64]:
     """1σ of roll, pitch and yaw (N, 3) rad at the attitudes q_nb (N, 4) whose global error has
-    the covariance ``cov6`` (N, 6) (:data:`aided.ATTITUDE_COV`, rad²), and besides it a rotation
-    about the vertical of variance ``heading_var`` (rad²) that the filter knows nothing of (the
-    declination's error: north itself is that uncertain); NaN where ``cov6`` is NaN."""
+    the covariance ``cov6`` (N, 6) (:data:`aided.ATTITUDE_COV`, rad²); NaN where it is NaN."""
     q = np.ascontiguousarray(q_nb, dtype=np.float64).reshape(-1, 4)
-    c = np.array(cov6, dtype=np.float64).reshape(-1, 6)
+    c = np.ascontiguousarray(cov6, dtype=np.float64).reshape(-1, 6)
     if q.shape[0] != c.shape[0]:
         raise ValueError("q_nb and cov6 must have the same number of rows")
-    c[:, 2] += heading_var
     out = np.empty((q.shape[0], 3))
     _euler_sigma(q, c, out)
     return out

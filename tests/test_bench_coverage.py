@@ -169,15 +169,19 @@ def simulation_home_declination_sigma() -> float:
 def test_a_simulated_flight_off_the_models_declination_logs_none_and_reads_its_field_turned(tmp_path) -> None:
     """A field whose declination is δ east of the model's: the replay takes the model's (the log has
     no declination, as an autopilot that learns its own logs none), so the compass reads the heading
-    δ low. The receiver's accelerations pull it back toward the truth, most of the way on this
-    flight: its smoothed heading sits a quarter of δ low, where the same flight with the model's
-    field is within a few hundredths of a degree."""
+    δ low until the filter learns the difference from the receiver's accelerations. On this minute's
+    flight it learns a quarter of δ causally; the smoothed heading sits a sixth of δ low (measured
+    −0.26° for δ = 1.5°), where the same flight in the model's field, its declination given, is
+    within a few hundredths of a degree."""
     import flights
 
-    def median_yaw_error_deg(delta: float) -> float:
+    def replayed(delta: float) -> tuple[float, float | None]:
         log = flights.sim_flight_log(tmp_path, 2, 0.5, duration_s=60.0, declination_error_deg=delta)
         assert ("_decl" in log.name) == bool(delta)
-        return float(np.degrees(np.median(sigma_coverage.coverage(log, True)["smoothed"]["errors"][0][:, 2])))
+        res = flights.replay_run(log, "aided")
+        yaw_errors = sigma_coverage.coverage(log, True)["smoothed"]["errors"][0][:, 2]
+        return float(np.degrees(np.median(yaw_errors))), res.summary["gnss"]["declination_correction_deg"]
 
-    plain, off = median_yaw_error_deg(0.0), median_yaw_error_deg(1.5)
-    assert abs(plain) < 0.1 and -0.8 < off < -0.2
+    (plain, none), (off, learned) = replayed(0.0), replayed(1.5)
+    assert abs(plain) < 0.1 and none is None
+    assert -0.6 * 1.5 < off < -0.1 and 0.1 < learned < 1.5

@@ -175,6 +175,8 @@ def format_summary(s: dict) -> str:
                        f"{start['gyro_bias_walk_rad_s_sqrt_s']} rad/s/√s, the calibration's [aided]")
             compass = learned.get("compass_lag_ms")
             compass_text = "" if compass is None else f"; compass lag {compass} ms"
+            correction = g.get("declination_correction_deg")
+            compass_text += "" if correction is None else f"; declination {correction:+g}° from the model's"
             lines.append(f"  learned    IMU white noise ×{learned['imu_noise_scale']} of the defaults' variance; "
                          f"gyro bias walk {learned['gyro_bias_walk_rad_s_sqrt_s']} rad/s/√s; "
                          f"receiver velocity 1σ {ms(learned['vel_sigma_m_s'])} horizontal, "

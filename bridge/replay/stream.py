@@ -58,6 +58,7 @@ class _Run:
     gnss_fixes_during_alignment: int = 0
     declination_rad: float = 0.0
     declination_sigma_rad: float = 0.0  # the model's error in it (0: given)
+    declination_correction_rad: float = 0.0  # what the aided filter learned of that error
     aiding_started: bool = False  # aided mode: the receiver has aided this run
     smoothed: SmoothedRun | SmoothedFusedRun | None = None  # --smooth, the second pass: its smoothed attitude
 
@@ -70,6 +71,7 @@ class _Run:
         self.learned_noise = e.gnss_learned_noise
         self.declination_rad = e.current_declination_rad
         self.declination_sigma_rad = e.declination_sigma_rad
+        self.declination_correction_rad = e.declination_correction_rad
         self.estimator = None
 
 
@@ -414,7 +416,7 @@ class StreamReplay:
             cov = res.attitude_cov if self._aided else np.full((t.size, 6), np.nan)
             q_s, cov_s = run.smoothed.samples(t, res.q_nb, cov)
             q_s = latency.advance(q_s, res.rate_rad_s, delay.gyro_s)
-            sigma_s = uncertainty.euler_sigma(q_s, cov_s, self._declination_var(run))
+            sigma_s = uncertainty.euler_sigma(q_s, cov_s)
             self._smoothed_sigma.add(sigma_s)
             for p in self._smoothed_pairings.values():
                 p.estimates(t, q_s, res.aligned)
@@ -434,15 +436,10 @@ class StreamReplay:
             at = np.minimum(np.searchsorted(t, ev.t_arrival_usec, side="right"), t.size - 1)
             verdict[at] = ev.verdict
             innovation[at] = np.column_stack([ev.pos_innovation_m, ev.vel_innovation_m_s])
-        sigma = uncertainty.euler_sigma(res.q_nb, res.attitude_cov, self._declination_var(run))
+        sigma = uncertainty.euler_sigma(res.q_nb, res.attitude_cov)
         self._sigma.add(sigma)
         return {"vel_n_m_s": res.vel_n_m_s, "accel_bias_m_s2": res.accel_bias_m_s2, "gnss_verdict": verdict,
                 "gnss_innovation": innovation, "aided_status": res.status, "sigma_rad": sigma}
-
-    def _declination_var(self, run: _Run) -> float:
-        """The variance (rad²) the declination in use adds to a heading from the field: none
-        without the magnetometer (the receiver's heading is true)."""
-        return run.estimator.declination_sigma_rad ** 2 if self.params.use_mag else 0.0
 
     def _stretches(self, run: _Run, t: NDArray[np.int64], status: NDArray[np.int8]) -> None:
         found = aided.lapses(status, run.aiding_started)
@@ -514,7 +511,7 @@ class StreamReplay:
         span = self._gnss_span_usec
         rate = ((self._gnss_usable - 1) / ((span[1] - span[0]) * 1e-6)
                 if span and self._gnss_usable > 1 and span[1] > span[0] else None)
-        declinations = [(r.declination_rad, r.declination_sigma_rad) for r in self._runs]
+        declinations = [(r.declination_rad, r.declination_sigma_rad, r.declination_correction_rad) for r in self._runs]
         nis, terms = self._velocity_nis
         learned = [r.learned_noise for r in self._runs if r.learned_noise is not None]
         return {"source": gnss_source(self.log.format, self._receivers), "fixes_read": self._gnss_received,
@@ -525,7 +522,9 @@ class StreamReplay:
                 "velocity_nis": {"mean": round(nis / terms, 3) if terms else None, "terms": terms},
                 "learned_noise": _learned_noise_dict(learned[-1]) if learned else None,
                 "declination_deg": round(math.degrees(declinations[-1][0]), 4) if declinations else None,
-                "declination_sigma_deg": round(math.degrees(declinations[-1][1]), 3) if declinations else None}
+                "declination_sigma_deg": round(math.degrees(declinations[-1][1]), 3) if declinations else None,
+                "declination_correction_deg": (round(math.degrees(declinations[-1][2]), 3)
+                                               if declinations and declinations[-1][1] else None)}
 
 
 def _learned_noise_dict(n: aided.LearnedNoise) -> dict:

@@ -31,18 +31,21 @@ class Flight:
 
 @cache
 def flight(duration_s: float = 90.0, seed: int = 3, circle_s: float = 25.0,
-           warmup_deg_s: tuple[float, float, float] = (0.0, 0.0, 0.0), warmup_time_s: float = 300.0) -> Flight:
+           warmup_deg_s: tuple[float, float, float] = (0.0, 0.0, 0.0), warmup_time_s: float = 300.0,
+           field_turn_deg: float = 0.0) -> Flight:
     """A simulated multicopter flight with a sustained turn, its IMU (its gyro warming by
-    ``warmup_deg_s`` over ``warmup_time_s``) and its receiver, in the WMM field at home."""
+    ``warmup_deg_s`` over ``warmup_time_s``) and its receiver, in the WMM field at home (its
+    declination ``field_turn_deg`` east of the model's; ``Flight.declination_rad`` the true one)."""
     field = simu.earth_field_at()
+    field_n = quat.rotate(quat.exp(np.array([0.0, 0.0, math.radians(field_turn_deg)])), field.ned_gauss)
     motion = simu.flight(duration_s=duration_s, rate_hz=RATE_HZ, seed=seed, circle_s=circle_s,
-                         field_ned_gauss=field.ned_gauss)
+                         field_ned_gauss=field_n)
     model = simu.ImuErrorModel.mpu9250()
     model = dataclasses.replace(model, gyro=dataclasses.replace(
         model.gyro, warmup_rad_s=tuple(np.radians(warmup_deg_s)), warmup_time_s=warmup_time_s))
     meas = simu.measure(motion, model, seed=seed)
     fixes = simu.measure_gnss(motion, simu.GnssReceiverParams(), seed=seed).fixes
-    return Flight(motion, meas, fixes, math.radians(field.declination_deg))
+    return Flight(motion, meas, fixes, math.radians(field.declination_deg + field_turn_deg))
 
 
 def imu_delay_s(f: Flight) -> float:
@@ -108,23 +111,27 @@ def stale_compass(f: Flight) -> Flight:
     return dataclasses.replace(f, meas=dataclasses.replace(f.meas, mag_gauss=mag))
 
 
-@pytest.mark.parametrize(("tuning", "compass"), [({}, None), ({"gnss_lag_sigma_s": 0.0}, None), (CLIPPED, None),
-                                                 (STARTED, None), ({"mag_lag_sigma_s": 0.0}, None),
-                                                 ({}, stale_compass)],
-                         ids=["lags learned", "receiver lag held", "clipped", "noise started lower",
-                              "compass lag held", "compass held, frozen, missing"])
-def test_compiled_engine_matches_the_reference(tuning: dict, compass) -> None:
+@pytest.mark.parametrize(("tuning", "compass", "model_declination_s"), [
+    ({}, None, None), ({"gnss_lag_sigma_s": 0.0}, None, None), (CLIPPED, None, None), (STARTED, None, None),
+    ({"mag_lag_sigma_s": 0.0}, None, None), ({}, stale_compass, None), ({}, None, 0.0), ({}, None, 8.0)],
+    ids=["lags learned", "receiver lag held", "clipped", "noise started lower", "compass lag held",
+         "compass held, frozen, missing", "model's declination in the alignment", "model's declination after it"])
+def test_compiled_engine_matches_the_reference(tuning: dict, compass, model_declination_s: float | None) -> None:
     """The compiled engine against the numpy reference, through every branch a receiver can take
     them down: aided, gated, repeated, no fix, the outage (unaided) and the restart; with the
     receiver's lag and the compass's learned (and the estimate's sensitivities to them carried),
     each held, and learned with the biases held at bounds they reach (which the sensitivities no
     longer move); the state told its IMU delay; and a compass whose field the stream holds over
-    samples, freezes past the longest hold counted and drops."""
+    samples, freezes past the longest hold counted and drops; the declination the model's (its
+    error learned), from a fix in the alignment or (the first fix ``model_declination_s`` in) after it."""
     f = flight(40.0, seed=1, circle_s=10.0)
     if compass is not None:
         f = compass(f)
-    p = params(f, aided=aided.AidedParams(**tuning))
+    model = {} if model_declination_s is None else {"declination_rad": 0.0, "declination_known": False}
+    p = params(f, aided=aided.AidedParams(**tuning), **model)
     fixes = messy_receiver(f)
+    if model_declination_s is not None:
+        fixes = fixes.take(fixes.t_arrival_usec >= f.meas.t_usec[0] + model_declination_s * 1e6)
     delay_s = imu_delay_s(f)
     est_c, res_c = run(f, p, fixes, imu_delay_s=delay_s)
     est_r, res_r = run(f, p, fixes, engine="reference", imu_delay_s=delay_s)
@@ -149,6 +156,9 @@ def test_compiled_engine_matches_the_reference(tuning: dict, compass) -> None:
     assert est_c.gnss_counts.fixes_used > 100
     learned_c, learned_r = (dataclasses.astuple(e.gnss_learned_noise) for e in (est_c, est_r))
     assert learned_c == pytest.approx(learned_r, rel=1e-9, nan_ok=True)
+    assert est_c.declination_correction_rad == pytest.approx(est_r.declination_correction_rad, rel=0, abs=1e-10)
+    assert est_c.declination_sigma_rad == est_r.declination_sigma_rad
+    assert (est_c.declination_correction_rad != 0.0) == (model_declination_s is not None)
 
 
 def test_the_noise_learning_starts_where_it_is_told_within_its_bounds() -> None:
@@ -359,11 +369,16 @@ def test_the_start_takes_the_accelerometer_tilt_only_at_rest(engine: str) -> Non
         assert sigma[:2] == pytest.approx([start_deg, start_deg], rel=0.02)
 
 
-def test_covariance_stays_symmetric_and_positive() -> None:
+@pytest.mark.parametrize("declination_known", [True, False])
+def test_covariance_stays_symmetric_and_positive(declination_known: bool) -> None:
+    """Positive definite; with a given declination its error is exactly 0 (no variance, no correlation)."""
     f = flight()
-    est, _ = run(f, params(f))
+    est, _ = run(f, params(f, declination_known=declination_known))
     P = est._phase2._aided.P
     np.testing.assert_array_equal(P, P.T)
+    if declination_known:
+        assert not P[aided.DECL].any()
+        P = np.delete(np.delete(P, aided.DECL, 0), aided.DECL, 1)
     assert np.linalg.eigvalsh(P).min() > 0.0
 
 
@@ -727,6 +742,20 @@ def test_a_declination_from_the_model_carries_the_models_error(engine: str, firs
     assert given.declination_sigma_rad == 0.0
 
 
+def test_the_declination_s_error_is_learned_from_the_receiver() -> None:
+    """A field 0.7° east of the model's (2σ of the model's error there): from the model's
+    declination the filter learns most of the difference as the vehicle turns and accelerates, and
+    its heading is better than when the model's declination is taken as exact."""
+    f = flight(field_turn_deg=0.7)
+    model = {"declination_rad": 0.0, "declination_known": False}
+    est, res = run(f, params(f, **model))
+    exact, res_exact = run(f, params(f, aided=aided.AidedParams(declination_sigma_scale=0.0), **model))
+    assert exact.declination_correction_rad == 0.0
+    assert 0.3 < math.degrees(est.declination_correction_rad) < 1.0
+    heading, heading_exact = (inclination_heading_rms_deg(f, r.q_nb, 45.0)[1] for r in (res, res_exact))
+    assert heading < 0.7 * heading_exact
+
+
 # --------------------------------------------------------------------------- bad receiver data
 def with_fixes(f: Flight, **changes) -> GnssFixes:
     return dataclasses.replace(f.fixes, **{k: v.copy() for k, v in changes.items()})
@@ -925,14 +954,17 @@ def is_heading_row(h) -> bool:
 
 
 def heading_innovation(q_nb, bm, field_b, norm: float = 0.5, declination: float = 0.2, rate_n=(0.0, 0.0, 0.0),
-                       lag_s: float = 0.0, imu_delay_s: float = 0.0) -> tuple[float, np.ndarray]:
+                       lag_s: float = 0.0, imu_delay_s: float = 0.0,
+                       decl_error: float = 0.0) -> tuple[float, np.ndarray]:
     """The heading update's innovation and row for the field ``field_b``, the estimate at ``q_nb``
-    with the offset ``bm`` (a fraction of the reference ``norm``), rotating at ``rate_n`` (NED),
-    the compass ``lag_s`` and the IMU ``imu_delay_s`` late against their stamps."""
+    with the offset ``bm`` (a fraction of the reference ``norm``) and the declination's error
+    ``decl_error``, rotating at ``rate_n`` (NED), the compass ``lag_s`` and the IMU ``imu_delay_s``
+    late against their stamps."""
     f = aided.AidedFilter(aided.AidedParams(mag_norm_th=1.0, mag_dip_th_deg=90.0, mag_lag_s=lag_s))
     f.start(aided.Start(q_nb, np.zeros(3), True, True, None, declination, True), 0)
     f.set_imu_delay(imu_delay_s)
     f.bm = np.asarray(bm, dtype=float)
+    f.decl_error = decl_error
     f.mag_norm_ref = norm
     rows = []
     f._update = lambda r, **_: rows.extend(r)
@@ -946,9 +978,10 @@ def heading_innovation(q_nb, bm, field_b, norm: float = 0.5, declination: float 
        st.lists(st.floats(-0.03, 0.03), min_size=3, max_size=3))
 def test_the_heading_row_is_the_innovation_s_derivative(roll, pitch, yaw, dip, bm) -> None:
     """Injecting an error δx into the estimate lowers the heading innovation by H·δx: H is the
-    derivative of the innovation (central differences) on the attitude and the offset, zero on
-    everything else. The tilt's share is the dipping field's: a vertical part n_z, seen through a
-    tilt about the horizontal, turns the heading by −n_z·(n_x·δθ_x + n_y·δθ_y)/(n_x² + n_y²)."""
+    derivative of the innovation (central differences) on the attitude, the offset and the
+    declination's error, zero on everything else. The tilt's share is the dipping field's: a
+    vertical part n_z, seen through a tilt about the horizontal, turns the heading by
+    −n_z·(n_x·δθ_x + n_y·δθ_y)/(n_x² + n_y²)."""
     q = quat.from_euler(roll, pitch, yaw)
     field_n = 0.5 * np.array([math.cos(dip) * math.cos(0.2), math.cos(dip) * math.sin(0.2), math.sin(dip)])
     field_b = quat.rotate(quat.conjugate(q), field_n) + 0.5 * np.array(bm)  # the offset in the field
@@ -963,6 +996,9 @@ def test_the_heading_row_is_the_innovation_s_derivative(roll, pitch, yaw, dip, b
         plus = heading_innovation(q, np.array(bm) + step, field_b)[0]
         minus = heading_innovation(q, np.array(bm) - step, field_b)[0]
         numeric[aided.BM][i] = -(plus - minus) / (2 * eps)
+    plus = heading_innovation(q, bm, field_b, decl_error=eps)[0]
+    minus = heading_innovation(q, bm, field_b, decl_error=-eps)[0]
+    numeric[aided.DECL] = -(plus - minus) / (2 * eps)
     np.testing.assert_allclose(h, numeric, rtol=1e-5, atol=1e-6)
     assert abs(y0) < 1e-12  # the estimate is the truth
 

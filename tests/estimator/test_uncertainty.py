@@ -69,16 +69,3 @@ def test_unknown_covariance_gives_nan_and_rows_must_match():
     with pytest.raises(ValueError, match="same number of rows"):
         uncertainty.euler_sigma(q, c[:1])
 
-
-@settings(max_examples=100, deadline=None)
-@given(angles, pitches, angles, factors, st.floats(0.0, 1e-3))
-def test_a_rotation_about_the_vertical_adds_its_variance_to_yaw_alone(roll, pitch, yaw, a, heading_var):
-    # the declination's error turns the whole attitude about the vertical: yaw = ψ + δD, roll and pitch as they were
-    q = quat.from_euler(roll, pitch, yaw)
-    A = np.array(a).reshape(3, 3)
-    c = cov6(A @ A.T + 1e-8 * np.eye(3))[None]
-    bare = uncertainty.euler_sigma(q[None], c)[0]
-    got = uncertainty.euler_sigma(q[None], c, heading_var)[0]
-    np.testing.assert_allclose(got[:2], bare[:2], rtol=1e-12)
-    np.testing.assert_allclose(got[2] ** 2, bare[2] ** 2 + heading_var, rtol=1e-9, atol=1e-15)
-    np.testing.assert_array_equal(c, cov6(A @ A.T + 1e-8 * np.eye(3))[None])  # the caller's covariance untouched

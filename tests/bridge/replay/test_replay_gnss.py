@@ -172,26 +172,28 @@ def test_sigma_columns_mcap_field_and_summary_agree(sim_log, run_mavatt, tmp_pat
             f"gyro bias walk {learned['gyro_bias_walk_rad_s_sqrt_s']} rad/s/√s") in r.out
 
 
-def test_a_declination_from_the_model_widens_the_yaw_sigma_by_its_error(sim_log, run_mavatt,
-                                                                         tmp_path: Path) -> None:
+def test_a_declination_from_the_model_is_as_uncertain_as_the_model_says(sim_log, run_mavatt, tmp_path: Path) -> None:
     """The World Magnetic Model's declination is off by the crustal field it leaves out (0.35° at
-    the simulated home): the yaw σ carries that besides the filter's own, and says so in the
-    summary; a declination given as the vehicle's own is taken as exact."""
+    the simulated home, 1σ): the summary prints it with that, the filter learns a correction from
+    there, and the yaw σ is wider for it than with the same declination given as exact (which
+    learns none), roll and pitch much the same."""
     log = sim_log("gnss_flight", *FLIGHT)
     model_csv, given_csv = tmp_path / "model.csv", tmp_path / "given.csv"
     s = summary(run_mavatt, log, tmp_path, "model", "-o", model_csv)
-    sigma_d = simulation.earth_field_at().declination_sigma_deg
     assert s["declination_source"] == declination.WMM_AT_FIX
-    assert s["declination_sigma_deg"] == pytest.approx(sigma_d, abs=1e-3)
+    assert s["declination_sigma_deg"] == pytest.approx(simulation.earth_field_at().declination_sigma_deg, abs=1e-3)
+    correction = s["gnss"]["declination_correction_deg"]
+    assert correction is not None and abs(correction) < 3 * s["declination_sigma_deg"]
     g = summary(run_mavatt, log, tmp_path, "given", "-o", given_csv, "--declination-deg", str(s["declination_deg"]))
-    assert g["declination_sigma_deg"] == 0.0
+    assert g["declination_sigma_deg"] == 0.0 and g["gnss"]["declination_correction_deg"] is None
     model, given = read_csv(model_csv)[:, 11:], read_csv(given_csv)[:, 11:]
     known = np.isfinite(model).all(axis=1)
     np.testing.assert_array_equal(known, np.isfinite(given).all(axis=1))
-    np.testing.assert_allclose(model[known, :2], given[known, :2], rtol=1e-3)
-    np.testing.assert_allclose(model[known, 2] ** 2 - given[known, 2] ** 2, sigma_d**2, rtol=0.02)
+    np.testing.assert_allclose(np.median(model[known, :2], axis=0), np.median(given[known, :2], axis=0), rtol=0.05)
+    assert np.all(model[known, 2] >= given[known, 2] - 1e-3) and np.median(model[known, 2] - given[known, 2]) > 0.01
     out = run_mavatt("replay", log, "--no-progress").out
     assert f"± {s['declination_sigma_deg']}° ({declination.WMM_AT_FIX})" in out
+    assert f"declination {correction:+g}° from the model's" in out
 
 
 def test_the_summary_table_carries_the_self_check(sim_log, run_mavatt, tmp_path: Path) -> None:
