@@ -62,7 +62,8 @@ class LoggedFilter(aided.AidedFilter):
 
 def rts(log: list[dict], P_final: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """δθ (after each prediction's updates) and its covariance, textbook RTS on the error state:
-    C = P⁺_k·Φᵀ·(P⁻_{k+1})⁻¹, δx_k = C·(δx_{k+1} + dx_{k+1}), P_k^s = P⁺_k + C·(P_{k+1}^s − P⁻_{k+1})·Cᵀ."""
+    C = P⁺_k·Φᵀ·(P⁻_{k+1})⁻¹, δx_k = C·(δx_{k+1} + dx_{k+1}), P_k^s = P⁺_k + C·(P_{k+1}^s − P⁻_{k+1})·Cᵀ;
+    a state without variance (the error of a given declination) has none smoothed either."""
     n = len(log)
     dth, cov = np.zeros((n, 3)), np.zeros((n, 3, 3))
     x, Ps = np.zeros(NS), P_final.copy()
@@ -70,24 +71,29 @@ def rts(log: list[dict], P_final: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     for k in range(n - 2, -1, -1):
         nxt = log[k + 1]
         P_plus = nxt["P_before"]
-        C = np.linalg.solve(nxt["P_after"], (P_plus @ nxt["Phi"].T).T).T
+        live = np.ix_(*(np.diag(nxt["P_after"]) > 0.0,) * 2)
+        C = np.zeros((NS, NS))
+        C[live] = np.linalg.solve(nxt["P_after"][live], (P_plus @ nxt["Phi"].T)[live].T).T
         x = C @ (x + nxt["dx"])
         Ps = P_plus + C @ (Ps - nxt["P_after"]) @ C.T
         dth[k], cov[k] = x[TH], Ps[TH, TH]
     return dth, cov
 
 
-def compiled_smoothed(f, fixes=None):
-    est = AttitudeEstimator(params(f), record_smoother=True)
+def compiled_smoothed(f, fixes=None, declination_known: bool = True):
+    est = AttitudeEstimator(params(f, declination_known=declination_known), record_smoother=True)
     m = f.meas
     res = est.update_batch(m.t_usec, m.gyro_rad_s, m.accel_m_s2, m.mag_gauss, f.fixes if fixes is None else fixes)
     epochs, updates = est.take_smoother_records(final=True)
     return est, res, epochs, smoother.Backward().run(epochs, updates)
 
 
-def test_backward_pass_equals_a_dense_rts_smoother_on_the_reference_filter() -> None:
+@pytest.mark.parametrize("declination_known", [True, False])
+def test_backward_pass_equals_a_dense_rts_smoother_on_the_reference_filter(declination_known: bool) -> None:
+    """The compiled backward pass against a textbook RTS smoother over the reference filter's own
+    predictions, with a given declination (its error no state) and the model's (its error learned)."""
     f = flight(duration_s=40.0)
-    est = AttitudeEstimator(params(f), engine="reference")
+    est = AttitudeEstimator(params(f, declination_known=declination_known), engine="reference")
     m = f.meas
     # the reference engine's aided filter, logged: swap its class before it starts
     import estimator.attitude as attitude_mod
@@ -99,7 +105,7 @@ def test_backward_pass_equals_a_dense_rts_smoother_on_the_reference_filter() -> 
     finally:
         attitude_mod.aided.AidedFilter = original
     ref = est._phase2._aided
-    _, _, epochs, sm = compiled_smoothed(f)
+    _, _, epochs, sm = compiled_smoothed(f, declination_known=declination_known)
     # the compiled records: one epoch per prediction, plus those opened at cuts; compare after the last cut
     last_cut_t = epochs[epochs[:, smoother.EP_CUT] != 0, smoother.EP_T].max()
     predicted = (epochs[:, smoother.EP_DT] > 0) & (epochs[:, smoother.EP_T] > last_cut_t)
