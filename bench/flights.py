@@ -189,7 +189,7 @@ def sim_flight_log(tmp: Path, seed: int, bias_deg_s: float, walk_rad_s_sqrt_s: f
     simulated MPU-9250's, the same for every seed); the compass's residual offset ``mag_offset_gauss``
     (None: the simulated AK8963's, the same for every seed); ``declination_error_deg``: how far east
     of the World Magnetic Model's the simulated field's declination is (the crustal field the model
-    leaves out), which the filter, taking the model's, cannot know; the log then carries no
+    leaves out), which the filter, taking the model's, has to learn; the log then carries no
     declination (COMPASS_AUTODEC 1, as ArduPilot's default)."""
     model = simu.ImuErrorModel.mpu9250()
     b = np.deg2rad(bias_deg_s)

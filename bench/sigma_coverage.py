@@ -202,7 +202,7 @@ def drawn_declination_error(seed: int) -> float:
     """How far (degrees, east) a simulated flight's field's declination is from the World Magnetic
     Model's, drawn from the model's own error at the simulated home (``declination_sigma_deg``,
     0.35° there), as :func:`drawn_accel_bias` draws that bias: a real field differs from the model
-    by its crustal part, which the filter cannot tell from the heading (its σ carries it)."""
+    by its crustal part, which the filter learns from the receiver's accelerations (aided.DECL)."""
     sigma = simu.earth_field_at().declination_sigma_deg
     return float(np.random.default_rng([seed, 0xDEC1]).normal(0.0, sigma))
 
@@ -271,7 +271,8 @@ def main() -> int:
     print("Aided estimate, airborne: share of errors within 2σ (goal 90–98 %) and its 95 % interval from the\n"
           "independent values the errors hold, error RMS / median σ (deg); causal, and smoothed (non-causal,\n"
           "replay --smooth). Simulated flights pooled per kind and length, each with its own accelerometer\n"
-          "bias, gyro warm-up and compass offset drawn from the filter's prior.\n")
+          "bias, gyro warm-up and compass offset drawn from the filter's prior, and its field's declination\n"
+          "off the World Magnetic Model's by the model's own error.\n")
     print("| flight | estimate | samples | " + " | ".join(f"{a} within 2σ" for a in AXES) + " | σ scale r / p / y | "
           + " | ".join(f"{a} RMS / σ" for a in AXES) + " | velocity ν²/S | learned walk rad/s/√s | "
           "learned receiver lag ms |")

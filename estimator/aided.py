@@ -978,6 +978,7 @@ class AidedFilter:
         if not self.declination_known:
             self.set_declination(math.radians(ef.declination_deg))
             self.declination_sigma = math.radians(ef.declination_sigma_deg)
+            self.decl_error = 0.0
             self.P[DECL, :] = self.P[:, DECL] = 0.0
             self.P[DECL, DECL] = declination_error_var(self.declination_sigma, self.params)
             self.M[:, DECL, :] = self.M[:, :, DECL] = 0.0
@@ -1113,7 +1114,10 @@ class AidedFilter:
 
 def declination_error_var(sigma_rad: float, p: AidedParams) -> float:
     """The declination error's variance at the start (rad²): the model's 1σ ``sigma_rad`` (0: a
-    given declination) scaled by ``declination_sigma_scale``, at most its bound."""
+    given declination; infinite where the field has no horizontal part) scaled by
+    ``declination_sigma_scale`` (0: none), at most its bound."""
+    if sigma_rad == 0.0 or p.declination_sigma_scale == 0.0:
+        return 0.0
     return min(p.declination_sigma_scale * sigma_rad, p.declination_error_clip_deg * DEG) ** 2
 
 

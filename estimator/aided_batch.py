@@ -1,7 +1,7 @@
 """The aided filter (:mod:`estimator.aided`) over arrays, compiled with numba.
 
 :class:`estimator.aided.AidedFilter` is the reference: numpy, one sample at a time, dense
-21×21 algebra. :class:`AidedState` runs the same recursion in one compiled loop over a chunk,
+22×22 algebra. :class:`AidedState` runs the same recursion in one compiled loop over a chunk,
 with the state in small arrays that each call advances in place (any split of a run gives
 the same numbers), and the algebra written for the structure of the problem:
 
@@ -11,9 +11,9 @@ the same numbers), and the algebra written for the structure of the problem:
 * each scalar update in the expanded Joseph form P ← P − k·phᵀ − ph·kᵀ + s·k·kᵀ
   (ph = P·h, s = hᵀ·ph + r, k = ph/s), O(n²), with ph a column of P when h selects one state.
 
-State: ``nom`` (22,) = q_nb (4), v_n (3), p_n (3), b_g (3), b_a (3), b_m (3), ḃ_g (3); ``P`` (21, 21);
-the derivatives of P and of the estimate by the learned process noise scales, ``M`` (K, 21, 21) and
-``xi`` (K + 3, 21) (K = ``aided.N_SCALES``; rows K, K + 1 by each receiver's lag, K + 2 by the
+State: ``nom`` (23,) = q_nb (4), v_n (3), p_n (3), b_g (3), b_a (3), b_m (3), ḃ_g (3), d (1); ``P`` (22, 22);
+the derivatives of P and of the estimate by the learned process noise scales, ``M`` (K, 22, 22) and
+``xi`` (K + 3, 22) (K = ``aided.N_SCALES``; rows K, K + 1 by each receiver's lag, K + 2 by the
 compass's); ``sc`` (the
 scalars, layout ``_S_*``); ``counts`` (``aided.AidedCounts`` in field order); the state history
 for late fixes, a ring of ``HISTORY`` rows (time, p_n, v_n).
@@ -59,7 +59,7 @@ _S_LAG, _S_LAG_INFO = 47, 49  # per receiver (0, 1+): the learned lag correction
 _S_MAG_LAG, _S_MAG_LAG_INFO = 51, 52  # the compass's learned lag (s), the information on it
 _S_IMU_DELAY = 53  # how late the IMU is against its stamps (s; aided.AidedFilter.set_imu_delay)
 _S_MAG_LAST, _S_MAG_CHANGED = 54, 57  # the field as last given (3), and since when (µs): AidedFilter._note_field
-_S_PLACE_DECL_SIGMA = 58  # the model's error (1σ, rad) in the declination looked up for the placing fix
+_S_PLACE_DECL_VAR = 58  # the variance its error starts with, that declination (aided.declination_error_var)
 _N_SCALARS = 59
 # the scalar updates' scratch (``acc``): the summed score (K), the summed information (K × K), M_j·h (N),
 # hᵀ·M_j·h (K), ∂ν_j (K)
@@ -97,7 +97,7 @@ P_MAG_SIGMA_MIN, P_MAG_WINDOW = _P["mag_heading_sigma_min_deg"], _P["mag_noise_w
 P_MAG_LAG_SIGMA, P_MAG_LAG_MAX = _P["mag_lag_sigma_s"], _P["mag_lag_max_s"]
 P_TILT_SIGMA, P_TILT_CORR, P_MAG_AGE = _P["tilt_accel_sigma_m_s2"], _P["tilt_corr_s"], _P["mag_age_s"]
 P_BM_WALK, P_BM_CLIP = _P["mag_offset_walk_sqrt_s"], _P["mag_offset_clip"]
-P_DECL_SCALE, P_DECL_CLIP = _P["declination_sigma_scale"], _P["declination_error_clip_deg"]
+P_DECL_CLIP = _P["declination_error_clip_deg"]
 DECL = aided.DECL  # δd's index in the error state; the nominal d is nom[NOM_DECL]
 NOM_DECL = 22
 P_BLIND, P_HEADING_ACCEL = _P["heading_blind_s"], _P["heading_accel_m_s2"]
@@ -512,7 +512,8 @@ def _apply_field(nom, P, M, xi, sc, prm, rn):  # pragma: no cover - compiled
                 M[jj, DECL, i] = M[jj, i, DECL] = 0.0
         for jj in range(xi.shape[0]):
             xi[jj, DECL] = 0.0
-        P[DECL, DECL] = min(prm[P_DECL_SCALE] * sc[_S_PLACE_DECL_SIGMA], prm[P_DECL_CLIP] * DEG) ** 2
+        nom[NOM_DECL] = 0.0
+        P[DECL, DECL] = sc[_S_PLACE_DECL_VAR]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -1023,7 +1024,8 @@ class AidedState:
         self.M = ref.M.copy()
         self.xi = ref.xi.copy()
         self.params = params
-        self.declination_sigma = ref.declination_sigma
+        self._start_sigma, self._place_sigma = ref.declination_sigma, 0.0  # the model's error in its declination
+        self._declination_from_start = ref.declination_known
         nan = math.nan
         sc = np.full(_N_SCALARS, nan)
         sc[_S_T] = float(t_usec)
@@ -1116,6 +1118,14 @@ class AidedState:
         """As :attr:`aided.AidedFilter.declination_correction`."""
         return float(self.nom[NOM_DECL])
 
+    @property
+    def declination_sigma(self) -> float:
+        """As :attr:`aided.AidedFilter.declination_sigma`: the start's, or the placing fix's once the
+        kernel has taken its declination."""
+        if self._declination_from_start:
+            return self._start_sigma
+        return self._place_sigma if self.sc[_S_DECL_KNOWN] else 0.0
+
     def set_imu_delay(self, delay_s: float) -> None:
         """As :meth:`aided.AidedFilter.set_imu_delay`."""
         self.sc[_S_IMU_DELAY] = float(delay_s)
@@ -1130,9 +1140,8 @@ class AidedState:
         if ef is not None:
             self.sc[_S_PLACE_DIP] = math.radians(ef.inclination_deg)
             self.sc[_S_PLACE_DECL] = math.radians(ef.declination_deg)
-            self.sc[_S_PLACE_DECL_SIGMA] = math.radians(ef.declination_sigma_deg)
-            if not self.sc[_S_DECL_KNOWN]:
-                self.declination_sigma = math.radians(ef.declination_sigma_deg)
+            self._place_sigma = math.radians(ef.declination_sigma_deg)
+            self.sc[_S_PLACE_DECL_VAR] = aided.declination_error_var(self._place_sigma, self.params)
 
     def receive(self, gnss: GnssFixes) -> None:
         """Queue fixes (arrival order), as the kernel's arrays (made once here, not per call). While

@@ -5,8 +5,8 @@ after an instant tells as much about it; the smoothed estimate uses both. This i
 modified Bryson–Frazier form of the Rauch–Tung–Striebel smoother (Bierman 1977, ch. X; Särkkä,
 *Bayesian Filtering and Smoothing*, 2013, §8): the forward filter records, at each covariance
 prediction (an *epoch*), the transition Φ and each scalar measurement's gain k, innovation
-variance s and innovation ν; the backward pass carries an adjoint λ (21,) and its information
-Λ (21, 21), starting from zero after the last sample:
+variance s and innovation ν; the backward pass carries an adjoint λ (N,) and its information
+Λ (N, N) (N = ``aided.N_STATES``, 22), starting from zero after the last sample:
 
     through a scalar update (h, k, s, ν), latest first:
         λ ← (I − k·hᵀ)ᵀ·λ − h·ν/s
@@ -34,8 +34,8 @@ Record layouts (float64 rows):
 * epoch (``EPOCH_WIDTH``): the sample time (µs), T (s; 0 for an epoch opened without a
   prediction), whether the filter was aided, a cut before it, its number of updates, R_nb (9,
   row-major), the epoch's NED velocity increment Δv (3), P's attitude rows *before* the
-  prediction (3 × 21; P⁺ of the epoch before), the attitude part of the injected correction (3);
-* update (``UPDATE_WIDTH``): the state index h selects (−1: the full row follows), s, ν, k (21), h (21).
+  prediction (3 × N; P⁺ of the epoch before), the attitude part of the injected correction (3);
+* update (``UPDATE_WIDTH``): the state index h selects (−1: the full row follows), s, ν, k (N), h (N).
 
 The compiled recording (called from :mod:`estimator.aided_batch`) writes into preallocated
 buffers with a small counter array ``rn``: epochs and updates held, a cut pending, the current
@@ -194,8 +194,8 @@ def _through_update(lam, Lam, row, a):  # pragma: no cover - compiled
 @numba.njit(cache=True, nogil=True)
 def backward(ep, up, lam, Lam, pnext, state, out):  # pragma: no cover - compiled
     """The backward pass over a block of epochs ``ep`` (E, EPOCH_WIDTH) in forward order, last
-    first, with exactly their updates ``up`` (U, UPDATE_WIDTH). λ (21,), Λ (21, 21) and
-    ``pnext`` (3, 21; P⁺'s attitude rows of the epoch after the block) carry from the block
+    first, with exactly their updates ``up`` (U, UPDATE_WIDTH). λ (N,), Λ (N, N) and
+    ``pnext`` (3, N; P⁺'s attitude rows of the epoch after the block) carry from the block
     after this one; ``state[0]`` is 0 before the run's last epoch has been seen (then P⁺ of it is
     its own recorded P: nothing follows it). Writes the smoothed epochs to ``out`` (E, SMOOTHED_WIDTH)."""
     R = np.empty((3, 3))

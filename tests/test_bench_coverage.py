@@ -170,9 +170,9 @@ def test_a_simulated_flight_off_the_models_declination_logs_none_and_reads_its_f
     """A field whose declination is δ east of the model's: the replay takes the model's (the log has
     no declination, as an autopilot that learns its own logs none), so the compass reads the heading
     δ low until the filter learns the difference from the receiver's accelerations. On this minute's
-    flight it learns a quarter of δ causally; the smoothed heading sits a sixth of δ low (measured
-    −0.26° for δ = 1.5°), where the same flight in the model's field, its declination given, is
-    within a few hundredths of a degree."""
+    flight it learns a quarter of δ causally (0.39° of 1.5°); the smoothed heading sits a sixth of
+    δ low (−0.26°), where the same flight in the model's field, its declination given, is within a
+    few hundredths of a degree."""
     import flights
 
     def replayed(delta: float) -> tuple[float, float | None]:
@@ -184,4 +184,4 @@ def test_a_simulated_flight_off_the_models_declination_logs_none_and_reads_its_f
 
     (plain, none), (off, learned) = replayed(0.0), replayed(1.5)
     assert abs(plain) < 0.1 and none is None
-    assert -0.6 * 1.5 < off < -0.1 and 0.1 < learned < 1.5
+    assert -0.45 < off < -0.1 and 0.25 < learned < 0.6  # measured −0.26 and 0.39

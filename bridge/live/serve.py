@@ -327,6 +327,14 @@ def tlog_lookahead(path: str, imu: str) -> dict[int, TlogLook]:
 
 
 # --------------------------------------------------------------------------- per vehicle
+def declination_turn(wanted_rad: float, est: AttitudeEstimator) -> float:
+    """How far (rad, about down) to turn the estimator's attitude so that its heading is the
+    field's with the declination ``wanted_rad``: the estimator's heading is the field's with its
+    own declination and the correction it has learned to it (``declination_correction_rad``), and
+    the wanted one, given, is exact."""
+    return wanted_rad - (est.current_declination_rad + est.declination_correction_rad)
+
+
 @dataclass
 class VehicleStats:
     samples: int = 0  # IMU messages of the chosen type
@@ -386,7 +394,7 @@ class Vehicle:
     _held: list[GnssFixes] = field(default_factory=list)  # fixes for the next IMU sample
     _last_fix_time: dict[int, int] = field(default_factory=dict)  # receiver → time_usec of its latest fix
     _follows_wmm: bool = False  # the estimator takes the declination from the model at the first fix itself
-    _yaw_fix: np.ndarray | None = None  # Rz(declination wanted − the estimator's)
+    _wanted_declination: float | None = None  # rad, what the output's declination should be (None: the estimator's)
     _gnss_done: dict[str, int] = field(default_factory=dict)  # the counts of the estimators before a reset
     _no_declination_said: bool = False
     autopilot: tuple[int, int] | None = None  # (MAV_AUTOPILOT, MAV_TYPE) from its HEARTBEAT, once seen
@@ -463,13 +471,7 @@ class Vehicle:
         return math.radians(self.wmm_deg) if self.wmm_deg is not None else 0.0
 
     def _refresh_yaw_fix(self) -> None:
-        est = self.estimator
-        wanted = self._wanted_declination_rad()
-        if est is None or wanted is None:
-            self._yaw_fix = None
-            return
-        turn = wanted - est.current_declination_rad
-        self._yaw_fix = None if turn == 0.0 else quat.from_euler(0.0, 0.0, turn)
+        self._wanted_declination = None if self.estimator is None else self._wanted_declination_rad()
 
     def q_out(self, est: Estimate) -> np.ndarray:
         """The estimate's q_nb carried forward over the IMU's delay, with a declination learned after
@@ -477,8 +479,8 @@ class Vehicle:
         q_nb = est.q_nb
         if self.delays.gyro_s:
             q_nb = latency.advance(q_nb, est.rate_rad_s, self.delays.gyro_s)
-        fix = self._yaw_fix
-        return q_nb if fix is None else quat.multiply(fix, q_nb)
+        turn = 0.0 if self._wanted_declination is None else declination_turn(self._wanted_declination, self.estimator)
+        return q_nb if turn == 0.0 else quat.multiply(quat.from_euler(0.0, 0.0, turn), q_nb)
 
     # ------------------------------------------------------------------ receiver fixes
     def take_fix(self, msg, receiver: int, gnss: gnss_messages.PerMessageGnss) -> None:

@@ -113,7 +113,7 @@ def stale_compass(f: Flight) -> Flight:
 
 @pytest.mark.parametrize(("tuning", "compass", "model_declination_s"), [
     ({}, None, None), ({"gnss_lag_sigma_s": 0.0}, None, None), (CLIPPED, None, None), (STARTED, None, None),
-    ({"mag_lag_sigma_s": 0.0}, None, None), ({}, stale_compass, None), ({}, None, 0.0), ({}, None, 8.0)],
+    ({"mag_lag_sigma_s": 0.0}, None, None), ({}, stale_compass, None), ({}, None, 0.0), ({}, None, 12.0)],
     ids=["lags learned", "receiver lag held", "clipped", "noise started lower", "compass lag held",
          "compass held, frozen, missing", "model's declination in the alignment", "model's declination after it"])
 def test_compiled_engine_matches_the_reference(tuning: dict, compass, model_declination_s: float | None) -> None:
@@ -157,7 +157,10 @@ def test_compiled_engine_matches_the_reference(tuning: dict, compass, model_decl
     learned_c, learned_r = (dataclasses.astuple(e.gnss_learned_noise) for e in (est_c, est_r))
     assert learned_c == pytest.approx(learned_r, rel=1e-9, nan_ok=True)
     assert est_c.declination_correction_rad == pytest.approx(est_r.declination_correction_rad, rel=0, abs=1e-10)
-    assert est_c.declination_sigma_rad == est_r.declination_sigma_rad
+    engine_c, engine_r = est_c._phase2._aided, est_r._phase2._aided
+    assert engine_c.declination_sigma == engine_r.declination_sigma
+    assert (engine_c.declination_sigma > 0.0) == (model_declination_s is not None)
+    assert engine_c.P[aided.DECL, aided.DECL] == pytest.approx(engine_r.P[aided.DECL, aided.DECL], rel=1e-9, abs=0)
     assert (est_c.declination_correction_rad != 0.0) == (model_declination_s is not None)
 
 

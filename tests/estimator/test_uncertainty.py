@@ -68,4 +68,3 @@ def test_unknown_covariance_gives_nan_and_rows_must_match():
     assert np.isnan(out[0]).all() and np.isfinite(out[1]).all()
     with pytest.raises(ValueError, match="same number of rows"):
         uncertainty.euler_sigma(q, c[:1])
-

@@ -485,3 +485,21 @@ def test_the_imu_delay_follows_the_streams_own_interval() -> None:
     assert v.stats.resets == 1 and v.clock.stats.gaps == 1 and v.sample_interval_s == pytest.approx(0.02, rel=1e-6)
     assert v.delays.gyro_s == pytest.approx(latency.butterworth_delay_s(20.0) - 0.01)
     assert "less half its 20 ms sample interval" in v.delays.source
+
+
+def test_a_declination_given_mid_flight_turns_the_output_by_what_the_estimator_has_not_learned() -> None:
+    """An estimator that followed the model and learned a correction to it, then the autopilot's
+    exact declination arrives: turned by the difference from the model's alone the output would
+    count the learned correction twice; turned by the difference from what the estimator uses,
+    model and correction, it has the heading the estimator would have with that declination."""
+    from tests.estimator.test_aided import flight, inclination_heading_rms_deg, params, run
+
+    f = flight(field_turn_deg=0.7)  # the field's declination 0.7° east of the model's
+    est, res = run(f, params(f, declination_rad=0.0, declination_known=False))
+    assert math.degrees(est.declination_correction_rad) > 0.3
+    turn = serve.declination_turn(f.declination_rad, est)
+    assert turn == pytest.approx(f.declination_rad - est.current_declination_rad - est.declination_correction_rad)
+    turned = quat.multiply(quat.from_euler(0.0, 0.0, turn), res.q_nb)
+    model_only = quat.multiply(quat.from_euler(0.0, 0.0, f.declination_rad - est.current_declination_rad), res.q_nb)
+    error = lambda q: inclination_heading_rms_deg(f, q, 60.0)[1]  # noqa: E731  (the last 30 s)
+    assert error(turned) < 0.5 * error(model_only)
