@@ -979,10 +979,8 @@ class AidedFilter:
             self.set_declination(math.radians(ef.declination_deg))
             self.declination_sigma = math.radians(ef.declination_sigma_deg)
             self.decl_error = 0.0
-            self.P[DECL, :] = self.P[:, DECL] = 0.0
+            self._forget(slice(DECL, DECL + 1))
             self.P[DECL, DECL] = declination_error_var(self.declination_sigma, self.params)
-            self.M[:, DECL, :] = self.M[:, :, DECL] = 0.0
-            self.xi[:, DECL] = 0.0
 
     @property
     def declination_correction(self) -> float:
@@ -1006,10 +1004,7 @@ class AidedFilter:
             pos += dpos
             vel += dvel
         for blk in (VEL, POS):
-            for C in (self.P, *self.M):
-                C[blk, :] = 0.0
-                C[:, blk] = 0.0
-            self.xi[:, blk] = 0.0
+            self._forget(blk)
         sv = [sig_vel if vel_given[i] else 3.0 * p.gnss_vel_sigma_default_m_s for i in range(3)]
         self.P[VEL, VEL] = np.diag(np.square(sv))
         self.P[POS, POS] = np.diag(np.square(sig_pos))
@@ -1026,12 +1021,17 @@ class AidedFilter:
         self.pos = self.pos + dpos
         for _, pos, _v in self.history:
             pos += dpos
-        for C in (self.P, *self.M):
-            C[POS, :] = 0.0
-            C[:, POS] = 0.0
-        self.xi[:, POS] = 0.0
+        self._forget(POS)
         self.xi[N_SCALES + receiver, POS] = vel_then  # the fix's p − p̂(t − δ) moves with δ by v(t − δ)
         self.P[POS, POS] = np.diag(np.square(sig_pos))
+
+    def _forget(self, blk: slice) -> None:
+        """Zero the rows and columns of the states ``blk`` in P and each M_j, and those of each ξ_j:
+        nothing known of them yet, nor of how they move with the learned noise and lags."""
+        for C in (self.P, *self.M):
+            C[blk, :] = 0.0
+            C[:, blk] = 0.0
+        self.xi[:, blk] = 0.0
 
     def _note_field(self, m_b: NDArray[np.float64]) -> None:
         """Note when the field changes: a stream that carries a slower compass repeats its last

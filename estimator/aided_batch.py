@@ -452,9 +452,9 @@ def _decouple(P, first):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _clear(P, M, xi, first):  # pragma: no cover - compiled
-    """Zero the rows and columns of states first..first+2 in P and each M_j, and those of each ξ_j."""
-    for i in range(first, first + 3):
+def _clear(P, M, xi, first, count=3):  # pragma: no cover - compiled
+    """Zero the rows and columns of states first..first+count−1 in P and each M_j, and those of each ξ_j."""
+    for i in range(first, first + count):
         for c in range(N):
             P[i, c] = 0.0
             P[c, i] = 0.0
@@ -506,12 +506,7 @@ def _apply_field(nom, P, M, xi, sc, prm, rn):  # pragma: no cover - compiled
         sc[_S_DIP] = sc[_S_PLACE_DIP]
     if sc[_S_DECL_KNOWN] == 0.0 and sc[_S_PLACE_DECL] == sc[_S_PLACE_DECL]:
         _set_declination(nom, sc, sc[_S_PLACE_DECL], rn)
-        for i in range(N):
-            P[DECL, i] = P[i, DECL] = 0.0
-            for jj in range(K):
-                M[jj, DECL, i] = M[jj, i, DECL] = 0.0
-        for jj in range(xi.shape[0]):
-            xi[jj, DECL] = 0.0
+        _clear(P, M, xi, DECL, 1)
         nom[NOM_DECL] = 0.0
         P[DECL, DECL] = sc[_S_PLACE_DECL_VAR]
 

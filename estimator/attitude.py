@@ -305,7 +305,7 @@ class AttitudeEstimator:
         """1σ of the declination in use (rad): the World Magnetic Model's own error where it came from
         the model at the first fix (:attr:`geomag.EarthField.declination_sigma_deg`), 0 where it was
         given. The aided filter starts its declination error there (:data:`aided.DECL`)."""
-        if self.params.mode == "aided" and self._phase2 is not None and not self._declination_sigma_rad:
+        if self.params.mode == "aided" and self._phase2 is not None:
             return self._phase2.declination_sigma_rad
         return self._declination_sigma_rad
 
@@ -708,7 +708,7 @@ class _AidedPhase2:
 
     @property
     def declination_sigma_rad(self) -> float:
-        return 0.0 if self._aided is None else self._aided.declination_sigma
+        return self._declination_sigma if self._aided is None else self._aided.declination_sigma
 
     @property
     def declination_correction_rad(self) -> float:

@@ -511,7 +511,7 @@ class StreamReplay:
         span = self._gnss_span_usec
         rate = ((self._gnss_usable - 1) / ((span[1] - span[0]) * 1e-6)
                 if span and self._gnss_usable > 1 and span[1] > span[0] else None)
-        declinations = [(r.declination_rad, r.declination_sigma_rad, r.declination_correction_rad) for r in self._runs]
+        last = self._runs[-1] if self._runs else None
         nis, terms = self._velocity_nis
         learned = [r.learned_noise for r in self._runs if r.learned_noise is not None]
         return {"source": gnss_source(self.log.format, self._receivers), "fixes_read": self._gnss_received,
@@ -521,10 +521,10 @@ class StreamReplay:
                 "sigma_median_deg": self._sigma.as_dict(),
                 "velocity_nis": {"mean": round(nis / terms, 3) if terms else None, "terms": terms},
                 "learned_noise": _learned_noise_dict(learned[-1]) if learned else None,
-                "declination_deg": round(math.degrees(declinations[-1][0]), 4) if declinations else None,
-                "declination_sigma_deg": round(math.degrees(declinations[-1][1]), 3) if declinations else None,
-                "declination_correction_deg": (round(math.degrees(declinations[-1][2]), 3)
-                                               if declinations and declinations[-1][1] else None)}
+                "declination_deg": None if last is None else round(math.degrees(last.declination_rad), 4),
+                "declination_sigma_deg": None if last is None else round(math.degrees(last.declination_sigma_rad), 3),
+                "declination_correction_deg": (round(math.degrees(last.declination_correction_rad), 3)
+                                               if last is not None and last.declination_sigma_rad else None)}
 
 
 def _learned_noise_dict(n: aided.LearnedNoise) -> dict:
